@@ -1,0 +1,1 @@
+"""The decoder: subscribe, decode, pose the BDP body, render, and serve video over HTTP."""

@@ -1,0 +1,1 @@
+"""The encoder: capture, tracking (LSM), skeleton fitting, and publication of BAP packets."""
