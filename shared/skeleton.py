@@ -190,3 +190,56 @@ def project_to_bap_space(local_rotations: np.ndarray, root_translation: np.ndarr
 # The BAP ids this skeleton can carry.
 SKELETON_BAP_IDS: tuple[int, ...] = tuple(
     b.id for b in BAPS if b.joint in JOINT_INDEX and b.kind in ("rotation", "translation"))
+
+
+def _elementary(axis: int, angle: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) about one coordinate axis by ``angle`` (...) radians."""
+    c, s = np.cos(angle), np.sin(angle)
+    o, z = np.ones_like(angle), np.zeros_like(angle)
+    if axis == 0:
+        rows = [[o, z, z], [z, c, -s], [z, s, c]]
+    elif axis == 1:
+        rows = [[c, z, s], [z, o, z], [-s, z, c]]
+    else:
+        rows = [[c, -s, z], [s, c, z], [z, z, o]]
+    return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
+
+
+def _joint_bap_table() -> list[tuple[int, str, list[tuple[int, int, int]]]]:
+    """Per joint: index, Euler order and [(axis, bap index, sign)] in that order."""
+    table = []
+    for j, name in enumerate(JOINT_NAMES):
+        by_axis = {b.axis: (b.id - 1, b.sign) for b in baps_of_joint(name) if b.kind == "rotation"}
+        order = _euler_order(name)
+        table.append((j, order, [(ax, *by_axis["XYZ".index(a)]) for a in order
+                                 if (ax := "XYZ".index(a)) in by_axis]))
+    return table
+
+
+_JOINT_BAPS = _joint_bap_table()
+_ROOT_TRANSLATION_BAPS = tuple((b.axis, b.id - 1, b.sign) for b in baps_of_joint("HumanoidRoot")
+                               if b.kind == "translation")
+
+
+def baps_to_pose_batch(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Vectorised :func:`baps_to_pose` for values (..., 296) in SI units (radians, metres), not
+    BAP units: local rotations (..., J, 3, 3) and root translation (..., 3)."""
+    values = np.asarray(values, dtype=float)
+    lead = values.shape[:-1]
+    rots = np.broadcast_to(np.eye(3), lead + (len(JOINTS), 3, 3)).copy()
+    for j, _order, dofs in _JOINT_BAPS:
+        R = None
+        for axis, idx, sign in dofs:
+            E = _elementary(axis, sign * values[..., idx])
+            R = E if R is None else R @ E
+        if R is not None:
+            rots[..., j, :, :] = R
+    trans = np.zeros(lead + (3,))
+    for axis, idx, sign in _ROOT_TRANSLATION_BAPS:
+        trans[..., axis] = sign * values[..., idx]
+    return rots, trans
+
+
+def bap_units_to_si(values: np.ndarray) -> np.ndarray:
+    """BAP units (1e-5 rad, 1e-5 m) to radians and metres (same shape)."""
+    return np.asarray(values, dtype=float) * ROTATION_UNIT  # both units are 1e-5

@@ -1,0 +1,316 @@
+"""The synthetic studio: a textured walking body seen by three close cameras, with its truth.
+
+The studio is the embedded default input of the encoder and the ground truth of the tests and
+benchmarks. A procedural gait (or a BVH clip) drives the H-Anim skeleton; the skinned, textured
+body is rendered with pyrender/OSMesa into three 640x480 grey views at 25 fps; every frame's
+truth is written beside the images: cameras, joint positions and rotations, BAP values, and the
+key points (surface points on each segment) with their 3-D positions, projections and per-view
+visibility from the depth buffer. Seeded: the same arguments give the same frames.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from encoder.gait import GaitParams, walk
+from shared.body import BodyMesh, build_body, noise_texture, skin, vertex_normals
+from shared.camera import Rig, look_at
+from shared.errors import InputError
+from shared.skeleton import (DEFAULT_CENTRES, JOINT_NAMES, baps_to_pose_batch, forward_kinematics,
+                             pose_to_baps)
+
+log = logging.getLogger(__name__)
+
+STUDIO_VERSION = 1
+VIEW_NAMES = ("left", "centre", "right")
+
+
+@dataclass(frozen=True)
+class StudioConfig:
+    """Everything that determines a studio sequence (hashable into a cache key)."""
+
+    frames: int = 60
+    fps: float = 25.0
+    width: int = 640
+    height: int = 480
+    focal: float = 760.0  # pixels
+    baseline: float = 0.4  # metres between neighbouring cameras
+    distance: float = 4.0  # metres from the walk path to the centre camera
+    camera_height: float = 1.0
+    subject_scale: float = 1.0  # body size relative to the 1.75 m H-Anim default
+    points_per_segment: int = 3
+    seed: int = 0
+    bvh: str | None = None
+    gait: GaitParams = field(default_factory=GaitParams)
+
+    def __post_init__(self) -> None:
+        if self.frames < 2:
+            raise ValueError(f"frames must be at least 2, got {self.frames}")
+        for name in ("fps", "focal", "baseline", "distance", "subject_scale"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+
+    def key(self) -> str:
+        d = asdict(self)
+        if self.bvh:
+            d["bvh_sha"] = hashlib.sha256(Path(self.bvh).read_bytes()).hexdigest()
+        d["version"] = STUDIO_VERSION
+        return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+
+
+@dataclass
+class StudioSequence:
+    """A rendered sequence and its truth.
+
+    images : (T, C, H, W) uint8 grey frames, views in rig order (left, centre, right)
+    bap_values : (T, 296) float, SI units (rad, m)
+    joint_positions : (T, J, 3); joint_rotations : (T, J, 3, 3) local rotations
+    points : (T, K, 3) key points; point_parts : (K,) segment names; point_joints : (K,)
+    projections : (T, C, K, 2); visible : (T, C, K) bool
+    keypoints0 : (K,) bool, the points a person would click in frame 0 of the centre view
+    """
+
+    config: StudioConfig
+    rig: Rig
+    images: np.ndarray
+    bap_values: np.ndarray
+    joint_positions: np.ndarray
+    joint_rotations: np.ndarray
+    points: np.ndarray
+    point_vertices: np.ndarray
+    point_parts: tuple[str, ...]
+    point_joints: tuple[str, ...]
+    projections: np.ndarray
+    visible: np.ndarray
+    centres: np.ndarray
+
+    @property
+    def fps(self) -> float:
+        return self.config.fps
+
+    def keypoint_file(self) -> dict:
+        """The key-point file of frame 0 (centre view), as a person clicking them would write."""
+        c = self.rig.centre
+        pts = []
+        for k in np.flatnonzero(self.visible[0, c]):
+            x, y = self.projections[0, c, k]
+            pts.append({"id": int(k), "part": self.point_parts[k], "x": round(float(x), 2),
+                        "y": round(float(y), 2)})
+        return {"format": "bapcast-keypoints", "version": 1, "view": self.rig.names[c],
+                "frame": 0, "points": pts}
+
+
+def make_rig(cfg: StudioConfig) -> Rig:
+    """Three cameras in a row, ``baseline`` apart, looking at the middle of the walk path."""
+    K = np.array([[cfg.focal, 0, (cfg.width - 1) / 2], [0, cfg.focal, (cfg.height - 1) / 2],
+                  [0, 0, 1.0]])
+    target = (0.0, 0.9 * cfg.subject_scale, 0.0)
+    cams = tuple(look_at(name, (dx * cfg.baseline, cfg.camera_height, cfg.distance), target,
+                         K=K, size=(cfg.width, cfg.height))
+                 for name, dx in zip(VIEW_NAMES, (-1.0, 0.0, 1.0)))
+    return Rig(cams, centre=1, metadata={"source": "bapcast studio"})
+
+
+def motion_values(cfg: StudioConfig) -> np.ndarray:
+    """BAP values (T, 296) in SI units driving the studio: the gait, or the BVH clip."""
+    if cfg.bvh is None:
+        return walk(cfg.frames, cfg.fps, cfg.gait)
+    from shared.bvh import place_motion, read_bvh, retarget_to_hanim
+
+    motion = place_motion(retarget_to_hanim(read_bvh(cfg.bvh), fps=cfg.fps))
+    n = min(cfg.frames, len(motion.local_rotations))
+    if n < 2:
+        raise InputError(f"{cfg.bvh}: too few frames after resampling to {cfg.fps} fps")
+    values = np.zeros((n, 296))
+    for i in range(n):
+        v, _ = pose_to_baps(motion.local_rotations[i], motion.root_translation[i])
+        values[i] = v * 1e-5
+    return values
+
+
+def render_sequence(cfg: StudioConfig = StudioConfig(),
+                    progress: Callable[[int, int], None] | None = None) -> StudioSequence:
+    """Render a studio sequence and its truth; ``progress(done, total)`` is called per frame."""
+    from shared.render import Renderer, to_grey
+
+    rig = make_rig(cfg)
+    centres = DEFAULT_CENTRES * cfg.subject_scale
+    values = motion_values(cfg)
+    T = len(values)
+    rots, trans = baps_to_pose_batch(values)
+    trans = trans * cfg.subject_scale
+    pos, glob = forward_kinematics(rots, trans, centres)
+    body = build_body(centres)
+    tex = noise_texture(1280, seed=cfg.seed + 1)
+    floor = noise_texture(512, seed=cfg.seed + 2, scales=(2.0, 5.0, 14.0), contrast=0.6)
+    wall = noise_texture(512, seed=cfg.seed + 3, scales=(3.0, 8.0, 20.0), contrast=0.5)
+    C, H, W = len(rig), cfg.height, cfg.width
+    images = np.empty((T, C, H, W), np.uint8)
+    depths0 = None
+    verts = np.empty((T,) + body.vertices.shape)
+    point_vertices = None
+    vis_all = []
+    with Renderer(W, H, tex, background_textures=(floor, wall)) as renderer:
+        for i in range(T):
+            v = skin(body, pos[i], glob[i])
+            verts[i] = v
+            normals = vertex_normals(v, body.faces, body.merge)
+            renderer.set_body(v, body.faces, body.uv, normals)
+            depths = []
+            for c, cam in enumerate(rig.cameras):
+                colour, depth = renderer.render(cam)
+                images[i, c] = to_grey(colour)
+                depths.append(depth)
+            if i == 0:
+                depths0 = depths
+                point_vertices = _choose_points(body, v, normals, rig, depths0, images[0],
+                                                cfg.points_per_segment,
+                                                np.random.default_rng(cfg.seed))
+            vis_all.append(np.stack([_visible(cam, v[point_vertices], d)
+                                     for cam, d in zip(rig.cameras, depths)]))
+            if progress is not None:
+                progress(i + 1, T)
+    points = verts[:, point_vertices]
+    seg_of = body.segment[point_vertices]
+    parts = tuple(body.segments[s].name for s in seg_of)
+    joints = tuple(body.segments[s].joint for s in seg_of)
+    projections = np.stack([cam.project(points) for cam in rig.cameras], axis=1)
+    return StudioSequence(cfg, rig, images, values, pos, rots, points, point_vertices, parts,
+                          joints, projections, np.stack(vis_all), centres)
+
+
+def _visible(cam, points: np.ndarray, depth: np.ndarray, tol: float = 0.02) -> np.ndarray:
+    """Per point: inside the image and not hidden (depth test against the rendered depth)."""
+    uv = cam.project(points)
+    z = cam.to_camera(points)[:, 2]
+    w, h = cam.size
+    out = np.zeros(len(points), bool)
+    for k, ((u, v), zk) in enumerate(zip(uv, z)):
+        iu, iv = int(round(u)), int(round(v))
+        if not (1 <= iu < w - 1 and 1 <= iv < h - 1):
+            continue
+        win = depth[iv - 1:iv + 2, iu - 1:iu + 2]
+        win = win[win > 0]
+        out[k] = win.size > 0 and np.min(np.abs(win - zk)) < tol
+    return out
+
+
+def _choose_points(body: BodyMesh, verts: np.ndarray, normals: np.ndarray, rig: Rig,
+                   depths, images0: np.ndarray, per_segment: int, rng) -> np.ndarray:
+    """Vertex indices of the key points: per segment, rigidly attached surface points, facing
+    the centre camera and seen by all views where possible, well textured, spread apart."""
+    import cv2
+
+    centre = rig.cameras[rig.centre]
+    img = images0[rig.centre].astype(np.float32)
+    # Shi-Tomasi corner measure of the centre view.
+    corner = cv2.cornerMinEigenVal(img, 7, 3)
+    rigid = body.weights.max(axis=1) > 0.999
+    view_dir = centre.centre - verts
+    view_dir /= np.linalg.norm(view_dir, axis=1, keepdims=True)
+    facing = np.einsum("ij,ij->i", normals, view_dir)
+    chosen = []
+    margin = 12
+    for s in range(len(body.segments)):
+        cand = np.flatnonzero((body.segment == s) & rigid & (facing > 0.35))
+        if cand.size == 0:
+            cand = np.flatnonzero((body.segment == s) & rigid)
+        vis = np.all(np.stack([_visible(cam, verts[cand], d) for cam, d in
+                               zip(rig.cameras, depths)]), axis=0)
+        uv = centre.project(verts[cand])
+        inside = ((uv[:, 0] > margin) & (uv[:, 0] < centre.size[0] - margin) &
+                  (uv[:, 1] > margin) & (uv[:, 1] < centre.size[1] - margin))
+        score = np.zeros(len(cand))
+        ok = inside
+        iu = np.clip(np.round(uv[:, 0]).astype(int), 0, centre.size[0] - 1)
+        iv = np.clip(np.round(uv[:, 1]).astype(int), 0, centre.size[1] - 1)
+        score[ok] = corner[iv[ok], iu[ok]]
+        score = score * (1 + 2 * vis) + 1e-9 * rng.random(len(cand))
+        order = np.argsort(-score)
+        picked: list[int] = []
+        for idx in order:
+            if len(picked) == per_segment:
+                break
+            if picked and np.min(np.linalg.norm(uv[picked] - uv[idx], axis=1)) < 10:
+                continue
+            picked.append(idx)
+        chosen.extend(cand[picked])
+    return np.array(chosen, dtype=int)
+
+
+# ---------------------------------------------------------------------------------------------
+# Files
+
+
+def save_sequence(seq: StudioSequence, out: str | Path, *, progress=None) -> Path:
+    """Write images (one PNG folder per view), truth.npz, truth.json, rig.toml, keypoints.json."""
+    import cv2
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    T = len(seq.images)
+    for c, name in enumerate(seq.rig.names):
+        (out / name).mkdir(exist_ok=True)
+    for i in range(T):
+        for c, name in enumerate(seq.rig.names):
+            if not cv2.imwrite(str(out / name / f"{i:06d}.png"), seq.images[i, c]):
+                raise InputError(f"{out / name}: cannot write images")
+        if progress is not None:
+            progress(i + 1, T)
+    seq.rig.save(out / "rig.toml")
+    np.savez_compressed(out / "truth.npz", bap_values=seq.bap_values,
+                        joint_positions=seq.joint_positions, joint_rotations=seq.joint_rotations,
+                        points=seq.points, projections=seq.projections, visible=seq.visible,
+                        point_vertices=seq.point_vertices, centres=seq.centres)
+    truth = {"format": "bapcast-studio-truth", "version": STUDIO_VERSION, "fps": seq.fps,
+             "frames": T, "views": list(seq.rig.names), "joints": list(JOINT_NAMES),
+             "point_parts": list(seq.point_parts), "point_joints": list(seq.point_joints),
+             "config": {k: v for k, v in asdict(seq.config).items()},
+             "arrays": "truth.npz"}
+    (out / "truth.json").write_text(json.dumps(truth, indent=1))
+    (out / "keypoints.json").write_text(json.dumps(seq.keypoint_file(), indent=1))
+    return out
+
+
+def cache_path(cfg: StudioConfig, cache_dir: str | Path) -> Path:
+    return Path(cache_dir) / f"studio-{cfg.key()}.npz"
+
+
+def load_or_render(cfg: StudioConfig, cache_dir: str | Path | None, progress=None
+                   ) -> StudioSequence:
+    """Render once and cache (images and truth) under ``cache_dir``; later calls load it."""
+    if cache_dir is not None:
+        path = cache_path(cfg, cache_dir)
+        if path.exists():
+            try:
+                return _load_cache(cfg, path)
+            except (OSError, ValueError, KeyError) as exc:
+                log.warning("studio cache %s unreadable (%s); rendering again", path, exc)
+    seq = render_sequence(cfg, progress)
+    if cache_dir is not None:
+        path = cache_path(cfg, cache_dir)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp.npz")
+        np.savez(tmp, images=seq.images, bap_values=seq.bap_values,
+                 joint_positions=seq.joint_positions, joint_rotations=seq.joint_rotations,
+                 points=seq.points, point_vertices=seq.point_vertices,
+                 projections=seq.projections, visible=seq.visible, centres=seq.centres,
+                 parts=np.array(seq.point_parts), joints=np.array(seq.point_joints))
+        tmp.replace(path)
+    return seq
+
+
+def _load_cache(cfg: StudioConfig, path: Path) -> StudioSequence:
+    with np.load(path) as z:
+        return StudioSequence(cfg, make_rig(cfg), z["images"], z["bap_values"],
+                              z["joint_positions"], z["joint_rotations"], z["points"],
+                              z["point_vertices"], tuple(str(s) for s in z["parts"]),
+                              tuple(str(s) for s in z["joints"]), z["projections"],
+                              z["visible"], z["centres"])
