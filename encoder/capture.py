@@ -1,0 +1,103 @@
+"""Capture sources: three synchronised views from the studio, image folders or video files."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from shared.camera import Rig
+from shared.errors import InputError
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+
+
+def _read_view(path: Path) -> np.ndarray:
+    """All frames (T, H, W) uint8 grey of one view: an image folder or a video file."""
+    import cv2
+
+    if not path.exists():
+        raise InputError(f"{path}: no such video or image folder")
+    frames = []
+    if path.is_dir():
+        files = sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+        if not files:
+            raise InputError(f"{path}: the folder holds no images ({', '.join(IMAGE_SUFFIXES)})")
+        for f in files:
+            img = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
+            if img is None:
+                raise InputError(f"{f}: unreadable image")
+            frames.append(img)
+    else:
+        cap = cv2.VideoCapture(str(path))
+        if not cap.isOpened():
+            raise InputError(f"{path}: unreadable video")
+        while True:
+            ok, img = cap.read()
+            if not ok:
+                break
+            frames.append(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img)
+        cap.release()
+        if not frames:
+            raise InputError(f"{path}: the video has no frames")
+    shapes = {f.shape for f in frames}
+    if len(shapes) != 1:
+        raise InputError(f"{path}: frames of different sizes {sorted(shapes)}")
+    return np.stack(frames)
+
+
+def load_views(paths, rig: Rig) -> np.ndarray:
+    """Frames (T, C, H, W) of three views (rig order), checked against each other and the rig."""
+    paths = [Path(p) for p in paths]
+    if len(paths) != len(rig):
+        raise InputError(f"{len(paths)} views given but the rig has {len(rig)} cameras")
+    views = [_read_view(p) for p in paths]
+    lengths = {len(v) for v in views}
+    if len(lengths) != 1:
+        raise InputError("views of different lengths: " +
+                         ", ".join(f"{p}: {len(v)} frames" for p, v in zip(paths, views)))
+    for p, v, cam in zip(paths, views, rig.cameras):
+        h, w = v.shape[1:]
+        if (w, h) != tuple(cam.size):
+            raise InputError(f"{p}: frames are {w}x{h} but rig camera {cam.name!r} is "
+                             f"{cam.size[0]}x{cam.size[1]}")
+    return np.stack(views, axis=1)
+
+
+def read_keypoints(path: str | Path, image_size: tuple[int, int]) -> tuple[np.ndarray, list[str]]:
+    """Centre-view key points (N, 2) and their body-part labels from a key-point JSON file."""
+    path = Path(path)
+    try:
+        d = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise InputError(f"{path}: key-point file not found") from None
+    except (OSError, ValueError) as exc:
+        raise InputError(f"{path}: not a readable JSON key-point file ({exc})") from None
+    if not isinstance(d, dict) or d.get("format") != "bapcast-keypoints":
+        raise InputError(f"{path}: not a bapcast key-point file (field 'format')")
+    pts = d.get("points")
+    if not isinstance(pts, list) or len(pts) < 6:
+        raise InputError(f"{path}: field 'points' must list at least 6 key points")
+    xy, parts = [], []
+    w, h = image_size
+    for i, p in enumerate(pts):
+        try:
+            x, y, part = float(p["x"]), float(p["y"]), str(p["part"])
+        except (KeyError, TypeError, ValueError):
+            raise InputError(f"{path}: point {i} needs numeric 'x', 'y' and a 'part'") from None
+        if not (0 <= x < w and 0 <= y < h):
+            raise InputError(f"{path}: point {i} ({x:.1f}, {y:.1f}) lies outside the {w}x{h} image")
+        xy.append((x, y))
+        parts.append(part)
+    return np.array(xy), parts
+
+
+def iterate(frames: np.ndarray, *, loop: bool) -> Iterator[tuple[int, np.ndarray]]:
+    """(index within the sequence, frames (C, H, W)), once or looping forever."""
+    while True:
+        for i in range(len(frames)):
+            yield i, frames[i]
+        if not loop:
+            return

@@ -1,0 +1,209 @@
+"""The encoder process: capture -> tracker -> fit -> BAP coder -> Zenoh, plus the BDP queryable."""
+
+from __future__ import annotations
+
+import logging
+import struct
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from encoder.fit import Body, PoseFitter, estimate_body, fit_mask, params_to_values
+from encoder.tracker import Tracker, TrackFrame
+from protocol.bap_table import ROTATION_UNIT
+from protocol.bdp import Bdp
+from protocol.codec import BapEncoder
+from protocol.keys import bap_key, bdp_key
+from shared.body import body_segments
+from shared.camera import Rig
+from shared.errors import InputError
+from shared.skeleton import JOINT_NAMES
+
+log = logging.getLogger(__name__)
+
+CAPTURE_TIME = struct.Struct("<d")  # the Zenoh attachment: wall-clock capture time, seconds
+
+
+@dataclass
+class EncoderSettings:
+    """Options of ``bapcast encode`` (every field is also a TOML key in ``[encoder]``)."""
+
+    listen: list[str] = field(default_factory=list)
+    connect: list[str] = field(default_factory=list)
+    stream: str = "studio"
+    quant: int = 2
+    intra_period: int = 25
+    fps: float = 25.0
+    loop: bool = True
+    views: list[str] = field(default_factory=list)  # three videos / image folders, rig order
+    rig: str | None = None
+    keypoints: str | None = None
+    window: int = 10  # frames of the body (BDP) estimate
+    frames: int = 60  # studio sequence length
+    seed: int = 0
+    bvh: str | None = None  # drive the studio by a BVH clip
+    cache_dir: str | None = None
+    max_frames: int | None = None  # stop after this many frames (tests, benchmarks)
+
+
+def part_joints(parts) -> list[str]:
+    """The joint each body part (segment name) hangs from; InputError for unknown parts."""
+    owner = {s.name: s.joint for s in body_segments()}
+    unknown = sorted({p for p in parts if p not in owner})
+    if unknown:
+        raise InputError(f"unknown body part(s) {unknown}; known: {sorted(owner)}")
+    return [owner[p] for p in parts]
+
+
+class MotionPipeline:
+    """Frames of three views in, fitted BAP values out (the encoder without its transport).
+
+    ``process(index, images)`` returns a list of ``(index, values, mask)``: empty while the
+    first ``window`` frames are gathered for the body estimate, then one per frame. Index 0
+    (a loop restart) re-initialises tracking from the key points and keeps the body.
+    """
+
+    def __init__(self, rig: Rig, keypoints: np.ndarray, parts, *, fps: float = 25.0,
+                 window: int = 10) -> None:
+        if window < 3:
+            raise ValueError(f"window must be at least 3 frames, got {window}")
+        self.rig = rig
+        self.keypoints = np.asarray(keypoints, dtype=float)
+        self.parts = list(parts)
+        self.joints = part_joints(self.parts)
+        self.fps = fps
+        self.window = window
+        self.body: Body | None = None
+        self.tracker: Tracker | None = None
+        self.fitter: PoseFitter | None = None
+        self._buffer: list[tuple[int, TrackFrame]] = []
+        self._first_pose: np.ndarray | None = None
+        self.mask = fit_mask()
+        self.last_track: TrackFrame | None = None
+
+    def _values(self, params: np.ndarray) -> np.ndarray:
+        return params_to_values(params) / ROTATION_UNIT  # SI -> BAP units (both 1e-5)
+
+    def process(self, index: int, images: np.ndarray) -> list[tuple[int, np.ndarray, np.ndarray]]:
+        if index == 0 or self.tracker is None:
+            self.tracker = Tracker(self.rig, self.keypoints, self.parts, fps=self.fps)
+            track = self.tracker.start(images)
+        else:
+            pred = self.fitter.predicted_points() if self.fitter is not None else None
+            track = self.tracker.step(images, predicted_points=pred)
+        self.last_track = track
+        if self.body is None:
+            self._buffer.append((index, track))
+            if len(self._buffer) < self.window:
+                return []
+            pts = np.stack([t.points for _, t in self._buffer])
+            self.body, params = estimate_body(pts, self.joints, self.parts)
+            self.fitter = PoseFitter(self.body)
+            self.fitter.reset(params[-1])
+            self._first_pose = params[0]
+            out = [(i, self._values(p), self.mask) for (i, _), p in zip(self._buffer, params)]
+            self._buffer = []
+            return out
+        if index == 0:
+            self.fitter.reset(self._first_pose)
+        params = self.fitter.fit(track.points)
+        return [(index, self._values(params), self.mask)]
+
+    def bdp(self) -> Bdp | None:
+        if self.body is None:
+            return None
+        height = float(self.body.scale * 1.7504)
+        return Bdp(tuple(JOINT_NAMES), self.body.centres, height=height, name="bapcast subject")
+
+
+def prepare_source(s: EncoderSettings, progress=None):
+    """Frames (T, C, H, W), the rig, key points (N, 2) and parts of the configured source."""
+    from encoder.capture import load_views, read_keypoints
+
+    if s.views:
+        if s.rig is None or s.keypoints is None:
+            raise InputError("views need a rig file (--rig) and a key-point file (--keypoints)")
+        rig = Rig.load(s.rig)
+        frames = load_views(s.views, rig)
+        kp, parts = read_keypoints(s.keypoints, rig.cameras[rig.centre].size)
+        return frames, rig, kp, parts
+    from encoder.studio import StudioConfig, load_or_render
+
+    cfg = StudioConfig(frames=s.frames, fps=s.fps, seed=s.seed, bvh=s.bvh)
+    seq = load_or_render(cfg, s.cache_dir, progress)
+    kf = seq.keypoint_file()
+    kp = np.array([[p["x"], p["y"]] for p in kf["points"]])
+    return seq.images, seq.rig, kp, [p["part"] for p in kf["points"]]
+
+
+def run_encoder(s: EncoderSettings, stop: threading.Event, progress=None) -> dict:
+    """Run the encoder until ``stop`` is set (or the source ends); returns a summary."""
+    from encoder.capture import iterate
+    from shared.transport import open_session
+
+    frames, rig, kp, parts = prepare_source(s, progress)
+    pipeline = MotionPipeline(rig, kp, parts, fps=s.fps, window=s.window)
+    coder = BapEncoder(quant=s.quant, intra_period=s.intra_period)
+    bdp_lock = threading.Lock()
+    bdp_bytes: list[bytes] = []
+    sent_bytes = 0
+    sent = 0
+    t_report = time.monotonic()
+    bytes_report = 0
+
+    def on_query(query) -> None:
+        with bdp_lock:
+            payload = bdp_bytes[0] if bdp_bytes else None
+        if payload is not None:
+            query.reply(bdp_key(s.stream), payload)
+
+    with open_session(listen=s.listen, connect=s.connect) as session:
+        pub = session.declare_publisher(bap_key(s.stream))
+        queryable = session.declare_queryable(bdp_key(s.stream), on_query)
+        log.info("encoder publishing on %s (listen %s, connect %s)", bap_key(s.stream),
+                 s.listen, s.connect)
+        period = 1.0 / s.fps
+        next_t = time.monotonic()
+        pts = 0
+        try:
+            for index, images in iterate(frames, loop=s.loop):
+                if stop.is_set() or (s.max_frames is not None and sent >= s.max_frames):
+                    break
+                capture_time = time.time()
+                results = pipeline.process(index, images)
+                if not bdp_bytes and pipeline.bdp() is not None:
+                    data = pipeline.bdp().to_bytes()
+                    with bdp_lock:
+                        bdp_bytes.append(data)
+                    session.put(bdp_key(s.stream), data)
+                    sent_bytes += len(data)
+                    log.info("body estimated (scale %.3f); BDP %d bytes published",
+                             pipeline.body.scale, len(data))
+                    next_t = time.monotonic()
+                for _, values, mask in results:
+                    for packet in coder.encode_values(values, mask, pts,
+                                                      keyframe=(index == 0)):
+                        pub.put(packet.data, attachment=CAPTURE_TIME.pack(capture_time))
+                        sent_bytes += len(packet.data)
+                        bytes_report += len(packet.data)
+                    pts += int(round(1e6 / s.fps))
+                    sent += 1
+                now = time.monotonic()
+                if now - t_report >= 5.0:
+                    log.info("encoder: %d frames sent, %.2f kbit/s over the last %.0f s", sent,
+                             bytes_report * 8 / (now - t_report) / 1e3, now - t_report)
+                    t_report, bytes_report = now, 0
+                next_t += period
+                delay = next_t - time.monotonic()
+                if delay > 0:
+                    stop.wait(delay)
+                else:
+                    next_t = time.monotonic()  # behind: do not try to catch up
+        finally:
+            queryable.undeclare()
+            pub.undeclare()
+    seconds = sent / s.fps if sent else 0.0
+    return {"frames": sent, "bytes": sent_bytes,
+            "kbit_per_s": (sent_bytes * 8 / seconds / 1e3) if seconds else 0.0}

@@ -1,0 +1,855 @@
+"""The ``bapcast`` BAP coding mode: quantiser, closed-loop prediction, adaptive arithmetic coding.
+
+Quantiser
+---------
+BAP ``i`` at quantiser ``quant`` (1..31) has step ``BQP[i] * SCALE[quant]`` BAP units, with the
+standard's BQP (``protocol.bap_table``) and MPEG-4's 32-entry scale table ``SCALE``; ``quant = 0``
+means lossless (step 1). A value ``v`` becomes the index ``q = rint(v / step)``, clamped so that
+``q * step`` fits in int32, and is rebuilt as ``q * step``: the error is at most half a step.
+
+Prediction (closed loop)
+------------------------
+Intra frames code the indices ``q`` themselves. Inter frames code ``q - p``, where ``p`` is
+predicted from the indices the decoder rebuilt from earlier frames since the last intra frame, so
+encoder and decoder hold the same state and nothing drifts. With the ``adaptive`` flag, ``p``
+is, per BAP, whichever of ``q1`` (previous), ``2 q1 - q2`` (linear), ``q1 + (q1 - q2) // 2``
+(damped) and ``3 q1 - 3 q2 + q3`` (quadratic) has had the smallest decaying sum of absolute
+errors, a choice both sides make from decoded data alone (``q1, q2, q3`` are the last three
+rebuilt indices; an intra frame sets all three); without it ``p = q1``, the standard's
+predictive mode.
+
+Entropy coding
+--------------
+Each residual is binarised (zero flag, sign, Elias-gamma exponent in unary, mantissa) and every
+bin is coded by a binary arithmetic coder (32-bit, Witten-Neal-Cleary renormalisation) with
+adaptive probabilities. The context of a BAP's bins is its class, the bit length of a running
+mean of its own past absolute residuals, and the sign of its previous residual, so statistics
+are shared between BAPs that move alike. All models restart at every intra frame, which a
+decoder can therefore join at. Trailing zero bytes of the arithmetic code are not sent: the
+decoder reads zeros past the end.
+
+Packet byte layout (big-endian)
+-------------------------------
+=========  ============  =====================================================================
+offset     size          field
+=========  ============  =====================================================================
+0          1             magic/version: ``0xB1`` (magic nibble ``0xB``, version 1)
+1          1             flags: bits 0-2 mode (1 = bapcast; 0 = mpeg4, not coded here), bit 3
+                         intra, bit 4 full mask (intra only), bit 5 adaptive prediction, bits
+                         6-7 zero
+2          1             stream id, 0..255
+3          2             sequence number, uint16, wraps
+5          1..10         timestamp, zigzag LEB128 varint: intra the pts (microseconds), inter
+                         the change of the pts step (``(pts - pts1) - (pts1 - pts2)``, 0 for a
+                         steady frame rate; the step before an intra frame's successor is 0)
+intra      1             quantiser, 0..31
+intra      37 or 3..43   mask. Full: 296 bits, MSB first, BAP id order. Group mask: 24 bits,
+                         one per BAP group present; per present group one bit "all members",
+                         and when 0 one bit per member (id order); zero-padded to a byte
+...        rest          arithmetic-coded residuals of the masked BAPs (id order); inter
+                         frames use the last intra frame's mask and quantiser
+last 2     2             CRC-16/CCITT (``binascii.crc_hqx``, initial 0xFFFF) of all bytes before
+=========  ============  =====================================================================
+
+A steady-rate inter packet costs 8 bytes of overhead (header 6, checksum 2). A packet holds at
+most :data:`MAX_PACKET_BYTES` bytes.
+"""
+
+from __future__ import annotations
+
+import binascii
+import logging
+from dataclasses import dataclass
+from functools import cache
+
+import numpy as np
+
+from protocol.bap_table import BAPS, NUM_BAPS, NUM_GROUPS, group_members
+from protocol.frames import BapFrame, BapPacket
+from shared.errors import BitstreamError
+
+logger = logging.getLogger(__name__)
+
+SCALE: tuple[int, ...] = (0, 1, 2, 3, 5, 7, 9, 11, 14, 17, 20, 23, 27, 31, 35, 39, 43, 47, 52, 57,
+                          62, 67, 72, 77, 82, 88, 94, 100, 106, 113, 120, 127)
+"""MPEG-4's BAP quantiser scale table (``fba_cooondef_bap_pred_scale``), indexed by quant."""
+
+MAGIC_VERSION = 0xB1
+MODE_MPEG4 = 0
+MODE_BAPCAST = 1
+MAX_QUANT = 31
+DEFAULT_QUANT = 2
+MAX_PACKET_BYTES = 4096
+
+_FLAG_MODE = 0x07
+_FLAG_INTRA = 0x08
+_FLAG_FULL_MASK = 0x10
+_FLAG_ADAPTIVE = 0x20
+_FLAG_RESERVED = 0xC0
+_FIXED_HEADER = 5
+_CRC_BYTES = 2
+_MASK_BYTES = (NUM_BAPS + 7) // 8
+_INT32_MAX = 2**31 - 1
+_INT64_MIN = -(2**63)
+_INT64_MAX = 2**63 - 1
+_PREDICTIONS = ("previous", "adaptive")
+
+
+# ---------------------------------------------------------------------------------------------
+# Quantiser
+
+
+@cache
+def _bqp() -> np.ndarray:
+    out = np.array([b.step for b in BAPS], dtype=np.int64)
+    out.setflags(write=False)
+    return out
+
+
+def _check_quant(quant: int) -> int:
+    if isinstance(quant, bool) or not isinstance(quant, (int, np.integer)) \
+            or not 0 <= quant <= MAX_QUANT:
+        raise ValueError(f"quant must be an int in 0..{MAX_QUANT}, got {quant!r}")
+    return int(quant)
+
+
+@cache
+def _steps(quant: int) -> np.ndarray:
+    out = _bqp() * SCALE[quant] if quant else np.ones(NUM_BAPS, dtype=np.int64)
+    out.setflags(write=False)
+    return out
+
+
+def quantiser_step(bap_id: int, quant: int) -> int:
+    """Quantiser step of one BAP, in BAP units.
+
+    Parameters
+    ----------
+    bap_id : int
+        BAP id, 1..296.
+    quant : int
+        Quantiser, 1..31 (``BQP * SCALE[quant]``); 0 is lossless (step 1).
+    """
+    if isinstance(bap_id, bool) or not isinstance(bap_id, (int, np.integer)) \
+            or not 1 <= bap_id <= NUM_BAPS:
+        raise ValueError(f"bap_id must be in 1..{NUM_BAPS}, got {bap_id!r}")
+    return int(_steps(_check_quant(quant))[int(bap_id) - 1])
+
+
+def quantiser_steps(quant: int) -> np.ndarray:
+    """Quantiser steps of all BAPs, ndarray of shape (296,) int64 (read-only)."""
+    return _steps(_check_quant(quant))
+
+
+def quantise(values: np.ndarray, quant: int) -> np.ndarray:
+    """Quantiser indices of BAP values.
+
+    Parameters
+    ----------
+    values : array_like of shape (296,)
+        BAP values in BAP units, int or float, finite.
+    quant : int
+        Quantiser, 0..31.
+
+    Returns
+    -------
+    ndarray of shape (296,) int64
+        ``rint(values / step)``, clamped so that ``index * step`` fits in int32.
+    """
+    steps = _steps(_check_quant(quant))
+    v = np.asarray(values, dtype=np.float64)
+    if v.shape != (NUM_BAPS,):
+        raise ValueError(f"values must have shape ({NUM_BAPS},), got {v.shape}")
+    if not np.all(np.isfinite(v)):
+        raise ValueError("values must be finite")
+    limit = _INT32_MAX // steps
+    return np.clip(np.rint(v / steps), -limit, limit).astype(np.int64)
+
+
+def dequantise(indices: np.ndarray, quant: int) -> np.ndarray:
+    """BAP values of quantiser indices: ndarray of shape (296,) int32, ``indices * step``."""
+    steps = _steps(_check_quant(quant))
+    q = np.asarray(indices)
+    if q.shape != (NUM_BAPS,) or not np.issubdtype(q.dtype, np.integer):
+        raise ValueError(f"indices must be integers of shape ({NUM_BAPS},), got {q.dtype} {q.shape}")
+    out = q.astype(np.int64) * steps
+    if np.any(np.abs(out) > _INT32_MAX):
+        raise ValueError("indices * step must fit in int32")
+    return out.astype(np.int32)
+
+
+# ---------------------------------------------------------------------------------------------
+# Binary arithmetic coder (Witten, Neal, Cleary 1987, on 32-bit integers) with adaptive bits
+
+_PREC = 16  # probability bits
+_ONE = 1 << _PREC
+_HALF_P = _ONE >> 1
+_P_MIN = 64
+_P_MAX = _ONE - 64
+_TOP = (1 << 32) - 1
+_HALF = 1 << 31
+_Q1 = 1 << 30
+_Q3 = 3 << 30
+# Adaptation shift by how often a context was seen: fast (counting-like) first, then 1/32.
+_RATES = (1, 2, 2, 3, 3, 3, 4, 4, 4, 4, 4, 4, 5)
+_RATE_LAST = len(_RATES) - 1
+
+
+class _Contexts:
+    """Adaptive bit probabilities: ``p[k]`` is P(bit = 1) of context ``k`` in 1/65536."""
+
+    __slots__ = ("n", "p")
+
+    def __init__(self, size: int) -> None:
+        self.p = [_HALF_P] * size
+        self.n = [0] * size
+
+    def update(self, ctx: int, bit: int) -> None:
+        n = self.n[ctx]
+        shift = _RATES[min(n, _RATE_LAST)]
+        p = self.p[ctx]
+        p = p + ((_ONE - p) >> shift) if bit else p - (p >> shift)
+        self.p[ctx] = max(_P_MIN, min(p, _P_MAX))
+        self.n[ctx] = n + 1
+
+
+class _BitEncoder:
+    __slots__ = ("coded", "ctx", "cur", "high", "low", "nbits", "out", "pending")
+
+    def __init__(self, ctx: _Contexts) -> None:
+        self.ctx = ctx
+        self.low, self.high, self.pending = 0, _TOP, 0
+        self.out = bytearray()
+        self.cur = 0
+        self.nbits = 0
+        self.coded = 0
+
+    def _emit(self, bit: int) -> None:
+        self.cur = (self.cur << 1) | bit
+        self.nbits += 1
+        if self.nbits == 8:
+            self.out.append(self.cur)
+            self.cur = 0
+            self.nbits = 0
+
+    def _emit_with_pending(self, bit: int) -> None:
+        self._emit(bit)
+        for _ in range(self.pending):
+            self._emit(bit ^ 1)
+        self.pending = 0
+
+    def _code(self, bit: int, p1: int) -> None:
+        low, high = self.low, self.high
+        split = ((high - low + 1) * p1) >> _PREC
+        if bit:
+            high = low + split - 1
+        else:
+            low = low + split
+        while True:
+            if high < _HALF:
+                self._emit_with_pending(0)
+            elif low >= _HALF:
+                self._emit_with_pending(1)
+                low -= _HALF
+                high -= _HALF
+            elif low >= _Q1 and high < _Q3:
+                self.pending += 1
+                low -= _Q1
+                high -= _Q1
+            else:
+                break
+            low <<= 1
+            high = (high << 1) | 1
+        self.low, self.high = low, high
+        self.coded += 1
+
+    def bit(self, ctx: int, bit: int) -> int:
+        bit = 1 if bit else 0
+        self._code(bit, self.ctx.p[ctx])
+        self.ctx.update(ctx, bit)
+        return bit
+
+    def bypass(self, bit: int) -> int:
+        bit = 1 if bit else 0
+        self._code(bit, _HALF_P)
+        return bit
+
+    def finish(self) -> bytes:
+        """The code, without trailing zero bytes (the decoder reads zeros past the end)."""
+        if not self.coded:
+            return b""
+        self.pending += 1
+        self._emit_with_pending(0 if self.low < _Q1 else 1)
+        if self.nbits:
+            self.out.append(self.cur << (8 - self.nbits))
+            self.cur = 0
+            self.nbits = 0
+        return bytes(self.out).rstrip(b"\x00")
+
+
+class _BitDecoder:
+    __slots__ = ("ctx", "data", "high", "limit", "low", "pos", "value")
+
+    def __init__(self, ctx: _Contexts, data: bytes) -> None:
+        self.ctx = ctx
+        self.data = data
+        self.limit = len(data) * 8
+        self.low, self.high = 0, _TOP
+        self.pos = 0
+        value = 0
+        for _ in range(32):
+            value = (value << 1) | self._next()
+        self.value = value
+
+    def _next(self) -> int:
+        pos = self.pos
+        self.pos = pos + 1
+        if pos >= self.limit:
+            return 0
+        return (self.data[pos >> 3] >> (7 - (pos & 7))) & 1
+
+    def _code(self, p1: int) -> int:
+        low, high, value = self.low, self.high, self.value
+        split = ((high - low + 1) * p1) >> _PREC
+        if value < low + split:
+            bit = 1
+            high = low + split - 1
+        else:
+            bit = 0
+            low = low + split
+        while True:
+            if high < _HALF:
+                pass
+            elif low >= _HALF:
+                low -= _HALF
+                high -= _HALF
+                value -= _HALF
+            elif low >= _Q1 and high < _Q3:
+                low -= _Q1
+                high -= _Q1
+                value -= _Q1
+            else:
+                break
+            low <<= 1
+            high = (high << 1) | 1
+            value = (value << 1) | self._next()
+        self.low, self.high, self.value = low, high, value
+        return bit
+
+    def bit(self, ctx: int, _bit: int = 0) -> int:
+        bit = self._code(self.ctx.p[ctx])
+        self.ctx.update(ctx, bit)
+        return bit
+
+    def bypass(self, _bit: int = 0) -> int:
+        return self._code(_HALF_P)
+
+
+# ---------------------------------------------------------------------------------------------
+# Binarisation and context layout
+
+_NUM_CLASSES = 10  # inter classes; class _NUM_CLASSES is the intra class
+_NUM_EXP_CTX = 12
+_NUM_MANT_CTX = 16
+_MAX_EXP = 33  # |value| < 2**34 covers every residual of int32-bounded indices
+_CTX_ZERO = 0
+_CTX_SIGN = 1  # 3 contexts: previous residual zero, positive, negative
+_CTX_EXP = 4
+_CTX_MANT = _CTX_EXP + _NUM_EXP_CTX
+_CTX_PER_CLASS = _CTX_MANT + _NUM_MANT_CTX
+_NUM_CTX = (_NUM_CLASSES + 1) * _CTX_PER_CLASS
+_MAG_INIT = 64  # running mean |residual| in 1/16, as for a mean of 4 steps
+_COST_DECAY = 2  # predictor costs and magnitudes forget with weight 1 - 2**-2 per frame
+# Class of a BAP: how many of 1, 2, 4, ... its running mean |residual| (in 1/4) reaches.
+_CLASS_THRESHOLDS = np.left_shift(1, np.arange(_NUM_CLASSES - 1, dtype=np.int64))
+
+
+def _code_int(coder: _BitEncoder | _BitDecoder, base: int, sign_ctx: int, value: int) -> int:
+    """Code (encoder) or decode (decoder, ``value`` ignored) one signed integer."""
+    if coder.bit(base + _CTX_ZERO, value == 0):
+        return 0
+    negative = coder.bit(base + _CTX_SIGN + sign_ctx, value < 0)
+    magnitude = -value if value < 0 else value
+    exponent = magnitude.bit_length() - 1  # decoder: value is 0, exponent -1 (unused)
+    e = 0
+    while e < _MAX_EXP and coder.bit(base + _CTX_EXP + min(e, _NUM_EXP_CTX - 1), e < exponent):
+        e += 1
+    result = 1
+    if e:
+        top = coder.bit(base + _CTX_MANT + min(e, _NUM_MANT_CTX - 1), (magnitude >> (e - 1)) & 1)
+        result = (result << 1) | top
+        for i in range(e - 2, -1, -1):
+            result = (result << 1) | coder.bypass((magnitude >> i) & 1)
+    return -result if negative else result
+
+
+# ---------------------------------------------------------------------------------------------
+# Model state shared, step for step, by encoder and decoder
+
+
+class _State:
+    """What both sides know after the last frame: rebuilt indices, predictor costs, contexts."""
+
+    __slots__ = ("cost", "ctx", "ids", "limit", "mag", "mask", "pts1", "pts_step", "q1", "q2",
+                 "q3", "quant", "sign")
+
+    def __init__(self, quant: int, mask: np.ndarray, q: np.ndarray, pts: int) -> None:
+        self.quant = quant
+        self.mask = mask
+        self.ids = np.flatnonzero(mask)
+        self.limit = (_INT32_MAX // _steps(quant))[self.ids]
+        n = self.ids.size
+        self.q1 = q[self.ids].astype(np.int64)
+        self.q2 = self.q1.copy()
+        self.q3 = self.q1.copy()
+        self.cost = np.zeros((4, n), dtype=np.int64)
+        self.mag = np.full(n, _MAG_INIT, dtype=np.int64)
+        self.sign = np.zeros(n, dtype=np.int64)
+        self.ctx = _Contexts(_NUM_CTX)
+        self.pts1 = pts
+        self.pts_step = 0
+
+    def predictions(self) -> np.ndarray:
+        """Candidate predictions, shape (4, n): linear, damped, quadratic, previous; clamped."""
+        d = self.q1 - self.q2
+        cand = np.stack([self.q1 + d, self.q1 + (d >> 1), 3 * d + self.q3, self.q1])
+        return np.clip(cand, -self.limit, self.limit)
+
+    def predict(self, adaptive: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Prediction, context class and sign context of each masked BAP, shape (n,) each."""
+        cand = self.predictions()
+        pred = cand[np.argmin(self.cost, axis=0), np.arange(self.ids.size)] if adaptive else cand[-1]
+        cls = np.count_nonzero((self.mag >> 2)[:, None] >= _CLASS_THRESHOLDS, axis=1)
+        return pred, cls, self.sign
+
+    def update(self, q: np.ndarray, pred: np.ndarray) -> None:
+        """Take in the rebuilt indices ``q`` (n,) of an inter frame coded against ``pred``."""
+        err = np.abs(self.predictions() - q)
+        self.cost += err - (self.cost >> _COST_DECAY)
+        r = q - pred
+        self.mag += ((np.abs(r) << 4) - self.mag) >> _COST_DECAY
+        self.sign = np.where(r > 0, 1, np.where(r < 0, 2, 0))
+        self.q3 = self.q2
+        self.q2 = self.q1
+        self.q1 = q
+
+
+def _code_intra(coder: _BitEncoder | _BitDecoder, q: list[int]) -> list[int]:
+    base = _NUM_CLASSES * _CTX_PER_CLASS
+    return [_code_int(coder, base, 0, v) for v in q]
+
+
+def _code_inter(coder: _BitEncoder | _BitDecoder, cls: np.ndarray, sign: np.ndarray,
+                r: list[int]) -> list[int]:
+    return [_code_int(coder, c * _CTX_PER_CLASS, s, v)
+            for c, s, v in zip(cls.tolist(), sign.tolist(), r, strict=True)]
+
+
+# ---------------------------------------------------------------------------------------------
+# Header fields
+
+
+def _zigzag(v: int) -> int:
+    return (v << 1) if v >= 0 else ((-v << 1) - 1)
+
+
+def _unzigzag(u: int) -> int:
+    return (u >> 1) if not u & 1 else -((u + 1) >> 1)
+
+
+def _put_varint(out: bytearray, v: int) -> None:
+    u = _zigzag(v)
+    while True:
+        byte = u & 0x7F
+        u >>= 7
+        if u:
+            out.append(byte | 0x80)
+        else:
+            out.append(byte)
+            return
+
+
+def _get_varint(data: bytes, pos: int, end: int) -> tuple[int, int]:
+    u = 0
+    for i in range(10):
+        if pos >= end:
+            raise BitstreamError("truncated timestamp")
+        byte = data[pos]
+        pos += 1
+        u |= (byte & 0x7F) << (7 * i)
+        if not byte & 0x80:
+            return _unzigzag(u), pos
+    raise BitstreamError("timestamp varint too long")
+
+
+@cache
+def _groups() -> tuple[np.ndarray, ...]:
+    return tuple(np.array(group_members(g), dtype=np.int64) - 1 for g in range(1, NUM_GROUPS + 1))
+
+
+def _pack_bits(bits: list[int]) -> bytes:
+    if not bits:
+        return b""
+    return np.packbits(np.array(bits, dtype=np.uint8)).tobytes()
+
+
+def _group_mask_bytes(mask: np.ndarray) -> bytes:
+    bits = [int(mask[m].any()) for m in _groups()]
+    for present, members in zip(list(bits), _groups(), strict=True):
+        if present:
+            sub = mask[members]
+            if sub.all():
+                bits.append(1)
+            else:
+                bits.append(0)
+                bits.extend(int(b) for b in sub)
+    return _pack_bits(bits)
+
+
+def _read_group_mask(data: bytes, pos: int, end: int) -> tuple[np.ndarray, int]:
+    avail = end - pos
+    if avail < 3:
+        raise BitstreamError("truncated group mask")
+    bits = np.unpackbits(np.frombuffer(data, dtype=np.uint8, count=min(avail, 43), offset=pos))
+    mask = np.zeros(NUM_BAPS, dtype=bool)
+    k = NUM_GROUPS
+    for g, members in enumerate(_groups()):
+        if not bits[g]:
+            continue
+        if k >= bits.size:
+            raise BitstreamError("truncated group mask")
+        k += 1
+        if bits[k - 1]:
+            mask[members] = True
+        else:
+            if k + members.size > bits.size:
+                raise BitstreamError("truncated group mask")
+            mask[members] = bits[k:k + members.size].astype(bool)
+            k += members.size
+    nbytes = (k + 7) // 8
+    if bits[k:nbytes * 8].any():
+        raise BitstreamError("group mask padding is not zero")
+    return mask, pos + nbytes
+
+
+@dataclass(frozen=True, slots=True)
+class PacketHeader:
+    """What a packet says about itself before its payload; see the module docstring.
+
+    ``pts_field`` is the pts (intra) or the change of the pts step (inter); ``quant`` and
+    ``mask`` (ndarray of shape (296,) bool) are ``None`` in inter packets; ``payload`` is the
+    arithmetic code (checksum removed).
+    """
+
+    version: int
+    mode: int
+    is_intra: bool
+    adaptive: bool
+    stream_id: int
+    seq: int
+    pts_field: int
+    quant: int | None
+    mask: np.ndarray | None
+    payload: bytes
+
+
+def parse_header(data: bytes) -> PacketHeader:
+    """Check a packet's size and checksum and read its header; raises ``BitstreamError``."""
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise BitstreamError(f"packet must be bytes, got {type(data).__name__}")
+    data = bytes(data)
+    if len(data) > MAX_PACKET_BYTES:
+        raise BitstreamError(f"packet of {len(data)} bytes exceeds {MAX_PACKET_BYTES}")
+    if len(data) < _FIXED_HEADER + 1 + _CRC_BYTES:
+        raise BitstreamError(f"packet of {len(data)} bytes is too short")
+    end = len(data) - _CRC_BYTES
+    if binascii.crc_hqx(data[:end], 0xFFFF) != int.from_bytes(data[end:], "big"):
+        raise BitstreamError("packet checksum mismatch")
+    if data[0] >> 4 != MAGIC_VERSION >> 4:
+        raise BitstreamError(f"not a bapcast packet (first byte 0x{data[0]:02x})")
+    version = data[0] & 0x0F
+    if version != MAGIC_VERSION & 0x0F:
+        raise BitstreamError(f"unsupported packet version {version}")
+    flags = data[1]
+    if flags & _FLAG_RESERVED:
+        raise BitstreamError("reserved flag bits are set")
+    mode = flags & _FLAG_MODE
+    intra = bool(flags & _FLAG_INTRA)
+    full = bool(flags & _FLAG_FULL_MASK)
+    if full and not intra:
+        raise BitstreamError("full-mask flag in an inter packet")
+    stream_id = data[2]
+    seq = int.from_bytes(data[3:5], "big")
+    pts_field, pos = _get_varint(data, _FIXED_HEADER, end)
+    quant = mask = None
+    if intra:
+        if not _INT64_MIN <= pts_field <= _INT64_MAX:
+            raise BitstreamError("timestamp out of range")
+        if pos >= end:
+            raise BitstreamError("truncated quantiser")
+        quant = data[pos]
+        pos += 1
+        if quant > MAX_QUANT:
+            raise BitstreamError(f"quantiser {quant} out of range")
+        if full:
+            if end - pos < _MASK_BYTES:
+                raise BitstreamError("truncated mask")
+            raw = np.frombuffer(data, dtype=np.uint8, count=_MASK_BYTES, offset=pos)
+            mask = np.unpackbits(raw)[:NUM_BAPS].astype(bool)
+            pos += _MASK_BYTES
+        else:
+            mask, pos = _read_group_mask(data, pos, end)
+    return PacketHeader(version, mode, intra, bool(flags & _FLAG_ADAPTIVE), stream_id, seq,
+                        pts_field, quant, mask, data[pos:end])
+
+
+# ---------------------------------------------------------------------------------------------
+# Encoder and decoder
+
+
+class BapEncoder:
+    """Encode BAP frames into ``bapcast`` packets, one packet per frame.
+
+    Parameters
+    ----------
+    quant : int
+        Quantiser, 1..31 (0 = lossless).
+    intra_period : int
+        An intra frame at least every ``intra_period`` frames (1 = all intra).
+    stream_id : int
+        0..255, written into every packet.
+    prediction : {"adaptive", "previous"}
+        Inter prediction; ``"previous"`` is the standard's (difference from the last frame).
+    """
+
+    def __init__(self, *, quant: int = DEFAULT_QUANT, intra_period: int = 25, stream_id: int = 0,
+                 prediction: str = "adaptive") -> None:
+        self.quant = _check_quant(quant)
+        if isinstance(intra_period, bool) or not isinstance(intra_period, (int, np.integer)) \
+                or intra_period < 1:
+            raise ValueError(f"intra_period must be an int >= 1, got {intra_period!r}")
+        if isinstance(stream_id, bool) or not isinstance(stream_id, (int, np.integer)) \
+                or not 0 <= stream_id <= 255:
+            raise ValueError(f"stream_id must be in 0..255, got {stream_id!r}")
+        if prediction not in _PREDICTIONS:
+            raise ValueError(f"prediction must be one of {_PREDICTIONS}, got {prediction!r}")
+        self.intra_period = int(intra_period)
+        self.stream_id = int(stream_id)
+        self.prediction = prediction
+        self._state: _State | None = None
+        self._since_intra = 0
+        self._seq = 0
+        self._force = False
+        self.frames_encoded = 0
+        self.keyframes_encoded = 0
+        self.bytes_sent = 0
+
+    def request_keyframe(self) -> None:
+        """Make the next frame an intra frame (e.g. when a decoder joins)."""
+        self._force = True
+
+    def encode(self, frame: BapFrame | None, *, keyframe: bool = False) -> list[BapPacket]:
+        """Encode one frame (its int32 values); ``None`` flushes and gives ``[]``."""
+        if frame is None:
+            return []
+        if not isinstance(frame, BapFrame):
+            raise TypeError(f"frame must be a BapFrame, got {type(frame).__name__}")
+        return self.encode_values(frame.values, frame.mask, frame.pts, keyframe=keyframe)
+
+    def encode_values(self, values: np.ndarray, mask: np.ndarray, pts: int, *,
+                      keyframe: bool = False) -> list[BapPacket]:
+        """Encode one frame given as BAP values (float or int, quantised here).
+
+        Parameters
+        ----------
+        values : array_like of shape (296,)
+            BAP values in BAP units; only the masked ones are read (others may be NaN).
+        mask : array_like of shape (296,) bool
+            Which BAPs to send.
+        pts : int
+            Presentation timestamp, microseconds.
+        keyframe : bool
+            Force an intra frame.
+
+        Returns
+        -------
+        list of BapPacket
+            Exactly one packet.
+        """
+        m = np.asarray(mask)
+        if m.shape != (NUM_BAPS,) or m.dtype != np.bool_:
+            raise ValueError(f"mask must be a bool array of shape ({NUM_BAPS},)")
+        v = np.asarray(values, dtype=np.float64)
+        if v.shape != (NUM_BAPS,):
+            raise ValueError(f"values must have shape ({NUM_BAPS},), got {v.shape}")
+        v = np.where(m, v, 0.0)
+        if isinstance(pts, bool) or not isinstance(pts, (int, np.integer)) \
+                or not _INT64_MIN <= pts <= _INT64_MAX:
+            raise ValueError(f"pts must be an int64 (microseconds), got {pts!r}")
+        pts = int(pts)
+        q = quantise(v, self.quant)
+        state = self._state
+        intra = (keyframe or self._force or state is None or self._since_intra >= self.intra_period
+                 or not np.array_equal(state.mask, m) or state.quant != self.quant)
+        if not intra:
+            step = pts - state.pts1
+            intra = not (_INT64_MIN <= step <= _INT64_MAX
+                         and _INT64_MIN <= step - state.pts_step <= _INT64_MAX)
+        adaptive = self.prediction == "adaptive"
+        out = bytearray((MAGIC_VERSION, 0, self.stream_id)) + self._seq.to_bytes(2, "big")
+        flags = MODE_BAPCAST | (_FLAG_ADAPTIVE if adaptive else 0)
+        if intra:
+            flags |= _FLAG_INTRA
+            state = _State(self.quant, m.copy(), q, pts)
+            _put_varint(out, pts)
+            out.append(self.quant)
+            group = _group_mask_bytes(m)
+            if len(group) < _MASK_BYTES:
+                out += group
+            else:
+                flags |= _FLAG_FULL_MASK
+                out += _pack_bits(m.astype(np.uint8).tolist())
+            coder = _BitEncoder(state.ctx)
+            _code_intra(coder, state.q1.tolist())
+            self._since_intra = 1
+        else:
+            _put_varint(out, step - state.pts_step)
+            qm = q[state.ids]
+            pred, cls, sign = state.predict(adaptive)
+            coder = _BitEncoder(state.ctx)
+            _code_inter(coder, cls, sign, (qm - pred).tolist())
+            state.update(qm, pred)
+            state.pts_step = step
+            state.pts1 = pts
+            self._since_intra += 1
+        out[1] = flags
+        out += coder.finish()
+        out += binascii.crc_hqx(bytes(out), 0xFFFF).to_bytes(2, "big")
+        if len(out) > MAX_PACKET_BYTES:  # cannot happen: 296 values of at most 70 bins
+            raise RuntimeError(f"packet of {len(out)} bytes exceeds {MAX_PACKET_BYTES}")
+        self._state = state
+        self._force = False
+        packet = BapPacket(bytes(out), pts, self._seq, intra)
+        self._seq = (self._seq + 1) & 0xFFFF
+        self.frames_encoded += 1
+        self.keyframes_encoded += int(intra)
+        self.bytes_sent += len(out)
+        return [packet]
+
+
+class BapDecoder:
+    """Decode ``bapcast`` packets into BAP frames, aware of loss.
+
+    After a sequence gap (or a corrupt packet) inter frames are dropped, and counted in
+    ``frames_dropped``, until the next intra frame. A packet with a sequence number at or
+    before the last one is ignored (``packets_late``) unless it is intra: an intra frame
+    always restarts decoding (an encoder may have restarted).
+
+    Parameters
+    ----------
+    stream_id : int or None
+        Accept only packets of this stream id (others raise ``BitstreamError``); ``None``
+        accepts any.
+
+    Attributes
+    ----------
+    frames_decoded, packets_lost, corrupt_packets, bytes_received, frames_dropped,
+    packets_late : int
+        Counters since construction.
+    """
+
+    def __init__(self, *, stream_id: int | None = None) -> None:
+        if stream_id is not None and (isinstance(stream_id, bool)
+                                      or not isinstance(stream_id, (int, np.integer))
+                                      or not 0 <= stream_id <= 255):
+            raise ValueError(f"stream_id must be None or in 0..255, got {stream_id!r}")
+        self.stream_id = stream_id
+        self._state: _State | None = None
+        self._last_seq: int | None = None
+        self.frames_decoded = 0
+        self.packets_lost = 0
+        self.corrupt_packets = 0
+        self.bytes_received = 0
+        self.frames_dropped = 0
+        self.packets_late = 0
+
+    @property
+    def synchronised(self) -> bool:
+        """True when the next inter frame can be decoded (an intra frame was seen, no gap)."""
+        return self._state is not None
+
+    def decode(self, packet: bytes | BapPacket | None) -> list[BapFrame]:
+        """Decode one packet into zero or one frame; raises only ``BitstreamError`` on bad input.
+
+        ``None`` flushes and gives ``[]``.
+        """
+        if packet is None:
+            return []
+        data = packet.data if isinstance(packet, BapPacket) else packet
+        if isinstance(data, (bytes, bytearray, memoryview)):
+            self.bytes_received += len(data)
+        try:
+            header = parse_header(data)
+            if header.mode != MODE_BAPCAST:
+                raise BitstreamError(f"coding mode {header.mode} is not bapcast")
+            if self.stream_id is not None and header.stream_id != self.stream_id:
+                raise BitstreamError(f"stream id {header.stream_id}, expected {self.stream_id}")
+        except BitstreamError:
+            self.corrupt_packets += 1
+            raise
+        seq = header.seq
+        if self._last_seq is not None:
+            gap = (seq - self._last_seq - 1) & 0xFFFF
+            if gap >= 0x8000 and not header.is_intra:
+                self.packets_late += 1
+                return []
+            if 0 < gap < 0x8000:
+                self.packets_lost += gap
+                self._state = None
+                logger.debug("sequence gap of %d before packet %d", gap, seq)
+        self._last_seq = seq
+        if not header.is_intra and self._state is None:
+            self.frames_dropped += 1
+            return []
+        try:
+            frame = self._decode(header)
+        except BitstreamError:
+            self._state = None
+            self.corrupt_packets += 1
+            raise
+        self.frames_decoded += 1
+        return [frame]
+
+    def _decode(self, h: PacketHeader) -> BapFrame:
+        if h.is_intra:
+            state = _State(h.quant, h.mask, np.zeros(NUM_BAPS, dtype=np.int64), h.pts_field)
+            coder = _BitDecoder(state.ctx, h.payload)
+            q = np.array(_code_intra(coder, [0] * state.ids.size), dtype=np.int64)
+            if np.any(np.abs(q) > state.limit):
+                raise BitstreamError("decoded value out of range")
+            state.q1 = q
+            state.q2 = q.copy()
+            state.q3 = q.copy()
+            pts = h.pts_field
+            self._state = state
+        else:
+            state = self._state
+            step = state.pts_step + h.pts_field
+            pts = state.pts1 + step
+            if not (_INT64_MIN <= pts <= _INT64_MAX and _INT64_MIN <= step <= _INT64_MAX
+                    and _INT64_MIN <= h.pts_field <= _INT64_MAX):
+                raise BitstreamError("timestamp out of range")
+            pred, cls, sign = state.predict(h.adaptive)
+            coder = _BitDecoder(state.ctx, h.payload)
+            r = np.array(_code_inter(coder, cls, sign, [0] * state.ids.size), dtype=np.int64)
+            if np.any(np.abs(r) > 2 * state.limit):
+                raise BitstreamError("decoded residual out of range")
+            q = pred + r
+            if np.any(np.abs(q) > state.limit):
+                raise BitstreamError("decoded value out of range")
+            state.update(q, pred)
+            state.pts_step = step
+            state.pts1 = pts
+        values = np.zeros(NUM_BAPS, dtype=np.int64)
+        values[state.ids] = q * _steps(state.quant)[state.ids]
+        return BapFrame(values.astype(np.int32), state.mask, pts)

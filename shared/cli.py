@@ -1,0 +1,292 @@
+"""The ``bapcast`` command line: demo, encode, decode, synth.
+
+The encoder and decoder packages are imported lazily inside their subcommands, so neither side
+imports the other; this module is the only place that knows both.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+from shared.config import build, load_toml
+from shared.errors import BapcastError
+
+log = logging.getLogger("bapcast")
+
+
+def default_cache_dir() -> str:
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "bapcast")
+
+
+class Progress:
+    """A one-line progress bar on stderr (only when stderr is a terminal, else sparse lines)."""
+
+    def __init__(self, label: str) -> None:
+        self.label = label
+        self.tty = sys.stderr.isatty()
+        self._last = -1
+
+    def __call__(self, done: int, total: int) -> None:
+        pct = int(100 * done / max(total, 1))
+        if self.tty:
+            bar = "#" * (pct // 4)
+            sys.stderr.write(f"\r{self.label} [{bar:<25}] {done}/{total}")
+            if done >= total:
+                sys.stderr.write("\n")
+            sys.stderr.flush()
+        elif pct // 25 != self._last // 25 or done >= total:
+            sys.stderr.write(f"{self.label}: {done}/{total}\n")
+        self._last = pct
+
+
+def _stop_on_signals() -> threading.Event:
+    stop = threading.Event()
+
+    def handler(signum, frame):  # noqa: ARG001
+        stop.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    return stop
+
+
+def _add_zenoh(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--listen", action="append", metavar="ENDPOINT",
+                   help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="Zenoh endpoint to connect to (repeatable)")
+    p.add_argument("--stream", help="stream name (key bapcast/<stream>/...), default studio")
+
+
+def _add_studio(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--frames", type=int, help="studio sequence length in frames (default 60)")
+    p.add_argument("--seed", type=int, help="studio seed (default 0)")
+    p.add_argument("--bvh", help="drive the studio by this BVH clip instead of the gait")
+    p.add_argument("--fps", type=float, help="frame rate (default 25)")
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="bapcast", description=(
+        "Markerless trinocular motion capture sent as MPEG-4 BAPs over Zenoh, decoded to video."))
+    ap.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    ap.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only")
+    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("demo", help="run encoder and decoder as two processes on loopback",
+                       description="Render the studio once (cached), start the encoder and the "
+                                   "decoder as two processes talking over Zenoh on loopback, "
+                                   "and print the URL of the decoded video. Ctrl-C stops both.")
+    p.add_argument("--config", help="TOML file with [encoder] and [decoder] tables")
+    p.add_argument("--http", help="decoder HTTP address HOST:PORT (default 127.0.0.1:8080)")
+    p.add_argument("--zenoh-port", type=int, default=None,
+                   help="loopback TCP port of the encoder's Zenoh endpoint (default: a free one)")
+    p.add_argument("--quant", type=int, help="BAP quantiser 1..31 (default 2)")
+    p.add_argument("--cache-dir", help=f"studio cache (default {default_cache_dir()})")
+    p.add_argument("--seconds", type=float, help="stop after this many seconds (default: never)")
+    _add_studio(p)
+
+    p = sub.add_parser("encode", help="capture, track, fit and publish BAP packets",
+                       description="Run the encoder: capture (the studio by default, or three "
+                                   "views with --views, --rig and --keypoints), track key points "
+                                   "by LSM, fit the skeleton, publish BAP packets over Zenoh and "
+                                   "answer BDP queries.")
+    p.add_argument("--config", help="TOML file with an [encoder] table")
+    _add_zenoh(p)
+    p.add_argument("--quant", type=int, help="BAP quantiser 1..31 (default 2)")
+    p.add_argument("--intra-period", type=int, help="frames between intra frames (default 25)")
+    p.add_argument("--views", nargs=3, metavar=("LEFT", "CENTRE", "RIGHT"),
+                   help="three videos or image folders in rig order")
+    p.add_argument("--rig", help="rig file (TOML) of the three cameras")
+    p.add_argument("--keypoints", help="key-point file (JSON) of the first centre-view frame")
+    p.add_argument("--no-loop", dest="loop", action="store_const", const=False,
+                   help="stop at the end of the source instead of looping")
+    p.add_argument("--window", type=int, help="frames of the body estimate (default 10)")
+    p.add_argument("--cache-dir", help=f"studio cache (default {default_cache_dir()})")
+    p.add_argument("--max-frames", type=int, help="stop after sending this many frames")
+    _add_studio(p)
+
+    p = sub.add_parser("decode", help="receive BAP packets, render the body, serve video over HTTP",
+                       description="Run the decoder: subscribe to BAP packets, query the BDP, "
+                                   "render the body off-screen and serve / (viewer), "
+                                   "/video.mjpg, /frame.jpg and /stats.")
+    p.add_argument("--config", help="TOML file with a [decoder] table")
+    _add_zenoh(p)
+    p.add_argument("--http", help="HTTP address HOST:PORT (default 127.0.0.1:8080)")
+    p.add_argument("--jpeg-quality", type=int, help="JPEG quality 1..100 (default 85)")
+
+    p = sub.add_parser("synth", help="render a studio sequence to disk",
+                       description="Render a studio sequence: one PNG folder per view, "
+                                   "truth.npz/truth.json, rig.toml and keypoints.json.")
+    p.add_argument("out", help="output folder")
+    p.add_argument("--config", help="TOML file with a [studio] table")
+    _add_studio(p)
+    return ap
+
+
+def _encoder_settings(args, table):
+    from encoder.service import EncoderSettings
+
+    over = {k: getattr(args, k, None) for k in ("listen", "connect", "stream", "quant", "fps",
+                                               "loop", "rig", "keypoints", "window", "frames",
+                                               "seed", "bvh", "cache_dir", "max_frames")}
+    over["intra_period"] = getattr(args, "intra_period", None)
+    over["views"] = getattr(args, "views", None)
+    s = build(EncoderSettings, table, over, source="[encoder]")
+    if s.cache_dir is None:
+        s.cache_dir = default_cache_dir()
+    return s
+
+
+def cmd_encode(args) -> int:
+    from encoder.service import run_encoder
+
+    s = _encoder_settings(args, load_toml(args.config).get("encoder", {}))
+    if not s.listen and not s.connect:
+        s.listen = ["tcp/127.0.0.1:7447"]
+    stop = _stop_on_signals()
+    summary = run_encoder(s, stop, progress=Progress("rendering studio"))
+    log.info("encoder stopped: %d frames, %.2f kbit/s", summary["frames"], summary["kbit_per_s"])
+    return 0
+
+
+def cmd_decode(args) -> int:
+    from decoder.service import DecoderSettings, run_decoder
+
+    table = load_toml(args.config).get("decoder", {})
+    over = {k: getattr(args, k, None) for k in ("listen", "connect", "stream", "http",
+                                               "jpeg_quality")}
+    s = build(DecoderSettings, table, over, source="[decoder]")
+    if not s.listen and not s.connect:
+        s.connect = ["tcp/127.0.0.1:7447"]
+    stop = _stop_on_signals()
+
+    def ready(url: str) -> None:
+        print(f"decoded video at {url}", flush=True)
+
+    summary = run_decoder(s, stop, on_ready=ready)
+    log.info("decoder stopped: %d frames rendered", summary["frames_rendered"])
+    return 0
+
+
+def cmd_synth(args) -> int:
+    from encoder.studio import StudioConfig, render_sequence, save_sequence
+
+    table = load_toml(args.config).get("studio", {})
+    over = {k: getattr(args, k, None) for k in ("frames", "seed", "bvh", "fps")}
+    cfg = build(StudioConfig, table, over, source="[studio]")
+    out = Path(args.out)
+    if out.exists() and any(out.iterdir()):
+        raise BapcastError(f"{out}: output folder exists and is not empty")
+    seq = render_sequence(cfg, Progress("rendering"))
+    save_sequence(seq, out, progress=Progress("writing"))
+    print(f"wrote {len(seq.images)} frames x {len(seq.rig)} views, truth and rig to {out}")
+    return 0
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def cmd_demo(args) -> int:
+    """Encoder and decoder as two OS processes over Zenoh on loopback."""
+    import urllib.request
+
+    from encoder.studio import StudioConfig, load_or_render
+
+    config = load_toml(args.config)
+    enc = _encoder_settings(args, config.get("encoder", {}))
+    http = args.http or config.get("decoder", {}).get("http", "127.0.0.1:8080")
+    from decoder.service import parse_http
+
+    host, port = parse_http(http)
+    with socket.socket() as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            probe.bind((host, port))
+        except OSError:
+            raise BapcastError(f"HTTP port {host}:{port} is in use; pick another with --http") from None
+    # Render the studio here once, so the encoder starts from the cache.
+    load_or_render(StudioConfig(frames=enc.frames, fps=enc.fps, seed=enc.seed, bvh=enc.bvh),
+                   enc.cache_dir, Progress("rendering studio (once, then cached)"))
+    zport = args.zenoh_port or _free_port()
+    endpoint = f"tcp/127.0.0.1:{zport}"
+    py = [sys.executable, "-m", "shared.cli"]
+    enc_cmd = py + ["encode", "--listen", endpoint, "--cache-dir", enc.cache_dir,
+                    "--quant", str(enc.quant), "--frames", str(enc.frames), "--seed",
+                    str(enc.seed), "--fps", str(enc.fps)] + (["--bvh", enc.bvh] if enc.bvh else [])
+    dec_cmd = py + ["decode", "--connect", endpoint, "--http", http, "-q"]
+    if args.config:
+        enc_cmd += ["--config", args.config]
+        dec_cmd += ["--config", args.config]
+    stop = _stop_on_signals()
+    procs = [subprocess.Popen(enc_cmd), subprocess.Popen(dec_cmd)]
+    url = f"http://{host}:{port}/"
+    print(f"bapcast demo: encoder pid {procs[0].pid}, decoder pid {procs[1].pid}, "
+          f"Zenoh {endpoint}", flush=True)
+    print(f"decoded video at {url}  (Ctrl-C stops both)", flush=True)
+    deadline = time.monotonic() + args.seconds if args.seconds else None
+    try:
+        while not stop.is_set():
+            if any(p.poll() is not None for p in procs):
+                log.error("a child process exited (encoder %s, decoder %s)", procs[0].poll(),
+                          procs[1].poll())
+                break
+            if deadline is not None and time.monotonic() > deadline:
+                break
+            stop.wait(5.0)
+            try:
+                with urllib.request.urlopen(url + "stats", timeout=2) as r:
+                    st = json.loads(r.read())
+                print(f"decoder: {st.get('frames_decoded', 0)} frames decoded, "
+                      f"{st.get('bitrate_kbps', 0):.2f} kbit/s received, "
+                      f"{st.get('fps', 0):.1f} frames/s, "
+                      f"{st.get('packets_lost', 0)} lost, latency "
+                      f"{st.get('latency_ms_mean') or 0:.0f} ms", flush=True)
+            except (OSError, ValueError):
+                pass
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        for p in procs:
+            try:
+                p.wait(timeout=8)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+    print("bapcast demo stopped", flush=True)
+    return 0 if all(p.returncode in (0, -signal.SIGINT) for p in procs) else 1
+
+
+COMMANDS = {"demo": cmd_demo, "encode": cmd_encode, "decode": cmd_decode, "synth": cmd_synth}
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    level = logging.DEBUG if args.verbose else logging.WARNING if args.quiet else logging.INFO
+    logging.basicConfig(level=level, format="%(asctime)s %(name)s %(levelname)s: %(message)s",
+                        stream=sys.stderr)
+    try:
+        return COMMANDS[args.command](args)
+    except BapcastError as exc:
+        print(f"bapcast {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
