@@ -406,10 +406,13 @@ def lsm_match(
             | (s_min < _MIN_SCALE)
             | (s_max > _MAX_SCALE)
             | (growing[idx] >= _MAX_GROWING_STEPS)
-            | (a_new[:, 0] < 0.0) | (a_new[:, 0] > width - 1)
-            | (a_new[:, 3] < 0.0) | (a_new[:, 3] > height - 1)
+        )
+        left_image = ~bad & (
+            (a_new[:, 0] < 0.0) | (a_new[:, 0] > width - 1) | (a_new[:, 3] < 0.0) | (a_new[:, 3] > height - 1)
         )
         status[idx[diverged]] = LsmStatus.DIVERGED
+        status[idx[left_image]] = LsmStatus.OUT_OF_IMAGE
+        diverged |= left_image
 
         done = ~diverged & (step < tol)
         if done.any():

@@ -184,9 +184,6 @@ class _Tokens:
     def peek(self) -> str | None:
         return self.items[self.pos][0] if self.pos < len(self.items) else None
 
-    def line(self) -> int:
-        return self.items[self.pos][1] if self.pos < len(self.items) else self.last_line
-
     def next(self, what: str) -> tuple[str, int]:
         if self.pos >= len(self.items):
             raise self.error(f"unexpected end of file, expected {what} (truncated file?)")
@@ -381,13 +378,16 @@ def read_bvh(path: str | os.PathLike) -> BvhFile:
             raw = f.read()
     except OSError as e:
         raise InputError(f"{label}: cannot read BVH file: {e.strerror or e}") from None
-    text = raw.decode("utf-8", errors="replace")
+    text = raw.decode("utf-8-sig", errors="replace")
     lines = text.replace("\r\n", "\n").replace("\r", "\n").split("\n")
     motion_at = next((n for n, ln in enumerate(lines) if ln.strip().upper() == "MOTION"), None)
     if motion_at is None:
         raise InputError(f"{label}, line {len(lines)}: no MOTION section (truncated file?)")
     tokens = _Tokens(label, lines, 0, motion_at)
-    skeleton = _parse_hierarchy(tokens)
+    try:
+        skeleton = _parse_hierarchy(tokens)
+    except RecursionError:
+        raise tokens.error("joints nested too deeply") from None
     num_channels = sum(len(c) for c in skeleton["channels"])
     frame_time, motion = _parse_motion(label, lines, motion_at + 1, num_channels)
     bvh = BvhFile(path=label, frame_time=frame_time, motion=motion, **skeleton)

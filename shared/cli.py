@@ -227,7 +227,7 @@ def cmd_demo(args) -> int:
     enc_cmd = py + ["encode", "--listen", endpoint, "--cache-dir", enc.cache_dir,
                     "--quant", str(enc.quant), "--frames", str(enc.frames), "--seed",
                     str(enc.seed), "--fps", str(enc.fps)] + (["--bvh", enc.bvh] if enc.bvh else [])
-    dec_cmd = py + ["decode", "--connect", endpoint, "--http", http, "-q"]
+    dec_cmd = py + ["-q", "decode", "--connect", endpoint, "--http", http]
     if args.config:
         enc_cmd += ["--config", args.config]
         dec_cmd += ["--config", args.config]
@@ -254,7 +254,7 @@ def cmd_demo(args) -> int:
                       f"{st.get('bitrate_kbps', 0):.2f} kbit/s received, "
                       f"{st.get('fps', 0):.1f} frames/s, "
                       f"{st.get('packets_lost', 0)} lost, latency "
-                      f"{st.get('latency_ms_mean') or 0:.0f} ms", flush=True)
+                      f"{st.get('latency_mean_ms') or 0:.0f} ms", flush=True)
             except (OSError, ValueError):
                 pass
     finally:

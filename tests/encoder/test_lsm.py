@@ -1,0 +1,287 @@
+"""Least squares matching against known affine warps of a synthetic texture."""
+
+import cv2
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+from scipy.ndimage import gaussian_filter
+
+from encoder.lsm import LsmResult, LsmStatus, lsm_match, sample_bilinear
+
+SIZE = 400
+NOISE = 2.0
+CENTRE = np.array([(SIZE - 1) / 2, (SIZE - 1) / 2])
+
+
+def texture(rng: np.random.Generator, shape=(SIZE, SIZE), contrast=40.0) -> np.ndarray:
+    """Non-repeating texture: Gaussian-smoothed noise at several scales, mean 128."""
+    image = np.zeros(shape)
+    for sigma, weight in ((1.0, 0.5), (2.0, 1.0), (4.0, 1.0), (8.0, 0.5)):
+        layer = gaussian_filter(rng.standard_normal(shape), sigma)
+        image += weight * layer / layer.std()
+    return np.clip(128.0 + contrast * image / image.std(), 0.0, 255.0)
+
+
+def warp(image: np.ndarray, linear: np.ndarray, shift) -> tuple[np.ndarray, np.ndarray]:
+    """Warp with dst = linear @ (src - CENTRE) + CENTRE + shift; return the image and the 2x3 map."""
+    offset = CENTRE + np.asarray(shift, float) - linear @ CENTRE
+    matrix = np.hstack([linear, offset[:, None]])
+    out = cv2.warpAffine(image.astype(np.float32), matrix, image.shape[::-1], flags=cv2.INTER_LINEAR)
+    return out.astype(np.float64), matrix
+
+
+def grid_points(n_side=7, lo=80.0, hi=320.0) -> np.ndarray:
+    g = np.linspace(lo, hi, n_side)
+    return np.array([(x, y) for y in g for x in g])
+
+
+def apply(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
+    return points @ matrix[:, :2].T + matrix[:, 2]
+
+
+def rms(errors: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.sum(errors**2, axis=1))))
+
+
+@pytest.fixture(scope="module")
+def scene():
+    rng = np.random.default_rng(20240501)
+    return texture(rng), rng
+
+
+WARPS = [
+    # (a11, a12, a21, a22), shift: scales ±10 %, shears ±5 %, shifts ±3 px
+    ((1.10, 0.05, -0.03, 0.95), (3.0, -2.0)),
+    ((0.90, -0.05, 0.05, 1.05), (-3.0, 1.5)),
+    ((1.00, 0.00, 0.00, 1.00), (0.4, -0.7)),
+    ((0.95, 0.03, 0.05, 1.10), (-1.3, 3.0)),
+]
+
+
+@pytest.mark.parametrize(("linear", "shift"), WARPS)
+def test_recovers_known_affine_warp(scene, linear, shift):
+    image, _ = scene
+    rng = np.random.default_rng(7)
+    linear = np.array(linear).reshape(2, 2)
+    warped, matrix = warp(image, linear, shift)
+    template = image + rng.normal(0, NOISE, image.shape)
+    search = warped + rng.normal(0, NOISE, image.shape)
+    pts = grid_points()
+    truth = apply(matrix, pts)
+    start = truth + rng.uniform(-2.0, 2.0, truth.shape)
+
+    result = lsm_match(template, search, pts, start)
+
+    assert isinstance(result, LsmResult)
+    assert np.all(result.status == LsmStatus.CONVERGED)
+    assert result.ok.all()
+    assert rms(result.points - truth) < 0.05
+    assert_allclose(result.affine[:, [0, 3]], result.points)
+    linear_fit = result.affine[:, [1, 2, 4, 5]]
+    assert_allclose(linear_fit, np.tile(linear.ravel(), (len(pts), 1)), atol=0.04)
+    assert_allclose(np.median(linear_fit, axis=0), linear.ravel(), atol=0.01)
+    # No brightness change: r1 ~ 1 (a little above: resampling smooths the search image) and
+    # each patch's mean grey value maps to itself.
+    r0, r1 = result.radiometric.T
+    assert np.all((r1 > 0.9) & (r1 < 1.25))
+    means = np.array([template[int(y) - 7:int(y) + 8, int(x) - 7:int(x) + 8].mean() for x, y in pts])
+    assert_allclose(r0 + r1 * means, means, atol=2.0)
+    # sigma0: noise of both images (the resampled search noise is partly averaged away).
+    assert np.all((result.sigma0 > 1.0) & (result.sigma0 < 6.0))
+    assert result.cov_shift.shape == (len(pts), 2, 2)
+    assert np.all(np.linalg.eigvalsh(result.cov_shift) > 0)
+    assert np.all(result.iterations <= 15)
+
+
+def test_recovers_radiometric_gain_and_offset(scene):
+    image, _ = scene
+    rng = np.random.default_rng(8)
+    warped, matrix = warp(image, np.array([[1.05, 0.02], [-0.02, 0.97]]), (2.0, -1.0))
+    template = image + rng.normal(0, NOISE, image.shape)
+    search = 0.8 * warped + 20.0 + rng.normal(0, NOISE, image.shape)
+    pts = grid_points()
+    truth = apply(matrix, pts)
+
+    result = lsm_match(template, search, pts, truth + rng.uniform(-1.5, 1.5, truth.shape))
+
+    assert np.all(result.status == LsmStatus.CONVERGED)
+    assert rms(result.points - truth) < 0.05
+    # template = r0 + r1 * search  =>  r1 = 1 / 0.8 (a little more: resampling smooths the
+    # search image) and a patch's mean m maps back from 0.8 m + 20 to m.
+    r0, r1 = result.radiometric.T
+    assert 1.25 < np.median(r1) < 1.40
+    assert np.all((r1 > 1.1) & (r1 < 1.55))
+    means = np.array([template[int(y) - 7:int(y) + 8, int(x) - 7:int(x) + 8].mean() for x, y in pts])
+    assert_allclose(r0 + r1 * (0.8 * means + 20.0), means, atol=3.0)
+
+
+def test_without_radiometric_parameters(scene):
+    image, _ = scene
+    rng = np.random.default_rng(9)
+    warped, matrix = warp(image, np.array([[0.95, 0.0], [0.0, 1.05]]), (-2.0, 2.0))
+    pts = grid_points()
+    truth = apply(matrix, pts)
+    result = lsm_match(
+        image + rng.normal(0, NOISE, image.shape), warped + rng.normal(0, NOISE, image.shape),
+        pts, truth + 1.0, radiometric=False,
+    )
+    assert np.all(result.status == LsmStatus.CONVERGED)
+    assert rms(result.points - truth) < 0.05
+    assert_allclose(result.radiometric, np.tile([0.0, 1.0], (len(pts), 1)))
+
+
+def test_uint8_and_different_image_sizes(scene):
+    image, _ = scene
+    rng = np.random.default_rng(10)
+    warped, matrix = warp(image, np.eye(2), (1.5, -0.5))
+    template = np.clip(image + rng.normal(0, NOISE, image.shape), 0, 255).astype(np.uint8)
+    noisy = np.clip(warped + rng.normal(0, NOISE, image.shape), 0, 255).astype(np.uint8)
+    search = noisy[30:, 50:]  # a crop: coordinates shift by (-50, -30)
+    pts = grid_points(lo=100.0, hi=320.0)
+    truth = apply(matrix, pts) - [50.0, 30.0]
+    result = lsm_match(template, search, pts, np.round(truth))
+    assert np.all(result.status == LsmStatus.CONVERGED)
+    assert rms(result.points - truth) < 0.05
+
+
+def test_flat_and_noise_only_patches_are_low_texture(scene):
+    image, _ = scene
+    rng = np.random.default_rng(11)
+    template = image.copy()
+    template[20:80, 20:80] = 128.0
+    template[100:160, 20:80] = 128.0 + rng.normal(0, NOISE, (60, 60))
+    pts = np.array([[50.0, 50.0], [50.0, 130.0], [200.0, 200.0]])
+    result = lsm_match(template, image, pts, pts + 0.5)
+    assert result.status.tolist() == [LsmStatus.LOW_TEXTURE, LsmStatus.LOW_TEXTURE, LsmStatus.CONVERGED]
+    assert_allclose(result.iterations[:2], 0)
+    assert np.isnan(result.points[:2]).all()
+    assert np.isnan(result.cov_shift[:2]).all()
+
+
+def test_one_dimensional_texture_is_low_texture():
+    """Stripes constrain only the shift across them: the aperture problem."""
+    rng = np.random.default_rng(12)
+    x = np.arange(SIZE)
+    stripes = np.tile(128.0 + 40.0 * np.sin(2 * np.pi * x / 9.0), (SIZE, 1))
+    pts = grid_points(n_side=3)
+    result = lsm_match(stripes + rng.normal(0, NOISE, stripes.shape), stripes, pts, pts + 1.0)
+    assert np.all(result.status == LsmStatus.LOW_TEXTURE)
+
+
+def test_patches_leaving_the_images_are_out_of_image(scene):
+    image, _ = scene
+    pts = np.array([[3.0, 200.0], [200.0, 200.0], [200.0, 200.0], [np.nan, 200.0], [150.0, 150.0]])
+    start = np.array([[3.0, 200.0], [200.0, 396.0], [200.0, 200.0], [200.0, 200.0], [np.nan, 1.0]])
+    result = lsm_match(image, image, pts, start)
+    assert result.status.tolist() == [
+        LsmStatus.OUT_OF_IMAGE,  # template patch crosses the left border
+        LsmStatus.OUT_OF_IMAGE,  # search patch crosses the bottom border
+        LsmStatus.CONVERGED,
+        LsmStatus.OUT_OF_IMAGE,  # missing template point
+        LsmStatus.OUT_OF_IMAGE,  # missing start
+    ]
+    assert_allclose(result.points[2], [200.0, 200.0], atol=1e-6)
+
+
+def test_patch_drifting_out_of_the_search_image_is_out_of_image(scene):
+    image, _ = scene
+    search = image[:, :200]  # the 15x15 patch (and its gradient border) fits up to x = 191
+    result = lsm_match(image, search, [[192.5, 200.0]], [[190.0, 200.0]])
+    assert result.status.tolist() == [LsmStatus.OUT_OF_IMAGE]
+
+
+def test_start_far_off_is_not_accepted_as_a_good_match(scene):
+    image, _ = scene
+    rng = np.random.default_rng(13)
+    warped, matrix = warp(image, np.eye(2), (1.0, 1.0))
+    template = image + rng.normal(0, NOISE, image.shape)
+    search = warped + rng.normal(0, NOISE, image.shape)
+    pts = grid_points()
+    truth = apply(matrix, pts)
+    angles = rng.uniform(0, 2 * np.pi, len(pts))
+    start = truth + 20.0 * np.column_stack([np.cos(angles), np.sin(angles)])
+
+    good = lsm_match(template, search, pts, truth + 0.5)
+    far = lsm_match(template, search, pts, start)
+
+    assert np.all(good.status == LsmStatus.CONVERGED)
+    flagged_by_sigma0 = far.sigma0 > 3.0 * np.median(good.sigma0)
+    assert np.all((far.status != LsmStatus.CONVERGED) | flagged_by_sigma0)
+    assert np.sum(far.status == LsmStatus.DIVERGED) > len(pts) // 2
+    # A tighter max_shift rejects even more.
+    tight = lsm_match(template, search, pts, start, max_shift=2.0)
+    assert np.sum(tight.status == LsmStatus.CONVERGED) <= np.sum(far.status == LsmStatus.CONVERGED)
+
+
+def test_covariance_shrinks_with_more_texture():
+    rng = np.random.default_rng(14)
+    pts = grid_points()
+    traces = []
+    for contrast in (10.0, 40.0):
+        image = texture(np.random.default_rng(15), contrast=contrast)
+        warped, matrix = warp(image, np.eye(2), (0.5, 0.25))
+        result = lsm_match(
+            image + rng.normal(0, NOISE, image.shape), warped + rng.normal(0, NOISE, image.shape),
+            pts, apply(matrix, pts) + 1.0,
+        )
+        assert np.all(result.status == LsmStatus.CONVERGED)
+        traces.append(np.trace(result.cov_shift, axis1=1, axis2=2))
+        # The covariance predicts the actual scatter (within interpolation bias).
+        ratio = rms(result.points - apply(matrix, pts)) / np.sqrt(np.mean(traces[-1]))
+        assert 0.5 < ratio < 3.0
+    # Four times the contrast, same noise: a sixteenth of the variance from noise alone; less
+    # in practice, as the interpolation error in sigma0 grows with the contrast.
+    assert np.median(traces[1]) < np.median(traces[0]) / 4.0
+
+
+def test_initial_affine_speeds_up_convergence(scene):
+    image, _ = scene
+    rng = np.random.default_rng(16)
+    linear = np.array([[1.15, 0.08], [-0.06, 0.88]])
+    warped, matrix = warp(image, linear, (2.0, 1.0))
+    pts = grid_points()
+    truth = apply(matrix, pts)
+    template = image + rng.normal(0, NOISE, image.shape)
+    search = warped + rng.normal(0, NOISE, image.shape)
+    prior = np.array([0.0, *linear[0], 0.0, *linear[1]])
+    plain = lsm_match(template, search, pts, truth + 1.0)
+    primed = lsm_match(template, search, pts, truth + 1.0, initial_affine=prior)
+    assert np.all(primed.status == LsmStatus.CONVERGED)
+    assert rms(primed.points - truth) < 0.05
+    assert primed.iterations.mean() < plain.iterations.mean()
+
+
+def test_sample_bilinear_matches_linear_function():
+    yy, xx = np.mgrid[0:20, 0:30]
+    image = 3.0 * xx + 2.0 * yy + 1.0
+    x = np.array([0.0, 0.5, 28.75, 29.0, -0.1, np.nan])
+    y = np.array([0.0, 3.25, 19.0, 0.5, 1.0, 1.0])
+    values, inside = sample_bilinear(image, x, y)
+    assert inside.tolist() == [True, True, True, True, False, False]
+    assert_allclose(values[:4], 3.0 * x[:4] + 2.0 * y[:4] + 1.0)
+    assert np.isnan(values[4:]).all()
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "name"),
+    [
+        ({"template": np.zeros((5, 5, 3))}, "template"),
+        ({"search": np.zeros(10)}, "search"),
+        ({"template_pts": np.zeros((3, 3))}, "template_pts"),
+        ({"initial_pts": np.zeros((2, 2))}, "initial_pts"),
+        ({"half_size": 0}, "half_size"),
+        ({"max_iter": 0}, "max_iter"),
+        ({"tol": 0.0}, "tol"),
+        ({"max_shift": -1.0}, "max_shift"),
+        ({"initial_affine": np.zeros((3, 4))}, "initial_affine"),
+    ],
+)
+def test_bad_arguments_raise_value_error_naming_them(kwargs, name):
+    args = {
+        "template": np.zeros((50, 50)), "search": np.zeros((50, 50)),
+        "template_pts": np.full((3, 2), 25.0), "initial_pts": np.full((3, 2), 25.0),
+    }
+    args.update(kwargs)
+    positional = [args.pop(k) for k in ("template", "search", "template_pts", "initial_pts")]
+    with pytest.raises(ValueError, match=name):
+        lsm_match(*positional, **args)

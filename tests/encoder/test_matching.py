@@ -1,0 +1,281 @@
+"""Epipolar NCC and trinocular matching on a textured plane seen by synthetic pinhole cameras."""
+
+import cv2
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+from scipy.ndimage import gaussian_filter
+
+from encoder.lsm import LsmStatus
+from encoder.matching import (
+    ThreeViewMatch,
+    fundamental_from_projections,
+    match_three_views,
+    ncc_along_epipolar,
+)
+
+WIDTH, HEIGHT = 640, 480
+NOISE = 2.0
+K = np.array([[800.0, 0.0, 319.5], [0.0, 800.0, 239.5], [0.0, 0.0, 1.0]])
+TEXTURE_SIZE = 1024
+TEXTURE_PX = 0.004  # metres per texture pixel: about one image pixel at 3 m
+
+
+def texture(rng: np.random.Generator, shape=(TEXTURE_SIZE, TEXTURE_SIZE)) -> np.ndarray:
+    """Non-repeating texture: Gaussian-smoothed noise at several scales, mean 128."""
+    image = np.zeros(shape)
+    for sigma, weight in ((1.5, 1.0), (3.0, 1.0), (6.0, 0.5)):
+        layer = gaussian_filter(rng.standard_normal(shape), sigma)
+        image += weight * layer / layer.std()
+    return np.clip(128.0 + 40.0 * image / image.std(), 0.0, 255.0)
+
+
+def stripes(rng: np.random.Generator, period=12.0, shape=(TEXTURE_SIZE, TEXTURE_SIZE)) -> np.ndarray:
+    """Periodic along x, random along y: repeats along horizontal epipolar lines."""
+    x = np.arange(shape[1])
+    rows = gaussian_filter(rng.standard_normal(shape[0]), 2.0)
+    rows = 30.0 * rows / rows.std()
+    return 128.0 + 40.0 * np.sin(2 * np.pi * x / period)[None, :] + rows[:, None]
+
+
+def look_at(centre, target, roll=0.0):
+    """Rotation and translation (world to camera, OpenCV axes) of a camera at centre."""
+    centre = np.asarray(centre, float)
+    z = np.asarray(target, float) - centre
+    z /= np.linalg.norm(z)
+    x = np.cross([0.0, 1.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    c, s = np.cos(roll), np.sin(roll)
+    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ np.stack([x, y, z])
+    return R, -R @ centre
+
+
+def projection(centre, target=(0.0, 0.0, 0.0), roll=0.0) -> np.ndarray:
+    R, t = look_at(centre, target, roll)
+    return K @ np.hstack([R, t[:, None]])
+
+
+def render_plane(image: np.ndarray, P: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """View of the plane Z = 0 wearing the texture (centred on the origin), plus noise."""
+    half = (TEXTURE_SIZE - 1) / 2
+    texture_to_plane = np.array([[TEXTURE_PX, 0, -TEXTURE_PX * half], [0, TEXTURE_PX, -TEXTURE_PX * half], [0, 0, 1]])
+    H = P[:, [0, 1, 3]] @ texture_to_plane
+    view = cv2.warpPerspective(image.astype(np.float32), H, (WIDTH, HEIGHT), flags=cv2.INTER_LINEAR)
+    return view.astype(np.float64) + rng.normal(0.0, NOISE, (HEIGHT, WIDTH))
+
+
+def project(P: np.ndarray, X: np.ndarray) -> np.ndarray:
+    x = np.hstack([X, np.ones((len(X), 1))]) @ P.T
+    return x[:, :2] / x[:, 2:]
+
+
+def plane_points(rng: np.random.Generator, n=50, half_width=0.8, half_height=0.6) -> np.ndarray:
+    return np.column_stack(
+        [rng.uniform(-half_width, half_width, n), rng.uniform(-half_height, half_height, n), np.zeros(n)]
+    )
+
+
+@pytest.fixture(scope="module")
+def rig():
+    """Three close, slightly converging, non-collinear cameras 3 m from the plane."""
+    return {
+        "center": projection([0.0, 0.0, -3.0]),
+        "left": projection([-0.3, 0.05, -3.0], [0.05, 0.0, 0.0], roll=0.02),
+        "right": projection([0.3, -0.04, -2.9], [-0.05, 0.02, 0.0], roll=-0.03),
+    }
+
+
+@pytest.fixture(scope="module")
+def views(rig):
+    rng = np.random.default_rng(4242)
+    tex = texture(rng)
+    return {name: render_plane(tex, P, rng) for name, P in rig.items()}
+
+
+def test_fundamental_matrix_satisfies_the_epipolar_constraint(rig):
+    rng = np.random.default_rng(1)
+    X = rng.uniform(-1.0, 1.0, (20, 3)) + [0.0, 0.0, 1.0]
+    F = fundamental_from_projections(rig["center"], rig["left"])
+    x_a = np.hstack([project(rig["center"], X), np.ones((20, 1))])
+    x_b = np.hstack([project(rig["left"], X), np.ones((20, 1))])
+    lines = x_a @ F.T
+    distances = np.abs(np.sum(lines * x_b, axis=1)) / np.hypot(lines[:, 0], lines[:, 1])
+    assert_allclose(distances, 0.0, atol=1e-9)
+    assert np.linalg.matrix_rank(F, tol=1e-9) == 2
+    assert_allclose(np.linalg.norm(F), 1.0)
+    F_back = fundamental_from_projections(rig["left"], rig["center"])
+    assert_allclose(np.abs(np.sum(F_back * F.T)), 1.0, atol=1e-9)  # F_ba = ±F_ab^T
+
+
+def test_fundamental_matrix_rejects_bad_projections(rig):
+    with pytest.raises(ValueError, match="P_a"):
+        fundamental_from_projections(np.eye(3), rig["left"])
+    with pytest.raises(ValueError, match="same camera centre"):
+        fundamental_from_projections(rig["center"], 2.0 * rig["center"])
+
+
+def test_ncc_along_epipolar_finds_known_projections(rig, views):
+    rng = np.random.default_rng(2)
+    X = plane_points(rng)
+    x_c, x_l = project(rig["center"], X), project(rig["left"], X)
+    F = fundamental_from_projections(rig["center"], rig["left"])
+
+    best, score, ok = ncc_along_epipolar(views["center"], views["left"], x_c, F)
+
+    assert best.shape == (50, 2) and score.shape == (50,) and ok.dtype == bool
+    assert ok.sum() >= 45
+    # Sub-pixel NCC: within a few tenths of a pixel, and never a wrong peak.
+    assert np.all(np.linalg.norm(best[ok] - x_l[ok], axis=1) < 0.5)
+    assert np.isnan(best[~ok]).all()
+    assert np.all(score[ok] > 0.9)
+
+
+def test_ncc_search_range_restricts_the_search(rig, views):
+    rng = np.random.default_rng(3)
+    X = plane_points(rng, n=10)
+    x_c, x_l = project(rig["center"], X), project(rig["left"], X)
+    F = fundamental_from_projections(rig["center"], rig["left"])
+    # A segment of the epipolar line 20-40 px away from the true match: whatever it finds (a
+    # weaker peak may pass min_ncc), it lies on that segment.
+    lines = np.hstack([x_c, np.ones((10, 1))]) @ F.T
+    direction = np.column_stack([-lines[:, 1], lines[:, 0]]) / np.hypot(lines[:, 0], lines[:, 1])[:, None]
+    segment = np.stack([x_l + 20 * direction, x_l + 40 * direction], axis=1)
+    best, score, ok = ncc_along_epipolar(views["center"], views["left"], x_c, F, search_range=segment)
+    along = np.sum((best - x_l) * direction, axis=1)[ok]
+    assert np.all((along > 19.0) & (along < 41.0))
+    assert np.all(score < 0.95)
+    # A segment around it finds it.
+    segment = np.stack([x_l - 10 * direction, x_l + 10 * direction], axis=1)
+    best, score, ok = ncc_along_epipolar(views["center"], views["left"], x_c, F, search_range=segment)
+    assert ok.all()
+    assert np.all(np.linalg.norm(best - x_l, axis=1) < 0.5)
+
+
+def test_ncc_rejects_periodic_texture_as_ambiguous():
+    """A rectified pair over stripes: every period along the line matches equally well."""
+    rng = np.random.default_rng(5)
+    image = stripes(rng)[:HEIGHT, :WIDTH]
+    disparity = 7.0
+    search = np.roll(image, -int(disparity), axis=1)
+    P_a = K @ np.hstack([np.eye(3), np.zeros((3, 1))])
+    P_b = K @ np.hstack([np.eye(3), [[-0.1], [0.0], [0.0]]])
+    F = fundamental_from_projections(P_a, P_b)
+    pts = np.array([[320.0, 240.0], [200.0, 100.0], [450.0, 400.0]])
+    noisy = (image + rng.normal(0, NOISE, image.shape), search + rng.normal(0, NOISE, image.shape))
+
+    best, score, ok = ncc_along_epipolar(*noisy, pts, F)
+    assert not ok.any()
+    assert np.isnan(best).all()
+    assert np.all(score > 0.9)  # a good peak, rejected only for its twins
+
+    # Restricted to less than one period around the true match, it is unambiguous.
+    segment = np.stack([pts - [disparity + 4.0, 0.0], pts - [disparity - 4.0, 0.0]], axis=1)
+    best, score, ok = ncc_along_epipolar(*noisy, pts, F, search_range=segment)
+    assert ok.all()
+    assert_allclose(best, pts - [disparity, 0.0], atol=0.3)
+
+
+def test_ncc_rejects_low_scores(rig, views):
+    rng = np.random.default_rng(6)
+    unrelated = texture(np.random.default_rng(99), shape=(HEIGHT, WIDTH))
+    x_c = project(rig["center"], plane_points(rng, n=10))
+    F = fundamental_from_projections(rig["center"], rig["left"])
+    best, score, ok = ncc_along_epipolar(views["center"], unrelated, x_c, F, min_ncc=0.9)
+    assert not ok.any()
+    assert np.isnan(best).all()
+    assert np.all(score < 0.9)
+
+
+def test_match_three_views_recovers_known_projections(rig, views):
+    rng = np.random.default_rng(7)
+    X = plane_points(rng)
+    x_c, x_l, x_r = (project(rig[name], X) for name in ("center", "left", "right"))
+
+    match = match_three_views(
+        views["center"], views["left"], views["right"], x_c, rig["center"], rig["left"], rig["right"]
+    )
+
+    assert isinstance(match, ThreeViewMatch)
+    assert match.ok.all(), [r for r in match.reasons if r != "ok"]
+    assert set(match.reasons) == {"ok"}
+    assert np.all(np.linalg.norm(match.left - x_l, axis=1) < 0.1)
+    assert np.all(np.linalg.norm(match.right - x_r, axis=1) < 0.1)
+    assert np.all(match.epipolar_error < 0.5)
+    assert np.all(match.ncc > 0.7)
+    assert np.all(match.lsm_left.status == LsmStatus.CONVERGED)
+    assert np.all(match.lsm_right.status == LsmStatus.CONVERGED)
+
+
+def test_match_three_views_reports_failures_without_guessing(rig, views):
+    rng = np.random.default_rng(8)
+    X = plane_points(rng, n=4)
+    x_c = project(rig["center"], X)
+    pts = np.vstack([x_c, [[np.nan, np.nan], [3.0, 240.0]]])
+    # The last good point: hide its surroundings in the right view only.
+    right = views["right"].copy()
+    x_r = project(rig["right"], X[-1:])[0]
+    cx, cy = np.round(x_r).astype(int)
+    right[cy - 20:cy + 21, cx - 20:cx + 21] = 128.0
+
+    match = match_three_views(
+        views["center"], views["left"], right, pts, rig["center"], rig["left"], rig["right"]
+    )
+
+    assert match.ok.tolist() == [True, True, True, False, False, False]
+    assert np.isnan(match.left[3:]).all() and np.isnan(match.right[3:]).all()
+    assert "missing" in match.reasons[4]
+    assert "outside" in match.reasons[5]
+    assert match.reasons[3] != "ok"
+
+
+def test_match_three_views_rejects_periodic_texture_on_a_collinear_rig():
+    """Equal baselines on one line: every period in the left view has a consistent twin."""
+    rng = np.random.default_rng(9)
+    tex = stripes(rng)
+    rig = {name: projection([x, 0.0, -3.0], [x, 0.0, 0.0]) for name, x in
+           (("center", 0.0), ("left", -0.25), ("right", 0.25))}
+    views = {name: render_plane(tex, P, rng) for name, P in rig.items()}
+    X = plane_points(rng, n=10, half_width=0.5, half_height=0.4)
+    x_c, x_l, x_r = (project(rig[name], X) for name in ("center", "left", "right"))
+
+    match = match_three_views(
+        views["center"], views["left"], views["right"], x_c, rig["center"], rig["left"], rig["right"]
+    )
+
+    assert not match.ok.any()
+    assert all("ambiguous" in reason for reason in match.reasons)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "name"),
+    [
+        ({"pts": np.zeros((4, 3))}, "pts"),
+        ({"F": np.eye(4)}, "F"),
+        ({"half_size": -1}, "half_size"),
+        ({"band": -1.0}, "band"),
+        ({"step": 0.0}, "step"),
+        ({"min_ncc": 2.0}, "min_ncc"),
+        ({"ambiguity": 0.0}, "ambiguity"),
+        ({"search_range": np.zeros((3, 2))}, "search_range"),
+        ({"search": np.zeros((5, 5))}, "search"),
+    ],
+)
+def test_ncc_bad_arguments_raise_value_error_naming_them(kwargs, name):
+    args = {"template": np.zeros((50, 50)), "search": np.zeros((50, 50)), "pts": np.full((2, 2), 25.0),
+            "F": np.eye(3)}
+    args.update(kwargs)
+    positional = [args.pop(k) for k in ("template", "search", "pts", "F")]
+    with pytest.raises(ValueError, match=name):
+        ncc_along_epipolar(*positional, **args)
+
+
+def test_match_three_views_bad_arguments(rig, views):
+    images = (views["center"], views["left"], views["right"])
+    with pytest.raises(ValueError, match="P_right"):
+        match_three_views(*images, np.zeros((1, 2)), rig["center"], rig["left"], np.eye(3))
+    with pytest.raises(ValueError, match="n_candidates"):
+        match_three_views(*images, np.zeros((1, 2)), rig["center"], rig["left"], rig["right"], n_candidates=0)
+    with pytest.raises(ValueError, match="center"):
+        match_three_views(np.zeros((4, 4)), *images[1:], np.zeros((1, 2)), rig["center"], rig["left"],
+                          rig["right"])

@@ -1,0 +1,133 @@
+"""Known answers for the BDP message and the Zenoh key expressions."""
+
+from __future__ import annotations
+
+import binascii
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+from protocol.bdp import MAX_JOINTS, Bdp
+from protocol.keys import (
+    all_bap_keys,
+    all_bdp_keys,
+    bap_key,
+    bdp_key,
+    parse_key,
+    validate_stream,
+)
+from shared.errors import BitstreamError
+
+# A few H-Anim 200x LOA3 default centres (metres), right side mirrored.
+JOINTS = ("HumanoidRoot", "sacroiliac", "l_hip", "l_knee", "l_ankle", "r_hip", "r_knee",
+          "r_ankle", "vl5", "vt1", "skullbase", "l_shoulder", "l_elbow", "l_wrist")
+CENTRES = np.array([
+    [0.0, 0.824, 0.0277], [0.0, 0.9149, 0.0016], [0.0961, 0.9124, -0.0001],
+    [0.104, 0.4867, 0.0308], [0.1101, 0.0656, -0.0736], [-0.0961, 0.9124, -0.0001],
+    [-0.104, 0.4867, 0.0308], [-0.1101, 0.0656, -0.0736], [0.0028, 1.0568, -0.0776],
+    [0.0065, 1.4951, -0.0387], [0.0044, 1.6209, 0.0236], [0.2029, 1.4376, -0.0387],
+    [0.2014, 1.1357, -0.0682], [0.1984, 0.8663, -0.0583],
+])
+
+
+def refix_crc(data: bytes) -> bytes:
+    body = data[:-2]
+    return body + binascii.crc_hqx(body, 0xFFFF).to_bytes(2, "big")
+
+
+@pytest.mark.parametrize(("height", "name"), [(1.7504, "H-Anim default"), (None, ""),
+                                              (1.62, "Zoë ✓")])
+def test_bdp_round_trip(height, name):
+    bdp = Bdp(JOINTS, CENTRES, height=height, name=name)
+    data = bdp.to_bytes()
+    assert data[:4] == b"BDP\x01"
+    back = Bdp.from_bytes(data)
+    assert back == bdp
+    assert back.joint_names == JOINTS and back.height == height and back.name == name
+    assert_allclose(back.centres, CENTRES, rtol=0, atol=1e-12)
+    assert_allclose(back.centre("l_knee"), [0.104, 0.4867, 0.0308], rtol=0, atol=1e-12)
+
+
+def test_bdp_size_known_answer():
+    bdp = Bdp(("HumanoidRoot",), [[0.0, 0.824, 0.0277]], height=1.75, name="ab")
+    # magic+version 4, flags 1, name 1+2, height 8, count 2, joint 1+12, centres 24, crc 2
+    assert len(bdp.to_bytes()) == 4 + 1 + 3 + 8 + 2 + 13 + 24 + 2
+
+
+def test_bdp_validation():
+    with pytest.raises(ValueError, match="centres"):
+        Bdp(JOINTS, CENTRES[:-1])
+    with pytest.raises(ValueError, match="centres"):
+        Bdp(JOINTS, np.full_like(CENTRES, np.nan))
+    with pytest.raises(ValueError, match="joint_names"):
+        Bdp(("l_hip", "l_hip"), np.zeros((2, 3)))
+    with pytest.raises(ValueError, match="joint_names"):
+        Bdp(("bad name",), np.zeros((1, 3)))
+    with pytest.raises(ValueError, match="joint_names"):
+        Bdp((), np.zeros((0, 3)))
+    with pytest.raises(ValueError, match="joint_names"):
+        Bdp(tuple(f"j{i}" for i in range(MAX_JOINTS + 1)), np.zeros((MAX_JOINTS + 1, 3)))
+    with pytest.raises(ValueError, match="height"):
+        Bdp(JOINTS, CENTRES, height=-1.0)
+    with pytest.raises(ValueError, match="name"):
+        Bdp(JOINTS, CENTRES, name="x" * 300)
+    with pytest.raises(ValueError, match="joint"):
+        Bdp(JOINTS, CENTRES).centre("l_pinky3")
+
+
+def test_bdp_corrupt_input_raises_only_bitstream_error():
+    rng = np.random.default_rng(0)
+    data = Bdp(JOINTS, CENTRES, height=1.75, name="body").to_bytes()
+    raised = 0
+    cases = 2000
+    for k in range(cases):
+        kind = k % 4
+        if kind == 0:
+            bad = bytearray(data)
+            bit = rng.integers(len(bad) * 8)
+            bad[bit // 8] ^= 1 << (bit % 8)
+        elif kind == 1:
+            bad = data[:rng.integers(len(data))]
+        elif kind == 2:
+            bad = rng.bytes(int(rng.integers(0, 200)))
+        else:  # checksum fixed up: the parser itself must hold
+            bad = bytearray(data)
+            for bit in rng.integers(32, len(bad) * 8 - 16, size=2):
+                bad[bit // 8] ^= 1 << (bit % 8)
+            bad = refix_crc(bytes(bad))
+        try:
+            Bdp.from_bytes(bytes(bad))
+        except BitstreamError:
+            raised += 1
+    assert raised > cases * 0.7
+    with pytest.raises(BitstreamError):
+        Bdp.from_bytes(b"BDP\x02" + data[4:])
+    with pytest.raises(BitstreamError):
+        Bdp.from_bytes(bytes(10**6))
+    with pytest.raises(BitstreamError):
+        Bdp.from_bytes("BDP")  # type: ignore[arg-type]
+
+
+# --- Zenoh key expressions -------------------------------------------------------------------
+
+def test_keys_known_answers():
+    assert bap_key("studio") == "bapcast/studio/bap"
+    assert bdp_key("cam-rig_2.a") == "bapcast/cam-rig_2.a/bdp"
+    assert all_bap_keys() == "bapcast/*/bap" and all_bdp_keys() == "bapcast/*/bdp"
+    assert parse_key("bapcast/studio/bap") == ("studio", "bap")
+    assert parse_key(bdp_key("x1")) == ("x1", "bdp")
+    assert validate_stream("A9") == "A9"
+
+
+@pytest.mark.parametrize("stream", ["", "a/b", "*", "a*", "$x", "-lead", "x" * 65, "a b", 3])
+def test_keys_reject_bad_stream(stream):
+    with pytest.raises(ValueError, match="stream"):
+        bap_key(stream)
+
+
+@pytest.mark.parametrize("key", ["bapcast/studio", "other/studio/bap", "bapcast/*/bap",
+                                 "bapcast/studio/video", "bapcast/a/b/bap"])
+def test_parse_key_rejects_foreign_keys(key):
+    with pytest.raises(ValueError, match="key"):
+        parse_key(key)

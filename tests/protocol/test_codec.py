@@ -1,0 +1,402 @@
+"""Known answers for the bapcast BAP codec: quantiser, round trips, loss, masks, corruption, rate."""
+
+from __future__ import annotations
+
+import binascii
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose, assert_array_equal
+
+from protocol.bap_table import BAPS, NUM_BAPS
+from protocol.codec import (
+    MAGIC_VERSION,
+    SCALE,
+    BapDecoder,
+    BapEncoder,
+    dequantise,
+    parse_header,
+    quantise,
+    quantiser_step,
+    quantiser_steps,
+)
+from protocol.frames import BapFrame, BapPacket
+from shared.errors import BitstreamError
+
+FPS = 25
+FRAME_US = 1_000_000 // FPS
+
+# A walking body's BAPs: pelvis, legs, feet, arms, shoulders, spine, root.
+BODY_IDS = np.array([b.id for b in BAPS if b.group in (1, 2, 3, 4, 5, 6, 7, 8, 9, 19)][:40])
+
+
+def body_mask(ids: np.ndarray = BODY_IDS) -> np.ndarray:
+    mask = np.zeros(NUM_BAPS, dtype=bool)
+    mask[np.asarray(ids) - 1] = True
+    return mask
+
+
+def smooth_trajectories(n_frames: int, seed: int, noise: float = 0.0) -> np.ndarray:
+    """Random smooth BAP trajectories, shape (n_frames, 296), float BAP units (1e-5 rad / m).
+
+    Three sinusoids per BAP (0.2-2 Hz, up to 0.5 rad in all) and the root walking forwards at
+    1.2 m/s, sampled at 25 fps.
+    """
+    rng = np.random.default_rng(seed)
+    t = np.arange(n_frames) / FPS
+    amp = rng.uniform(0.0, 1.0, (3, NUM_BAPS)) * np.array([30000.0, 15000.0, 5000.0])[:, None]
+    freq = rng.uniform(0.2, 2.0, (3, NUM_BAPS))
+    phase = rng.uniform(0.0, 2 * np.pi, (3, NUM_BAPS))
+    values = np.einsum("kb,tkb->tb", amp, np.sin(2 * np.pi * freq[None] * t[:, None, None]
+                                               + phase[None]))
+    values[:, 182] += 120000.0 * t  # BAP 183, tr_frontal: 1.2 m/s
+    return values + rng.normal(0.0, noise, values.shape)
+
+
+def encode_all(encoder: BapEncoder, values: np.ndarray, mask: np.ndarray) -> list[BapPacket]:
+    packets = []
+    for i, v in enumerate(values):
+        out = encoder.encode_values(v, mask, i * FRAME_US)
+        assert len(out) == 1
+        packets += out
+    return packets
+
+
+def refix_crc(data: bytes) -> bytes:
+    body = data[:-2]
+    return body + binascii.crc_hqx(body, 0xFFFF).to_bytes(2, "big")
+
+
+# --- quantiser -------------------------------------------------------------------------------
+
+def test_quantiser_step_known_answers():
+    assert quantiser_step(1, 1) == 64        # sacroiliac tilt, BQP 64
+    assert quantiser_step(4, 2) == 128 * 2   # l_hip flexion, BQP 128
+    assert quantiser_step(8, 4) == 256 * 5   # l_hip twisting, BQP 256
+    assert quantiser_step(123, 31) == 512 * 127
+    assert quantiser_step(200, 7) == 11      # extension BAP, BQP 1
+    assert quantiser_step(33, 0) == 1        # quant 0: lossless
+    assert len(SCALE) == 32 and SCALE[31] == 127
+    steps = quantiser_steps(3)
+    assert steps.shape == (NUM_BAPS,)
+    assert_array_equal(steps, [b.step * 3 for b in BAPS])
+
+
+@pytest.mark.parametrize("args", [(0, 1), (297, 1), (1, 32), (1, -1), (1, 1.5), (True, 1)])
+def test_quantiser_step_rejects_bad_arguments(args):
+    with pytest.raises(ValueError, match="bap_id|quant"):
+        quantiser_step(*args)
+
+
+def test_quantise_dequantise_within_half_step():
+    rng = np.random.default_rng(3)
+    values = rng.uniform(-3e5, 3e5, NUM_BAPS)
+    for quant in (0, 1, 5, 31):
+        rebuilt = dequantise(quantise(values, quant), quant)
+        assert rebuilt.dtype == np.int32
+        steps = quantiser_steps(quant)
+        tolerance = np.maximum(steps / 2, 0.5) + 1e-9
+        assert np.all(np.abs(rebuilt - values) <= tolerance)
+
+
+# --- frames and packets ----------------------------------------------------------------------
+
+def test_frame_validates_and_freezes():
+    frame = BapFrame(np.arange(NUM_BAPS), np.ones(NUM_BAPS, dtype=bool), 7)
+    assert frame.values.dtype == np.int32 and not frame.values.flags.writeable
+    assert frame == BapFrame(np.arange(NUM_BAPS, dtype=np.int32), np.ones(NUM_BAPS, bool), 7)
+    with pytest.raises(ValueError, match="values"):
+        BapFrame(np.zeros(295, dtype=np.int32), np.ones(NUM_BAPS, bool), 0)
+    with pytest.raises(ValueError, match="values"):
+        BapFrame(np.zeros(NUM_BAPS), np.ones(NUM_BAPS, bool), 0)  # floats: quantise first
+    with pytest.raises(ValueError, match="values"):
+        BapFrame(np.full(NUM_BAPS, 2**40), np.ones(NUM_BAPS, bool), 0)
+    with pytest.raises(ValueError, match="mask"):
+        BapFrame(np.zeros(NUM_BAPS, np.int32), np.ones(NUM_BAPS, np.int8), 0)
+    with pytest.raises(ValueError, match="pts"):
+        BapFrame(np.zeros(NUM_BAPS, np.int32), np.ones(NUM_BAPS, bool), 1.5)
+    with pytest.raises(ValueError, match="seq"):
+        BapPacket(b"x", 0, 70000, True)
+    with pytest.raises(TypeError, match="data"):
+        BapPacket("x", 0, 0, True)
+    assert bytes(BapPacket(bytearray(b"ab"), 0, 1, False)) == b"ab"
+
+
+def test_encoder_rejects_bad_arguments():
+    with pytest.raises(ValueError, match="quant"):
+        BapEncoder(quant=32)
+    with pytest.raises(ValueError, match="intra_period"):
+        BapEncoder(intra_period=0)
+    with pytest.raises(ValueError, match="stream_id"):
+        BapEncoder(stream_id=256)
+    with pytest.raises(ValueError, match="prediction"):
+        BapEncoder(prediction="cubic")
+    encoder = BapEncoder()
+    with pytest.raises(ValueError, match="values"):
+        encoder.encode_values(np.full(NUM_BAPS, np.inf), np.ones(NUM_BAPS, bool), 0)
+    with pytest.raises(ValueError, match="mask"):
+        encoder.encode_values(np.zeros(NUM_BAPS), np.ones(10, bool), 0)
+
+
+# --- round trips -----------------------------------------------------------------------------
+
+@pytest.mark.parametrize(("quant", "prediction"), [(1, "adaptive"), (2, "adaptive"),
+                                                   (8, "adaptive"), (2, "previous")])
+def test_round_trip_within_half_step(quant, prediction):
+    values = smooth_trajectories(100, seed=quant, noise=50.0)
+    mask = body_mask()
+    encoder = BapEncoder(quant=quant, intra_period=25, stream_id=3, prediction=prediction)
+    decoder = BapDecoder(stream_id=3)
+    packets = encode_all(encoder, values, mask)
+    assert [p.is_keyframe for p in packets] == [i % 25 == 0 for i in range(100)]
+    assert [p.seq for p in packets] == list(range(100))
+    steps = quantiser_steps(quant)
+    for i, packet in enumerate(packets):
+        (frame,) = decoder.decode(packet.data)
+        assert frame.pts == i * FRAME_US == packet.pts
+        assert_array_equal(frame.mask, mask)
+        assert_array_equal(frame.values[~mask], 0)
+        assert_allclose(frame.values[mask], values[i, mask], rtol=0,
+                        atol=float(steps[mask].max()) / 2)
+        err = np.abs(frame.values[mask] - values[i, mask])
+        assert np.all(err <= steps[mask] / 2 + 1e-9)
+    assert decoder.frames_decoded == 100
+    assert decoder.packets_lost == decoder.corrupt_packets == 0
+    assert decoder.bytes_received == encoder.bytes_sent == sum(len(p) for p in packets)
+
+
+def test_encode_int_frames_matches_encode_values():
+    values = smooth_trajectories(30, seed=9)
+    mask = body_mask()
+    a, b = BapEncoder(quant=3), BapEncoder(quant=3)
+    decoder = BapDecoder()
+    for i, v in enumerate(values):
+        frame = BapFrame(np.rint(v).astype(np.int32), mask, i * FRAME_US)
+        (pa,) = a.encode(frame)
+        (pb,) = b.encode_values(np.rint(v), mask, i * FRAME_US)
+        assert pa == pb
+        (out,) = decoder.decode(pa)  # a BapPacket is accepted as well as bytes
+        assert_allclose(out.values[mask], frame.values[mask], rtol=0,
+                        atol=float(quantiser_steps(3)[mask].max()) / 2)
+    assert a.encode(None) == [] and decoder.decode(None) == []
+
+
+def test_lossless_and_extreme_values():
+    rng = np.random.default_rng(5)
+    encoder = BapEncoder(quant=0, intra_period=4)
+    decoder = BapDecoder()
+    full = np.ones(NUM_BAPS, dtype=bool)
+    for i in range(8):
+        values = rng.integers(-(2**31) + 1, 2**31, NUM_BAPS).astype(np.int32)
+        if i == 2:
+            values[:] = 2**31 - 1
+        (packet,) = encoder.encode(BapFrame(values, full, i))
+        (frame,) = decoder.decode(packet)
+        assert_array_equal(frame.values, values)
+    empty = np.zeros(NUM_BAPS, dtype=bool)
+    (packet,) = encoder.encode(BapFrame(np.zeros(NUM_BAPS, np.int32), empty, 8))
+    assert packet.is_keyframe
+    (frame,) = decoder.decode(packet)
+    assert frame.num_masked == 0 and frame.pts == 8
+
+
+# --- header ----------------------------------------------------------------------------------
+
+def test_header_layout_known_answer():
+    mask = body_mask()
+    encoder = BapEncoder(quant=2, stream_id=7)
+    values = np.zeros(NUM_BAPS)
+    intra, inter, steady = (encoder.encode_values(values, mask, pts)[0]
+                            for pts in (1000, 41000, 81000))
+    assert intra.data[0] == MAGIC_VERSION == 0xB1
+    assert intra.data[1] == 0x01 | 0x08 | 0x20  # bapcast, intra, adaptive prediction
+    assert intra.data[2] == 7
+    assert intra.data[3:5] == b"\x00\x00" and steady.data[3:5] == b"\x00\x02"
+    assert intra.data[5:7] == bytes([0xD0, 0x0F])  # zigzag varint of 1000
+    assert intra.data[7] == 2  # quantiser
+    assert inter.data[1] == 0x01 | 0x20
+    assert int.from_bytes(intra.data[-2:], "big") == binascii.crc_hqx(intra.data[:-2], 0xFFFF)
+    assert steady.data[5] == 0  # the pts step did not change
+    header = parse_header(intra.data)
+    assert header.is_intra and header.quant == 2 and header.seq == 0 and header.pts_field == 1000
+    assert_array_equal(header.mask, mask)
+    # An inter frame with nothing to code is the bare 8-byte overhead.
+    empty = np.zeros(NUM_BAPS, dtype=bool)
+    encoder.encode_values(values, empty, 0)
+    encoder.encode_values(values, empty, 40000)
+    (bare,) = encoder.encode_values(values, empty, 80000)
+    assert len(bare) == 8
+
+
+def test_full_mask_used_when_smaller():
+    rng = np.random.default_rng(6)
+    mask = rng.random(NUM_BAPS) < 0.5  # scattered: group mask would be longer than 37 bytes
+    encoder, decoder = BapEncoder(), BapDecoder()
+    (packet,) = encoder.encode_values(np.zeros(NUM_BAPS), mask, 0)
+    assert packet.data[1] & 0x10
+    (frame,) = decoder.decode(packet)
+    assert_array_equal(frame.mask, mask)
+
+
+# --- loss, masks, keyframes ------------------------------------------------------------------
+
+def test_gap_drops_until_next_intra_then_exact():
+    values = smooth_trajectories(100, seed=11)
+    mask = body_mask()
+    packets = encode_all(BapEncoder(quant=2, intra_period=25), values, mask)
+    ref_decoder = BapDecoder()
+    reference = [ref_decoder.decode(p)[0] for p in packets]
+    decoder = BapDecoder()
+    out = {}
+    for i, packet in enumerate(packets):
+        if i in (30, 31, 60):
+            continue  # lost
+        frames = decoder.decode(packet.data)
+        if frames:
+            out[i] = frames[0]
+    assert sorted(out) == list(range(30)) + list(range(50, 60)) + list(range(75, 100))
+    for i, frame in out.items():
+        assert frame == reference[i]
+    assert decoder.packets_lost == 3
+    assert decoder.frames_dropped == (49 - 31) + (74 - 60)
+    assert decoder.frames_decoded == len(out)
+
+
+def test_late_and_duplicate_packets_are_ignored():
+    values = smooth_trajectories(10, seed=12)
+    packets = encode_all(BapEncoder(), values, body_mask())
+    decoder = BapDecoder()
+    for p in packets[:5]:
+        decoder.decode(p)
+    assert decoder.decode(packets[4]) == [] and decoder.decode(packets[2]) == []
+    assert decoder.packets_late == 2
+    (frame,) = decoder.decode(packets[5])
+    assert frame.pts == 5 * FRAME_US and decoder.packets_lost == 0
+
+
+def test_inter_before_first_intra_is_dropped():
+    packets = encode_all(BapEncoder(), smooth_trajectories(30, seed=13), body_mask())
+    decoder = BapDecoder()
+    assert all(decoder.decode(p) == [] for p in packets[3:25])  # joined late
+    assert decoder.frames_dropped == 22 and decoder.packets_lost == 0
+    (frame,) = decoder.decode(packets[25])
+    assert frame.pts == 25 * FRAME_US
+
+
+def test_sequence_number_wraps():
+    values = smooth_trajectories(6, seed=14)
+    encoder = BapEncoder()
+    encoder._seq = 65534  # start just before the wrap
+    packets = encode_all(encoder, values, body_mask())
+    assert [p.seq for p in packets] == [65534, 65535, 0, 1, 2, 3]
+    decoder = BapDecoder()
+    assert all(len(decoder.decode(p)) == 1 for p in packets)
+    assert decoder.packets_lost == 0
+
+
+def test_mask_change_forces_intra():
+    values = smooth_trajectories(40, seed=15)
+    mask_a = body_mask()
+    mask_b = body_mask(BODY_IDS[:30])
+    encoder, decoder = BapEncoder(quant=2, intra_period=100), BapDecoder()
+    steps = quantiser_steps(2)
+    for i, v in enumerate(values):
+        mask = mask_a if i < 10 or i >= 20 else mask_b
+        (packet,) = encoder.encode_values(v, mask, i * FRAME_US)
+        assert packet.is_keyframe == (i in (0, 10, 20))
+        (frame,) = decoder.decode(packet)
+        assert_array_equal(frame.mask, mask)
+        assert np.all(np.abs(frame.values[mask] - v[mask]) <= steps[mask] / 2 + 1e-9)
+
+
+def test_keyframe_on_request():
+    values = smooth_trajectories(6, seed=16)
+    encoder = BapEncoder(intra_period=100)
+    mask = body_mask()
+    flags = [encoder.encode_values(values[0], mask, 0)[0].is_keyframe,
+             encoder.encode_values(values[1], mask, 1)[0].is_keyframe]
+    encoder.request_keyframe()
+    flags.append(encoder.encode_values(values[2], mask, 2)[0].is_keyframe)
+    flags.append(encoder.encode_values(values[3], mask, 3, keyframe=True)[0].is_keyframe)
+    flags.append(encoder.encode_values(values[4], mask, 4)[0].is_keyframe)
+    assert flags == [True, False, True, True, False]
+
+
+def test_stream_id_filter():
+    (packet,) = BapEncoder(stream_id=1).encode_values(np.zeros(NUM_BAPS), body_mask(), 0)
+    decoder = BapDecoder(stream_id=2)
+    with pytest.raises(BitstreamError, match="stream id"):
+        decoder.decode(packet)
+    assert decoder.corrupt_packets == 1
+
+
+# --- corruption ------------------------------------------------------------------------------
+
+def test_corrupt_input_raises_only_bitstream_error():
+    rng = np.random.default_rng(17)
+    values = smooth_trajectories(12, seed=17)
+    mask = body_mask(BODY_IDS[:20])
+    packets = [p.data for p in encode_all(BapEncoder(quant=2, intra_period=4), values, mask)]
+    raised = 0
+    cases = 3000
+    for k in range(cases):
+        base = packets[rng.integers(len(packets))]
+        kind = k % 5
+        if kind == 0:  # one bit flipped
+            data = bytearray(base)
+            bit = rng.integers(len(data) * 8)
+            data[bit // 8] ^= 1 << (bit % 8)
+        elif kind == 1:  # truncated
+            data = base[:rng.integers(len(base))]
+        elif kind == 2:  # random bytes
+            data = rng.bytes(int(rng.integers(0, 64)))
+        elif kind == 3:  # payload garbage behind a valid header and checksum
+            data = refix_crc(base[:8] + rng.bytes(int(rng.integers(0, 40))) + b"\0\0")
+        else:  # flipped bits with the checksum fixed up: the parser itself must hold
+            data = bytearray(base)
+            for bit in rng.integers(0, len(data) * 8 - 16, size=3):
+                data[bit // 8] ^= 1 << (bit % 8)
+            data = refix_crc(bytes(data))
+        decoder = BapDecoder()
+        decoder.decode(packets[0])  # synchronised, so inter packets are decoded too
+        try:
+            frames = decoder.decode(bytes(data))
+        except BitstreamError:
+            raised += 1
+            assert decoder.corrupt_packets == 1
+        else:
+            assert all(isinstance(f, BapFrame) for f in frames)
+    assert raised > cases * 0.6
+    with pytest.raises(BitstreamError):
+        BapDecoder().decode("not bytes")  # type: ignore[arg-type]
+    with pytest.raises(BitstreamError, match="exceeds"):
+        BapDecoder().decode(bytes(5000))
+
+
+def test_decoder_recovers_after_corrupt_packet():
+    values = smooth_trajectories(30, seed=18)
+    packets = encode_all(BapEncoder(intra_period=10), values, body_mask())
+    decoder = BapDecoder()
+    for p in packets[:5]:
+        decoder.decode(p)
+    with pytest.raises(BitstreamError):
+        decoder.decode(packets[5].data[:-1] + bytes([packets[5].data[-1] ^ 1]))
+    assert [len(decoder.decode(p)) for p in packets[6:12]] == [0, 0, 0, 0, 1, 1]
+    assert decoder.corrupt_packets == 1 and decoder.packets_lost == 1
+
+
+# --- bit rate --------------------------------------------------------------------------------
+
+def test_smooth_walk_costs_far_less_than_raw():
+    values = smooth_trajectories(100, seed=19, noise=30.0)
+    mask = body_mask()
+    assert mask.sum() == 40
+    packets = encode_all(BapEncoder(quant=2, intra_period=25), values, mask)
+    bits_per_frame = 8 * sum(len(p) for p in packets) / len(packets)
+    kbps = bits_per_frame * FPS / 1000
+    raw_bits_per_frame = 40 * 32  # 40 int32 values, no header
+    assert bits_per_frame < raw_bits_per_frame / 4, kbps
+    assert kbps < 8.0, kbps
+    previous = encode_all(BapEncoder(quant=2, intra_period=25, prediction="previous"), values,
+                          mask)
+    assert sum(len(p) for p in packets) < sum(len(p) for p in previous)
