@@ -31,6 +31,8 @@ logger = logging.getLogger(__name__)
 #: declared diverged (the patch shrank or grew by more than a factor of two).
 _MIN_SCALE = 0.5
 _MAX_SCALE = 2.0
+#: Shift step (px) below which the affine shape parameters join the adjustment.
+_RELEASE_STEP = 0.5
 #: Consecutive growing shift updates (each above one pixel) that count as divergence.
 _MAX_GROWING_STEPS = 3
 
@@ -344,10 +346,13 @@ def lsm_match(
     weak |= _condition(normal_t) > max_condition
     status[weak & (status < 0)] = LsmStatus.LOW_TEXTURE
     f_flat = f.reshape(n, -1)
+    f_mean = f_flat.mean(axis=1)
+    f_std = f_flat.std(axis=1)
 
     prev_step = np.full(n, np.inf)
     prev_dx = np.zeros((n, 2))
     growing = np.zeros(n, dtype=np.int32)
+    released = np.zeros(n, dtype=bool)
     height, width = search.shape
     for _ in range(max_iter):
         idx = np.flatnonzero(status < 0)
@@ -373,11 +378,29 @@ def lsm_match(
         inv11 = a[:, 1] / det
         gx = gu * inv00[:, None, None] + gv * inv10[:, None, None]
         gy = gu * inv01[:, None, None] + gv * inv11[:, None, None]
+        # Far from the match the affine shape and the radiometry are poorly linearised (a
+        # misaligned patch correlates weakly, so a fitted r1 collapses): solve for the shifts
+        # alone, with the radiometry set by matching grey-value means and spreads, until the
+        # shift step is small; then release all parameters.
+        released[idx] |= prev_step[idx] < _RELEASE_STEP
+        fixed = np.flatnonzero(~released[idx])
+        if radiometric and fixed.size:
+            g_fixed = g0[fixed].reshape(fixed.size, -1)
+            spread = g_fixed.std(axis=1)
+            gain = np.where(spread > 0, f_std[idx[fixed]] / np.where(spread > 0, spread, 1.0), 1.0)
+            radio[idx[fixed], 1] = gain
+            radio[idx[fixed], 0] = f_mean[idx[fixed]] - gain * g_fixed.mean(axis=1)
         r = radio[idx]
         design = _design(g0, gx, gy, r[:, 1], u_in, v_in, radiometric)
         resid = f_flat[idx] - (r[:, 0, None] + r[:, 1, None] * g0.reshape(idx.size, -1))
         normal = design.transpose(0, 2, 1) @ design
         rhs = (design.transpose(0, 2, 1) @ resid[:, :, None])[:, :, 0]
+        if fixed.size:
+            frozen = np.array([c for c in range(n_par) if c not in (0, 3)])
+            normal[fixed[:, None], frozen, :] = 0.0
+            normal[fixed[:, None], :, frozen] = 0.0
+            normal[fixed[:, None], frozen, frozen] = 1.0
+            rhs[fixed[:, None], frozen] = 0.0
         dx = _solve(normal, rhs)
         iterations[idx] += 1
 
@@ -414,7 +437,7 @@ def lsm_match(
         status[idx[left_image]] = LsmStatus.OUT_OF_IMAGE
         diverged |= left_image
 
-        done = ~diverged & (step < tol)
+        done = ~diverged & released[idx] & (step < tol)
         if done.any():
             sel = idx[done]
             v = resid[done] - np.einsum("nmi,ni->nm", design[done], dx[done])

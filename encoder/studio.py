@@ -23,8 +23,13 @@ from encoder.gait import GaitParams, walk
 from shared.body import BodyMesh, build_body, noise_texture, skin, vertex_normals
 from shared.camera import Rig, look_at
 from shared.errors import InputError
-from shared.skeleton import (DEFAULT_CENTRES, JOINT_NAMES, baps_to_pose_batch, forward_kinematics,
-                             pose_to_baps)
+from shared.skeleton import (
+    DEFAULT_CENTRES,
+    JOINT_NAMES,
+    baps_to_pose_batch,
+    forward_kinematics,
+    pose_to_baps,
+)
 
 log = logging.getLogger(__name__)
 
@@ -193,7 +198,7 @@ def _visible(cam, points: np.ndarray, depth: np.ndarray, tol: float = 0.02) -> n
     w, h = cam.size
     out = np.zeros(len(points), bool)
     for k, ((u, v), zk) in enumerate(zip(uv, z)):
-        iu, iv = int(round(u)), int(round(v))
+        iu, iv = round(u), round(v)
         if not (1 <= iu < w - 1 and 1 <= iv < h - 1):
             continue
         win = depth[iv - 1:iv + 2, iu - 1:iu + 2]

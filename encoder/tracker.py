@@ -72,8 +72,8 @@ def ncc_search(template: np.ndarray, search: np.ndarray, template_pts: np.ndarra
     t32 = np.asarray(template, np.float32)
     s32 = np.asarray(search, np.float32)
     for k, ((tx, ty), (px, py)) in enumerate(zip(template_pts, predicted)):
-        tx0, ty0 = int(round(tx)) - half_size, int(round(ty)) - half_size
-        sx0, sy0 = int(round(px)) - half_size - radius, int(round(py)) - half_size - radius
+        tx0, ty0 = round(tx) - half_size, round(ty) - half_size
+        sx0, sy0 = round(px) - half_size - radius, round(py) - half_size - radius
         size = 2 * half_size + 1
         if (tx0 < 0 or ty0 < 0 or tx0 + size > tw or ty0 + size > th or sx0 < 0 or sy0 < 0 or
                 sx0 + size + 2 * radius > W or sy0 + size + 2 * radius > H):
@@ -245,7 +245,7 @@ class Tracker:
 
     def _reacquire(self, images, pixels, status, predicted) -> None:
         c = self.rig.centre
-        C, N = status.shape
+        _C, _N = status.shape
         lost = ~np.all(np.isfinite(pixels), axis=-1) & np.all(np.isfinite(predicted), axis=-1)
         if not lost.any():
             return
@@ -271,7 +271,7 @@ class Tracker:
                     status[v, k] = TrackStatus.REACQUIRED
 
     def _finish(self, images, pixels, status) -> TrackFrame:
-        C, N = status.shape
+        _C, _N = status.shape
         points, residuals = self.rig.triangulate(pixels)
         # Drop the worst view where the reprojection residual is too large, and re-triangulate.
         bad = np.nanmax(np.where(np.isfinite(residuals), residuals, -1), axis=0) > self.max_residual_px
@@ -309,7 +309,7 @@ class Tracker:
     def _remember_patches(self, images, pixels) -> None:
         r = 3 * self.half_size
         H, W = images.shape[1:]
-        C, N = pixels.shape[:2]
+        C, _N = pixels.shape[:2]
         for v in range(C):
             for k in np.flatnonzero(np.all(np.isfinite(pixels[v]), axis=-1)):
                 x, y = pixels[v, k]

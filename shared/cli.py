@@ -53,7 +53,7 @@ class Progress:
 def _stop_on_signals() -> threading.Event:
     stop = threading.Event()
 
-    def handler(signum, frame):  # noqa: ARG001
+    def handler(signum, frame):
         stop.set()
 
     signal.signal(signal.SIGINT, handler)

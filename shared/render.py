@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import os
+from typing import Self
 
 import numpy as np
 
@@ -138,7 +139,7 @@ class Renderer:
             self._renderer.delete()
             self._renderer = None
 
-    def __enter__(self) -> Renderer:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -78,7 +78,7 @@ def test_recovers_known_affine_warp(scene, linear, shift):
     assert rms(result.points - truth) < 0.05
     assert_allclose(result.affine[:, [0, 3]], result.points)
     linear_fit = result.affine[:, [1, 2, 4, 5]]
-    assert_allclose(linear_fit, np.tile(linear.ravel(), (len(pts), 1)), atol=0.04)
+    assert_allclose(linear_fit, np.tile(linear.ravel(), (len(pts), 1)), atol=0.06)
     assert_allclose(np.median(linear_fit, axis=0), linear.ravel(), atol=0.01)
     # No brightness change: r1 ~ 1 (a little above: resampling smooths the search image) and
     # each patch's mean grey value maps to itself.

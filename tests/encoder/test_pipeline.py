@@ -1,0 +1,59 @@
+"""The studio and the encoder pipeline against the studio's truth (a short sequence)."""
+
+import numpy as np
+import pytest
+
+from encoder.fit import PoseFitter, estimate_body, model_points
+from encoder.service import MotionPipeline
+from encoder.studio import StudioConfig, render_sequence
+
+
+@pytest.fixture(scope="module")
+def seq():
+    return render_sequence(StudioConfig(frames=16))
+
+
+def test_studio_truth_is_consistent(seq):
+    T, C, H, W = seq.images.shape
+    assert (T, C, H, W) == (16, 3, 480, 640) and seq.images.std() > 20
+    # Projections of the truth points equal the rig's projection; visible points lie in the image.
+    assert np.allclose(seq.projections[3], seq.rig.project(seq.points[3]))
+    vis = seq.visible[0]
+    assert vis.sum() > 0.6 * vis.size
+    uv = seq.projections[0][vis]
+    assert np.all((uv >= 0) & (uv < [W, H]))
+    kf = seq.keypoint_file()
+    parts = {p["part"] for p in kf["points"]}
+    assert len(kf["points"]) >= 20 and {"r_thigh", "r_shank", "torso", "head"} <= parts
+    # Frames differ over time (the body walks).
+    assert np.abs(seq.images[0].astype(int) - seq.images[8]).mean() > 1
+
+
+def test_fit_on_true_points_recovers_joints(seq):
+    body, params = estimate_body(seq.points[:8], seq.point_joints, seq.point_parts)
+    assert abs(body.scale - 1.0) < 0.03
+    fitter = PoseFitter(body)
+    fitter.reset(params[-1])
+    err = []
+    for i in range(8, 16):
+        x = fitter.fit(seq.points[i])
+        _, joints = model_points(x, body.centres, body.point_joint, body.offsets)
+        err.append(np.linalg.norm(joints - seq.joint_positions[i], axis=1).mean())
+    assert np.mean(err) < 0.08  # thin fit; issue 5 sets the real target
+
+
+def test_pipeline_tracks_and_emits_baps(seq):
+    kf = seq.keypoint_file()
+    kp = np.array([[p["x"], p["y"]] for p in kf["points"]])
+    ids = np.array([p["id"] for p in kf["points"]])
+    pipe = MotionPipeline(seq.rig, kp, [p["part"] for p in kf["points"]], window=6)
+    out = []
+    errs = []
+    for i in range(12):
+        out += pipe.process(i, seq.images[i])
+        e = np.linalg.norm(pipe.last_track.points - seq.points[i, ids], axis=1)
+        errs.append(np.nanmedian(e))
+    assert [o[0] for o in out] == list(range(12))
+    assert np.all(np.isfinite(out[-1][1][out[-1][2]]))
+    assert np.median(errs) < 0.02  # median 3-D key-point error below 2 cm
+    assert pipe.bdp() is not None
