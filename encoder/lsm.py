@@ -94,7 +94,9 @@ class LsmResult:
         return self.status == LsmStatus.CONVERGED
 
 
-def sample_bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def sample_bilinear(
+    image: np.ndarray, x: np.ndarray, y: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Sample a grey image bilinearly at sub-pixel positions.
 
     Parameters
@@ -113,20 +115,43 @@ def sample_bilinear(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> tuple[np
     """
     image = np.asarray(image)
     if image.ndim != 2 or image.shape[0] < 2 or image.shape[1] < 2:
-        raise ValueError(f"image must be a 2-D array of at least 2x2 pixels, got shape {image.shape}")
+        raise ValueError(
+            f"image must be a 2-D array of at least 2x2 pixels, got shape {image.shape}"
+        )
     x, y = np.broadcast_arrays(np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64))
     height, width = image.shape
     inside = (x >= 0.0) & (x <= width - 1) & (y >= 0.0) & (y <= height - 1)
-    xc = np.where(inside, x, 0.0)
-    yc = np.where(inside, y, 0.0)
-    x0 = np.minimum(np.floor(xc).astype(np.intp), width - 2)
-    y0 = np.minimum(np.floor(yc).astype(np.intp), height - 2)
-    fx = xc - x0
-    fy = yc - y0
-    top = image[y0, x0] * (1.0 - fx) + image[y0, x0 + 1] * fx
-    bottom = image[y0 + 1, x0] * (1.0 - fx) + image[y0 + 1, x0 + 1] * fx
-    values = top * (1.0 - fy) + bottom * fy
-    return np.where(inside, values, np.nan), inside
+    all_inside = bool(inside.all())
+    if not all_inside:
+        x = np.where(inside, x, 0.0)
+        y = np.where(inside, y, 0.0)
+    x0 = np.floor(x)
+    y0 = np.floor(y)
+    fx = x - x0
+    fy = y - y0
+    xi = x0.astype(np.intp)
+    yi = y0.astype(np.intp)
+    # On the last column or row, interpolate from the cell before it with weight 1.
+    last_x = xi >= width - 1
+    if last_x.any():
+        xi = np.where(last_x, width - 2, xi)
+        fx = np.where(last_x, 1.0, fx)
+    last_y = yi >= height - 1
+    if last_y.any():
+        yi = np.where(last_y, height - 2, yi)
+        fy = np.where(last_y, 1.0, fy)
+    flat = image.ravel()
+    i00 = yi * width + xi
+    v00 = flat[i00].astype(np.float64, copy=False)
+    v01 = flat[i00 + 1].astype(np.float64, copy=False)
+    v10 = flat[i00 + width].astype(np.float64, copy=False)
+    v11 = flat[i00 + width + 1].astype(np.float64, copy=False)
+    top = v00 + (v01 - v00) * fx
+    bottom = v10 + (v11 - v10) * fx
+    values = top + (bottom - top) * fy
+    if not all_inside:
+        values = np.where(inside, values, np.nan)
+    return values, inside
 
 
 def _check_image(image: np.ndarray, name: str) -> np.ndarray:
@@ -156,19 +181,30 @@ def _gradients(patch_ext: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarra
 
 
 def _design(
-    g0: np.ndarray, gx: np.ndarray, gy: np.ndarray, r1: np.ndarray, u: np.ndarray, v: np.ndarray,
+    g0: np.ndarray,
+    gx: np.ndarray,
+    gy: np.ndarray,
+    r1: np.ndarray,
+    u: np.ndarray,
+    v: np.ndarray,
     radiometric: bool,
 ) -> np.ndarray:
-    """Design matrices of shape (n, M, 6 or 8); columns da0, da1, da2, db0, db1, db2[, dr0, dr1]."""
+    """Transposed design matrices (n, 6 or 8, M): rows da0, da1, da2, db0, db1, db2[, dr0, dr1]."""
     n = g0.shape[0]
-    sx = (r1[:, None, None] * gx).reshape(n, -1)
-    sy = (r1[:, None, None] * gy).reshape(n, -1)
+    n_par = 8 if radiometric else 6
+    out = np.empty((n, n_par, u.size))
+    sx = np.multiply(r1[:, None], gx.reshape(n, -1), out=out[:, 0])
+    sy = np.multiply(r1[:, None], gy.reshape(n, -1), out=out[:, 3])
     uu = u.reshape(1, -1)
     vv = v.reshape(1, -1)
-    columns = [sx, sx * uu, sx * vv, sy, sy * uu, sy * vv]
+    np.multiply(sx, uu, out=out[:, 1])
+    np.multiply(sx, vv, out=out[:, 2])
+    np.multiply(sy, uu, out=out[:, 4])
+    np.multiply(sy, vv, out=out[:, 5])
     if radiometric:
-        columns += [np.ones_like(sx), g0.reshape(n, -1)]
-    return np.stack(columns, axis=-1)
+        out[:, 6] = 1.0
+        out[:, 7] = g0.reshape(n, -1)
+    return out
 
 
 def _solve(normal: np.ndarray, rhs: np.ndarray) -> np.ndarray:
@@ -199,7 +235,9 @@ def _condition(normal: np.ndarray) -> np.ndarray:
     return cond
 
 
-def _singular_values_2x2(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _singular_values_2x2(
+    a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Smallest and largest singular value of [[a, b], [c, d]] elementwise."""
     s = a * a + b * b + c * c + d * d
     det = a * d - b * c
@@ -325,6 +363,8 @@ def lsm_match(
     # Patch-local grid with a one-pixel border for central-difference gradients.
     r_ext = np.arange(-half_size - 1, half_size + 2, dtype=np.float64)
     v_ext, u_ext = np.meshgrid(r_ext, r_ext, indexing="ij")
+    ext = side + 2
+    basis = np.stack([np.ones(ext * ext), u_ext.ravel(), v_ext.ravel()])
     u_in = u_ext[1:-1, 1:-1]
     v_in = v_ext[1:-1, 1:-1]
 
@@ -342,7 +382,7 @@ def lsm_match(
     min_eig = 0.5 * (sxx + syy) - np.sqrt(0.25 * (sxx - syy) ** 2 + sxy**2)
     weak = np.sqrt(np.maximum(min_eig, 0.0)) < min_texture
     a_t = _design(f, fu, fv, np.ones(n), u_in, v_in, radiometric)
-    normal_t = a_t.transpose(0, 2, 1) @ a_t
+    normal_t = a_t @ a_t.transpose(0, 2, 1)
     weak |= _condition(normal_t) > max_condition
     status[weak & (status < 0)] = LsmStatus.LOW_TEXTURE
     f_flat = f.reshape(n, -1)
@@ -359,8 +399,8 @@ def lsm_match(
         if idx.size == 0:
             break
         a = affine[idx]
-        xs = a[:, 0, None, None] + a[:, 1, None, None] * u_ext + a[:, 2, None, None] * v_ext
-        ys = a[:, 3, None, None] + a[:, 4, None, None] * u_ext + a[:, 5, None, None] * v_ext
+        xs = (a[:, 0:3] @ basis).reshape(-1, ext, ext)
+        ys = (a[:, 3:6] @ basis).reshape(-1, ext, ext)
         g_ext, inside_s = sample_bilinear(search, xs, ys)
         left = ~inside_s.all(axis=(1, 2))
         if left.any():
@@ -393,8 +433,8 @@ def lsm_match(
         r = radio[idx]
         design = _design(g0, gx, gy, r[:, 1], u_in, v_in, radiometric)
         resid = f_flat[idx] - (r[:, 0, None] + r[:, 1, None] * g0.reshape(idx.size, -1))
-        normal = design.transpose(0, 2, 1) @ design
-        rhs = (design.transpose(0, 2, 1) @ resid[:, :, None])[:, :, 0]
+        normal = design @ design.transpose(0, 2, 1)
+        rhs = (design @ resid[:, :, None])[:, :, 0]
         if fixed.size:
             frozen = np.array([c for c in range(n_par) if c not in (0, 3)])
             normal[fixed[:, None], frozen, :] = 0.0
@@ -431,7 +471,10 @@ def lsm_match(
             | (growing[idx] >= _MAX_GROWING_STEPS)
         )
         left_image = ~bad & (
-            (a_new[:, 0] < 0.0) | (a_new[:, 0] > width - 1) | (a_new[:, 3] < 0.0) | (a_new[:, 3] > height - 1)
+            (a_new[:, 0] < 0.0)
+            | (a_new[:, 0] > width - 1)
+            | (a_new[:, 3] < 0.0)
+            | (a_new[:, 3] > height - 1)
         )
         status[idx[diverged]] = LsmStatus.DIVERGED
         status[idx[left_image]] = LsmStatus.OUT_OF_IMAGE
@@ -440,7 +483,7 @@ def lsm_match(
         done = ~diverged & released[idx] & (step < tol)
         if done.any():
             sel = idx[done]
-            v = resid[done] - np.einsum("nmi,ni->nm", design[done], dx[done])
+            v = resid[done] - (dx[done][:, None, :] @ design[done])[:, 0, :]
             sigma0_sq = np.sum(v * v, axis=1) / (n_obs - n_par)
             q = np.linalg.inv(normal[done])
             out_points[sel] = affine[sel][:, [0, 3]]

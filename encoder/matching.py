@@ -16,7 +16,12 @@ import numpy as np
 
 from encoder.lsm import LsmResult, LsmStatus, lsm_match, sample_bilinear
 
-__all__ = ["ThreeViewMatch", "fundamental_from_projections", "match_three_views", "ncc_along_epipolar"]
+__all__ = [
+    "ThreeViewMatch",
+    "fundamental_from_projections",
+    "match_three_views",
+    "ncc_along_epipolar",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -116,7 +121,10 @@ def _line_distance(lines: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Distances (px) of points (..., 2) from lines (..., 3); NaN for degenerate lines."""
     norm = np.hypot(lines[..., 0], lines[..., 1])
     with np.errstate(invalid="ignore", divide="ignore"):
-        dist = np.abs(lines[..., 0] * points[..., 0] + lines[..., 1] * points[..., 1] + lines[..., 2]) / norm
+        dist = (
+            np.abs(lines[..., 0] * points[..., 0] + lines[..., 1] * points[..., 1] + lines[..., 2])
+            / norm
+        )
     return np.where(norm > 0, dist, np.nan)
 
 
@@ -124,7 +132,9 @@ def _homogeneous(points: np.ndarray) -> np.ndarray:
     return np.concatenate([points, np.ones(points.shape[:-1] + (1,))], axis=-1)
 
 
-def _transfer(P_1: np.ndarray, P_2: np.ndarray, P_3: np.ndarray, x_1: np.ndarray, x_2: np.ndarray) -> np.ndarray:
+def _transfer(
+    P_1: np.ndarray, P_2: np.ndarray, P_3: np.ndarray, x_1: np.ndarray, x_2: np.ndarray
+) -> np.ndarray:
     """Triangulate (DLT) pixels x_1 (..., 2) in view 1 and x_2 in view 2 and project into view 3."""
     shape = np.broadcast_shapes(x_1.shape, x_2.shape)
     x_1 = np.broadcast_to(x_1, shape).reshape(-1, 2)
@@ -191,7 +201,12 @@ class _Correlator:
         self.height, self.width = image.shape
         # Per-centre window norms about the window mean, from box sums (float64 for accuracy).
         wide = image.astype(np.float64)
-        box = {"ddepth": -1, "ksize": (side, side), "normalize": False, "borderType": cv2.BORDER_CONSTANT}
+        box = {
+            "ddepth": -1,
+            "ksize": (side, side),
+            "normalize": False,
+            "borderType": cv2.BORDER_CONSTANT,
+        }
         sums = cv2.boxFilter(wide, **box)
         squares = cv2.boxFilter(wide * wide, **box)
         self.norms = np.sqrt(np.maximum(squares - sums * sums / (side * side), 0.0))
@@ -240,7 +255,9 @@ def _parabola(left: float, centre: float, right: float) -> float:
     return float(np.clip(0.5 * (left - right) / curvature, -0.5, 0.5))
 
 
-def _line_range(line: np.ndarray, width: int, height: int, margin: float) -> tuple[np.ndarray, np.ndarray, float, float]:
+def _line_range(
+    line: np.ndarray, width: int, height: int, margin: float
+) -> tuple[np.ndarray, np.ndarray, float, float]:
     """Foot point, direction and parameter interval of a unit line within an inset rectangle."""
     normal = line[:2]
     foot = -line[2] * normal
@@ -318,7 +335,9 @@ def _epipolar_candidates(
         profile_arg = np.argmax(grid, axis=1)
         profile = grid[np.arange(len(t)), profile_arg]
         padded = np.concatenate([[-np.inf], profile, [-np.inf]])
-        peaks = np.flatnonzero((profile > -np.inf) & (profile >= padded[:-2]) & (profile >= padded[2:]))
+        peaks = np.flatnonzero(
+            (profile > -np.inf) & (profile >= padded[:-2]) & (profile >= padded[2:])
+        )
         order = peaks[np.argsort(-profile[peaks], kind="stable")]
         chosen: list[tuple[float, float, float]] = []
         for k in order:
@@ -423,8 +442,16 @@ def ncc_along_epipolar(
     _check_ncc_options(band, step, min_ncc, ambiguity)
     search_range = _check_search_range(search_range, len(pts))
     cands = _epipolar_candidates(
-        template, search, pts, F, half_size=half_size, band=band, step=step,
-        search_range=search_range, n_candidates=2, min_score=ambiguity * min_ncc,
+        template,
+        search,
+        pts,
+        F,
+        half_size=half_size,
+        band=band,
+        step=step,
+        search_range=search_range,
+        n_candidates=2,
+        min_score=ambiguity * min_ncc,
     )
     score = cands.scores[:, 0]
     second = np.where(np.isnan(cands.scores[:, 1]), -np.inf, cands.scores[:, 1])
@@ -468,9 +495,15 @@ class ThreeViewMatch:
 
 
 def _geometric_error(
-    x_c: np.ndarray, x_l: np.ndarray, x_r: np.ndarray,
-    P_c: np.ndarray, P_l: np.ndarray, P_r: np.ndarray,
-    F_cl: np.ndarray, F_cr: np.ndarray, F_lr: np.ndarray,
+    x_c: np.ndarray,
+    x_l: np.ndarray,
+    x_r: np.ndarray,
+    P_c: np.ndarray,
+    P_l: np.ndarray,
+    P_r: np.ndarray,
+    F_cl: np.ndarray,
+    F_cr: np.ndarray,
+    F_lr: np.ndarray,
 ) -> np.ndarray:
     """Largest epipolar distance and transfer error (px) of point triples (..., 2)."""
     h_c, h_l, h_r = _homogeneous(x_c), _homogeneous(x_l), _homogeneous(x_r)
@@ -561,9 +594,17 @@ def match_three_views(
     P_l = _check_projection(P_left, "P_left")
     P_r = _check_projection(P_right, "P_right")
     _check_ncc_options(band, step, min_ncc, ambiguity)
-    if isinstance(n_candidates, bool) or not isinstance(n_candidates, (int, np.integer)) or n_candidates < 1:
+    if (
+        isinstance(n_candidates, bool)
+        or not isinstance(n_candidates, (int, np.integer))
+        or n_candidates < 1
+    ):
         raise ValueError(f"n_candidates must be a positive int, got {n_candidates!r}")
-    for name, value in (("epipolar_tol", epipolar_tol), ("refined_tol", refined_tol), ("max_shift", max_shift)):
+    for name, value in (
+        ("epipolar_tol", epipolar_tol),
+        ("refined_tol", refined_tol),
+        ("max_shift", max_shift),
+    ):
         if not np.isfinite(value) or value <= 0:
             raise ValueError(f"{name} must be a positive number, got {value!r}")
 
@@ -571,8 +612,12 @@ def match_three_views(
     F_cr = fundamental_from_projections(P_c, P_r)
     F_lr = fundamental_from_projections(P_l, P_r)
     options = {
-        "half_size": half_size, "band": band, "step": step, "search_range": None,
-        "n_candidates": int(n_candidates), "min_score": min_ncc,
+        "half_size": half_size,
+        "band": band,
+        "step": step,
+        "search_range": None,
+        "n_candidates": int(n_candidates),
+        "min_score": min_ncc,
     }
     cand_l = _epipolar_candidates(center, left, pts, F_cl, **options)
     cand_r = _epipolar_candidates(center, right, pts, F_cr, **options)
@@ -603,10 +648,14 @@ def match_three_views(
         x_r = cand_r.points[i][keep_r]
         s_l = cand_l.scores[i][keep_l]
         s_r = cand_r.scores[i][keep_r]
-        error = _geometric_error(pts[i], x_l[:, None, :], x_r[None, :, :], P_c, P_l, P_r, F_cl, F_cr, F_lr)
+        error = _geometric_error(
+            pts[i], x_l[:, None, :], x_r[None, :, :], P_c, P_l, P_r, F_cl, F_cr, F_lr
+        )
         consistent = error < epipolar_tol
         if not consistent.any():
-            reasons[i] = f"no candidate pair consistent with the third view (least error {np.min(error):.2f} px)"
+            reasons[i] = (
+                f"no candidate pair consistent with the third view (least error {np.min(error):.2f} px)"
+            )
             continue
         total = np.where(consistent, s_l[:, None] + s_r[None, :], -np.inf)
         bi, bj = np.unravel_index(np.argmax(total), total.shape)
@@ -621,7 +670,10 @@ def match_three_views(
         ncc[i] = s_l[bi], s_r[bj]
 
     lsm_options = {
-        "half_size": half_size, "radiometric": radiometric, "max_iter": max_iter, "max_shift": max_shift,
+        "half_size": half_size,
+        "radiometric": radiometric,
+        "max_iter": max_iter,
+        "max_shift": max_shift,
     }
     res_l = lsm_match(center, left, pts, start_l, **lsm_options)
     res_r = lsm_match(center, right, pts, start_r, **lsm_options)

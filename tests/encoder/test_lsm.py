@@ -26,7 +26,9 @@ def warp(image: np.ndarray, linear: np.ndarray, shift) -> tuple[np.ndarray, np.n
     """Warp with dst = linear @ (src - CENTRE) + CENTRE + shift; return the image and the 2x3 map."""
     offset = CENTRE + np.asarray(shift, float) - linear @ CENTRE
     matrix = np.hstack([linear, offset[:, None]])
-    out = cv2.warpAffine(image.astype(np.float32), matrix, image.shape[::-1], flags=cv2.INTER_LINEAR)
+    out = cv2.warpAffine(
+        image.astype(np.float32), matrix, image.shape[::-1], flags=cv2.INTER_LINEAR
+    )
     return out.astype(np.float64), matrix
 
 
@@ -84,7 +86,9 @@ def test_recovers_known_affine_warp(scene, linear, shift):
     # each patch's mean grey value maps to itself.
     r0, r1 = result.radiometric.T
     assert np.all((r1 > 0.9) & (r1 < 1.25))
-    means = np.array([template[int(y) - 7:int(y) + 8, int(x) - 7:int(x) + 8].mean() for x, y in pts])
+    means = np.array(
+        [template[int(y) - 7 : int(y) + 8, int(x) - 7 : int(x) + 8].mean() for x, y in pts]
+    )
     assert_allclose(r0 + r1 * means, means, atol=2.0)
     # sigma0: noise of both images (the resampled search noise is partly averaged away).
     assert np.all((result.sigma0 > 1.0) & (result.sigma0 < 6.0))
@@ -111,7 +115,9 @@ def test_recovers_radiometric_gain_and_offset(scene):
     r0, r1 = result.radiometric.T
     assert 1.25 < np.median(r1) < 1.40
     assert np.all((r1 > 1.1) & (r1 < 1.55))
-    means = np.array([template[int(y) - 7:int(y) + 8, int(x) - 7:int(x) + 8].mean() for x, y in pts])
+    means = np.array(
+        [template[int(y) - 7 : int(y) + 8, int(x) - 7 : int(x) + 8].mean() for x, y in pts]
+    )
     assert_allclose(r0 + r1 * (0.8 * means + 20.0), means, atol=3.0)
 
 
@@ -122,8 +128,11 @@ def test_without_radiometric_parameters(scene):
     pts = grid_points()
     truth = apply(matrix, pts)
     result = lsm_match(
-        image + rng.normal(0, NOISE, image.shape), warped + rng.normal(0, NOISE, image.shape),
-        pts, truth + 1.0, radiometric=False,
+        image + rng.normal(0, NOISE, image.shape),
+        warped + rng.normal(0, NOISE, image.shape),
+        pts,
+        truth + 1.0,
+        radiometric=False,
     )
     assert np.all(result.status == LsmStatus.CONVERGED)
     assert rms(result.points - truth) < 0.05
@@ -152,7 +161,11 @@ def test_flat_and_noise_only_patches_are_low_texture(scene):
     template[100:160, 20:80] = 128.0 + rng.normal(0, NOISE, (60, 60))
     pts = np.array([[50.0, 50.0], [50.0, 130.0], [200.0, 200.0]])
     result = lsm_match(template, image, pts, pts + 0.5)
-    assert result.status.tolist() == [LsmStatus.LOW_TEXTURE, LsmStatus.LOW_TEXTURE, LsmStatus.CONVERGED]
+    assert result.status.tolist() == [
+        LsmStatus.LOW_TEXTURE,
+        LsmStatus.LOW_TEXTURE,
+        LsmStatus.CONVERGED,
+    ]
     assert_allclose(result.iterations[:2], 0)
     assert np.isnan(result.points[:2]).all()
     assert np.isnan(result.cov_shift[:2]).all()
@@ -221,8 +234,10 @@ def test_covariance_shrinks_with_more_texture():
         image = texture(np.random.default_rng(15), contrast=contrast)
         warped, matrix = warp(image, np.eye(2), (0.5, 0.25))
         result = lsm_match(
-            image + rng.normal(0, NOISE, image.shape), warped + rng.normal(0, NOISE, image.shape),
-            pts, apply(matrix, pts) + 1.0,
+            image + rng.normal(0, NOISE, image.shape),
+            warped + rng.normal(0, NOISE, image.shape),
+            pts,
+            apply(matrix, pts) + 1.0,
         )
         assert np.all(result.status == LsmStatus.CONVERGED)
         traces.append(np.trace(result.cov_shift, axis1=1, axis2=2))
@@ -278,8 +293,10 @@ def test_sample_bilinear_matches_linear_function():
 )
 def test_bad_arguments_raise_value_error_naming_them(kwargs, name):
     args = {
-        "template": np.zeros((50, 50)), "search": np.zeros((50, 50)),
-        "template_pts": np.full((3, 2), 25.0), "initial_pts": np.full((3, 2), 25.0),
+        "template": np.zeros((50, 50)),
+        "search": np.zeros((50, 50)),
+        "template_pts": np.full((3, 2), 25.0),
+        "initial_pts": np.full((3, 2), 25.0),
     }
     args.update(kwargs)
     positional = [args.pop(k) for k in ("template", "search", "template_pts", "initial_pts")]

@@ -30,7 +30,9 @@ def texture(rng: np.random.Generator, shape=(TEXTURE_SIZE, TEXTURE_SIZE)) -> np.
     return np.clip(128.0 + 40.0 * image / image.std(), 0.0, 255.0)
 
 
-def stripes(rng: np.random.Generator, period=12.0, shape=(TEXTURE_SIZE, TEXTURE_SIZE)) -> np.ndarray:
+def stripes(
+    rng: np.random.Generator, period=12.0, shape=(TEXTURE_SIZE, TEXTURE_SIZE)
+) -> np.ndarray:
     """Periodic along x, random along y: repeats along horizontal epipolar lines."""
     x = np.arange(shape[1])
     rows = gaussian_filter(rng.standard_normal(shape[0]), 2.0)
@@ -59,7 +61,9 @@ def projection(centre, target=(0.0, 0.0, 0.0), roll=0.0) -> np.ndarray:
 def render_plane(image: np.ndarray, P: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """View of the plane Z = 0 wearing the texture (centred on the origin), plus noise."""
     half = (TEXTURE_SIZE - 1) / 2
-    texture_to_plane = np.array([[TEXTURE_PX, 0, -TEXTURE_PX * half], [0, TEXTURE_PX, -TEXTURE_PX * half], [0, 0, 1]])
+    texture_to_plane = np.array(
+        [[TEXTURE_PX, 0, -TEXTURE_PX * half], [0, TEXTURE_PX, -TEXTURE_PX * half], [0, 0, 1]]
+    )
     H = P[:, [0, 1, 3]] @ texture_to_plane
     view = cv2.warpPerspective(image.astype(np.float32), H, (WIDTH, HEIGHT), flags=cv2.INTER_LINEAR)
     return view.astype(np.float64) + rng.normal(0.0, NOISE, (HEIGHT, WIDTH))
@@ -72,7 +76,11 @@ def project(P: np.ndarray, X: np.ndarray) -> np.ndarray:
 
 def plane_points(rng: np.random.Generator, n=50, half_width=0.8, half_height=0.6) -> np.ndarray:
     return np.column_stack(
-        [rng.uniform(-half_width, half_width, n), rng.uniform(-half_height, half_height, n), np.zeros(n)]
+        [
+            rng.uniform(-half_width, half_width, n),
+            rng.uniform(-half_height, half_height, n),
+            np.zeros(n),
+        ]
     )
 
 
@@ -139,15 +147,21 @@ def test_ncc_search_range_restricts_the_search(rig, views):
     # A segment of the epipolar line 20-40 px away from the true match: whatever it finds (a
     # weaker peak may pass min_ncc), it lies on that segment.
     lines = np.hstack([x_c, np.ones((10, 1))]) @ F.T
-    direction = np.column_stack([-lines[:, 1], lines[:, 0]]) / np.hypot(lines[:, 0], lines[:, 1])[:, None]
+    direction = (
+        np.column_stack([-lines[:, 1], lines[:, 0]]) / np.hypot(lines[:, 0], lines[:, 1])[:, None]
+    )
     segment = np.stack([x_l + 20 * direction, x_l + 40 * direction], axis=1)
-    best, score, ok = ncc_along_epipolar(views["center"], views["left"], x_c, F, search_range=segment)
+    best, score, ok = ncc_along_epipolar(
+        views["center"], views["left"], x_c, F, search_range=segment
+    )
     along = np.sum((best - x_l) * direction, axis=1)[ok]
     assert np.all((along > 16.0) & (along < 44.0))  # sub-pixel climbing may go 3 px beyond
     assert np.all(score < 0.95)
     # A segment around it finds it.
     segment = np.stack([x_l - 10 * direction, x_l + 10 * direction], axis=1)
-    best, score, ok = ncc_along_epipolar(views["center"], views["left"], x_c, F, search_range=segment)
+    best, score, ok = ncc_along_epipolar(
+        views["center"], views["left"], x_c, F, search_range=segment
+    )
     assert ok.all()
     assert np.all(np.linalg.norm(best - x_l, axis=1) < 0.5)
 
@@ -193,7 +207,13 @@ def test_match_three_views_recovers_known_projections(rig, views):
     x_c, x_l, x_r = (project(rig[name], X) for name in ("center", "left", "right"))
 
     match = match_three_views(
-        views["center"], views["left"], views["right"], x_c, rig["center"], rig["left"], rig["right"]
+        views["center"],
+        views["left"],
+        views["right"],
+        x_c,
+        rig["center"],
+        rig["left"],
+        rig["right"],
     )
 
     assert isinstance(match, ThreeViewMatch)
@@ -216,7 +236,7 @@ def test_match_three_views_reports_failures_without_guessing(rig, views):
     right = views["right"].copy()
     x_r = project(rig["right"], X[-1:])[0]
     cx, cy = np.round(x_r).astype(int)
-    right[cy - 20:cy + 21, cx - 20:cx + 21] = 128.0
+    right[cy - 20 : cy + 21, cx - 20 : cx + 21] = 128.0
 
     match = match_three_views(
         views["center"], views["left"], right, pts, rig["center"], rig["left"], rig["right"]
@@ -233,14 +253,22 @@ def test_match_three_views_rejects_periodic_texture_on_a_collinear_rig():
     """Equal baselines on one line: every period in the left view has a consistent twin."""
     rng = np.random.default_rng(9)
     tex = stripes(rng)
-    rig = {name: projection([x, 0.0, -3.0], [x, 0.0, 0.0]) for name, x in
-           (("center", 0.0), ("left", -0.25), ("right", 0.25))}
+    rig = {
+        name: projection([x, 0.0, -3.0], [x, 0.0, 0.0])
+        for name, x in (("center", 0.0), ("left", -0.25), ("right", 0.25))
+    }
     views = {name: render_plane(tex, P, rng) for name, P in rig.items()}
     X = plane_points(rng, n=10, half_width=0.5, half_height=0.4)
     x_c, _x_l, _x_r = (project(rig[name], X) for name in ("center", "left", "right"))
 
     match = match_three_views(
-        views["center"], views["left"], views["right"], x_c, rig["center"], rig["left"], rig["right"]
+        views["center"],
+        views["left"],
+        views["right"],
+        x_c,
+        rig["center"],
+        rig["left"],
+        rig["right"],
     )
 
     assert not match.ok.any()
@@ -262,8 +290,12 @@ def test_match_three_views_rejects_periodic_texture_on_a_collinear_rig():
     ],
 )
 def test_ncc_bad_arguments_raise_value_error_naming_them(kwargs, name):
-    args = {"template": np.zeros((50, 50)), "search": np.zeros((50, 50)), "pts": np.full((2, 2), 25.0),
-            "F": np.eye(3)}
+    args = {
+        "template": np.zeros((50, 50)),
+        "search": np.zeros((50, 50)),
+        "pts": np.full((2, 2), 25.0),
+        "F": np.eye(3),
+    }
     args.update(kwargs)
     positional = [args.pop(k) for k in ("template", "search", "pts", "F")]
     with pytest.raises(ValueError, match=name):
@@ -275,7 +307,15 @@ def test_match_three_views_bad_arguments(rig, views):
     with pytest.raises(ValueError, match="P_right"):
         match_three_views(*images, np.zeros((1, 2)), rig["center"], rig["left"], np.eye(3))
     with pytest.raises(ValueError, match="n_candidates"):
-        match_three_views(*images, np.zeros((1, 2)), rig["center"], rig["left"], rig["right"], n_candidates=0)
+        match_three_views(
+            *images, np.zeros((1, 2)), rig["center"], rig["left"], rig["right"], n_candidates=0
+        )
     with pytest.raises(ValueError, match="center"):
-        match_three_views(np.zeros((4, 4)), *images[1:], np.zeros((1, 2)), rig["center"], rig["left"],
-                          rig["right"])
+        match_three_views(
+            np.zeros((4, 4)),
+            *images[1:],
+            np.zeros((1, 2)),
+            rig["center"],
+            rig["left"],
+            rig["right"],
+        )
