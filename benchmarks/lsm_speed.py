@@ -55,7 +55,7 @@ def ecc_match(template, search, pts, start, *, gauss_size=5, margin=8):
     criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-6)
     for i, ((x, y), (sx, sy)) in enumerate(zip(pts.astype(int), start, strict=True)):
         patch = templ_f[y - HALF : y + HALF + 1, x - HALF : x + HALF + 1]
-        ix, iy = int(round(sx)), int(round(sy))
+        ix, iy = round(float(sx)), round(float(sy))
         x0, y0 = ix - HALF - margin, iy - HALF - margin
         region = search_f[y0 : iy + HALF + margin + 1, x0 : ix + HALF + margin + 1]
         warp = np.array([[1, 0, margin + sx - ix], [0, 1, margin + sy - iy]], np.float32)

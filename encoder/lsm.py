@@ -304,6 +304,24 @@ def lsm_match(
     ------
     ValueError
         If an argument has the wrong shape, type or range.
+
+    Notes
+    -----
+    Each iteration resamples the search image bilinearly on the warped patch grid (with a
+    one-pixel border), takes central differences there and turns them into image-axis gradients
+    through the inverse of the affine map's linear part, builds the design matrix (unit weights)
+    and solves the normal equations of all active points at once. Until a point's shift step
+    falls below 0.5 px only its shifts are adjusted, with the radiometry set by matching patch
+    means and spreads (far from the match a fitted gain collapses and the affine shape is
+    poorly linearised); then all parameters are released. A shift step that reverses the
+    previous one is halved (bilinear resampling kinks the cost at whole-pixel shifts, where
+    Gauss-Newton would alternate). A point DIVERGES when its normal equations are singular, it
+    moves more than ``max_shift``, the affine map flips or scales by more than a factor of two,
+    or its shift steps (above 1 px) grow three times running.
+
+    A start far from the true match can converge to a wrong local minimum; such a match shows a
+    ``sigma0`` well above that of good matches (a few times the image noise), which callers
+    should threshold.
     """
     template = _check_image(template, "template")
     search = _check_image(search, "search")

@@ -302,7 +302,7 @@ def _epipolar_candidates(
             reasons[i] = "missing point"
             continue
         if not inside[i]:
-            reasons[i] = "template patch outside the centre image"
+            reasons[i] = "template patch outside the template image"
             continue
         if not textured[i]:
             reasons[i] = "flat template patch"
@@ -450,7 +450,7 @@ def ncc_along_epipolar(
         band=band,
         step=step,
         search_range=search_range,
-        n_candidates=2,
+        n_candidates=3,  # the second may merge into the best when refined
         min_score=ambiguity * min_ncc,
     )
     score = cands.scores[:, 0]
