@@ -15,10 +15,10 @@ from protocol.bdp import Bdp
 from protocol.codec import BapDecoder
 from protocol.keys import bap_key, bdp_key
 from shared.errors import BitstreamError
+from shared.transport import CAPTURE_TIME
 
 log = logging.getLogger(__name__)
 
-CAPTURE_TIME = struct.Struct("<d")
 
 
 @dataclass
@@ -152,6 +152,8 @@ def run_decoder(s: DecoderSettings, stop: threading.Event, *, on_ready=None) -> 
                     data, capture_time = packets.get(timeout=0.1)
                 except queue.Empty:
                     continue
+                if bdp is None:
+                    next_query = 0.0  # packets flow, so the encoder has a body: ask again now
                 # Decode every waiting packet (prediction needs them all); render the newest.
                 batch = [(data, capture_time)]
                 while True:

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from encoder.lsm import LsmResult, LsmStatus, lsm_match, sample_bilinear
+from encoder.lsm import LsmResult, LsmStatus, _check_points, lsm_match, sample_bilinear
 
 __all__ = [
     "ThreeViewMatch",
@@ -56,13 +56,6 @@ def _check_image(image: np.ndarray, name: str, half_size: int) -> np.ndarray:
     if image.shape[0] < side or image.shape[1] < side:
         raise ValueError(f"{name} of shape {image.shape} is smaller than one {side}x{side} patch")
     return image
-
-
-def _check_points(points: np.ndarray, name: str) -> np.ndarray:
-    points = np.asarray(points, dtype=np.float64)
-    if points.ndim != 2 or points.shape[1] != 2:
-        raise ValueError(f"{name} must have shape (N, 2), got {points.shape}")
-    return points
 
 
 def _check_half_size(half_size: int) -> int:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import struct
 import threading
 import time
 from dataclasses import dataclass, field
@@ -20,10 +19,10 @@ from shared.body import body_segments
 from shared.camera import Rig
 from shared.errors import InputError
 from shared.skeleton import JOINT_NAMES
+from shared.transport import CAPTURE_TIME
 
 log = logging.getLogger(__name__)
 
-CAPTURE_TIME = struct.Struct("<d")  # the Zenoh attachment: wall-clock capture time, seconds
 
 
 @dataclass

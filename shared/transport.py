@@ -5,11 +5,15 @@ from __future__ import annotations
 import json
 import logging
 import re
+import struct
 import time
 
 from shared.errors import TransportError
 
 log = logging.getLogger(__name__)
+
+CAPTURE_TIME = struct.Struct("<d")
+"""The Zenoh attachment of a BAP packet: wall-clock capture time in seconds (for latency)."""
 
 _ENDPOINT = re.compile(r"(tcp|udp|tls|quic|ws|unixsock-stream)/.+")
 
