@@ -1,4 +1,4 @@
-"""The ``bapcast`` command line: demo, encode, decode, synth.
+"""The ``bapcast`` command line: demo, encode, decode, synth, calibrate, rig, bench.
 
 The encoder and decoder packages are imported lazily inside their subcommands, so neither side
 imports the other; this module is the only place that knows both.
@@ -131,6 +131,42 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("out", help="output folder")
     p.add_argument("--config", help="TOML file with a [studio] table")
     _add_studio(p)
+    p.add_argument("--board", choices=("charuco", "chessboard"),
+                   help="render a calibration board moving in front of the cameras instead of "
+                        "the person (writes the true rig and a calibration.toml beside it)")
+    p.add_argument("--poses", type=int, help="board poses (default 40)")
+    p.add_argument("--distortion", metavar="K1,K2,P1,P2,K3",
+                   help="lens distortion rendered into every camera (board only)")
+
+    p = sub.add_parser("calibrate", help="calibrate the cameras from views of a board",
+                       description="Zhang's method per camera, then one bundle adjustment of "
+                                   "the rig. Writes the rig file and a JSON report.")
+    from encoder.calibration import command as calibrate_command
+
+    calibrate_command.add_arguments(p)
+
+    p = sub.add_parser("rig", help="show or convert rig files (bapcast, Anipose, OpenCV, Qualisys)",
+                       description="Read a rig file of any supported format and print it, or "
+                                   "convert it (bapcast TOML and Anipose calibration.toml out).")
+    p.add_argument("action", choices=("show", "convert"))
+    p.add_argument("input", help="rig file: bapcast/Anipose .toml, OpenCV .yml/.xml, "
+                                 "Qualisys .qca.txt")
+    p.add_argument("output", nargs="?", help="file to write (convert)")
+    p.add_argument("--from", dest="fmt_in", choices=("bapcast", "anipose", "opencv", "qualisys"),
+                   help="input format (default: detected)")
+    p.add_argument("--to", dest="fmt_out", choices=("bapcast", "anipose"), default="bapcast",
+                   help="output format (default bapcast)")
+    p.add_argument("--units", choices=("auto", "m", "cm", "mm"), default="auto",
+                   help="length unit of Anipose files (default: guessed on input, m on output)")
+
+    p = sub.add_parser("bench", help="run a benchmark: a table, and JSON with --json",
+                       description="Benchmarks with targets; speed is a ratio against a baseline "
+                                   "run alongside, accuracy is against the studio's truth.")
+    p.add_argument("name", nargs="?", help="benchmark (omit to list them)")
+    p.add_argument("--json", help="write the result as JSON here")
+    p.add_argument("--bvh", help="motion to drive the studio (default: the bench's own)")
+    p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    p.add_argument("--quick", action="store_true", help="a smaller run (CI's smoke test)")
     return ap
 
 
@@ -182,6 +218,8 @@ def cmd_decode(args) -> int:
 def cmd_synth(args) -> int:
     from encoder.studio import StudioConfig, render_sequence, save_sequence
 
+    if args.board or args.poses is not None or args.distortion:
+        return _synth_board(args)
     table = load_toml(args.config).get("studio", {})
     over = {k: getattr(args, k, None) for k in ("frames", "seed", "bvh", "fps")}
     cfg = build(StudioConfig, table, over, source="[studio]")
@@ -191,6 +229,87 @@ def cmd_synth(args) -> int:
     seq = render_sequence(cfg, Progress("rendering"))
     save_sequence(seq, out, progress=Progress("writing"))
     print(f"wrote {len(seq.images)} frames x {len(seq.rig)} views, truth and rig to {out}")
+    return 0
+
+
+def _synth_board(args) -> int:
+    from encoder.calibration.board_studio import (
+        BoardStudioConfig,
+        render_board_sequence,
+        save_board_sequence,
+    )
+
+    table = dict(load_toml(args.config).get("board_studio", {}))
+    over = {"board": args.board, "poses": args.poses, "seed": args.seed}
+    if args.distortion:
+        try:
+            d = tuple(float(v) for v in args.distortion.split(","))
+        except ValueError:
+            d = ()
+        if len(d) != 5:
+            raise BapcastError(f"--distortion: give five numbers K1,K2,P1,P2,K3, got "
+                               f"{args.distortion!r}")
+        over["distortion"] = d
+    cfg = build(BoardStudioConfig, table, over, source="[board_studio]")
+    out = Path(args.out)
+    if out.exists() and any(out.iterdir()):
+        raise BapcastError(f"{out}: output folder exists and is not empty")
+    seq = render_board_sequence(cfg, Progress("rendering board"))
+    save_board_sequence(seq, out, progress=Progress("writing"))
+    print(f"wrote {len(seq.images)} board poses x {len(seq.rig)} views, the true rig "
+          f"({out / 'rig_truth.toml'}) and {out / 'calibration.toml'}; calibrate with:\n"
+          f"  bapcast calibrate --config {out / 'calibration.toml'}")
+    return 0
+
+
+def cmd_calibrate(args) -> int:
+    from encoder.calibration import command
+
+    return command.run(args, Progress)
+
+
+def cmd_rig(args) -> int:
+    from shared.rigfiles import load_rig, read_cameras, save_rig
+
+    if args.action == "show":
+        cams = read_cameras(args.input, fmt=args.fmt_in, units=args.units)
+        for cam in cams:
+            K = cam.K
+            c = cam.centre
+            print(f"{cam.name}: {cam.size[0]}x{cam.size[1]} fx {K[0, 0]:.2f} fy {K[1, 1]:.2f} "
+                  f"cx {K[0, 2]:.2f} cy {K[1, 2]:.2f} k {' '.join(f'{v:.4g}' for v in cam.dist)}"
+                  f"  centre ({c[0]:+.4f}, {c[1]:+.4f}, {c[2]:+.4f}) m")
+        return 0
+    if not args.output:
+        raise BapcastError("rig convert: give the output file")
+    rig = load_rig(args.input, fmt=args.fmt_in, units=args.units)
+    units = "m" if args.units == "auto" else args.units
+    save_rig(rig, args.output, fmt=args.fmt_out, units=units)
+    print(f"wrote {len(rig)} cameras to {args.output} ({args.fmt_out})")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    import importlib
+
+    from benchmarks import BENCHES
+    from benchmarks.common import write_json
+
+    if not args.name:
+        for name, mod in BENCHES.items():
+            print(f"{name:<14} {importlib.import_module(mod).DESCRIPTION}")
+        return 0
+    if args.name not in BENCHES:
+        raise BapcastError(f"unknown bench {args.name!r} (known: {', '.join(BENCHES)})")
+    module = importlib.import_module(BENCHES[args.name])
+    t0 = time.monotonic()
+    report = module.run(args)
+    doc = report.to_dict({"seed": args.seed, "quick": args.quick, "bvh": args.bvh},
+                         time.monotonic() - t0)
+    print(report.table())
+    if args.json:
+        write_json(doc, args.json)
+        print(f"wrote {args.json}")
     return 0
 
 
@@ -271,7 +390,8 @@ def cmd_demo(args) -> int:
     return 0 if all(p.returncode in (0, -signal.SIGINT) for p in procs) else 1
 
 
-COMMANDS = {"demo": cmd_demo, "encode": cmd_encode, "decode": cmd_decode, "synth": cmd_synth}
+COMMANDS = {"demo": cmd_demo, "encode": cmd_encode, "decode": cmd_decode, "synth": cmd_synth,
+            "calibrate": cmd_calibrate, "rig": cmd_rig, "bench": cmd_bench}
 
 
 def main(argv: list[str] | None = None) -> int:
