@@ -18,6 +18,7 @@ from protocol.keys import bap_key, bdp_key
 from shared.body import body_segments
 from shared.camera import Rig
 from shared.errors import InputError
+from shared.rigfiles import load_rig
 from shared.skeleton import JOINT_NAMES
 from shared.transport import CAPTURE_TIME
 
@@ -124,7 +125,7 @@ def prepare_source(s: EncoderSettings, progress=None):
     if s.views:
         if s.rig is None or s.keypoints is None:
             raise InputError("views need a rig file (--rig) and a key-point file (--keypoints)")
-        rig = Rig.load(s.rig)
+        rig = load_rig(s.rig)
         frames = load_views(s.views, rig)
         kp, parts = read_keypoints(s.keypoints, rig.cameras[rig.centre].size)
         return frames, rig, kp, parts

@@ -107,7 +107,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--intra-period", type=int, help="frames between intra frames (default 25)")
     p.add_argument("--views", nargs=3, metavar=("LEFT", "CENTRE", "RIGHT"),
                    help="three videos or image folders in rig order")
-    p.add_argument("--rig", help="rig file (TOML) of the three cameras")
+    p.add_argument("--rig", help="rig file of the three cameras (bapcast or Anipose TOML, "
+                                 "OpenCV YAML/XML, Qualisys .qca.txt)")
     p.add_argument("--keypoints", help="key-point file (JSON) of the first centre-view frame")
     p.add_argument("--no-loop", dest="loop", action="store_const", const=False,
                    help="stop at the end of the source instead of looping")
