@@ -33,7 +33,7 @@ from shared.skeleton import (
 
 log = logging.getLogger(__name__)
 
-STUDIO_VERSION = 1
+STUDIO_VERSION = 2  # 2: renders at OpenCV pixel centres (0.5 px shift)
 VIEW_NAMES = ("left", "centre", "right")
 
 

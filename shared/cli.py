@@ -135,7 +135,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--board", choices=("charuco", "chessboard"),
                    help="render a calibration board moving in front of the cameras instead of "
                         "the person (writes the true rig and a calibration.toml beside it)")
-    p.add_argument("--poses", type=int, help="board poses (default 40)")
+    p.add_argument("--poses", type=int, help="board poses (default 48)")
     p.add_argument("--distortion", metavar="K1,K2,P1,P2,K3",
                    help="lens distortion rendered into every camera (board only)")
 

@@ -3,6 +3,11 @@
 One merged body mesh per frame (pyrender's cost is per node), re-uploaded after CPU skinning;
 cameras are :class:`shared.camera.Camera` objects in OpenCV convention, converted to pyrender's
 OpenGL camera frame here. OSMesa is selected when the renderer is built (never at import).
+
+Pixel convention: OpenCV puts pixel centres at integer coordinates, OpenGL's viewport at +0.5;
+the principal point handed to pyrender is shifted by +0.5 px in x and y so that a world point
+is drawn at exactly ``camera.project(point)`` (pinhole part; distortion is not rendered).
+Textured planes (:meth:`Renderer.set_plane`, e.g. a calibration board) can be added and moved.
 """
 
 from __future__ import annotations
@@ -23,6 +28,8 @@ _CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])
 FLOOR_EXTENT = ((-5.0, 5.0), (-1.5, 6.0))  # x range, z range
 WALL_Z = -1.5
 WALL_HEIGHT = 3.0
+# Principal-point shift (px) from OpenCV's pixel convention to OpenGL's (see module docstring).
+PIXEL_SHIFT = 0.5
 
 
 def _pyrender():
@@ -48,15 +55,15 @@ class Renderer:
     ----------
     width, height : int
         Image size in pixels.
-    body_texture : ndarray of shape (H, W) or (H, W, 3), uint8
-        The body's texture atlas.
+    body_texture : ndarray of shape (H, W) or (H, W, 3), uint8, optional
+        The body's texture atlas (None: plain grey, for scenes without a body).
     background_textures : tuple of two ndarrays (floor, wall), uint8, optional
         Grey or colour textures of the floor and back wall; None renders no floor and wall.
     ambient : float
         Ambient light level (0..1).
     """
 
-    def __init__(self, width: int, height: int, body_texture: np.ndarray, *,
+    def __init__(self, width: int, height: int, body_texture: np.ndarray | None = None, *,
                  background_textures: tuple[np.ndarray, np.ndarray] | None = None,
                  ambient: float = 0.55, light: float = 2.2, znear: float = 0.05,
                  zfar: float = 30.0) -> None:
@@ -64,6 +71,8 @@ class Renderer:
             raise ValueError(f"width and height must be positive, got {width}x{height}")
         pr = _pyrender()
         self._pr = pr
+        if body_texture is None:
+            body_texture = np.full((4, 4), 128, np.uint8)
         self.width, self.height = int(width), int(height)
         self._znear, self._zfar = znear, zfar
         self._renderer = pr.OffscreenRenderer(self.width, self.height)
@@ -73,6 +82,7 @@ class Renderer:
                                         sampler=pr.Sampler(wrapS=33071, wrapT=33071)),
             metallicFactor=0.0, roughnessFactor=1.0)
         self._body_node = None
+        self._planes: dict[str, object] = {}
         if background_textures is not None:
             self._add_background(*background_textures)
         # A key light from above the cameras and a fill light, both directional.
@@ -115,23 +125,78 @@ class Renderer:
         else:
             self._body_node.mesh = mesh  # the old mesh's buffers are freed on the next render
 
-    def render(self, camera: Camera, *, depth: bool = True
+    def set_plane(self, key: str, texture: np.ndarray | None = None,
+                  extent: tuple[float, float, float, float] | None = None,
+                  pose: np.ndarray | None = None) -> None:
+        """Add, re-texture or move a textured rectangle (one node per ``key``).
+
+        The rectangle spans ``extent`` = (x0, y0, x1, y1) metres on the z = 0 plane of its own
+        frame, with the texture's top-left pixel corner at (x0, y0) and its bottom-right pixel
+        corner at (x1, y1) (image x along +x, image rows along +y); ``pose`` (4, 4) maps that
+        frame to the world. Both faces are drawn (the back one mirrored). The first call for a
+        key needs ``texture`` and ``extent``; later calls may give only a new ``pose``.
+        """
+        pr = self._pr
+        node = self._planes.get(key)
+        if node is None and (texture is None or extent is None):
+            raise ValueError(f"plane {key!r}: the first call needs a texture and an extent")
+        pose = np.eye(4) if pose is None else np.asarray(pose, dtype=float)
+        if pose.shape != (4, 4):
+            raise ValueError(f"plane {key!r}: pose must be (4, 4), got {pose.shape}")
+        if texture is not None or extent is not None:
+            if texture is None or extent is None:
+                raise ValueError(f"plane {key!r}: give texture and extent together")
+            x0, y0, x1, y1 = (float(v) for v in extent)
+            if not (x1 > x0 and y1 > y0):
+                raise ValueError(f"plane {key!r}: extent must have x1 > x0 and y1 > y0, "
+                                 f"got {extent}")
+            positions = np.array([[x0, y0, 0], [x1, y0, 0], [x1, y1, 0], [x0, y1, 0]],
+                                 np.float32)
+            # pyrender uploads texture rows bottom-up: image row 0 is at v = 1.
+            uv = np.array([[0, 1], [1, 1], [1, 0], [0, 0]], np.float32)
+            normals = np.tile(np.array([0, 0, -1], np.float32), (4, 1))
+            mat = pr.MetallicRoughnessMaterial(
+                baseColorTexture=pr.Texture(source=_rgb(texture), source_channels="RGB",
+                                            sampler=pr.Sampler(wrapS=33071, wrapT=33071)),
+                metallicFactor=0.0, roughnessFactor=1.0, doubleSided=True)
+            prim = pr.Primitive(positions=positions, normals=normals, texcoord_0=uv,
+                                indices=np.array([[0, 2, 1], [0, 3, 2]], np.uint32),
+                                material=mat)
+            mesh = pr.Mesh([prim])
+            if node is None:
+                self._planes[key] = self.scene.add(mesh, pose=pose)
+                return
+            node.mesh = mesh
+        self.scene.set_pose(node, pose)
+
+    def remove_plane(self, key: str) -> None:
+        """Remove the plane added under ``key`` (no error when there is none)."""
+        node = self._planes.pop(key, None)
+        if node is not None:
+            self.scene.remove_node(node)
+
+    def render(self, camera: Camera, *, depth: bool = True, flat: bool = False
                ) -> tuple[np.ndarray, np.ndarray | None]:
         """Colour (H, W, 3) uint8 and, if asked, depth (H, W) float32 (0 where empty) of the
-        scene seen by ``camera``."""
+        scene seen by ``camera``; ``flat`` renders unlit texture colours (no lights, no
+        shading: textures come out exactly as given)."""
         pr = self._pr
         w, h = camera.size
         if (w, h) != (self.width, self.height):
             raise ValueError(f"camera {camera.name!r} is {w}x{h}, renderer is "
                              f"{self.width}x{self.height}")
         K = camera.K
-        self._cam_node.camera = pr.IntrinsicsCamera(K[0, 0], K[1, 1], K[0, 2], K[1, 2],
-                                                    self._znear, self._zfar)
+        # OpenGL pixel centres are at +0.5 (OpenCV's at 0): shift the principal point so the
+        # rendered image agrees with camera.project (see the module docstring).
+        self._cam_node.camera = pr.IntrinsicsCamera(K[0, 0], K[1, 1], K[0, 2] + PIXEL_SHIFT,
+                                                    K[1, 2] + PIXEL_SHIFT, self._znear,
+                                                    self._zfar)
         pose = np.eye(4)
         pose[:3, :3] = camera.R.T
         pose[:3, 3] = camera.centre
         self.scene.set_pose(self._cam_node, pose @ _CV_TO_GL)
-        colour, z = self._renderer.render(self.scene)
+        flags = pr.RenderFlags.FLAT if flat else pr.RenderFlags.NONE
+        colour, z = self._renderer.render(self.scene, flags=flags)
         return colour, (z if depth else None)
 
     def close(self) -> None:

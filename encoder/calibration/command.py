@@ -37,7 +37,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                                                 "of the square)")
     b.add_argument("--dictionary", help="charuco: ArUco dictionary (default DICT_4X4_50)")
     p.add_argument("--every", type=int, help="use every N-th frame of videos and folders")
-    p.add_argument("--subpix-window", type=int, help="corner refinement window, px (default 5)")
+    p.add_argument("--subpix-window", type=int, help="corner refinement half-window, px (default 5, "
+                                                  "OpenCV's recipe)")
     p.add_argument("--out", "-o", help="rig file to write (default rig.toml)")
     p.add_argument("--format", choices=("bapcast", "anipose"), help="rig file format")
     p.add_argument("--report", help="JSON report (default: beside the rig, .report.json)")

@@ -1,0 +1,1 @@
+"""Calibration: boards, board studio, Zhang intrinsics, rig bundle adjustment."""
