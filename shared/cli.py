@@ -137,7 +137,8 @@ def _parser() -> argparse.ArgumentParser:
                         "the person (writes the true rig and a calibration.toml beside it)")
     p.add_argument("--poses", type=int, help="board poses (default 48)")
     p.add_argument("--distortion", metavar="K1,K2,P1,P2,K3",
-                   help="lens distortion rendered into every camera (board only)")
+                   help="lens distortion rendered into every camera (board only; write "
+                        "--distortion=-0.2,0.05,0,0,0 when K1 is negative)")
 
     p = sub.add_parser("calibrate", help="calibrate the cameras from views of a board",
                        description="Zhang's method per camera, then one bundle adjustment of "
