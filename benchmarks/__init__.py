@@ -8,4 +8,5 @@ from __future__ import annotations
 
 BENCHES = {
     "calibration": "benchmarks.calibration",
+    "tracking": "benchmarks.tracking",
 }

@@ -33,7 +33,8 @@ from shared.skeleton import (
 
 log = logging.getLogger(__name__)
 
-STUDIO_VERSION = 2  # 2: renders at OpenCV pixel centres (0.5 px shift)
+STUDIO_VERSION = 4  # 2: OpenCV pixel centres; 3: the played part of a clip is centred;
+# 4: key points whose matching window lies on the body, 4 per segment
 VIEW_NAMES = ("left", "centre", "right")
 
 
@@ -50,7 +51,7 @@ class StudioConfig:
     distance: float = 4.0  # metres from the walk path to the centre camera
     camera_height: float = 1.0
     subject_scale: float = 1.0  # body size relative to the 1.75 m H-Anim default
-    points_per_segment: int = 3
+    points_per_segment: int = 4
     seed: int = 0
     bvh: str | None = None
     gait: GaitParams = field(default_factory=GaitParams)
@@ -127,12 +128,15 @@ def motion_values(cfg: StudioConfig) -> np.ndarray:
     """BAP values (T, 296) in SI units driving the studio: the gait, or the BVH clip."""
     if cfg.bvh is None:
         return walk(cfg.frames, cfg.fps, cfg.gait)
-    from shared.bvh import place_motion, read_bvh, retarget_to_hanim
+    from shared.bvh import Motion, place_motion, read_bvh, retarget_to_hanim
 
-    motion = place_motion(retarget_to_hanim(read_bvh(cfg.bvh), fps=cfg.fps))
+    motion = retarget_to_hanim(read_bvh(cfg.bvh), fps=cfg.fps)
     n = min(cfg.frames, len(motion.local_rotations))
     if n < 2:
         raise InputError(f"{cfg.bvh}: too few frames after resampling to {cfg.fps} fps")
+    # Centre the part that is played (not the whole clip) in front of the cameras.
+    motion = place_motion(Motion(motion.local_rotations[:n], motion.root_translation[:n],
+                                 motion.fps, motion.source))
     values = np.zeros((n, 296))
     for i in range(n):
         v, _ = pose_to_baps(motion.local_rotations[i], motion.root_translation[i])
@@ -207,6 +211,23 @@ def _visible(cam, points: np.ndarray, depth: np.ndarray, tol: float = 0.02) -> n
     return out
 
 
+def _window_on_body(cam, points: np.ndarray, depth: np.ndarray, half: int,
+                    tol: float = 0.12) -> np.ndarray:
+    """Per point: the fraction of the (2*half+1)^2 window around its projection whose depth is
+    within ``tol`` m of the point's (0 where the window leaves the image)."""
+    uv = cam.project(points)
+    z = cam.to_camera(points)[:, 2]
+    h, w = depth.shape
+    out = np.zeros(len(points))
+    for k, ((u, v), zk) in enumerate(zip(uv, z)):
+        iu, iv = round(u), round(v)
+        if not (half <= iu < w - half and half <= iv < h - half):
+            continue
+        win = depth[iv - half:iv + half + 1, iu - half:iu + half + 1]
+        out[k] = np.mean(np.abs(win - zk) < tol)
+    return out
+
+
 def _choose_points(body: BodyMesh, verts: np.ndarray, normals: np.ndarray, rig: Rig,
                    depths, images0: np.ndarray, per_segment: int, rng) -> np.ndarray:
     """Vertex indices of the key points: per segment, rigidly attached surface points, facing
@@ -237,7 +258,11 @@ def _choose_points(body: BodyMesh, verts: np.ndarray, normals: np.ndarray, rig: 
         iu = np.clip(np.round(uv[:, 0]).astype(int), 0, centre.size[0] - 1)
         iv = np.clip(np.round(uv[:, 1]).astype(int), 0, centre.size[1] - 1)
         score[ok] = corner[iv[ok], iu[ok]]
-        score = score * (1 + 2 * vis) + 1e-9 * rng.random(len(cand))
+        # A careful picker clicks points whose matching window lies on the body in every view
+        # (a window straddling the silhouette sees the background move differently).
+        cover = np.min(np.stack([_window_on_body(cam, verts[cand], d, margin // 2)
+                                 for cam, d in zip(rig.cameras, depths)]), axis=0)
+        score = (score * (1 + 2 * vis) * (0.05 + cover ** 4) + 1e-9 * rng.random(len(cand)))
         order = np.argsort(-score)
         picked: list[int] = []
         for idx in order:

@@ -1,20 +1,29 @@
 """The paper's spatio-temporal tracker: LSM in space (centre view against left and right) and in
 time (frame i against i+1), accepted when both agree, then triangulation and trajectory filters.
 
-Per frame i -> i+1, for every key point:
+Per frame i -> i+1, for every key point and view:
 
-1. prediction: each view's position moved by its last image velocity;
-2. temporal LSM in each view (template: frame i around the point; search: frame i+1);
+1. prediction: the view's position moved by its last image velocity; a coarse start by NCC of
+   the previous frame's patch around the prediction (LSM's pull-in range is a few pixels);
+2. temporal LSM against the point's *reference patch* in that view (the patch where the view
+   acquired the point), started from the accumulated affine shape, so positions do not drift
+   frame by frame; where it fails, frame-to-frame LSM (previous frame as template) and the
+   reference is re-anchored there. The reference is also re-anchored when its accumulated
+   shape has changed too much (foreshortening of a turning limb);
 3. spatial LSM in frame i+1, centre view as template, into left and right, started at the
    temporal results; a side view is accepted when spatial and temporal agree (``agree_px``),
-   else retried once with a larger patch from a modified start, else marked lost in that view;
-4. triangulation from the views that remain (at least two), dropping a view whose residual is
-   too large;
-5. filters: a velocity limit and the local uniformity of the velocity field within the point's
-   body-part cluster (the paper's surfaces).
+   else retried once with a larger patch, else rejected in that view;
+4. triangulation from the views that remain (at least two), dropping a view whose residual
+   is above ``max_residual_px``;
+5. trajectory filters: a velocity and an acceleration limit, and the local uniformity of the
+   velocity field within the point's body-part cluster (the paper's surfaces).
 
-Lost points are re-acquired where a skeleton-based prediction (``predicted_points``) says they
-are: by spatial LSM from the centre view, or by LSM from the last patch seen in that view.
+Occlusion and re-acquisition: a view that fails is lost in that view only; the point lives on
+in the others. A point seen in two views predicts where it is in the third: there spatial LSM
+from a view that sees it re-acquires it (it must land within ``reacquire_px`` of the
+prediction). A point lost in all views but one, or in all, coasts on its last velocity for up
+to ``coast_frames`` frames and is searched for with its reference patches where the fitted
+skeleton (``predicted_points``) or the coasting predicts it.
 """
 
 from __future__ import annotations
@@ -23,10 +32,11 @@ import enum
 import logging
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from encoder.lsm import LsmStatus, lsm_match
-from encoder.matching import fundamental_from_projections, match_three_views
+from encoder.matching import fundamental_from_projections, match_three_views, ncc_along_epipolar
 from shared.camera import Rig
 
 log = logging.getLogger(__name__)
@@ -34,9 +44,9 @@ log = logging.getLogger(__name__)
 
 class TrackStatus(enum.IntEnum):
     OK = 0
-    LOST = 1  # LSM failed or the view is not usable
-    REJECTED = 2  # spatial and temporal disagreed, or a trajectory filter rejected it
-    REACQUIRED = 3  # found again where the skeleton predicted it
+    LOST = 1  # LSM failed, the view is occluded or the point left the image
+    REJECTED = 2  # spatial and temporal disagreed, or a residual or trajectory filter said no
+    REACQUIRED = 3  # found again where the other views or the skeleton predicted it
 
 
 @dataclass(frozen=True)
@@ -49,6 +59,11 @@ class TrackFrame:
     points: np.ndarray
     residuals: np.ndarray
     status: np.ndarray
+
+    @property
+    def tracked(self) -> np.ndarray:
+        """(N,) bool: the point has a 3-D position in this frame."""
+        return np.all(np.isfinite(self.points), axis=1)
 
 
 def _epipolar_distance(F: np.ndarray, xa: np.ndarray, xb: np.ndarray) -> np.ndarray:
@@ -63,26 +78,31 @@ def ncc_search(template: np.ndarray, search: np.ndarray, template_pts: np.ndarra
                predicted: np.ndarray, *, half_size: int = 7, radius: int = 12,
                min_ncc: float = 0.5) -> np.ndarray:
     """Integer-pixel NCC peak (N, 2) of each template patch within ``radius`` px of its
-    prediction, refined to sub-pixel by a parabola; the prediction where no peak is found."""
-    import cv2
-
-    out = np.asarray(predicted, dtype=float).copy()
+    prediction, refined to sub-pixel by a parabola; NaN where no peak reaches ``min_ncc`` or
+    the windows leave the images."""
+    out = np.full((len(predicted), 2), np.nan)
     H, W = search.shape
     th, tw = template.shape
     t32 = np.asarray(template, np.float32)
     s32 = np.asarray(search, np.float32)
+    size = 2 * half_size + 1
     for k, ((tx, ty), (px, py)) in enumerate(zip(template_pts, predicted)):
+        if not (np.isfinite(tx) and np.isfinite(ty) and np.isfinite(px) and np.isfinite(py)):
+            continue
         tx0, ty0 = round(tx) - half_size, round(ty) - half_size
         sx0, sy0 = round(px) - half_size - radius, round(py) - half_size - radius
-        size = 2 * half_size + 1
-        if (tx0 < 0 or ty0 < 0 or tx0 + size > tw or ty0 + size > th or sx0 < 0 or sy0 < 0 or
-                sx0 + size + 2 * radius > W or sy0 + size + 2 * radius > H):
+        if tx0 < 0 or ty0 < 0 or tx0 + size > tw or ty0 + size > th:
+            continue
+        # Clip the search window to the image (a point near the border keeps a smaller area).
+        ax0, ay0 = max(sx0, 0), max(sy0, 0)
+        ax1, ay1 = min(sx0 + size + 2 * radius, W), min(sy0 + size + 2 * radius, H)
+        if ax1 - ax0 < size or ay1 - ay0 < size:
             continue
         patch = t32[ty0:ty0 + size, tx0:tx0 + size]
-        area = s32[sy0:sy0 + size + 2 * radius, sx0:sx0 + size + 2 * radius]
+        area = s32[ay0:ay1, ax0:ax1]
         score = cv2.matchTemplate(area, patch, cv2.TM_CCOEFF_NORMED)
         iy, ix = np.unravel_index(np.argmax(score), score.shape)
-        if score[iy, ix] < min_ncc:
+        if not score[iy, ix] >= min_ncc:
             continue
         dx = dy = 0.0
         if 0 < ix < score.shape[1] - 1:
@@ -91,9 +111,30 @@ def ncc_search(template: np.ndarray, search: np.ndarray, template_pts: np.ndarra
         if 0 < iy < score.shape[0] - 1:
             a, b, c = score[iy - 1, ix], score[iy, ix], score[iy + 1, ix]
             dy = 0.5 * (a - c) / (a - 2 * b + c) if (a - 2 * b + c) < 0 else 0.0
-        # Patch top-left at (sx0 + ix, sy0 + iy) matches the template's top-left (tx0, ty0).
-        out[k] = (sx0 + ix + dx + (tx - tx0), sy0 + iy + dy + (ty - ty0))
+        # Patch top-left at (ax0 + ix, ay0 + iy) matches the template's top-left (tx0, ty0).
+        out[k] = (ax0 + ix + dx + (tx - tx0), ay0 + iy + dy + (ty - ty0))
     return out
+
+
+_IDENTITY = np.array([1.0, 0.0, 0.0, 1.0])  # (a1, a2, b1, b2)
+
+
+def _affine6(lin: np.ndarray) -> np.ndarray:
+    """(N, 6) LSM start affines (a0, a1, a2, b0, b1, b2) from (N, 4) linear parts."""
+    out = np.zeros((len(lin), 6))
+    out[:, [1, 2, 4, 5]] = lin
+    return out
+
+
+def _linear(affine: np.ndarray) -> np.ndarray:
+    return np.asarray(affine)[:, [1, 2, 4, 5]]
+
+
+def _compose(step: np.ndarray, lin: np.ndarray) -> np.ndarray:
+    """Linear parts (N, 4) of step @ lin (both row-major 2x2)."""
+    a = step.reshape(-1, 2, 2)
+    b = lin.reshape(-1, 2, 2)
+    return (a @ b).reshape(-1, 4)
 
 
 class Tracker:
@@ -108,18 +149,39 @@ class Tracker:
     parts : sequence of N str
         Body-part label of each point (its cluster for the velocity-field filter).
     fps : float
-        Frame rate, for the velocity limits.
+        Frame rate, for the velocity and acceleration limits.
+    half_size : int
+        LSM patch half size (15x15 patches by default).
+    agree_px : float
+        Largest distance between the spatial and the temporal match of a side view.
+    max_residual_px : float
+        Largest triangulation residual of a view before it is dropped.
+    max_speed, max_accel : float
+        Trajectory limits, m/s and m/s^2.
+    cluster_tolerance : float
+        m/s a point's velocity may differ from its part's median velocity (plus three median
+        deviations) before it is rejected.
+    reacquire_px : float
+        Largest distance of a re-acquired view from where the other views predict it.
+    coast_frames : int
+        Frames a lost view keeps being searched for from its last motion.
     """
 
     def __init__(self, rig: Rig, keypoints: np.ndarray, parts, *, fps: float = 25.0,
                  half_size: int = 7, agree_px: float = 0.6, epipolar_px: float = 1.5,
-                 max_residual_px: float = 2.0, max_speed: float = 8.0,
-                 cluster_tolerance: float = 1.5, search_radius: int = 12) -> None:
+                 max_residual_px: float = 1.0, max_speed: float = 8.0,
+                 max_accel: float = 250.0, cluster_tolerance: float = 1.5,
+                 search_radius: int = 14, reacquire_px: float = 1.0, coast_frames: int = 12,
+                 reanchor_scale: float = 0.15, max_sigma0: float = 25.0) -> None:
         keypoints = np.asarray(keypoints, dtype=float)
         if keypoints.ndim != 2 or keypoints.shape[1] != 2:
             raise ValueError(f"keypoints must have shape (N, 2), got {keypoints.shape}")
         if len(parts) != len(keypoints):
             raise ValueError("parts must give one body part per key point")
+        if len(rig) != 3:
+            raise ValueError(f"rig: the tracker needs three cameras, got {len(rig)}")
+        if fps <= 0:
+            raise ValueError(f"fps must be positive, got {fps}")
         self.rig = rig
         self.keypoints = keypoints
         self.parts = np.asarray(parts)
@@ -129,163 +191,281 @@ class Tracker:
         self.epipolar_px = epipolar_px
         self.max_residual_px = max_residual_px
         self.max_speed = max_speed
+        self.max_accel = max_accel
         self.cluster_tolerance = cluster_tolerance
         self.search_radius = search_radius
+        self.reacquire_px = reacquire_px
+        self.coast_frames = coast_frames
+        self.reanchor_scale = reanchor_scale
+        self.max_sigma0 = max_sigma0
         c = rig.centre
         self._sides = [v for v in range(len(rig)) if v != c]
-        self._F = {v: fundamental_from_projections(rig.cameras[c].P, rig.cameras[v].P)
-                   for v in self._sides}
+        self._F = {(a, b): fundamental_from_projections(rig.cameras[a].P, rig.cameras[b].P)
+                   for a in range(len(rig)) for b in range(len(rig)) if a != b}
+        C, N = len(rig), len(keypoints)
+        self._r = half_size + 3  # reference crops: (2r+1)^2, enough for the warped patch
+        S = 2 * self._r + 1
+        self._ref = np.zeros((C, N, S, S), np.float32)
+        self._ref_at = np.full((C, N, 2), np.nan)  # patch centre within the crop
+        self._lin = np.tile(_IDENTITY, (C, N, 1))
         self._images: np.ndarray | None = None
-        self._pixels: np.ndarray | None = None
-        self._velocity: np.ndarray | None = None
-        self._points: np.ndarray | None = None
-        self._last_patch: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+        self._pixels = np.full((C, N, 2), np.nan)
+        self._last = np.full((C, N, 2), np.nan)  # last position seen, per view
+        self._velocity = np.zeros((C, N, 2))
+        self._lost_for = np.zeros((C, N), int)
+        self._points: np.ndarray | None = None  # last 3-D position (NaN never seen)
+        self._point_vel = np.full((N, 3), np.nan)
+        self._point_age = np.zeros(N, int)  # frames since the 3-D position was last updated
+        self._reanchor_next: dict[int, set] = {}  # view -> points to re-anchor after this frame
         self.index = -1
 
     # -- first frame ---------------------------------------------------------------------------
     def start(self, images: np.ndarray) -> TrackFrame:
         """Initial correspondences in the first frame: NCC along epipolar lines, checked against
-        the third view, refined by LSM."""
+        the third view, refined by LSM; points the third view cannot confirm (occluded there)
+        are matched in the one side view where NCC is unambiguous."""
         images = self._check(images)
         c = self.rig.centre
-        left, right = self._sides[0], self._sides[1] if len(self._sides) > 1 else None
-        if right is None:
-            raise ValueError("rig: the tracker needs three cameras")
+        left, right = self._sides
         cams = self.rig.cameras
-        m = match_three_views(images[c], images[left], images[right], self.keypoints,
+        kp = self.keypoints
+        m = match_three_views(images[c], images[left], images[right], kp,
                               cams[c].P, cams[left].P, cams[right].P, half_size=self.half_size)
-        C, N = len(self.rig), len(self.keypoints)
+        C, N = len(self.rig), len(kp)
         pixels = np.full((C, N, 2), np.nan)
-        pixels[c] = self.keypoints
-        pixels[left] = m.left
-        pixels[right] = m.right
-        pixels[:, ~np.asarray(m.ok)] = np.nan
-        pixels[c, ~np.asarray(m.ok)] = self.keypoints[~np.asarray(m.ok)]
+        ok3 = np.asarray(m.ok)
+        pixels[c] = kp
+        pixels[left, ok3] = m.left[ok3]
+        pixels[right, ok3] = m.right[ok3]
+        # Two-view fallback for the rest, one side at a time.
+        rest = np.flatnonzero(~ok3 & np.all(np.isfinite(kp), axis=1))
+        if rest.size:
+            for v in (left, right):
+                best, _score, ok = ncc_along_epipolar(images[c], images[v], kp[rest],
+                                                      self._F[(c, v)], half_size=self.half_size,
+                                                      min_ncc=0.8, ambiguity=0.85)
+                if not ok.any():
+                    continue
+                idx = rest[ok]
+                res = lsm_match(images[c], images[v], kp[idx], best[ok],
+                                half_size=self.half_size, max_shift=3.0)
+                good = res.ok & (res.sigma0 < self.max_sigma0)
+                pixels[v, idx[good]] = res.points[good]
+        n2 = int((np.isfinite(pixels[:, :, 0]).sum(axis=0) >= 2).sum())
+        log.info("initial correspondences: %d of %d points in three views, %d in two or more",
+                 int(ok3.sum()), N, n2)
         status = np.where(np.all(np.isfinite(pixels), axis=-1), TrackStatus.OK, TrackStatus.LOST)
-        log.info("initial correspondences: %d of %d points in all three views",
-                 int(np.asarray(m.ok).sum()), N)
         self.index = 0
-        return self._finish(images, pixels, status)
+        self._images = images
+        for v in range(C):
+            self._anchor(images, v, np.flatnonzero(np.isfinite(pixels[v, :, 0])), pixels[v])
+        return self._finish(images, pixels, status, None)
 
     # -- every later frame ---------------------------------------------------------------------
     def step(self, images: np.ndarray, predicted_points: np.ndarray | None = None) -> TrackFrame:
-        """Track from the previous frame into ``images`` (C, H, W)."""
+        """Track from the previous frame into ``images`` (C, H, W); ``predicted_points`` (N, 3),
+        e.g. from the fitted skeleton, helps find lost points again."""
         if self._images is None:
             raise RuntimeError("Tracker.step called before Tracker.start")
         images = self._check(images)
-        prev_img, prev_px = self._images, self._pixels
-        C, N = prev_px.shape[:2]
+        C, N = self._pixels.shape[:2]
         c = self.rig.centre
-        hs = self.half_size
-        pixels = np.full((C, N, 2), np.nan)
+        pred3 = None
+        if predicted_points is not None:
+            pred3 = np.asarray(predicted_points, float)
+            if pred3.shape != (N, 3):
+                raise ValueError(f"predicted_points must have shape ({N}, 3), got {pred3.shape}")
         status = np.full((C, N), TrackStatus.LOST, dtype=int)
         temporal = np.full((C, N, 2), np.nan)
-        # 1-2: prediction and temporal LSM per view.
         for v in range(C):
-            ok = np.all(np.isfinite(prev_px[v]), axis=-1)
-            if not ok.any():
-                continue
-            pred = prev_px[v] + np.nan_to_num(self._velocity[v])
-            # Coarse start by NCC around the prediction (LSM's pull-in range is a few pixels).
-            start = ncc_search(prev_img[v], images[v], prev_px[v][ok], pred[ok], half_size=hs,
-                               radius=self.search_radius)
-            res = lsm_match(prev_img[v], images[v], prev_px[v][ok], start, half_size=hs,
-                            max_shift=3 * hs)
-            good = res.status == LsmStatus.CONVERGED
-            idx = np.flatnonzero(ok)[good]
-            temporal[v, idx] = res.points[good]
-        # 3: spatial LSM in the new frame, centre as template, compared with the temporal result.
-        cen_ok = np.all(np.isfinite(temporal[c]), axis=-1)
-        pixels[c, cen_ok] = temporal[c, cen_ok]
-        status[c, cen_ok] = TrackStatus.OK
+            temporal[v] = self._temporal(images, v, pred3)
+        pixels = temporal.copy()
+        status[np.isfinite(temporal[..., 0])] = TrackStatus.OK
+        # Spatial LSM in the new frame, centre as template, against the temporal results.
+        cen_ok = np.isfinite(temporal[c, :, 0])
         for v in self._sides:
-            both = cen_ok & np.all(np.isfinite(temporal[v]), axis=-1)
-            if both.any():
-                spatial = self._spatial(images, v, temporal[c, both], temporal[v, both], hs)
-                agree = np.linalg.norm(spatial - temporal[v, both], axis=1) < self.agree_px
-                idx = np.flatnonzero(both)
-                pixels[v, idx[agree]] = spatial[agree]
-                status[v, idx[agree]] = TrackStatus.OK
-                # Retry the disagreeing ones with a larger patch from the previous side position
-                # moved by the centre view's motion.
-                retry = idx[~agree]
-                if retry.size:
-                    start = np.where(np.all(np.isfinite(prev_px[v, retry]), axis=-1)[:, None],
-                                     prev_px[v, retry] + (temporal[c, retry] - prev_px[c, retry]),
-                                     temporal[v, retry])
-                    start = np.where(np.isfinite(start), start, temporal[v, retry])
-                    sp2 = self._spatial(images, v, temporal[c, retry], start, hs + 3)
-                    agree2 = np.all(np.isfinite(sp2), axis=-1) & (
-                        np.linalg.norm(sp2 - temporal[v, retry], axis=1) < 2 * self.agree_px)
-                    pixels[v, retry[agree2]] = sp2[agree2]
-                    status[v, retry[agree2]] = TrackStatus.OK
-                    status[v, retry[~agree2]] = TrackStatus.REJECTED
-            # A side view seen while the centre is lost keeps its temporal result.
-            side_only = ~cen_ok & np.all(np.isfinite(temporal[v]), axis=-1)
-            pixels[v, side_only] = temporal[v, side_only]
-            status[v, side_only] = TrackStatus.OK
-        # Re-acquisition of lost views where the skeleton predicts the point.
-        if predicted_points is not None:
-            self._reacquire(images, pixels, status, np.asarray(predicted_points, float))
+            both = np.flatnonzero(cen_ok & np.isfinite(temporal[v, :, 0]))
+            if not both.size:
+                continue
+            spatial = self._spatial(images, c, v, temporal[c, both], temporal[v, both],
+                                    self.half_size)
+            agree = np.linalg.norm(spatial - temporal[v, both], axis=1) < self.agree_px
+            pixels[v, both[agree]] = spatial[agree]
+            retry = both[~agree]
+            if retry.size:
+                sp2 = self._spatial(images, c, v, temporal[c, retry], temporal[v, retry],
+                                    self.half_size + 3)
+                agree2 = np.linalg.norm(sp2 - temporal[v, retry], axis=1) < 2 * self.agree_px
+                pixels[v, retry[agree2]] = sp2[agree2]
+                pixels[v, retry[~agree2]] = np.nan
+                status[v, retry[~agree2]] = TrackStatus.REJECTED
         self.index += 1
-        return self._finish(images, pixels, status)
+        return self._finish(images, pixels, status, pred3)
 
-    def _spatial(self, images, v, centre_px, start_px, hs) -> np.ndarray:
-        """Spatial LSM centre -> view v; NaN where it fails or leaves the epipolar band."""
-        c = self.rig.centre
-        res = lsm_match(images[c], images[v], centre_px, start_px, half_size=hs,
-                        max_shift=3 * hs)
-        out = np.where((res.status == LsmStatus.CONVERGED)[:, None], res.points, np.nan)
-        ok = np.all(np.isfinite(out), axis=-1)
-        if ok.any():
-            d = _epipolar_distance(self._F[v], centre_px[ok], out[ok])
-            bad = np.flatnonzero(ok)[d > self.epipolar_px]
-            out[bad] = np.nan
+    # -- the pieces ----------------------------------------------------------------------------
+    def _temporal(self, images, v, pred3) -> np.ndarray:
+        """Temporal matches (N, 2) in view v (NaN where lost)."""
+        hs = self.half_size
+        prev = self._images[v]
+        cur = images[v]
+        pos = self._pixels[v]
+        tracked = np.isfinite(pos[:, 0])
+        coast = (~tracked & np.isfinite(self._last[v, :, 0]) & np.isfinite(self._ref_at[v, :, 0])
+                 & (self._lost_for[v] < self.coast_frames))
+        out = np.full((len(pos), 2), np.nan)
+        start = np.full((len(pos), 2), np.nan)
+        idx_t = np.flatnonzero(tracked)
+        if idx_t.size:
+            pred = pos[idx_t] + self._velocity[v, idx_t]
+            start[idx_t] = ncc_search(prev, cur, pos[idx_t], pred, half_size=hs,
+                                      radius=self.search_radius)
+        idx_c = np.flatnonzero(coast)
+        if idx_c.size:
+            guess = self._last[v, idx_c] + self._velocity[v, idx_c] * (self._lost_for[v, idx_c]
+                                                                       + 1)[:, None]
+            if pred3 is not None:
+                proj = self.rig.cameras[v].project(pred3[idx_c])
+                guess = np.where(np.isfinite(proj), proj, guess)
+            mosaic, at = self._mosaic(v, idx_c)
+            start[idx_c] = ncc_search(mosaic, cur, at, guess, half_size=hs,
+                                      radius=self.search_radius, min_ncc=0.7)
+        todo = np.flatnonzero(np.isfinite(start[:, 0]))
+        if not todo.size:
+            return out
+        # Against the reference patches (drift-free), from the accumulated shape.
+        mosaic, at = self._mosaic(v, todo)
+        res = lsm_match(mosaic, cur, at, start[todo], half_size=hs, max_shift=3.0,
+                        initial_affine=_affine6(self._lin[v, todo]))
+        good = res.ok & (res.sigma0 < self.max_sigma0)
+        ok_idx = todo[good]
+        out[ok_idx] = res.points[good]
+        self._lin[v, ok_idx] = _linear(res.affine[good])
+        # Frame to frame where the reference failed (appearance changed): re-anchor there.
+        fail = todo[~good & tracked[todo]]
+        if fail.size:
+            r2 = lsm_match(prev, cur, pos[fail], start[fail], half_size=hs, max_shift=3.0)
+            g2 = r2.ok & (r2.sigma0 < self.max_sigma0)
+            out[fail[g2]] = r2.points[g2]
+            self._reanchor_next.setdefault(v, set()).update(fail[g2].tolist())
+        # Re-anchor where the accumulated shape strays from a similarity of scale ~1.
+        lin = self._lin[v, ok_idx].reshape(-1, 2, 2)
+        sv = np.linalg.svd(lin, compute_uv=False)
+        far = (np.abs(sv - 1).max(axis=1) > self.reanchor_scale)
+        self._reanchor_next.setdefault(v, set()).update(ok_idx[far].tolist())
         return out
 
-    def _reacquire(self, images, pixels, status, predicted) -> None:
-        c = self.rig.centre
-        _C, _N = status.shape
-        lost = ~np.all(np.isfinite(pixels), axis=-1) & np.all(np.isfinite(predicted), axis=-1)
-        if not lost.any():
-            return
-        proj = self.rig.project(predicted)  # (C, N, 2)
-        # Centre view first: LSM from the last patch seen there.
-        for v in [c] + self._sides:
-            for k in np.flatnonzero(lost[v]):
-                found = None
-                if v != c and np.all(np.isfinite(pixels[c, k])):
-                    found = self._spatial(images, v, pixels[c, k][None], proj[v, k][None],
-                                          self.half_size)[0]
-                elif (v, k) in self._last_patch:
-                    patch, at = self._last_patch[(v, k)]
-                    try:
-                        res = lsm_match(patch, images[v], at[None], proj[v, k][None],
-                                        half_size=self.half_size, max_shift=2 * self.half_size)
-                    except ValueError:
-                        continue
-                    if res.status[0] == LsmStatus.CONVERGED:
-                        found = res.points[0]
-                if found is not None and np.all(np.isfinite(found)):
-                    pixels[v, k] = found
-                    status[v, k] = TrackStatus.REACQUIRED
+    def _spatial(self, images, a, b, a_px, start_px, hs) -> np.ndarray:
+        """Spatial LSM view a -> view b; NaN where it fails or leaves the epipolar band."""
+        res = lsm_match(images[a], images[b], a_px, start_px, half_size=hs, max_shift=3.0)
+        out = np.where((res.ok & (res.sigma0 < self.max_sigma0))[:, None], res.points, np.nan)
+        ok = np.isfinite(out[:, 0])
+        if ok.any():
+            d = _epipolar_distance(self._F[(a, b)], a_px[ok], out[ok])
+            out[np.flatnonzero(ok)[d > self.epipolar_px]] = np.nan
+        return out
 
-    def _finish(self, images, pixels, status) -> TrackFrame:
-        _C, _N = status.shape
+    def _mosaic(self, v: int, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The reference crops of points ``idx`` in view v tiled into one image, and each
+        patch centre's position in it (one LSM call serves all points)."""
+        S = self._ref.shape[-1]
+        n = len(idx)
+        cols = max(1, int(np.ceil(np.sqrt(n))))
+        rows = int(np.ceil(n / cols))
+        mosaic = np.zeros((rows * S, cols * S), np.float32)
+        at = np.empty((n, 2))
+        for j, k in enumerate(idx):
+            r, q = divmod(j, cols)
+            mosaic[r * S:(r + 1) * S, q * S:(q + 1) * S] = self._ref[v, k]
+            at[j] = self._ref_at[v, k] + (q * S, r * S)
+        return mosaic, at
+
+    def _anchor(self, images, v: int, idx, pixels_v: np.ndarray) -> None:
+        """New reference patches for points ``idx`` of view v at their current positions."""
+        r = self._r
+        img = images[v]
+        H, W = img.shape
+        for k in idx:
+            x, y = pixels_v[k]
+            x0, y0 = round(x) - r, round(y) - r
+            if x0 < 0 or y0 < 0 or x0 + 2 * r + 1 > W or y0 + 2 * r + 1 > H:
+                self._ref_at[v, k] = np.nan
+                continue
+            self._ref[v, k] = img[y0:y0 + 2 * r + 1, x0:x0 + 2 * r + 1]
+            self._ref_at[v, k] = (x - x0, y - y0)
+            self._lin[v, k] = _IDENTITY
+
+    def _reacquire(self, images, pixels, status, points, pred3) -> np.ndarray:
+        """Views lost by points that the other views (or the skeleton) place: spatial LSM from
+        a view that sees the point, started at the prediction. Returns the indices changed."""
+        c = self.rig.centre
+        C = len(self.rig)
+        seen = np.isfinite(pixels[..., 0])
+        target = points.copy()
+        if pred3 is not None:
+            use = ~np.isfinite(target[:, 0]) & np.isfinite(pred3[:, 0])
+            target[use] = pred3[use]
+        changed = set()
+        for u in range(C):
+            want = np.flatnonzero(~seen[u] & np.isfinite(target[:, 0]) & seen.any(axis=0))
+            if not want.size:
+                continue
+            proj = self.rig.cameras[u].project(target[want])
+            W, H = self.rig.cameras[u].size
+            m = self._r + 2
+            inside = ((proj[:, 0] > m) & (proj[:, 0] < W - m) & (proj[:, 1] > m)
+                      & (proj[:, 1] < H - m))
+            want, proj = want[inside], proj[inside]
+            for a in [c] + [s for s in range(C) if s != c]:
+                if a == u or not want.size:
+                    continue
+                sel = seen[a, want]
+                if not sel.any():
+                    continue
+                ks = want[sel]
+                found = self._spatial(images, a, u, pixels[a, ks], proj[sel], self.half_size)
+                near = np.linalg.norm(found - proj[sel], axis=1) < self.reacquire_px
+                for k, p in zip(ks[near], found[near]):
+                    pixels[u, k] = p
+                    status[u, k] = TrackStatus.REACQUIRED
+                    changed.add(int(k))
+                want, proj = want[~sel], proj[~sel]
+        return np.array(sorted(changed), int)
+
+    def _triangulate(self, pixels, status) -> tuple[np.ndarray, np.ndarray]:
         points, residuals = self.rig.triangulate(pixels)
-        # Drop the worst view where the reprojection residual is too large, and re-triangulate.
-        bad = np.nanmax(np.where(np.isfinite(residuals), residuals, -1), axis=0) > self.max_residual_px
-        if bad.any():
-            worst = np.nanargmax(np.where(np.isfinite(residuals), residuals, -1), axis=0)
+        for _ in range(2):
+            res = np.where(np.isfinite(residuals), residuals, -1.0)
+            bad = res.max(axis=0) > self.max_residual_px
+            if not bad.any():
+                break
+            worst = res.argmax(axis=0)
             for k in np.flatnonzero(bad):
                 pixels[worst[k], k] = np.nan
                 status[worst[k], k] = TrackStatus.REJECTED
             points, residuals = self.rig.triangulate(pixels)
-        # Trajectory filters: velocity limit and per-part uniformity of the velocity field.
+        # In front of every camera that sees it.
+        for v, cam in enumerate(self.rig.cameras):
+            z = cam.to_camera(points)[:, 2]
+            behind = np.isfinite(z) & (z <= 0.1)
+            points[behind] = np.nan
+        return points, residuals
+
+    def _finish(self, images, pixels, status, pred3) -> TrackFrame:
+        C, N = status.shape
+        points, residuals = self._triangulate(pixels, status)
+        # Re-acquire lost views where the others (or the skeleton) place the point.
+        if self.index > 0 or pred3 is not None:
+            changed = self._reacquire(images, pixels, status, points, pred3)
+            if changed.size:
+                points, residuals = self._triangulate(pixels, status)
+        # Trajectory filters: velocity and acceleration limits, per-part velocity uniformity.
         if self._points is not None:
-            vel = (points - self._points) * self.fps
+            dt = (self._point_age + 1) / self.fps
+            vel = (points - self._points) / dt[:, None]
             speed = np.linalg.norm(vel, axis=1)
             reject = speed > self.max_speed
+            acc = np.linalg.norm(vel - self._point_vel, axis=1) / dt
+            reject |= np.isfinite(acc) & (acc > self.max_accel) & (self._point_age == 0)
             for part in np.unique(self.parts):
                 members = np.flatnonzero((self.parts == part) & np.isfinite(speed))
                 if members.size >= 3:
@@ -294,30 +474,42 @@ class Tracker:
                     reject[members[dev > self.cluster_tolerance + 3 * np.median(dev)]] = True
             if reject.any():
                 points[reject] = np.nan
-                status[:, reject] = np.where(status[:, reject] == TrackStatus.LOST,
-                                             TrackStatus.LOST, TrackStatus.REJECTED)
+                seen = np.isfinite(pixels[:, reject, 0])
+                st = status[:, reject]
+                st[seen] = TrackStatus.REJECTED
+                status[:, reject] = st
                 pixels[:, reject] = np.nan
+        else:
+            vel = np.full((N, 3), np.nan)
+        # State for the next frame.
         prev = self._pixels
-        self._velocity = (np.zeros_like(pixels) if prev is None
-                          else np.where(np.isfinite(pixels - prev), pixels - prev, 0.0))
-        self._images, self._pixels = images, pixels
-        self._points = np.where(np.isfinite(points), points,
-                                self._points if self._points is not None else np.nan)
-        self._remember_patches(images, pixels)
-        return TrackFrame(self.index, pixels.copy(), points, residuals, status.copy())
-
-    def _remember_patches(self, images, pixels) -> None:
-        r = 3 * self.half_size
-        H, W = images.shape[1:]
-        C, _N = pixels.shape[:2]
+        moved = np.isfinite(pixels[..., 0]) & np.isfinite(prev[..., 0])
+        self._velocity = np.where(moved[..., None], pixels - prev, self._velocity)
+        seen = np.isfinite(pixels[..., 0])
+        self._last = np.where(seen[..., None], pixels, self._last)
+        self._lost_for = np.where(seen, 0, self._lost_for + 1)
+        fresh = ((status == TrackStatus.REACQUIRED) & seen) | (seen & ~np.isfinite(prev[..., 0]))
+        if self.index > 0:
+            status[fresh] = TrackStatus.REACQUIRED  # a lost view found again (also by coasting)
+        reanchor = self._reanchor_next
         for v in range(C):
-            for k in np.flatnonzero(np.all(np.isfinite(pixels[v]), axis=-1)):
-                x, y = pixels[v, k]
-                x0, y0 = int(x) - r, int(y) - r
-                if x0 < 0 or y0 < 0 or x0 + 2 * r + 1 > W or y0 + 2 * r + 1 > H:
-                    continue
-                patch = images[v, y0:y0 + 2 * r + 1, x0:x0 + 2 * r + 1].copy()
-                self._last_patch[(v, k)] = (patch, np.array([x - x0, y - y0]))
+            idx = set(np.flatnonzero(fresh[v]).tolist()) | {k for k in reanchor.get(v, ())
+                                                           if seen[v, k]}
+            if self.index == 0:
+                continue  # start() anchored them
+            self._anchor(images, v, sorted(idx), pixels[v])
+        self._reanchor_next = {}
+        good = np.isfinite(points[:, 0])
+        if self._points is None:
+            self._points = points.copy()
+        else:
+            upd = good & np.isfinite(self._points[:, 0])
+            self._point_vel = np.where(upd[:, None], vel, np.where(good[:, None], np.nan,
+                                                                   self._point_vel))
+            self._points = np.where(good[:, None], points, self._points)
+        self._point_age = np.where(good, 0, self._point_age + 1)
+        self._images, self._pixels = images, pixels
+        return TrackFrame(self.index, pixels.copy(), points, residuals, status.copy())
 
     def _check(self, images: np.ndarray) -> np.ndarray:
         images = np.asarray(images)

@@ -1,4 +1,4 @@
-"""The ``bapcast`` command line: demo, encode, decode, synth, calibrate, rig, bench.
+"""The ``bapcast`` command line: demo, encode, decode, synth, calibrate, track, rig, bench.
 
 The encoder and decoder packages are imported lazily inside their subcommands, so neither side
 imports the other; this module is the only place that knows both.
@@ -147,6 +147,17 @@ def _parser() -> argparse.ArgumentParser:
 
     calibrate_command.add_arguments(p)
 
+    p = sub.add_parser("track", help="track key points in 3-D and write the trajectories",
+                       description="Run the spatio-temporal LSM tracker (with the skeleton fit "
+                                   "predicting lost points) over the studio or three views and "
+                                   "write OUT.csv and OUT.npz: point, part, frame, xyz, status, "
+                                   "per-view residuals and pixels.")
+    p.add_argument("--config", help="TOML file with an [encoder] table")
+    from encoder import track as track_command
+
+    track_command.add_arguments(p)
+    _add_studio(p)
+
     p = sub.add_parser("rig", help="show or convert rig files (bapcast, Anipose, OpenCV, Qualisys)",
                        description="Read a rig file of any supported format and print it, or "
                                    "convert it (bapcast TOML and Anipose calibration.toml out).")
@@ -268,6 +279,13 @@ def cmd_calibrate(args) -> int:
     from encoder.calibration import command
 
     return command.run(args, Progress)
+
+
+def cmd_track(args) -> int:
+    from encoder import track
+
+    s = _encoder_settings(args, load_toml(args.config).get("encoder", {}))
+    return track.run(args, Progress, s)
 
 
 def cmd_rig(args) -> int:
@@ -393,7 +411,7 @@ def cmd_demo(args) -> int:
 
 
 COMMANDS = {"demo": cmd_demo, "encode": cmd_encode, "decode": cmd_decode, "synth": cmd_synth,
-            "calibrate": cmd_calibrate, "rig": cmd_rig, "bench": cmd_bench}
+            "calibrate": cmd_calibrate, "rig": cmd_rig, "bench": cmd_bench, "track": cmd_track}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -5,12 +5,11 @@ import pytest
 
 from encoder.fit import PoseFitter, estimate_body, model_points
 from encoder.service import MotionPipeline
-from encoder.studio import StudioConfig, render_sequence
 
 
 @pytest.fixture(scope="module")
-def seq():
-    return render_sequence(StudioConfig(frames=16))
+def seq(studio16):
+    return studio16
 
 
 def test_studio_truth_is_consistent(seq):

@@ -1,0 +1,112 @@
+"""Tracking: LSM precision and speed, the tracker on the studio, throughput, real video.
+
+Targets (issue 4):
+
+- LSM precision on warped noisy patches (studio texture and a real image crop): RMS shift error
+  <= 0.03 px and no worse than cv2.findTransformECC; LSM >= 5x faster than ECC per match
+  (:mod:`benchmarks.tracking_lsm`);
+- the tracker on the studio driven by 07_01.bvh (25 fps, 640x480, three views, >= 40 key
+  points): >= 95 % of (point, frame) pairs visible in two or more views tracked, 3-D RMS error
+  of tracked points <= 3 mm, none further than 20 mm from the truth;
+- throughput of the whole encoder path after capture (tracking, triangulation, filtering, fit,
+  coding) >= 100 frame triplets/s, printed beside cv2.calcOpticalFlowPyrLK doing the temporal
+  step alone on the same frames;
+- real video (Pose2Sim demo): temporal LSM keeps >= 80 % of 30 points on the person through the
+  100 frames; spatial matching cam01 -> cam02 reported (:mod:`benchmarks.tracking_real`).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+from benchmarks.common import BenchReport, data_dir
+
+DESCRIPTION = "LSM vs ECC, the tracker vs the studio truth, throughput vs pyramidal LK, real video"
+
+log = logging.getLogger(__name__)
+
+
+def run(args) -> BenchReport:
+    from benchmarks.tracking_lsm import run_lsm
+    from benchmarks.tracking_real import run_real
+
+    rep = BenchReport("tracking")
+    run_lsm(rep, seed=args.seed, quick=args.quick)
+    _studio(rep, args)
+    run_real(rep, quick=args.quick)
+    if args.quick:
+        rep.notes.append("--quick: shorter sequences and fewer patches; targets are for the "
+                         "full run")
+    return rep
+
+
+def _studio(rep: BenchReport, args) -> None:
+    import cv2
+
+    from encoder.service import MotionPipeline
+    from encoder.studio import StudioConfig, load_or_render
+    from protocol.codec import BapEncoder
+    from shared.cli import default_cache_dir
+
+    bvh = args.bvh
+    if bvh is None:
+        data = data_dir()
+        cand = data / "mocap" / "07_01.bvh" if data else None
+        if cand is not None and cand.exists():
+            bvh = str(cand)
+        else:
+            rep.notes.append("../shared/data/mocap/07_01.bvh missing: the studio runs the "
+                             "procedural gait instead")
+    frames = 24 if args.quick else 75
+    cfg = StudioConfig(frames=frames, bvh=bvh, seed=args.seed)
+    seq = load_or_render(cfg, default_cache_dir())
+    kf = seq.keypoint_file()
+    kp = np.array([[p["x"], p["y"]] for p in kf["points"]])
+    ids = np.array([p["id"] for p in kf["points"]])
+    parts = [p["part"] for p in kf["points"]]
+    T = len(seq.images)
+    window = 10
+    pipe = MotionPipeline(seq.rig, kp, parts, fps=cfg.fps, window=window)
+    coder = BapEncoder(quant=2)
+    tracks, times = [], []
+    for i in range(T):
+        t0 = time.perf_counter()
+        for index, values, mask in pipe.process(i, seq.images[i]):
+            coder.encode_values(values, mask, int(index * 1e6 / cfg.fps))
+        times.append(time.perf_counter() - t0)
+        tracks.append(pipe.last_track)
+    P = np.stack([t.points for t in tracks])
+    truth = seq.points[:, ids]
+    eligible = seq.visible[:, :, ids].sum(axis=1) >= 2
+    tracked = np.isfinite(P[..., 0])
+    err = np.linalg.norm(P - truth, axis=-1) * 1000
+    e = err[tracked]
+    rep.target("studio_keypoints", len(ids), "points", ">= 40")
+    rep.target("studio_tracked_fraction", (tracked & eligible).sum() / max(eligible.sum(), 1),
+               "", ">= 0.95")
+    rep.target("studio_rms_3d_err", float(np.sqrt(np.mean(e ** 2))) if e.size else None, "mm",
+               "<= 3")
+    rep.target("studio_max_3d_err", float(e.max()) if e.size else None, "mm", "<= 20")
+    rep.measure("studio_median_3d_err", float(np.median(e)) if e.size else None, "mm")
+    rep.measure("studio_frames", T, "frames")
+    # Steady state: after the body estimate of the first `window` frames (a one-off).
+    steady = np.array(times[window + 1:])
+    rep.target("pipeline_throughput", 1.0 / steady.mean() if steady.size else None,
+               "triplets/s", ">= 100")
+    rep.measure("pipeline_body_estimate", times[window - 1], "s")
+    # Baseline: pyramidal Lucas-Kanade doing the temporal step alone, three views.
+    pts = [seq.projections[0, c, ids].astype(np.float32).reshape(-1, 1, 2) for c in range(3)]
+    t0 = time.perf_counter()
+    for i in range(1, T):
+        for c in range(3):
+            nxt, _st, _err = cv2.calcOpticalFlowPyrLK(seq.images[i - 1, c], seq.images[i, c],
+                                                     pts[c], None, winSize=(15, 15), maxLevel=3)
+            pts[c] = nxt
+    rep.measure("pyrlk_temporal_only_throughput", (T - 1) / (time.perf_counter() - t0),
+                "triplets/s")
+    rep.extra["studio"] = {"bvh": bvh, "frames": T, "keypoints": int(len(ids)),
+                           "tracked_per_frame": tracked.sum(axis=1).tolist(),
+                           "eligible_per_frame": eligible.sum(axis=1).tolist()}

@@ -1,0 +1,105 @@
+"""The spatio-temporal tracker against the studio's truth: initial matching, tracking,
+occlusion and re-acquisition, trajectories on disk, bad input."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+
+from encoder.track import Trajectories, track_sequence
+from encoder.tracker import Tracker, TrackStatus
+
+
+def _keypoints(seq):
+    kf = seq.keypoint_file()
+    kp = np.array([[p["x"], p["y"]] for p in kf["points"]])
+    ids = np.array([p["id"] for p in kf["points"]])
+    return kp, ids, [p["part"] for p in kf["points"]]
+
+
+def test_first_frame_correspondences_match_the_truth(studio16):
+    seq = studio16
+    kp, ids, parts = _keypoints(seq)
+    frame = Tracker(seq.rig, kp, parts).start(seq.images[0])
+    seen2 = np.isfinite(frame.pixels[..., 0]).sum(axis=0) >= 2
+    assert seen2.mean() > 0.8
+    px_err = np.linalg.norm(frame.pixels - seq.projections[0][:, ids], axis=-1)
+    assert np.nanmedian(px_err) < 0.3
+    err = np.linalg.norm(frame.points - seq.points[0, ids], axis=1)
+    assert np.nanmedian(err) < 0.01  # 1 cm
+    assert np.nanmax(err) < 0.05  # and no gross mismatch
+
+
+def test_tracking_follows_the_truth(studio16):
+    seq = studio16
+    kp, ids, parts = _keypoints(seq)
+    tr = Tracker(seq.rig, kp, parts)
+    frames = [tr.start(seq.images[0])] + [tr.step(seq.images[i]) for i in range(1, 12)]
+    P = np.stack([f.points for f in frames])
+    eligible = seq.visible[:12, :, ids].sum(axis=1) >= 2
+    tracked = np.isfinite(P[..., 0])
+    assert (tracked & eligible).sum() / eligible.sum() > 0.5
+    err = np.linalg.norm(P - seq.points[:12, ids], axis=-1)[tracked]
+    assert np.median(err) < 0.015
+    assert frames[5].tracked.sum() == tracked[5].sum()
+
+
+def test_occluded_view_is_lost_then_reacquired(studio16):
+    seq = studio16
+    kp, ids, parts = _keypoints(seq)
+    tr = Tracker(seq.rig, kp, parts)
+    tr.start(seq.images[0])
+    for i in range(1, 4):
+        tr.step(seq.images[i])
+    before = tr.step(seq.images[4])
+    alive = np.flatnonzero(np.isfinite(before.pixels[:, :, 0]).all(axis=0))
+    assert alive.size >= 5
+    # The right camera is blinded (a uniform grey frame) for two frames.
+    for i in (5, 6):
+        imgs = seq.images[i].copy()
+        imgs[2] = 128
+        f = tr.step(imgs)
+        assert np.all(f.status[2, alive] != TrackStatus.OK)
+        # Still triangulated from left and centre.
+        assert np.isfinite(f.points[alive, 0]).mean() > 0.6
+    back = tr.step(seq.images[7])
+    re = alive[back.status[2, alive] == TrackStatus.REACQUIRED]
+    assert re.size >= 0.5 * alive.size
+    err = np.linalg.norm(back.pixels[2, re] - seq.projections[7, 2, ids[re]], axis=1)
+    assert np.median(err) < 0.5
+
+
+def test_trajectories_written_as_csv_and_npz(studio16, tmp_path):
+    seq = studio16
+    kp, _ids, parts = _keypoints(seq)
+    traj = track_sequence(seq.images[:6], seq.rig, kp, parts, fit=False)
+    csv_path, npz = traj.save(tmp_path / "run")
+    rows = list(csv.DictReader(csv_path.open()))
+    assert len(rows) == 6 * len(kp)
+    r = next(r for r in rows if r["status"] == "tracked")
+    t, k = int(r["frame"]), int(r["point"])
+    assert float(r["x"]) == pytest.approx(traj.points[t, k, 0], abs=1e-6)
+    assert r["part"] == parts[k] and "residual_centre" in r
+    with np.load(npz) as z:
+        assert z["points"].shape == (6, len(kp), 3) and z["status"].shape == (6, 3, len(kp))
+        assert list(z["views"]) == list(seq.rig.names)
+    assert isinstance(traj, Trajectories)
+
+
+def test_bad_input(studio16):
+    seq = studio16
+    kp, _ids, parts = _keypoints(seq)
+    with pytest.raises(ValueError, match="keypoints"):
+        Tracker(seq.rig, kp[:, :1], parts)
+    with pytest.raises(ValueError, match="parts"):
+        Tracker(seq.rig, kp, parts[:-1])
+    tr = Tracker(seq.rig, kp, parts)
+    with pytest.raises(RuntimeError, match="before"):
+        tr.step(seq.images[1])
+    with pytest.raises(ValueError, match="images"):
+        tr.start(seq.images[0, :2])
+    tr.start(seq.images[0])
+    with pytest.raises(ValueError, match="predicted_points"):
+        tr.step(seq.images[1], predicted_points=np.zeros((2, 3)))
