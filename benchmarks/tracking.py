@@ -107,6 +107,6 @@ def _studio(rep: BenchReport, args) -> None:
             pts[c] = nxt
     rep.measure("pyrlk_temporal_only_throughput", (T - 1) / (time.perf_counter() - t0),
                 "triplets/s")
-    rep.extra["studio"] = {"bvh": bvh, "frames": T, "keypoints": int(len(ids)),
+    rep.extra["studio"] = {"bvh": bvh, "frames": T, "keypoints": len(ids),
                            "tracked_per_frame": tracked.sum(axis=1).tolist(),
                            "eligible_per_frame": eligible.sum(axis=1).tolist()}

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from encoder.lsm import LsmStatus, lsm_match
+from encoder.lsm import lsm_match
 from encoder.matching import fundamental_from_projections, match_three_views, ncc_along_epipolar
 from shared.camera import Rig
 
