@@ -33,8 +33,10 @@ from shared.skeleton import (
 
 log = logging.getLogger(__name__)
 
-STUDIO_VERSION = 4  # 2: OpenCV pixel centres; 3: the played part of a clip is centred;
-# 4: key points whose matching window lies on the body, 4 per segment
+# Cache version. 2: OpenCV pixel centres; 3: the played part of a clip is centred; 4: key points
+# whose matching window lies on the body, 4 per segment; 5: rendered 2x supersampled; 6: quota
+# by segment area, only points whose window lies on the body.
+STUDIO_VERSION = 6
 VIEW_NAMES = ("left", "centre", "right")
 
 
@@ -52,6 +54,7 @@ class StudioConfig:
     camera_height: float = 1.0
     subject_scale: float = 1.0  # body size relative to the 1.75 m H-Anim default
     points_per_segment: int = 4
+    supersample: int = 2  # render at 2x and average down (a camera integrates over its pixels)
     seed: int = 0
     bvh: str | None = None
     gait: GaitParams = field(default_factory=GaitParams)
@@ -59,6 +62,8 @@ class StudioConfig:
     def __post_init__(self) -> None:
         if self.frames < 2:
             raise ValueError(f"frames must be at least 2, got {self.frames}")
+        if not 1 <= self.supersample <= 4:
+            raise ValueError(f"supersample must be 1..4, got {self.supersample}")
         for name in ("fps", "focal", "baseline", "distance", "subject_scale"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
@@ -147,7 +152,9 @@ def motion_values(cfg: StudioConfig) -> np.ndarray:
 def render_sequence(cfg: StudioConfig = StudioConfig(),
                     progress: Callable[[int, int], None] | None = None) -> StudioSequence:
     """Render a studio sequence and its truth; ``progress(done, total)`` is called per frame."""
-    from shared.render import Renderer, to_grey
+    import cv2
+
+    from shared.render import Renderer, supersampled, to_grey
 
     rig = make_rig(cfg)
     centres = DEFAULT_CENTRES * cfg.subject_scale
@@ -166,16 +173,22 @@ def render_sequence(cfg: StudioConfig = StudioConfig(),
     verts = np.empty((T,) + body.vertices.shape)
     point_vertices = None
     vis_all = []
-    with Renderer(W, H, tex, background_textures=(floor, wall)) as renderer:
+    S = cfg.supersample
+    hi_cams = [supersampled(cam, S) for cam in rig.cameras]
+    with Renderer(W * S, H * S, tex, background_textures=(floor, wall)) as renderer:
         for i in range(T):
             v = skin(body, pos[i], glob[i])
             verts[i] = v
             normals = vertex_normals(v, body.faces, body.merge)
             renderer.set_body(v, body.faces, body.uv, normals)
             depths = []
-            for c, cam in enumerate(rig.cameras):
+            for c, cam in enumerate(hi_cams):
                 colour, depth = renderer.render(cam)
-                images[i, c] = to_grey(colour)
+                grey = to_grey(colour)
+                if S > 1:
+                    grey = cv2.resize(grey, (W, H), interpolation=cv2.INTER_AREA)
+                    depth = depth[S // 2::S, S // 2::S]
+                images[i, c] = grey
                 depths.append(depth)
             if i == 0:
                 depths0 = depths
@@ -230,8 +243,10 @@ def _window_on_body(cam, points: np.ndarray, depth: np.ndarray, half: int,
 
 def _choose_points(body: BodyMesh, verts: np.ndarray, normals: np.ndarray, rig: Rig,
                    depths, images0: np.ndarray, per_segment: int, rng) -> np.ndarray:
-    """Vertex indices of the key points: per segment, rigidly attached surface points, facing
-    the centre camera and seen by all views where possible, well textured, spread apart."""
+    """Vertex indices of the key points: per segment (as many as its area warrants), rigidly
+    attached surface points facing the centre camera whose matching window lies on the body,
+    seen by all views where possible, well textured, spread apart. Segments too thin for a
+    window (hands, often forearms) may get none."""
     import cv2
 
     centre = rig.cameras[rig.centre]
@@ -244,13 +259,31 @@ def _choose_points(body: BodyMesh, verts: np.ndarray, normals: np.ndarray, rig: 
     facing = np.einsum("ij,ij->i", normals, view_dir)
     chosen = []
     margin = 12
+    half = 7  # the tracker's LSM window half size
+    # Quota per segment from its surface area (the torso holds more points than a hand).
+    tri = verts[body.faces]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    seg_area = np.array([area[body.segment[body.faces[:, 0]] == s].sum()
+                         for s in range(len(body.segments))])
+    quota = np.clip(np.round(per_segment * np.sqrt(seg_area / np.median(seg_area))), 1,
+                    2 * per_segment).astype(int)
     for s in range(len(body.segments)):
         cand = np.flatnonzero((body.segment == s) & rigid & (facing > 0.35))
         if cand.size == 0:
-            cand = np.flatnonzero((body.segment == s) & rigid)
+            continue
         vis = np.all(np.stack([_visible(cam, verts[cand], d) for cam, d in
                                zip(rig.cameras, depths)]), axis=0)
         uv = centre.project(verts[cand])
+        # A careful picker clicks points whose matching window lies on the body in the centre
+        # view and at least one side view (a window straddling the silhouette sees the
+        # background move differently): the others are not trackable to sub-pixel precision.
+        cover = np.stack([_window_on_body(cam, verts[cand], d, half)
+                          for cam, d in zip(rig.cameras, depths)])
+        others = np.delete(cover, rig.centre, axis=0).max(axis=0)
+        keep = (cover[rig.centre] >= 0.98) & (others >= 0.98)
+        cand, vis, uv = cand[keep], vis[keep], uv[keep]
+        if cand.size == 0:
+            continue
         inside = ((uv[:, 0] > margin) & (uv[:, 0] < centre.size[0] - margin) &
                   (uv[:, 1] > margin) & (uv[:, 1] < centre.size[1] - margin))
         score = np.zeros(len(cand))
@@ -258,15 +291,12 @@ def _choose_points(body: BodyMesh, verts: np.ndarray, normals: np.ndarray, rig: 
         iu = np.clip(np.round(uv[:, 0]).astype(int), 0, centre.size[0] - 1)
         iv = np.clip(np.round(uv[:, 1]).astype(int), 0, centre.size[1] - 1)
         score[ok] = corner[iv[ok], iu[ok]]
-        # A careful picker clicks points whose matching window lies on the body in every view
-        # (a window straddling the silhouette sees the background move differently).
-        cover = np.min(np.stack([_window_on_body(cam, verts[cand], d, margin // 2)
-                                 for cam, d in zip(rig.cameras, depths)]), axis=0)
-        score = (score * (1 + 2 * vis) * (0.05 + cover ** 4) + 1e-9 * rng.random(len(cand)))
+        score = score * (1 + 2 * vis) + 1e-9 * rng.random(len(cand))
+        per_segment_here = quota[s]
         order = np.argsort(-score)
         picked: list[int] = []
         for idx in order:
-            if len(picked) == per_segment:
+            if len(picked) == per_segment_here:
                 break
             if picked and np.min(np.linalg.norm(uv[picked] - uv[idx], axis=1)) < 10:
                 continue

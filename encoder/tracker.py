@@ -116,6 +116,26 @@ def ncc_search(template: np.ndarray, search: np.ndarray, template_pts: np.ndarra
     return out
 
 
+def _coarse_flow(prev: np.ndarray, cur: np.ndarray, pts: np.ndarray, pred: np.ndarray,
+                 half_size: int, max_fb: float = 1.0) -> np.ndarray:
+    """Coarse temporal start (N, 2) by pyramidal Lucas-Kanade from the prediction, kept where
+    the forward-backward error is below ``max_fb`` px; NaN elsewhere. (LSM's pull-in range is a
+    few pixels; a swinging foot moves 30 px between frames at 25 fps.)"""
+    p0 = np.ascontiguousarray(pts, np.float32).reshape(-1, 1, 2)
+    p1 = np.ascontiguousarray(pred, np.float32).reshape(-1, 1, 2)
+    win = (2 * half_size + 1, 2 * half_size + 1)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03)
+    fwd, st, _ = cv2.calcOpticalFlowPyrLK(prev, cur, p0, p1.copy(), winSize=win, maxLevel=3,
+                                          criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+    back, st2, _ = cv2.calcOpticalFlowPyrLK(cur, prev, fwd, p0.copy(), winSize=win, maxLevel=3,
+                                            criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+    ok = (st.ravel() == 1) & (st2.ravel() == 1) & (
+        np.linalg.norm((back - p0).reshape(-1, 2), axis=1) < max_fb)
+    out = fwd.reshape(-1, 2).astype(float)
+    out[~ok] = np.nan
+    return out
+
+
 _IDENTITY = np.array([1.0, 0.0, 0.0, 1.0])  # (a1, a2, b1, b2)
 
 
@@ -165,6 +185,13 @@ class Tracker:
         Largest distance of a re-acquired view from where the other views predict it.
     coast_frames : int
         Frames a lost view keeps being searched for from its last motion.
+    max_sigma0 : float
+        Largest LSM sigma0 (grey levels) of an accepted match: a patch that no longer looks
+        like its reference (an arm passing in front) is lost, not followed.
+    fallback : bool
+        Where the reference match fails, accept a frame-to-frame match and re-anchor there.
+        Off by default: measured on the studio (07_01.bvh, 50 frames) it mostly followed
+        occluders (3-D RMS 31 mm, worst 169 mm; off: 15 mm, worst 91 mm, same tracked share).
     """
 
     def __init__(self, rig: Rig, keypoints: np.ndarray, parts, *, fps: float = 25.0,
@@ -172,7 +199,8 @@ class Tracker:
                  max_residual_px: float = 1.0, max_speed: float = 8.0,
                  max_accel: float = 250.0, cluster_tolerance: float = 1.5,
                  search_radius: int = 14, reacquire_px: float = 1.0, coast_frames: int = 12,
-                 reanchor_scale: float = 0.15, max_sigma0: float = 25.0) -> None:
+                 reanchor_scale: float = 0.15, max_sigma0: float = 15.0,
+                 fallback: bool = False) -> None:
         keypoints = np.asarray(keypoints, dtype=float)
         if keypoints.ndim != 2 or keypoints.shape[1] != 2:
             raise ValueError(f"keypoints must have shape (N, 2), got {keypoints.shape}")
@@ -198,6 +226,7 @@ class Tracker:
         self.coast_frames = coast_frames
         self.reanchor_scale = reanchor_scale
         self.max_sigma0 = max_sigma0
+        self.fallback = fallback
         c = rig.centre
         self._sides = [v for v in range(len(rig)) if v != c]
         self._F = {(a, b): fundamental_from_projections(rig.cameras[a].P, rig.cameras[b].P)
@@ -312,17 +341,22 @@ class Tracker:
         tracked = np.isfinite(pos[:, 0])
         coast = (~tracked & np.isfinite(self._last[v, :, 0]) & np.isfinite(self._ref_at[v, :, 0])
                  & (self._lost_for[v] < self.coast_frames))
+        if pred3 is not None:  # the skeleton says where to look, however long it has been lost
+            coast |= ~tracked & np.isfinite(self._ref_at[v, :, 0]) & np.isfinite(pred3[:, 0])
         out = np.full((len(pos), 2), np.nan)
         start = np.full((len(pos), 2), np.nan)
         idx_t = np.flatnonzero(tracked)
         if idx_t.size:
             pred = pos[idx_t] + self._velocity[v, idx_t]
-            start[idx_t] = ncc_search(prev, cur, pos[idx_t], pred, half_size=hs,
-                                      radius=self.search_radius)
+            start[idx_t] = _coarse_flow(prev, cur, pos[idx_t], pred, hs)
+            miss = np.flatnonzero(~np.isfinite(start[idx_t, 0]))
+            if miss.size:  # where the pyramid fails, NCC over a wide window
+                start[idx_t[miss]] = ncc_search(prev, cur, pos[idx_t[miss]], pred[miss],
+                                                half_size=hs, radius=2 * self.search_radius)
         idx_c = np.flatnonzero(coast)
         if idx_c.size:
-            guess = self._last[v, idx_c] + self._velocity[v, idx_c] * (self._lost_for[v, idx_c]
-                                                                       + 1)[:, None]
+            guess = self._last[v, idx_c] + self._velocity[v, idx_c] * (
+                np.minimum(self._lost_for[v, idx_c], self.coast_frames) + 1)[:, None]
             if pred3 is not None:
                 proj = self.rig.cameras[v].project(pred3[idx_c])
                 guess = np.where(np.isfinite(proj), proj, guess)
@@ -341,7 +375,7 @@ class Tracker:
         out[ok_idx] = res.points[good]
         self._lin[v, ok_idx] = _linear(res.affine[good])
         # Frame to frame where the reference failed (appearance changed): re-anchor there.
-        fail = todo[~good & tracked[todo]]
+        fail = todo[~good & tracked[todo]] if self.fallback else todo[:0]
         if fail.size:
             r2 = lsm_match(prev, cur, pos[fail], start[fail], half_size=hs, max_shift=3.0)
             g2 = r2.ok & (r2.sigma0 < self.max_sigma0)

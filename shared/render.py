@@ -225,6 +225,20 @@ def _rot_towards(direction: np.ndarray) -> np.ndarray:
     return np.stack([x, y, z], axis=1)
 
 
+def supersampled(camera: Camera, factor: int) -> Camera:
+    """The camera rendering ``factor`` x the image size such that averaging each
+    ``factor x factor`` block (``cv2.resize(..., INTER_AREA)``) gives ``camera``'s image:
+    ``K' = diag(f, f, 1) K`` with the principal point at ``f * c + (f - 1) / 2`` (pixel centres
+    at integers, as in OpenCV)."""
+    f = int(factor)
+    K = camera.K.copy()
+    K[:2, :] *= f
+    K[0, 2] = f * camera.K[0, 2] + (f - 1) / 2
+    K[1, 2] = f * camera.K[1, 2] + (f - 1) / 2
+    w, h = camera.size
+    return Camera(camera.name, K, camera.dist, camera.R, camera.t, (w * f, h * f))
+
+
 def to_grey(colour: np.ndarray) -> np.ndarray:
     """Grey-level image (H, W) uint8 of a colour render (ITU-R BT.601 weights)."""
     import cv2
