@@ -35,8 +35,9 @@ log = logging.getLogger(__name__)
 
 # Cache version. 2: OpenCV pixel centres; 3: the played part of a clip is centred; 4: key points
 # whose matching window lies on the body, 4 per segment; 5: rendered 2x supersampled; 6: quota
-# by segment area, only points whose window lies on the body.
-STUDIO_VERSION = 6
+# by segment area, only points whose window lies on the body; 7: at most two best-covered
+# points on segments too thin for a window.
+STUDIO_VERSION = 7
 VIEW_NAMES = ("left", "centre", "right")
 
 
@@ -246,7 +247,7 @@ def _choose_points(body: BodyMesh, verts: np.ndarray, normals: np.ndarray, rig: 
     """Vertex indices of the key points: per segment (as many as its area warrants), rigidly
     attached surface points facing the centre camera whose matching window lies on the body,
     seen by all views where possible, well textured, spread apart. Segments too thin for a
-    window (hands, often forearms) may get none."""
+    window (hands, often forearms) get at most two, the best covered."""
     import cv2
 
     centre = rig.cameras[rig.centre]
@@ -281,9 +282,14 @@ def _choose_points(body: BodyMesh, verts: np.ndarray, normals: np.ndarray, rig: 
                           for cam, d in zip(rig.cameras, depths)])
         others = np.delete(cover, rig.centre, axis=0).max(axis=0)
         keep = (cover[rig.centre] >= 0.98) & (others >= 0.98)
+        per_segment_here = quota[s]
+        if not keep.any():
+            # Too thin for a window on the body (a hand, a forearm): the best-covered points,
+            # fewer of them, so every segment still carries points for the fit.
+            keep = np.minimum(cover[rig.centre], others) >= 0.9 * np.minimum(
+                cover[rig.centre], others).max()
+            per_segment_here = min(per_segment_here, 2)
         cand, vis, uv = cand[keep], vis[keep], uv[keep]
-        if cand.size == 0:
-            continue
         inside = ((uv[:, 0] > margin) & (uv[:, 0] < centre.size[0] - margin) &
                   (uv[:, 1] > margin) & (uv[:, 1] < centre.size[1] - margin))
         score = np.zeros(len(cand))
@@ -292,7 +298,6 @@ def _choose_points(body: BodyMesh, verts: np.ndarray, normals: np.ndarray, rig: 
         iv = np.clip(np.round(uv[:, 1]).astype(int), 0, centre.size[1] - 1)
         score[ok] = corner[iv[ok], iu[ok]]
         score = score * (1 + 2 * vis) + 1e-9 * rng.random(len(cand))
-        per_segment_here = quota[s]
         order = np.argsort(-score)
         picked: list[int] = []
         for idx in order:

@@ -1,4 +1,5 @@
-"""The ``bapcast`` command line: demo, encode, decode, synth, calibrate, track, rig, bench.
+"""The ``bapcast`` command line: demo, encode, decode, synth, calibrate, pick, track, rig,
+bench.
 
 The encoder and decoder packages are imported lazily inside their subcommands, so neither side
 imports the other; this module is the only place that knows both.
@@ -147,6 +148,15 @@ def _parser() -> argparse.ArgumentParser:
 
     calibrate_command.add_arguments(p)
 
+    p = sub.add_parser("pick", help="click the key points of a centre-view frame in a browser",
+                       description="Serve one frame of the centre camera on a local page: click "
+                                   "the key points, name each one's body part; Save writes the "
+                                   "key-point file that `encode --keypoints` reads. Done or "
+                                   "Ctrl-C stops.")
+    from encoder import pick as pick_command
+
+    pick_command.add_arguments(p)
+
     p = sub.add_parser("track", help="track key points in 3-D and write the trajectories",
                        description="Run the spatio-temporal LSM tracker (with the skeleton fit "
                                    "predicting lost points) over the studio or three views and "
@@ -281,6 +291,12 @@ def cmd_calibrate(args) -> int:
     return command.run(args, Progress)
 
 
+def cmd_pick(args) -> int:
+    from encoder import pick
+
+    return pick.run(args)
+
+
 def cmd_track(args) -> int:
     from encoder import track
 
@@ -411,7 +427,8 @@ def cmd_demo(args) -> int:
 
 
 COMMANDS = {"demo": cmd_demo, "encode": cmd_encode, "decode": cmd_decode, "synth": cmd_synth,
-            "calibrate": cmd_calibrate, "rig": cmd_rig, "bench": cmd_bench, "track": cmd_track}
+            "calibrate": cmd_calibrate, "rig": cmd_rig, "bench": cmd_bench, "track": cmd_track,
+            "pick": cmd_pick}
 
 
 def main(argv: list[str] | None = None) -> int:
