@@ -60,7 +60,7 @@ def _studio(rep: BenchReport, args) -> None:
         else:
             rep.notes.append("../shared/data/mocap/07_01.bvh missing: the studio runs the "
                              "procedural gait instead")
-    frames = 24 if args.quick else 75
+    frames = 24 if args.quick else 50  # 2 s: the walk stays in all three views
     cfg = StudioConfig(frames=frames, bvh=bvh, seed=args.seed)
     seq = load_or_render(cfg, default_cache_dir())
     kf = seq.keypoint_file()

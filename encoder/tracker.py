@@ -246,6 +246,8 @@ class Tracker:
         self._point_vel = np.full((N, 3), np.nan)
         self._point_age = np.zeros(N, int)  # frames since the 3-D position was last updated
         self._reanchor_next: dict[int, set] = {}  # view -> points to re-anchor after this frame
+        self._history: list[np.ndarray] = []  # 3-D points of recent frames (cluster motion)
+        self.history_frames = 50
         self.index = -1
 
     # -- first frame ---------------------------------------------------------------------------
@@ -435,9 +437,8 @@ class Tracker:
         C = len(self.rig)
         seen = np.isfinite(pixels[..., 0])
         target = points.copy()
-        if pred3 is not None:
-            use = ~np.isfinite(target[:, 0]) & np.isfinite(pred3[:, 0])
-            target[use] = pred3[use]
+        use = ~np.isfinite(target[:, 0]) & np.isfinite(pred3[:, 0])
+        target[use] = pred3[use]
         changed = set()
         for u in range(C):
             want = np.flatnonzero(~seen[u] & np.isfinite(target[:, 0]) & seen.any(axis=0))
@@ -465,6 +466,67 @@ class Tracker:
                 want, proj = want[~sel], proj[~sel]
         return np.array(sorted(changed), int)
 
+    def _cluster_targets(self, points: np.ndarray) -> np.ndarray:
+        """Where points without a 3-D position now should be (N, 3), NaN where unknown: the
+        rigid motion of their body part (the paper's surfaces), fitted by Kabsch to the part's
+        points tracked both when the lost point was last seen and now, applied to it."""
+        N = len(points)
+        out = np.full((N, 3), np.nan)
+        if not self._history:
+            return out
+        hist = np.stack(self._history)  # (t, N, 3), the frames before this one
+        now_ok = np.isfinite(points[:, 0])
+        for k in np.flatnonzero(~now_ok):
+            seen_at = np.flatnonzero(np.isfinite(hist[:, k, 0]))
+            if not seen_at.size:
+                continue
+            t = seen_at[-1]
+            mates = np.flatnonzero((self.parts == self.parts[k]) & now_ok
+                                   & np.isfinite(hist[t, :, 0]))
+            if mates.size < 3:
+                continue
+            a, b = hist[t, mates], points[mates]
+            ca, cb = a.mean(axis=0), b.mean(axis=0)
+            u, _s, vt = np.linalg.svd((a - ca).T @ (b - cb))
+            d = np.sign(np.linalg.det(vt.T @ u.T))
+            R = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+            fit = np.sqrt(np.mean(np.sum(((a - ca) @ R.T + cb - b) ** 2, axis=1)))
+            if fit < 0.01:  # the part moved rigidly (within 1 cm)
+                out[k] = (hist[t, k] - ca) @ R.T + cb
+        return out
+
+    def _search_references(self, images, pixels, status, target) -> np.ndarray:
+        """Points lost in every view searched for with their reference patches where ``target``
+        (N, 3) projects; returns the indices found in at least one view."""
+        hs = self.half_size
+        lost = np.flatnonzero(~np.isfinite(pixels[..., 0]).any(axis=0)
+                              & np.isfinite(target[:, 0]))
+        found: set[int] = set()
+        if not lost.size:
+            return np.array([], int)
+        for v in range(len(self.rig)):
+            idx = lost[np.isfinite(self._ref_at[v, lost, 0])]
+            if not idx.size:
+                continue
+            proj = self.rig.cameras[v].project(target[idx])
+            mosaic, at = self._mosaic(v, idx)
+            start = ncc_search(mosaic, images[v], at, proj, half_size=hs, radius=8,
+                               min_ncc=0.7)
+            ok = np.isfinite(start[:, 0])
+            if not ok.any():
+                continue
+            sel = idx[ok]
+            m_sel, a_sel = self._mosaic(v, sel)
+            res = lsm_match(m_sel, images[v], a_sel, start[ok], half_size=hs, max_shift=3.0,
+                            initial_affine=_affine6(self._lin[v, sel]))
+            good = (res.ok & (res.sigma0 < self.max_sigma0)
+                    & (np.linalg.norm(res.points - proj[ok], axis=1) < 3 * self.reacquire_px))
+            for k, p in zip(sel[good], res.points[good]):
+                pixels[v, k] = p
+                status[v, k] = TrackStatus.REACQUIRED
+                found.add(int(k))
+        return np.array(sorted(found), int)
+
     def _triangulate(self, pixels, status) -> tuple[np.ndarray, np.ndarray]:
         points, residuals = self.rig.triangulate(pixels)
         for _ in range(2):
@@ -489,8 +551,13 @@ class Tracker:
         points, residuals = self._triangulate(pixels, status)
         # Re-acquire lost views where the others (or the skeleton) place the point.
         if self.index > 0 or pred3 is not None:
-            changed = self._reacquire(images, pixels, status, points, pred3)
-            if changed.size:
+            target = self._cluster_targets(points)
+            if pred3 is not None:
+                use = ~np.isfinite(target[:, 0]) & np.isfinite(pred3[:, 0])
+                target[use] = pred3[use]
+            found = self._search_references(images, pixels, status, target)
+            changed = self._reacquire(images, pixels, status, points, target)
+            if changed.size or found.size:
                 points, residuals = self._triangulate(pixels, status)
         # Trajectory filters: velocity and acceleration limits, per-part velocity uniformity.
         if self._points is not None:
@@ -543,6 +610,8 @@ class Tracker:
             self._points = np.where(good[:, None], points, self._points)
         self._point_age = np.where(good, 0, self._point_age + 1)
         self._images, self._pixels = images, pixels
+        self._history.append(points.copy())
+        del self._history[:-self.history_frames]
         return TrackFrame(self.index, pixels.copy(), points, residuals, status.copy())
 
     def _check(self, images: np.ndarray) -> np.ndarray:
