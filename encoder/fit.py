@@ -11,6 +11,11 @@ vertebrae are masked out, not invented.
 2. :class:`PoseFitter`: per frame, nonlinear least squares over the pose with the body fixed,
    joint limits as bounds, a temporal smoothness prior, warm-started from the previous frame,
    tolerant of missing points (NaN).
+
+Both use the analytic Jacobian of the key points (:func:`model_jacobian`), computed with the
+forward kinematics by a numba-compiled kernel; the per-frame solve is a compiled bounded
+Levenberg-Marquardt (a fraction of a millisecond per frame), the window solve SciPy's
+trust-region reflective method on the sparse Jacobian.
 """
 
 from __future__ import annotations
@@ -20,12 +25,37 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import least_squares
-from scipy.sparse import lil_matrix
+from scipy.sparse import csr_matrix
 
 from protocol.bap_table import BAP_BY_NAME, NUM_BAPS
-from shared.skeleton import DEFAULT_CENTRES, JOINT_INDEX, baps_to_pose_batch, forward_kinematics
+from shared.skeleton import (
+    _JOINT_BAPS,
+    _ROOT_TRANSLATION_BAPS,
+    DEFAULT_CENTRES,
+    JOINT_INDEX,
+    JOINT_NAMES,
+    PARENTS,
+    baps_to_pose_batch,
+    forward_kinematics,
+)
 
 log = logging.getLogger(__name__)
+
+try:
+    import numba
+except ImportError:  # pragma: no cover - numba is a dependency
+    numba = None
+    log.warning("numba is not installed: the pose fit runs as plain Python, far slower")
+
+
+def _jit(f):
+    """Compile ``f`` with numba (cached on disk where a cache directory is writable)."""
+    if numba is None:  # pragma: no cover
+        return f
+    try:
+        return numba.njit(cache=True, nogil=True)(f)
+    except RuntimeError:  # no writable cache location: compile on first use in every process
+        return numba.njit(nogil=True)(f)
 
 _DEG = np.pi / 180
 
@@ -93,6 +123,355 @@ def model_points(params: np.ndarray, centres: np.ndarray, point_joint: np.ndarra
     return pts, pos
 
 
+# ---------------------------------------------------------------------------------------------
+# Compiled forward kinematics with its analytic Jacobian, and the per-frame bounded solver.
+#
+# A key point X_k = p_j + G_j o_k moves, under a rotation DOF d of an ancestor (or its own)
+# joint a, about the world axis w_d = sign_d * (G_a,partial e_axis) through the joint centre p_a:
+# dX_k / dtheta_d = w_d x (X_k - p_a), where G_a,partial is the joint's global rotation composed
+# up to (and excluding) that DOF's elementary rotation. Root translations move every point by
+# their axis. Non-fitted BAPs are zero, so their elementary rotations are the identity and are
+# skipped.
+
+
+def _kinematic_tables():
+    """Index tables of the fitted DOFs for the compiled kernels (see :func:`_forward`)."""
+    n = len(JOINT_NAMES)
+    if not np.all(PARENTS[1:] < np.arange(1, n)) or PARENTS[0] != -1:
+        raise AssertionError("skeleton joints must be ordered parents first")
+    fit_index = {idx: p for p, idx in enumerate(np.array(FIT_BAPS) - 1)}
+    dof_joint, dof_param, dof_axis, dof_sign, start = [], [], [], [], [0]
+    for j, (jj, _order, dofs) in enumerate(_JOINT_BAPS):
+        assert j == jj
+        for axis, idx, sign in dofs:  # in the joint's composition (Euler) order
+            if idx in fit_index:
+                dof_joint.append(j)
+                dof_param.append(fit_index[idx])
+                dof_axis.append(axis)
+                dof_sign.append(float(sign))
+        start.append(len(dof_joint))
+    trans_param = np.zeros(3, np.int64)
+    trans_sign = np.zeros(3)
+    for axis, idx, sign in _ROOT_TRANSLATION_BAPS:
+        trans_param[axis] = fit_index[idx]
+        trans_sign[axis] = sign
+    covered = sorted(dof_param + list(trans_param))
+    if covered != list(range(len(FIT_BAPS))):
+        raise AssertionError("every fitted BAP must be a DOF of the skeleton")
+    anc = np.zeros((n, n), np.bool_)  # anc[j, a]: a is j or one of its ancestors
+    for j in range(n):
+        a = j
+        while a >= 0:
+            anc[j, a] = True
+            a = PARENTS[a]
+    # cols[j, :ncols[j]]: the parameters that move points of joint j, ascending.
+    cols = np.full((n, len(FIT_BAPS)), -1, np.int64)
+    ncols = np.zeros(n, np.int64)
+    for j in range(n):
+        c = sorted(list(trans_param) + [p for d, p in enumerate(dof_param) if anc[j, dof_joint[d]]])
+        cols[j, :len(c)] = c
+        ncols[j] = len(c)
+    return (PARENTS.astype(np.int64), np.array(start, np.int64), np.array(dof_joint, np.int64),
+            np.array(dof_param, np.int64), np.array(dof_axis, np.int64), np.array(dof_sign),
+            trans_param, trans_sign, anc, cols, ncols)
+
+
+_TABLES = _kinematic_tables()
+
+
+@_jit
+def _forward(x, centres, pj, off, parents, dof_start, dof_joint, dof_param, dof_axis, dof_sign,
+             trans_param, trans_sign, anc, pts, pos, glob, jac):
+    """Key points ``pts`` (K, 3), joint positions ``pos`` (J, 3) and rotations ``glob``
+    (J, 3, 3) of pose ``x`` (P,); with ``jac`` of shape (K, 3, P) (not (0, 0, 0)) also
+    d pts / d x (only the entries of ``cols`` are written: the rest must be zero)."""
+    n = centres.shape[0]
+    nd = dof_param.shape[0]
+    axes = np.empty((nd, 3))
+    G = np.empty((3, 3))
+    for j in range(n):
+        p = parents[j]
+        if p < 0:
+            for a in range(3):
+                pos[j, a] = centres[j, a] + trans_sign[a] * x[trans_param[a]]
+                for b in range(3):
+                    G[a, b] = 1.0 if a == b else 0.0
+        else:
+            for a in range(3):
+                s = pos[p, a]
+                for b in range(3):
+                    s += glob[p, a, b] * (centres[j, b] - centres[p, b])
+                    G[a, b] = glob[p, a, b]
+                pos[j, a] = s
+        for d in range(dof_start[j], dof_start[j + 1]):
+            ax = dof_axis[d]
+            sg = dof_sign[d]
+            for a in range(3):
+                axes[d, a] = sg * G[a, ax]
+            th = sg * x[dof_param[d]]
+            c = np.cos(th)
+            s = np.sin(th)
+            b1 = (ax + 1) % 3
+            b2 = (ax + 2) % 3
+            for a in range(3):  # G <- G @ E(ax, th)
+                g1 = G[a, b1]
+                g2 = G[a, b2]
+                G[a, b1] = c * g1 + s * g2
+                G[a, b2] = c * g2 - s * g1
+        for a in range(3):
+            for b in range(3):
+                glob[j, a, b] = G[a, b]
+    for k in range(pj.shape[0]):
+        j = pj[k]
+        for a in range(3):
+            s = pos[j, a]
+            for b in range(3):
+                s += glob[j, a, b] * off[k, b]
+            pts[k, a] = s
+    if jac.shape[0] == 0:
+        return
+    for k in range(pj.shape[0]):
+        j = pj[k]
+        for a in range(3):
+            jac[k, a, trans_param[a]] = trans_sign[a]
+        for d in range(nd):
+            i = dof_joint[d]
+            if anc[j, i]:
+                v0 = pts[k, 0] - pos[i, 0]
+                v1 = pts[k, 1] - pos[i, 1]
+                v2 = pts[k, 2] - pos[i, 2]
+                q = dof_param[d]
+                jac[k, 0, q] = axes[d, 1] * v2 - axes[d, 2] * v1
+                jac[k, 1, q] = axes[d, 2] * v0 - axes[d, 0] * v2
+                jac[k, 2, q] = axes[d, 0] * v1 - axes[d, 1] * v0
+
+
+@_jit
+def _normal_equations(x, anchor, ws2, wp2, target, centres, pj, off, parents, dof_start,
+                      dof_joint, dof_param, dof_axis, dof_sign, trans_param, trans_sign, anc,
+                      cols, ncols, pts, pos, glob, jac, H, g):
+    """Cost 0.5 |r|^2 of the per-frame problem at ``x``, its Gauss-Newton matrix ``H`` and
+    gradient ``g``, and the sum of squared point residuals."""
+    _forward(x, centres, pj, off, parents, dof_start, dof_joint, dof_param, dof_axis, dof_sign,
+             trans_param, trans_sign, anc, pts, pos, glob, jac)
+    P = x.shape[0]
+    ssq = 0.0
+    for i in range(P):
+        dx = x[i] - anchor[i]
+        g[i] = ws2[i] * dx + wp2[i] * x[i]
+        for m in range(P):
+            H[i, m] = 0.0
+        H[i, i] = ws2[i] + wp2[i]
+    reg = 0.0
+    for i in range(P):
+        dx = x[i] - anchor[i]
+        reg += ws2[i] * dx * dx + wp2[i] * x[i] * x[i]
+    for k in range(pj.shape[0]):
+        j = pj[k]
+        nc = ncols[j]
+        for a in range(3):
+            r = pts[k, a] - target[k, a]
+            ssq += r * r
+            for u in range(nc):
+                cu = cols[j, u]
+                ju = jac[k, a, cu]
+                g[cu] += ju * r
+                for v in range(u, nc):
+                    cv = cols[j, v]
+                    H[cu, cv] += ju * jac[k, a, cv]
+    for i in range(P):  # symmetrise (the loops above fill one triangle per point's columns)
+        for m in range(i + 1, P):
+            s = H[i, m] + H[m, i]
+            H[i, m] = s
+            H[m, i] = s
+    return 0.5 * (ssq + reg), ssq
+
+
+@_jit
+def _cholesky_solve(A, b):
+    """Solve A x = b for symmetric positive definite A (m, m) in place of copies; returns
+    (x, ok)."""
+    m = b.shape[0]
+    L = np.zeros((m, m))
+    for i in range(m):
+        for j in range(i + 1):
+            s = A[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            if i == j:
+                if not s > 0.0:
+                    return b, False
+                L[i, i] = np.sqrt(s)
+            else:
+                L[i, j] = s / L[j, j]
+    y = np.empty(m)
+    for i in range(m):
+        s = b[i]
+        for k in range(i):
+            s -= L[i, k] * y[k]
+        y[i] = s / L[i, i]
+    for i in range(m - 1, -1, -1):
+        s = y[i]
+        for k in range(i + 1, m):
+            s -= L[k, i] * y[k]
+        y[i] = s / L[i, i]
+    return y, True
+
+
+@_jit
+def _bounded_step(x, H, g, lo, hi, lam, step):
+    """Levenberg-Marquardt step ``step`` (P,) of the model ``g.h + h.H.h / 2`` damped by
+    ``lam diag(H)`` within the box: variables on a bound whose gradient points out are held,
+    and a variable the step would carry across a bound is set onto it and held, the rest
+    solved again, until the step stays inside. Returns False if the system is not positive
+    definite."""
+    P = x.shape[0]
+    held = np.zeros(P, np.bool_)
+    for i in range(P):
+        step[i] = 0.0
+        held[i] = (x[i] <= lo[i] and g[i] > 0.0) or (x[i] >= hi[i] and g[i] < 0.0)
+    free = np.empty(P, np.int64)
+    for _ in range(P):
+        m = 0
+        for i in range(P):
+            if not held[i]:
+                free[m] = i
+                m += 1
+        if m == 0:
+            return True
+        A = np.empty((m, m))
+        b = np.empty(m)
+        for u in range(m):
+            i = free[u]
+            for v in range(m):
+                A[u, v] = H[i, free[v]]
+            A[u, u] += lam * (H[i, i] + 1e-12)
+            s = -g[i]
+            for j in range(P):
+                if held[j]:
+                    s -= H[i, j] * step[j]
+            b[u] = s
+        h, ok = _cholesky_solve(A, b)
+        if not ok:
+            return False
+        crossed = False
+        for u in range(m):
+            i = free[u]
+            if x[i] + h[u] < lo[i]:
+                step[i] = lo[i] - x[i]
+                held[i] = True
+                crossed = True
+            elif x[i] + h[u] > hi[i]:
+                step[i] = hi[i] - x[i]
+                held[i] = True
+                crossed = True
+        if not crossed:
+            for u in range(m):
+                step[free[u]] = h[u]
+            return True
+    return True
+
+
+@_jit
+def _solve_pose(x0, anchor, ws2, wp2, lo, hi, target, centres, pj, off, parents, dof_start,
+                dof_joint, dof_param, dof_axis, dof_sign, trans_param, trans_sign, anc, cols,
+                ncols, max_eval, xtol, ftol):
+    """Bounded Levenberg-Marquardt (:func:`_bounded_step`, Nielsen's damping update) of
+    0.5 (|pts(x) - target|^2 + |ws (x - anchor)|^2 + |wp x|^2), lo <= x <= hi.
+
+    Stops after ``max_eval`` evaluations, or once an accepted step moves no parameter by more
+    than ``xtol`` or lowers the cost by at most ``ftol`` times the cost. Returns x, the sum of
+    squared point residuals at x, and the number of evaluations."""
+    P = x0.shape[0]
+    K = pj.shape[0]
+    pts = np.empty((K, 3))
+    pos = np.empty((centres.shape[0], 3))
+    glob = np.empty((centres.shape[0], 3, 3))
+    jac = np.zeros((K, 3, P))
+    H = np.empty((P, P))
+    g = np.empty(P)
+    H1 = np.empty((P, P))
+    g1 = np.empty(P)
+    step = np.empty(P)
+    x = np.minimum(np.maximum(x0, lo), hi)
+    x1 = np.empty(P)
+    cost, ssq = _normal_equations(x, anchor, ws2, wp2, target, centres, pj, off, parents,
+                                  dof_start, dof_joint, dof_param, dof_axis, dof_sign,
+                                  trans_param, trans_sign, anc, cols, ncols, pts, pos, glob,
+                                  jac, H, g)
+    n_eval = 1
+    lam = 1e-4
+    nu = 2.0
+    while n_eval < max_eval:
+        if not _bounded_step(x, H, g, lo, hi, lam, step):
+            lam *= nu
+            nu *= 2.0
+            if lam > 1e12:
+                break
+            continue
+        predicted = 0.0  # decrease the undamped quadratic model predicts
+        moved = 0.0
+        for i in range(P):
+            s = g[i]
+            for j in range(P):
+                s += 0.5 * H[i, j] * step[j]
+            predicted -= s * step[i]
+            x1[i] = min(max(x[i] + step[i], lo[i]), hi[i])
+            moved = max(moved, abs(step[i]))
+        if moved == 0.0:
+            break
+        cost1, ssq1 = _normal_equations(x1, anchor, ws2, wp2, target, centres, pj, off,
+                                        parents, dof_start, dof_joint, dof_param, dof_axis,
+                                        dof_sign, trans_param, trans_sign, anc, cols, ncols,
+                                        pts, pos, glob, jac, H1, g1)
+        n_eval += 1
+        if cost1 <= cost:
+            for i in range(P):
+                x[i] = x1[i]
+                g[i] = g1[i]
+                for v in range(P):
+                    H[i, v] = H1[i, v]
+            decrease = cost - cost1
+            cost = cost1
+            ssq = ssq1
+            rho = decrease / predicted if predicted > 0.0 else 0.0
+            lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+            lam = max(lam, 1e-12)
+            nu = 2.0
+            if moved <= xtol or decrease <= ftol * cost:
+                break
+        else:
+            lam *= nu
+            nu *= 2.0
+            if lam > 1e12:
+                break
+    return x, ssq, n_eval
+
+
+_KIN = _TABLES[:9]
+
+
+def model_jacobian(params: np.ndarray, centres: np.ndarray, point_joint: np.ndarray,
+                   offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Key points (K, 3) of one pose ``params`` (P,) and their analytic Jacobian (K, 3, P)."""
+    pts, _, _, jac = _kinematics(params, centres, point_joint, offsets, True)
+    return pts, jac
+
+
+def _kinematics(x, centres, pj, off, with_jac=False):
+    """Compiled :func:`model_points` of one pose: points, joint positions, joint rotations and
+    (``with_jac``) the points' Jacobian."""
+    x = np.ascontiguousarray(x, dtype=float)
+    centres = np.ascontiguousarray(centres, dtype=float)
+    pj = np.ascontiguousarray(pj, dtype=np.int64)
+    off = np.ascontiguousarray(off, dtype=float)
+    K, J = pj.shape[0], centres.shape[0]
+    pts, pos, glob = np.empty((K, 3)), np.empty((J, 3)), np.empty((J, 3, 3))
+    jac = np.zeros((K, 3, x.shape[0]) if with_jac else (0, 0, 0))
+    _forward(x, centres, pj, off, *_KIN, pts, pos, glob, jac)
+    return pts, pos, glob, jac
+
+
 def initial_heading(points: np.ndarray) -> float:
     """Body turn (rad) facing the direction the point cloud's centroid moves in (T, K, 3)."""
     c = np.nanmean(points, axis=1)
@@ -106,42 +485,46 @@ def initial_heading(points: np.ndarray) -> float:
 
 
 def _surface_distance(rest_points: np.ndarray, starts: np.ndarray, ends: np.ndarray,
-                      r0: np.ndarray, r1: np.ndarray) -> np.ndarray:
-    """Signed distance (K,) of rest-pose points from their segments' capsule surfaces."""
+                      r0: np.ndarray, r1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Signed distance (K,) of rest-pose points from their segments' capsule surfaces, and its
+    gradient (K, 3) with respect to the points."""
     axis = ends - starts
     length2 = np.einsum("ka,ka->k", axis, axis)
-    t = np.clip(np.einsum("ka,ka->k", rest_points - starts, axis) / length2, 0, 1)
-    foot = starts + t[:, None] * axis
-    return np.linalg.norm(rest_points - foot, axis=1) - (r0 + (r1 - r0) * t)
+    t_raw = np.einsum("ka,ka->k", rest_points - starts, axis) / length2
+    t = np.clip(t_raw, 0, 1)
+    e = rest_points - (starts + t[:, None] * axis)
+    norm = np.linalg.norm(e, axis=1)
+    # Within the segment's span e is normal to the axis, so d|e| = e / |e| there as at the caps;
+    # the radius varies along the axis only within the span.
+    grad = e / np.maximum(norm, 1e-12)[:, None]
+    inside = (t_raw > 0) & (t_raw < 1)
+    grad -= (inside * (r1 - r0) / length2)[:, None] * axis
+    return norm - (r0 + (r1 - r0) * t), grad
 
 
-def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: float = 0.02,
-                  surface: float = 0.5, max_nfev: int = 80) -> tuple[Body, np.ndarray]:
-    """Estimate the body (scale, point offsets) and the poses of a window of frames.
+@dataclass(frozen=True)
+class _BodyProblem:
+    """The least squares problem of :func:`estimate_body`: unknowns ``x`` = (W poses, K offsets,
+    scale) within ``lo``..``hi``, residuals (3 per observed point, the neutral-pose prior, the
+    surface distances) and their sparse Jacobian from :meth:`evaluate`."""
 
-    Parameters
-    ----------
-    points : ndarray of shape (W, K, 3)
-        Triangulated key points, NaN where missing.
-    point_joints : sequence of K joint names (the joint each point's segment hangs from).
-    point_parts : sequence of K segment names, optional
-        With them, a generic body model (``shared.body.body_segments``) keeps each point near
-        its segment's surface (weight ``surface``), which fixes where the bones lie inside
-        the point clouds.
-    prior : float
-        Weight (metres per radian) of the neutral-pose prior fixing end segments' gauge.
+    W: int
+    K: int
+    x0: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    evaluate: object  # x -> (residuals, Jacobian as csr_matrix)
+    n_point_residuals: int
 
-    Returns
-    -------
-    body : Body
-    params : ndarray of shape (W, P)
-    """
-    points = np.asarray(points, dtype=float)
+    def unpack(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+        W, K = self.W, self.K
+        return x[:W * P].reshape(W, P), x[W * P:W * P + 3 * K].reshape(K, 3), x[-1]
+
+
+def _body_problem(points: np.ndarray, pj: np.ndarray, point_parts, prior: float,
+                  surface: float) -> _BodyProblem:
     W, K, _ = points.shape
-    pj = np.array([JOINT_INDEX[j] for j in point_joints])
     seen = np.all(np.isfinite(points), axis=-1)
-    if seen[0].sum() < 6:
-        raise ValueError(f"points: too few key points seen in the first frame ({seen[0].sum()})")
     # Initial guess: neutral pose at the heading of travel, root under the point cloud.
     params0 = np.zeros((W, P))
     params0[:, _TURN] = initial_heading(points)
@@ -158,6 +541,7 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
     offsets0 = np.einsum("kba,kb->ka", glob0[pj], ref - pos0[pj])
     offsets0[~np.isfinite(offsets0)] = 0.0
     x0 = np.concatenate([params0.ravel(), offsets0.ravel(), [1.0]])
+    n = x0.size
     lo = np.concatenate([np.tile(_LOWER, W), np.full(3 * K, -0.5), [0.5]])
     hi = np.concatenate([np.tile(_UPPER, W), np.full(3 * K, 0.5), [1.5]])
     x0 = np.clip(x0, lo + 1e-9, hi - 1e-9)
@@ -176,55 +560,130 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
         seg_r0 = np.array([sg.r_start for sg in chosen])
         seg_r1 = np.array([sg.r_end for sg in chosen])
 
-    def unpack(x):
-        return (x[:W * P].reshape(W, P), x[W * P:W * P + 3 * K].reshape(K, 3), x[-1])
+    # The Jacobian's sparsity: a point's residuals depend on the parameters of its frame that
+    # move its joint, on its offset and on the scale; a prior residual on one parameter; a
+    # surface distance on the point's offset and the scale.
+    cols, ncols = _TABLES[9], _TABLES[10]
+    trans_param, trans_sign = _TABLES[6], _TABLES[7]
+    n_surf = K if point_parts is not None else 0
+    n_res = 3 * obs.size + W * P + n_surf
+    block = P + 4  # per frame and point row: [d pts / d params, d pts / d offset, d pts / d scale]
+    row_cols, gather = [], []
+    for w, k in zip(*np.divmod(obs, K)):
+        moving = cols[pj[k], :ncols[pj[k]]]
+        c = np.concatenate([w * P + moving, W * P + 3 * k + np.arange(3), [n - 1]])
+        sel = np.concatenate([moving, P + np.arange(4)])
+        for a in range(3):
+            row_cols.append(c)
+            gather.append(((w * K + k) * 3 + a) * block + sel)
+    row_cols += [np.array([i]) for i in range(W * P)]
+    row_cols += [np.array([W * P + 3 * k, W * P + 3 * k + 1, W * P + 3 * k + 2, n - 1])
+                 for k in range(n_surf)]
+    indptr = np.concatenate([[0], np.cumsum([len(c) for c in row_cols])]).astype(np.int64)
+    indices = np.concatenate(row_cols).astype(np.int64)
+    gather = np.concatenate(gather) if gather else np.zeros(0, np.int64)
+    prior_jac = np.tile(prior_w, W)
+    last: list = [None, None, None]  # x, residuals, Jacobian of the latest evaluation
 
-    def fun(x):
-        params, offsets, scale = unpack(x)
-        pts, _ = model_points(params, DEFAULT_CENTRES * scale, pj, offsets)
-        r_pts = (pts - points).reshape(W * K, 3)[obs].ravel()
-        parts = [r_pts, (params * prior_w).ravel()]
+    def evaluate(x: np.ndarray) -> tuple[np.ndarray, csr_matrix]:
+        if last[0] is not None and np.array_equal(last[0], x):
+            return last[1], last[2]
+        params, offsets = x[:W * P].reshape(W, P), x[W * P:W * P + 3 * K].reshape(K, 3)
+        scale = x[-1]
+        centres = DEFAULT_CENTRES * scale
+        local = np.empty((W, K, 3, block))
+        pts = np.empty((W, K, 3))
+        for w in range(W):
+            pts[w], pos, glob, jac = _kinematics(params[w], centres, pj, offsets, True)
+            local[w, :, :, :P] = jac
+            local[w, :, :, P:P + 3] = glob[pj]
+            # Joints lie at t + scale * (rest-shape terms), so d pos / d scale = (pos - t) / s.
+            t = trans_sign * params[w, trans_param]
+            local[w, :, :, P + 3] = (pos[pj] - t) / scale
+        residuals = [(pts - points).reshape(W * K, 3)[obs].ravel(), (params * prior_w).ravel()]
+        values = [local.ravel()[gather], prior_jac]
         if point_parts is not None:
             rest = DEFAULT_CENTRES[pj] + offsets / scale
-            parts.append(surface * scale * _surface_distance(rest, seg_start, seg_end, seg_r0,
-                                                             seg_r1))
-        return np.concatenate(parts)
+            dist, grad = _surface_distance(rest, seg_start, seg_end, seg_r0, seg_r1)
+            residuals.append(surface * scale * dist)
+            d_scale = surface * (dist - np.einsum("ka,ka->k", grad, offsets) / scale)
+            values.append(np.column_stack([surface * grad, d_scale]).ravel())
+        r = np.concatenate(residuals)
+        J = csr_matrix((np.concatenate(values), indices, indptr), shape=(n_res, n))
+        last[:] = [x.copy(), r, J]
+        return r, J
 
-    n_res = 3 * obs.size + W * P + (K if point_parts is not None else 0)
-    S = lil_matrix((n_res, x0.size), dtype=int)
-    for r, wk in enumerate(obs):
-        w, k = divmod(int(wk), K)
-        rows = slice(3 * r, 3 * r + 3)
-        S[rows, w * P:(w + 1) * P] = 1
-        S[rows, W * P + 3 * k:W * P + 3 * k + 3] = 1
-        S[rows, x0.size - 1] = 1
-    for i in range(W * P):
-        S[3 * obs.size + i, i] = 1
-    if point_parts is not None:
-        for k in range(K):
-            S[3 * obs.size + W * P + k, W * P + 3 * k:W * P + 3 * k + 3] = 1
-            S[3 * obs.size + W * P + k, x0.size - 1] = 1
-    sol = least_squares(fun, x0, bounds=(lo, hi), jac_sparsity=S.tocsr(), method="trf",
-                        x_scale="jac", max_nfev=max_nfev)
-    params, offsets, scale = unpack(sol.x)
-    rms = np.sqrt(np.mean(sol.fun[:3 * obs.size] ** 2)) if obs.size else np.nan
+    return _BodyProblem(W, K, x0, lo, hi, evaluate, 3 * obs.size)
+
+
+def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: float = 0.02,
+                  surface: float = 0.5, max_nfev: int = 80) -> tuple[Body, np.ndarray]:
+    """Estimate the body (scale, point offsets) and the poses of a window of frames.
+
+    Parameters
+    ----------
+    points : ndarray of shape (W, K, 3)
+        Triangulated key points, NaN where missing.
+    point_joints : sequence of K joint names (the joint each point's segment hangs from).
+    point_parts : sequence of K segment names, optional
+        With them, a generic body model (``shared.body.body_segments``) keeps each point near
+        its segment's surface (weight ``surface``), which fixes where the bones lie inside
+        the point clouds.
+    prior : float
+        Weight (metres per radian) of the neutral-pose prior fixing end segments' gauge.
+    max_nfev : int
+        Most residual evaluations of the solve (SciPy's trust-region reflective method, with
+        the analytic sparse Jacobian).
+
+    Returns
+    -------
+    body : Body
+    params : ndarray of shape (W, P)
+    """
+    points = np.asarray(points, dtype=float)
+    pj = np.array([JOINT_INDEX[j] for j in point_joints], dtype=np.int64)
+    seen = np.all(np.isfinite(points), axis=-1)
+    if seen[0].sum() < 6:
+        raise ValueError(f"points: too few key points seen in the first frame ({seen[0].sum()})")
+    prob = _body_problem(points, pj, point_parts, prior, surface)
+    sol = least_squares(lambda x: prob.evaluate(x)[0], prob.x0,
+                        jac=lambda x: prob.evaluate(x)[1], bounds=(prob.lo, prob.hi),
+                        method="trf", x_scale="jac", max_nfev=max_nfev)
+    params, offsets, scale = prob.unpack(sol.x)
+    n_pts = prob.n_point_residuals
+    rms = np.sqrt(np.mean(sol.fun[:n_pts] ** 2)) if n_pts else np.nan
     log.info("body estimate: scale %.4f, point RMS %.1f mm over %d frames (%s)", scale,
-             rms * 1e3, W, sol.message)
+             rms * 1e3, prob.W, sol.message)
     return Body(DEFAULT_CENTRES * scale, pj, offsets, float(scale)), params
 
 
 class PoseFitter:
-    """Per-frame pose fit with the body fixed, warm-started and smoothed over time."""
+    """Per-frame pose fit with the body fixed, warm-started and smoothed over time.
+
+    Each frame minimises ``|pts(x) - points|^2 + |smooth (x - x_prev)|^2 + |prior x|^2`` (seen
+    points only; no prior on translations) over the joint limits, by a bounded (projected)
+    Levenberg-Marquardt with the analytic Jacobian, started from the constant-velocity
+    prediction. ``max_nfev`` caps the evaluations (of residuals with the Jacobian) per frame;
+    the solve stops earlier once a step moves no parameter by more than ``xtol`` (rad or m)
+    or lowers the cost by less than ``ftol`` relative.
+    """
 
     def __init__(self, body: Body, *, smooth: float = 0.01, smooth_translation: float = 0.3,
-                 prior: float = 0.002, max_nfev: int = 12) -> None:
+                 prior: float = 0.002, max_nfev: int = 12, xtol: float = 1e-7,
+                 ftol: float = 1e-10) -> None:
         self.body = body
         self._w_smooth = np.where(_IS_TRANSLATION, smooth_translation, smooth)
         self._w_prior = np.where(_IS_TRANSLATION, 0.0, prior)
-        self._max_nfev = max_nfev
+        self._max_nfev = int(max_nfev)
+        self._xtol = float(xtol)
+        self._ftol = float(ftol)
+        self._centres = np.ascontiguousarray(body.centres, dtype=float)
+        self._pj = np.ascontiguousarray(body.point_joint, dtype=np.int64)
+        self._off = np.ascontiguousarray(body.offsets, dtype=float)
         self._prev: np.ndarray | None = None
         self._prev2: np.ndarray | None = None
         self.last_rms = np.nan
+        self.last_nfev = 0
 
     def reset(self, params: np.ndarray | None = None) -> None:
         self._prev = None if params is None else np.asarray(params, float).copy()
@@ -243,7 +702,7 @@ class PoseFitter:
         pred = self.predict()
         if pred is None:
             return None
-        pts, _ = model_points(pred, self.body.centres, self.body.point_joint, self.body.offsets)
+        pts, _, _, _ = _kinematics(pred, self._centres, self._pj, self._off)
         return pts
 
     def fit(self, points: np.ndarray) -> np.ndarray:
@@ -253,36 +712,19 @@ class PoseFitter:
         x_pred = self.predict()
         if x_pred is None:
             raise RuntimeError("PoseFitter.fit needs reset(params) with an initial pose first")
-        anchor = self._prev
-        x0 = np.clip(x_pred, _LOWER + 1e-9, _UPPER - 1e-9)
-        if seen.sum() < 3:
-            log.debug("only %d points seen: holding the predicted pose", seen.sum())
+        x0 = np.clip(x_pred, _LOWER, _UPPER)
+        n_seen = int(seen.sum())
+        if n_seen < 3:
+            log.debug("only %d points seen: holding the predicted pose", n_seen)
             result = x0
+            self.last_nfev = 0
         else:
-            b = self.body
-            target = points[seen]
-            pj, off = b.point_joint[seen], b.offsets[seen]
-
-            def residuals(X):  # X (B, P) -> (B, R)
-                pts, _ = model_points(X, b.centres, pj, off)
-                r = (pts - target).reshape(X.shape[0], -1)
-                return np.concatenate([r, (X - anchor) * self._w_smooth, X * self._w_prior],
-                                      axis=1)
-
-            h = 1e-6
-
-            def fun(x):
-                return residuals(x[None])[0]
-
-            def jac(x):
-                X = np.vstack([x, x + h * np.eye(P)])
-                R = residuals(X)
-                return ((R[1:] - R[0]) / h).T
-
-            sol = least_squares(fun, x0, jac=jac, bounds=(_LOWER, _UPPER), method="trf",
-                                max_nfev=self._max_nfev, x_scale=1.0)
-            result = sol.x
-            n = 3 * int(seen.sum())
-            self.last_rms = float(np.sqrt(np.mean(sol.fun[:n] ** 2)))
+            anchor = np.ascontiguousarray(self._prev, dtype=float)
+            target = np.ascontiguousarray(points[seen])
+            result, ssq, self.last_nfev = _solve_pose(
+                x0, anchor, self._w_smooth ** 2, self._w_prior ** 2, _LOWER, _UPPER, target,
+                self._centres, self._pj[seen], self._off[seen], *_TABLES, self._max_nfev,
+                self._xtol, self._ftol)
+            self.last_rms = float(np.sqrt(ssq / (3 * n_seen)))
         self._prev2, self._prev = self._prev, result.copy()
         return result

@@ -274,6 +274,64 @@ class _BitEncoder:
         self._code(bit, _HALF_P)
         return bit
 
+    def code_bins(self, ctxs: list[int], bits: list[int]) -> None:
+        """Code bins ``bits`` (0 or 1) in contexts ``ctxs`` (-1: bypass) in order: the code of
+        ``bit``/``bypass`` called bin by bin, with the arithmetic coder and the context model
+        inlined (the encoder's hot loop)."""
+        p, n = self.ctx.p, self.ctx.n
+        low, high, pending = self.low, self.high, self.pending
+        cur, nbits, out = self.cur, self.nbits, self.out
+        for ctx, bit in zip(ctxs, bits, strict=True):
+            split = ((high - low + 1) * (p[ctx] if ctx >= 0 else _HALF_P)) >> _PREC
+            if bit:
+                high = low + split - 1
+            else:
+                low += split
+            while True:
+                if high < _HALF:
+                    b = 0
+                elif low >= _HALF:
+                    b = 1
+                    low -= _HALF
+                    high -= _HALF
+                elif low >= _Q1 and high < _Q3:
+                    pending += 1
+                    low = (low - _Q1) << 1
+                    high = ((high - _Q1) << 1) | 1
+                    continue
+                else:
+                    break
+                cur = (cur << 1) | b  # emit b, then the pending opposite bits
+                nbits += 1
+                if nbits == 8:
+                    out.append(cur)
+                    cur = nbits = 0
+                if pending:
+                    b ^= 1
+                    for _ in range(pending):
+                        cur = (cur << 1) | b
+                        nbits += 1
+                        if nbits == 8:
+                            out.append(cur)
+                            cur = nbits = 0
+                    pending = 0
+                low <<= 1
+                high = (high << 1) | 1
+            if ctx >= 0:  # _Contexts.update
+                count = n[ctx]
+                shift = _RATES[count] if count < _RATE_LAST else _RATES[_RATE_LAST]
+                q = p[ctx]
+                if bit:  # p stays within [_P_MIN, _P_MAX]: a one only raises it, a zero lowers
+                    q += (_ONE - q) >> shift
+                    p[ctx] = min(q, _P_MAX)
+                else:
+                    q -= q >> shift
+                    p[ctx] = max(q, _P_MIN)
+                n[ctx] = count + 1
+        self.low, self.high, self.pending = low, high, pending
+        self.cur, self.nbits = cur, nbits
+        self.coded += len(ctxs)
+
     def finish(self) -> bytes:
         """The code, without trailing zero bytes (the decoder reads zeros past the end)."""
         if not self.coded:
@@ -443,6 +501,62 @@ def _code_inter(coder: _BitEncoder | _BitDecoder, cls: np.ndarray, sign: np.ndar
                 r: list[int]) -> list[int]:
     return [_code_int(coder, c * _CTX_PER_CLASS, s, v)
             for c, s, v in zip(cls.tolist(), sign.tolist(), r, strict=True)]
+
+
+_EXP_ONES = tuple([1] * e for e in range(_MAX_EXP + 1))
+
+
+def _binarise(bases: list[int], sign_ctxs: list[int], values: list[int]
+              ) -> tuple[list[int], list[int]]:
+    """The contexts (-1: bypass) and bins :func:`_code_int` codes for each value, in order."""
+    ctxs: list[int] = []
+    bits: list[int] = []
+    add_ctx, add_bit = ctxs.append, bits.append
+    last_exp = _NUM_EXP_CTX - 1
+    for base, sign_ctx, value in zip(bases, sign_ctxs, values, strict=True):
+        if value == 0:
+            add_ctx(base + _CTX_ZERO)
+            add_bit(1)
+            continue
+        add_ctx(base + _CTX_ZERO)
+        add_bit(0)
+        add_ctx(base + _CTX_SIGN + sign_ctx)
+        if value < 0:
+            add_bit(1)
+            magnitude = -value
+        else:
+            add_bit(0)
+            magnitude = value
+        e = min(magnitude.bit_length() - 1, _MAX_EXP)
+        exp_base = base + _CTX_EXP
+        # Unary exponent: e ones (contexts saturating at the last), then a zero unless at the
+        # maximum.
+        if e <= last_exp:
+            ctxs.extend(range(exp_base, exp_base + e))
+        else:
+            ctxs.extend(range(exp_base, exp_base + last_exp))
+            ctxs.extend([exp_base + last_exp] * (e - last_exp))
+        bits.extend(_EXP_ONES[e])
+        if e < _MAX_EXP:
+            add_ctx(exp_base + min(e, last_exp))
+            add_bit(0)
+        if e:
+            add_ctx(base + _CTX_MANT + min(e, _NUM_MANT_CTX - 1))
+            add_bit((magnitude >> (e - 1)) & 1)
+            for i in range(e - 2, -1, -1):
+                add_ctx(-1)
+                add_bit((magnitude >> i) & 1)
+    return ctxs, bits
+
+
+def _encode_intra(coder: _BitEncoder, q: list[int]) -> None:
+    """:func:`_code_intra` for the encoder, fast."""
+    coder.code_bins(*_binarise([_NUM_CLASSES * _CTX_PER_CLASS] * len(q), [0] * len(q), q))
+
+
+def _encode_inter(coder: _BitEncoder, cls: np.ndarray, sign: np.ndarray, r: list[int]) -> None:
+    """:func:`_code_inter` for the encoder, fast."""
+    coder.code_bins(*_binarise((cls * _CTX_PER_CLASS).tolist(), sign.tolist(), r))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -710,14 +824,14 @@ class BapEncoder:
                 flags |= _FLAG_FULL_MASK
                 out += _pack_bits(m.astype(np.uint8).tolist())
             coder = _BitEncoder(state.ctx)
-            _code_intra(coder, state.q1.tolist())
+            _encode_intra(coder, state.q1.tolist())
             self._since_intra = 1
         else:
             _put_varint(out, step - state.pts_step)
             qm = q[state.ids]
             pred, cls, sign = state.predict(adaptive)
             coder = _BitEncoder(state.ctx)
-            _code_inter(coder, cls, sign, (qm - pred).tolist())
+            _encode_inter(coder, cls, sign, (qm - pred).tolist())
             state.update(qm, pred)
             state.pts_step = step
             state.pts1 = pts

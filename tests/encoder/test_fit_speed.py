@@ -1,0 +1,309 @@
+"""Known answers for the compiled pose fit (analytic Jacobian, bounded Levenberg-Marquardt), the
+body estimate's analytic sparse Jacobian and the codec's fast encoding path. No timings."""
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose, assert_array_equal
+from scipy.optimize import least_squares
+
+from encoder.fit import (
+    _IS_TRANSLATION,
+    _LOWER,
+    _UPPER,
+    FIT_BAPS,
+    Body,
+    P,
+    PoseFitter,
+    _body_problem,
+    estimate_body,
+    model_jacobian,
+    model_points,
+)
+from protocol import codec
+from protocol.bap_table import BAP_BY_NAME
+from shared.skeleton import DEFAULT_CENTRES, JOINT_NAMES
+
+SCALE = 1.03
+PER_JOINT = 3
+KNEE = FIT_BAPS.index(BAP_BY_NAME["l_knee_flexion"].id)
+TURN = FIT_BAPS.index(BAP_BY_NAME["HumanoidRoot_rt_body_turn"].id)
+
+
+def synthetic_body(seed: int = 0) -> Body:
+    """The default skeleton scaled, three points on every joint's segment (offsets <= 8 cm)."""
+    rng = np.random.default_rng(seed)
+    point_joint = np.repeat(np.arange(len(JOINT_NAMES)), PER_JOINT)
+    offsets = rng.uniform(-0.08, 0.08, (point_joint.size, 3))
+    return Body(DEFAULT_CENTRES * SCALE, point_joint, offsets, SCALE)
+
+
+def random_pose(rng: np.random.Generator, spread: float = 0.6) -> np.ndarray:
+    """A pose within the joint limits (the middle ``spread`` of each range; turn within ±1)."""
+    mid, half = (_LOWER + _UPPER) / 2, (_UPPER - _LOWER) / 2
+    x = mid + spread * half * rng.uniform(-1, 1, P)
+    x[_IS_TRANSLATION] = rng.uniform(-0.5, 0.5, 3)
+    x[TURN] = rng.uniform(-1, 1)
+    return x
+
+
+def walk(n: int, seed: int = 1) -> np.ndarray:
+    """A smooth pose trajectory (n, P) within the joint limits, 25 fps."""
+    rng = np.random.default_rng(seed)
+    a, b = random_pose(rng, 0.4), random_pose(rng, 0.4)
+    phase = rng.uniform(0, 2 * np.pi, P)
+    t = np.arange(n)[:, None] / 25.0
+    x = (a + b) / 2 + (b - a) / 2 * np.sin(2 * np.pi * 0.8 * t + phase)
+    x[:, 2] = 1.2 * t[:, 0]  # walking forwards
+    return np.clip(x, _LOWER, _UPPER)
+
+
+def joint_errors(params: np.ndarray, truth: np.ndarray, body: Body) -> np.ndarray:
+    _, joints = model_points(params, body.centres, body.point_joint, body.offsets)
+    _, joints_true = model_points(truth, body.centres, body.point_joint, body.offsets)
+    return np.linalg.norm(joints - joints_true, axis=-1).mean(axis=-1)
+
+
+def fit_sequence(body: Body, points: np.ndarray, start: np.ndarray, **kwargs) -> np.ndarray:
+    fitter = PoseFitter(body, **kwargs)
+    fitter.reset(start)
+    return np.array([fitter.fit(p) for p in points])
+
+
+# ---------------------------------------------------------------------------------------------
+# Kinematics and Jacobians
+
+
+def test_compiled_points_match_model_points():
+    body = synthetic_body()
+    rng = np.random.default_rng(2)
+    for _ in range(5):
+        x = random_pose(rng, 0.9)
+        pts, _ = model_jacobian(x, body.centres, body.point_joint, body.offsets)
+        ref, _ = model_points(x, body.centres, body.point_joint, body.offsets)
+        assert_allclose(pts, ref, atol=1e-12)
+
+
+def test_analytic_jacobian_matches_finite_differences():
+    body = synthetic_body()
+    rng = np.random.default_rng(3)
+    h = 1e-6
+    for _ in range(5):
+        x = random_pose(rng, 0.9)
+        _, jac = model_jacobian(x, body.centres, body.point_joint, body.offsets)
+        assert jac.shape == (body.point_joint.size, 3, P)
+        fd = np.empty_like(jac)
+        for i in range(P):
+            e = np.zeros(P)
+            e[i] = h
+            plus, _ = model_points(x + e, body.centres, body.point_joint, body.offsets)
+            minus, _ = model_points(x - e, body.centres, body.point_joint, body.offsets)
+            fd[:, :, i] = (plus - minus) / (2 * h)
+        assert_allclose(jac, fd, atol=1e-6)
+
+
+def test_body_problem_jacobian_matches_finite_differences():
+    body = synthetic_body()
+    rng = np.random.default_rng(4)
+    poses = walk(3)
+    points, _ = model_points(poses, body.centres, body.point_joint, body.offsets)
+    points[1, [4, 20]] = np.nan  # missing observations drop their rows
+    joints = [JOINT_NAMES[j] for j in body.point_joint]
+    parts = {"HumanoidRoot": "pelvis", "sacroiliac": "pelvis", "vl5": "torso", "vt1": "neck",
+             "skullbase": "head", "hip": "thigh", "knee": "shank", "ankle": "foot",
+             "shoulder": "upper_arm", "elbow": "forearm", "wrist": "hand"}
+    point_parts = [parts.get(j, (j[:2] + parts.get(j[2:], ""))) for j in joints]
+    prob = _body_problem(points, body.point_joint, point_parts, 0.02, 0.5)
+    x = np.clip(prob.x0 + rng.normal(0, 0.05, prob.x0.size), prob.lo, prob.hi)
+    r, J = prob.evaluate(x)
+    assert J.shape == (r.size, x.size) and prob.n_point_residuals == 3 * (points.shape[0] *
+                                                                         points.shape[1] - 2)
+    h = 1e-7
+    fd = np.empty((r.size, x.size))
+    for i in range(x.size):
+        e = np.zeros(x.size)
+        e[i] = h
+        fd[:, i] = (prob.evaluate(x + e)[0] - prob.evaluate(x - e)[0]) / (2 * h)
+    assert_allclose(J.toarray(), fd, atol=1e-6)
+
+
+# ---------------------------------------------------------------------------------------------
+# The per-frame fit
+
+
+def test_fit_recovers_exact_poses():
+    body = synthetic_body()
+    poses = walk(30)
+    points, _ = model_points(poses, body.centres, body.point_joint, body.offsets)
+    # Without the priors the solve is exact.
+    fitted = fit_sequence(body, points[1:], poses[0], smooth=0.0, smooth_translation=0.0,
+                          prior=0.0)
+    assert_allclose(fitted, poses[1:], atol=1e-7)
+    assert joint_errors(fitted, poses[1:], body).max() < 1e-7
+    # With them (the defaults), the smoothness towards the last frame lags a little: measured
+    # 0.18 mm mean, 0.22 mm worst.
+    err = joint_errors(fit_sequence(body, points[1:], poses[0]), poses[1:], body)
+    assert err.mean() < 4e-4 and err.max() < 6e-4
+
+
+def test_fit_with_noise_and_missing_points():
+    body = synthetic_body()
+    rng = np.random.default_rng(5)
+    poses = walk(30)
+    points, _ = model_points(poses, body.centres, body.point_joint, body.offsets)
+    points = points + rng.normal(0, 0.001, points.shape)
+    K = points.shape[1]
+    for p in points:  # a third of the points lost in every frame
+        p[rng.choice(K, K // 3, replace=False)] = np.nan
+    fitted = fit_sequence(body, points[1:], poses[0])
+    err = joint_errors(fitted, poses[1:], body)
+    # Measured 1.1 mm mean, 1.8 mm worst.
+    assert err.mean() < 0.003 and err.max() < 0.006
+
+
+def test_fit_matches_scipy_reference_cost():
+    """The compiled solver reaches the cost of SciPy's trust-region reflective solve of the same
+    objective (or a lower one)."""
+    body = synthetic_body()
+    rng = np.random.default_rng(6)
+    poses = walk(8)
+    points, _ = model_points(poses, body.centres, body.point_joint, body.offsets)
+    points = points + rng.normal(0, 0.002, points.shape)
+    points[3, :10] = np.nan
+    fitter = PoseFitter(body)
+    fitter.reset(poses[0])
+    w_s = np.where(_IS_TRANSLATION, 0.3, 0.01)
+    w_p = np.where(_IS_TRANSLATION, 0.0, 0.002)
+    for p in points[1:]:
+        anchor, x0 = fitter._prev.copy(), np.clip(fitter.predict(), _LOWER, _UPPER)
+        seen = np.all(np.isfinite(p), axis=1)
+
+        def residuals(x, seen=seen, p=p, anchor=anchor):
+            pts, _ = model_points(x, body.centres, body.point_joint[seen], body.offsets[seen])
+            return np.concatenate([(pts - p[seen]).ravel(), (x - anchor) * w_s, x * w_p])
+
+        ref = least_squares(residuals, np.clip(x0, _LOWER + 1e-9, _UPPER - 1e-9),
+                            bounds=(_LOWER, _UPPER), method="trf", xtol=1e-12, ftol=1e-12,
+                            gtol=1e-12)
+        x = fitter.fit(p)
+        cost, ref_cost = 0.5 * np.sum(residuals(x) ** 2), 0.5 * np.sum(ref.fun ** 2)
+        assert cost <= ref_cost * (1 + 1e-6)
+        n = 3 * seen.sum()
+        assert fitter.last_rms == pytest.approx(np.sqrt(np.mean(residuals(x)[:n] ** 2)))
+        assert 1 <= fitter.last_nfev <= 12
+
+
+def test_fit_respects_joint_limits():
+    body = synthetic_body()
+    poses = walk(10)
+    beyond = poses.copy()
+    beyond[:, KNEE] = np.deg2rad(-20)  # a hyperextended knee, beyond the -5 degree limit
+    points, _ = model_points(beyond, body.centres, body.point_joint, body.offsets)
+    start = poses[0].copy()
+    start[KNEE] = _LOWER[KNEE]
+    fitted = fit_sequence(body, points[1:], start)
+    assert np.all(fitted >= _LOWER) and np.all(fitted <= _UPPER)
+    assert_allclose(fitted[:, KNEE], _LOWER[KNEE])  # held on the bound
+    # Far outside the limits, the prediction is clipped onto them and the fit stays inside.
+    fitter = PoseFitter(body)
+    wild = poses[0] + 10.0
+    fitter.reset(wild)
+    x = fitter.fit(points[1])
+    assert np.all(x >= _LOWER) and np.all(x <= _UPPER)
+
+
+def test_fit_holds_prediction_with_too_few_points():
+    body = synthetic_body()
+    poses = walk(4)
+    points, _ = model_points(poses, body.centres, body.point_joint, body.offsets)
+    fitter = PoseFitter(body)
+    fitter.reset(poses[0])
+    x1 = fitter.fit(points[1])
+    lost = np.full_like(points[2], np.nan)
+    lost[:2] = points[2, :2]  # two points seen: not enough
+    x2 = fitter.fit(lost)
+    assert_allclose(x2, np.clip(2 * x1 - poses[0], _LOWER, _UPPER))  # constant velocity
+    assert fitter.last_nfev == 0
+    pred = fitter.predicted_points()
+    ref, _ = model_points(fitter.predict(), body.centres, body.point_joint, body.offsets)
+    assert_allclose(pred, ref, atol=1e-12)
+
+
+def test_fit_needs_reset():
+    fitter = PoseFitter(synthetic_body())
+    assert fitter.predicted_points() is None
+    with pytest.raises(RuntimeError):
+        fitter.fit(np.zeros((PER_JOINT * len(JOINT_NAMES), 3)))
+
+
+# ---------------------------------------------------------------------------------------------
+# The body estimate and the fit on the studio's true points
+
+
+@pytest.fixture(scope="module")
+def studio(pytestconfig):
+    from encoder.studio import StudioConfig, load_or_render
+
+    # Cached between runs under pytest's cache directory (keyed by the studio's config).
+    return load_or_render(StudioConfig(frames=16), pytestconfig.cache.mkdir("bapcast-studio"))
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.001])
+def test_fit_on_studio_points(studio, noise):
+    body, params = estimate_body(studio.points[:8], studio.point_joints, studio.point_parts)
+    assert abs(body.scale - 1.0) < 0.03
+    rng = np.random.default_rng(7)
+    fitter = PoseFitter(body)
+    fitter.reset(params[-1])
+    err = []
+    for i in range(8, 16):
+        p = studio.points[i] + rng.normal(0, noise, studio.points[i].shape)
+        if i % 2:
+            p[rng.choice(p.shape[0], p.shape[0] // 4, replace=False)] = np.nan
+        x = fitter.fit(p)
+        assert np.all(x >= _LOWER) and np.all(x <= _UPPER)
+        _, joints = model_points(x, body.centres, body.point_joint, body.offsets)
+        err.append(np.linalg.norm(joints - studio.joint_positions[i], axis=1).mean())
+    # Measured 24.4 mm with and without the noise, as with the former SciPy fit (24.4 mm):
+    # the error is the body model's (joint centres inside the point clouds), not the solver's.
+    assert np.mean(err) < 0.030
+
+
+# ---------------------------------------------------------------------------------------------
+# The codec's fast encoding path
+
+
+def _reference_code(values, bases, signs) -> bytes:
+    coder = codec._BitEncoder(codec._Contexts(codec._NUM_CTX))
+    for b, s, v in zip(bases, signs, values, strict=True):
+        codec._code_int(coder, b, s, v)
+    return coder.finish()
+
+
+def test_codec_fast_path_is_bit_identical():
+    rng = np.random.default_rng(8)
+    top = (1 << 34) - 1
+    for trial in range(40):
+        n = int(rng.integers(1, 300))
+        e = rng.integers(0, 35, n)  # every exponent, up to the maximum (33) and the shared ctx
+        values = [int(rng.integers(0, 1 << int(k))) * int(rng.choice([-1, 1])) for k in e]
+        values[: n // 5] = [0] * (n // 5)
+        if trial == 0:
+            values[:4] = [top, -top, 1, -1]
+        rng.shuffle(values)
+        bases = (rng.integers(0, codec._NUM_CLASSES + 1, n) * codec._CTX_PER_CLASS).tolist()
+        signs = rng.integers(0, 3, n).tolist()
+        fast = codec._BitEncoder(codec._Contexts(codec._NUM_CTX))
+        fast.code_bins(*codec._binarise(bases, signs, values))
+        assert fast.finish() == _reference_code(values, bases, signs)
+
+
+def test_codec_fast_path_round_trips():
+    rng = np.random.default_rng(9)
+    mask = np.zeros(296, bool)
+    mask[np.array(FIT_BAPS) - 1] = True
+    values = np.cumsum(rng.normal(0, 3000, (30, 296)), axis=0)
+    enc, dec = codec.BapEncoder(quant=0, intra_period=10), codec.BapDecoder()
+    for i, v in enumerate(values):
+        (packet,) = enc.encode_values(v, mask, i * 40000)
+        (frame,) = dec.decode(packet)
+        assert_array_equal(frame.values[mask], np.rint(v[mask]).astype(np.int64))
