@@ -46,6 +46,7 @@ class EncoderSettings:
     bvh: str | None = None  # drive the studio by a BVH clip
     cache_dir: str | None = None
     max_frames: int | None = None  # stop after this many frames (tests, benchmarks)
+    auto_keypoints: bool = False  # find key points automatically (also when views lack a file)
 
 
 def part_joints(parts) -> list[str]:
@@ -123,19 +124,36 @@ def prepare_source(s: EncoderSettings, progress=None):
     from encoder.capture import load_views, read_keypoints
 
     if s.views:
-        if s.rig is None or s.keypoints is None:
-            raise InputError("views need a rig file (--rig) and a key-point file (--keypoints)")
+        if s.rig is None:
+            raise InputError("views need a rig file (--rig)")
         rig = load_rig(s.rig)
         frames = load_views(s.views, rig)
-        kp, parts = read_keypoints(s.keypoints, rig.cameras[rig.centre].size)
-        return frames, rig, kp, parts
+        if s.keypoints is not None and not s.auto_keypoints:
+            kp, parts = read_keypoints(s.keypoints, rig.cameras[rig.centre].size)
+            return frames, rig, kp, parts
+        return frames, rig, *_auto(frames, rig, s.fps)
     from encoder.studio import StudioConfig, load_or_render
 
     cfg = StudioConfig(frames=s.frames, fps=s.fps, seed=s.seed, bvh=s.bvh)
     seq = load_or_render(cfg, s.cache_dir, progress)
+    if s.auto_keypoints:
+        return seq.images, seq.rig, *_auto(seq.images, seq.rig, s.fps)
     kf = seq.keypoint_file()
     kp = np.array([[p["x"], p["y"]] for p in kf["points"]])
     return seq.images, seq.rig, kp, [p["part"] for p in kf["points"]]
+
+
+def _auto(frames: np.ndarray, rig: Rig, fps: float):
+    """Key points found automatically (no key-point file): see :mod:`encoder.autoinit`."""
+    from encoder.autoinit import auto_keypoints
+
+    try:
+        kp, parts = auto_keypoints(frames, rig, fps=fps)
+    except ValueError as exc:
+        raise InputError(f"automatic key points failed ({exc}); give a key-point file "
+                         "(`bapcast pick` writes one)") from None
+    log.info("automatic initialisation: %d key points on %d parts", len(kp), len(set(parts)))
+    return kp, list(parts)
 
 
 def run_encoder(s: EncoderSettings, stop: threading.Event, progress=None) -> dict:

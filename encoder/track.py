@@ -114,6 +114,8 @@ def add_arguments(p) -> None:
     p.add_argument("--rig", help="rig file (bapcast/Anipose TOML, OpenCV YAML/XML, Qualisys)")
     p.add_argument("--keypoints", help="key-point file of the first centre-view frame "
                                        "(`bapcast pick` writes one)")
+    p.add_argument("--auto-keypoints", action="store_const", const=True,
+                   help="find key points automatically (see encoder.autoinit)")
     p.add_argument("--no-fit", dest="fit", action="store_false",
                    help="track without the skeleton's predictions")
     p.add_argument("--window", type=int, default=10, help="frames of the body estimate")

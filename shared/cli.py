@@ -110,7 +110,11 @@ def _parser() -> argparse.ArgumentParser:
                    help="three videos or image folders in rig order")
     p.add_argument("--rig", help="rig file of the three cameras (bapcast or Anipose TOML, "
                                  "OpenCV YAML/XML, Qualisys .qca.txt)")
-    p.add_argument("--keypoints", help="key-point file (JSON) of the first centre-view frame")
+    p.add_argument("--keypoints", help="key-point file (JSON) of the first centre-view frame "
+                                       "(`bapcast pick` writes one; without it, found "
+                                       "automatically)")
+    p.add_argument("--auto-keypoints", action="store_const", const=True,
+                   help="find key points automatically even when a file or the studio has them")
     p.add_argument("--no-loop", dest="loop", action="store_const", const=False,
                    help="stop at the end of the source instead of looping")
     p.add_argument("--window", type=int, help="frames of the body estimate (default 10)")
@@ -198,7 +202,8 @@ def _encoder_settings(args, table):
 
     over = {k: getattr(args, k, None) for k in ("listen", "connect", "stream", "quant", "fps",
                                                "loop", "rig", "keypoints", "window", "frames",
-                                               "seed", "bvh", "cache_dir", "max_frames")}
+                                               "seed", "bvh", "cache_dir", "max_frames",
+                                               "auto_keypoints")}
     over["intra_period"] = getattr(args, "intra_period", None)
     over["views"] = getattr(args, "views", None)
     s = build(EncoderSettings, table, over, source="[encoder]")
