@@ -9,8 +9,16 @@ six-parameter affine map of patch-local coordinates ``(u, v)``::
 and, optionally, a radiometric shift and scale, ``f(u, v) - e(u, v) = r0 + r1 g(x', y')``.
 The observation equations are linearised with the gradients of the resampled search patch and
 solved as a Gauss-Markov model (unit weights) for the parameter updates; the search image is
-resampled bilinearly and the linearisation repeated until the shift update vanishes. ``(a0, b0)``
-is then the position of the template point in the search image.
+resampled (cubic convolution once the shape is adjusted) and the linearisation repeated until
+the shift update vanishes. ``(a0, b0)`` is then the position of the template point in the
+search image. Shape parameters the template patch cannot determine (the scale across a
+straight edge) are held at their start values.
+
+The template is one image shared by all points or a stack with one image per point (e.g.
+reference patches kept by a tracker). The iterations run point by point in a compiled kernel
+(numba, cached on disk): each point's patch is resampled, differentiated, adjusted and tested
+for convergence in a few microseconds, with no per-iteration array traffic; the points of one
+call share nothing but the images.
 
 Pixel coordinates follow OpenCV: ``(x, y)`` = (column, row), pixel centres at integers.
 """
@@ -19,9 +27,11 @@ from __future__ import annotations
 
 import enum
 import logging
+import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 __all__ = ["LsmResult", "LsmStatus", "lsm_match", "sample_bilinear"]
 
@@ -35,6 +45,9 @@ _MAX_SCALE = 2.0
 _RELEASE_STEP = 0.5
 #: Consecutive growing shift updates (each above one pixel) that count as divergence.
 _MAX_GROWING_STEPS = 3
+#: Floating-point licences for the kernel: reassociation lets LLVM vectorise the sums over a
+#: patch; NaN and infinity semantics are kept (the status tests rely on them).
+_FASTMATH = {"reassoc", "contract", "nsz"}
 
 
 class LsmStatus(enum.IntEnum):
@@ -50,8 +63,8 @@ class LsmStatus(enum.IntEnum):
     LOW_TEXTURE = 3
     """The template patch has too little grey-value structure (checked before iterating)."""
     OUT_OF_IMAGE = 4
-    """The patch (or its one-pixel gradient border) left the template or the search image, or
-    the point was missing (NaN)."""
+    """The patch (or its one-pixel gradient border, or the pixels its interpolation reads) left
+    the template or the search image, or the point was missing (NaN)."""
 
 
 @dataclass(frozen=True)
@@ -78,6 +91,9 @@ class LsmResult:
         :class:`LsmStatus` values (ints).
     iterations : ndarray of shape (N,)
         Gauss-Markov iterations spent on each point.
+    shape_held : ndarray of shape (N, 4), bool
+        Which of ``(a1, a2, b1, b2)`` were held at their start values because the template
+        patch does not determine them (see ``min_shape_extent`` of :func:`lsm_match`).
     """
 
     points: np.ndarray
@@ -87,6 +103,7 @@ class LsmResult:
     cov_shift: np.ndarray
     status: np.ndarray
     iterations: np.ndarray
+    shape_held: np.ndarray
 
     @property
     def ok(self) -> np.ndarray:
@@ -172,77 +189,727 @@ def _check_points(points: np.ndarray, name: str) -> np.ndarray:
     return points
 
 
-def _gradients(patch_ext: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Centre values and central-difference gradients of patches sampled with a 1-px border."""
-    centre = patch_ext[:, 1:-1, 1:-1]
-    grad_u = 0.5 * (patch_ext[:, 1:-1, 2:] - patch_ext[:, 1:-1, :-2])
-    grad_v = 0.5 * (patch_ext[:, 2:, 1:-1] - patch_ext[:, :-2, 1:-1])
-    return centre, grad_u, grad_v
+
+# Status codes as plain ints for the kernel (the values of LsmStatus).
+_CONVERGED = 0
+_DIVERGED = 1
+_MAX_ITER = 2
+_LOW_TEXTURE = 3
+_OUT_OF_IMAGE = 4
 
 
-def _design(
-    g0: np.ndarray,
-    gx: np.ndarray,
-    gy: np.ndarray,
-    r1: np.ndarray,
-    u: np.ndarray,
-    v: np.ndarray,
-    radiometric: bool,
-) -> np.ndarray:
-    """Transposed design matrices (n, 6 or 8, M): rows da0, da1, da2, db0, db1, db2[, dr0, dr1]."""
-    n = g0.shape[0]
+@njit(cache=True, nogil=True, fastmath=_FASTMATH, error_model="numpy")
+def _sample_patch(images, t, a0, a1, a2, b0, b1, b2, half, out):  # pragma: no cover - numba
+    """Sample ``images[t]`` bilinearly on the affinely mapped patch grid with a one-pixel border
+    (``out`` is (2 half + 3)²); False if a sample falls outside the image (as
+    :func:`sample_bilinear`: ``[0, W-1] x [0, H-1]``, the last row and column interpolated from
+    the cell before them)."""
+    height = images.shape[1]
+    width = images.shape[2]
+    ext = 2 * half + 3
+    # The grid's extremes are its corners: when they keep clear of the last row and column, no
+    # sample needs a bounds test, the last-cell rule or floor() (truncation is floor there).
+    reach_x = abs(a1) * (half + 1.0) + abs(a2) * (half + 1.0)
+    reach_y = abs(b1) * (half + 1.0) + abs(b2) * (half + 1.0)
+    margin = 1e-6
+    if (
+        a0 - reach_x >= margin
+        and a0 + reach_x <= width - 1 - margin
+        and b0 - reach_y >= margin
+        and b0 + reach_y <= height - 1 - margin
+    ):
+        for r in range(ext):
+            v = r - half - 1.0
+            row_x = a0 + a2 * v
+            row_y = b0 + b2 * v
+            for c in range(ext):
+                u = c - half - 1.0
+                x = row_x + a1 * u
+                y = row_y + b1 * u
+                xi = int(x)
+                yi = int(y)
+                fx = x - xi
+                fy = y - yi
+                v00 = float(images[t, yi, xi])
+                v01 = float(images[t, yi, xi + 1])
+                v10 = float(images[t, yi + 1, xi])
+                v11 = float(images[t, yi + 1, xi + 1])
+                top = v00 + (v01 - v00) * fx
+                bottom = v10 + (v11 - v10) * fx
+                out[r, c] = top + (bottom - top) * fy
+        return True
+    for r in range(ext):
+        v = r - half - 1.0
+        row_x = a0 + a2 * v
+        row_y = b0 + b2 * v
+        for c in range(ext):
+            u = c - half - 1.0
+            x = row_x + a1 * u
+            y = row_y + b1 * u
+            if not (x >= 0.0 and x <= width - 1 and y >= 0.0 and y <= height - 1):
+                return False
+            xf = np.floor(x)
+            yf = np.floor(y)
+            fx = x - xf
+            fy = y - yf
+            xi = int(xf)
+            yi = int(yf)
+            if xi >= width - 1:
+                xi = width - 2
+                fx = 1.0
+            if yi >= height - 1:
+                yi = height - 2
+                fy = 1.0
+            v00 = float(images[t, yi, xi])
+            v01 = float(images[t, yi, xi + 1])
+            v10 = float(images[t, yi + 1, xi])
+            v11 = float(images[t, yi + 1, xi + 1])
+            top = v00 + (v01 - v00) * fx
+            bottom = v10 + (v11 - v10) * fx
+            out[r, c] = top + (bottom - top) * fy
+    return True
+
+
+@njit(cache=True, nogil=True, fastmath=_FASTMATH, error_model="numpy")
+def _cubic_at(img, xi, yi, tx, ty):  # pragma: no cover - numba
+    """Keys' cubic convolution (a = -1/2) of ``img`` at ``(xi + tx, yi + ty)``, 0 <= t <= 1,
+    from the 4x4 pixels ``xi-1..xi+2`` x ``yi-1..yi+2`` (weights doubled, hence the 1/4)."""
+    tx2 = tx * tx
+    tx3 = tx2 * tx
+    ty2 = ty * ty
+    ty3 = ty2 * ty
+    wx0 = 2.0 * tx2 - tx3 - tx
+    wx1 = 3.0 * tx3 - 5.0 * tx2 + 2.0
+    wx2 = 4.0 * tx2 - 3.0 * tx3 + tx
+    wx3 = tx3 - tx2
+    wy0 = 2.0 * ty2 - ty3 - ty
+    wy1 = 3.0 * ty3 - 5.0 * ty2 + 2.0
+    wy2 = 4.0 * ty2 - 3.0 * ty3 + ty
+    wy3 = ty3 - ty2
+    x0 = xi - 1
+    y0 = yi - 1
+    line0 = (
+        wx0 * float(img[y0, x0])
+        + wx1 * float(img[y0, x0 + 1])
+        + wx2 * float(img[y0, x0 + 2])
+        + wx3 * float(img[y0, x0 + 3])
+    )
+    line1 = (
+        wx0 * float(img[y0 + 1, x0])
+        + wx1 * float(img[y0 + 1, x0 + 1])
+        + wx2 * float(img[y0 + 1, x0 + 2])
+        + wx3 * float(img[y0 + 1, x0 + 3])
+    )
+    line2 = (
+        wx0 * float(img[y0 + 2, x0])
+        + wx1 * float(img[y0 + 2, x0 + 1])
+        + wx2 * float(img[y0 + 2, x0 + 2])
+        + wx3 * float(img[y0 + 2, x0 + 3])
+    )
+    line3 = (
+        wx0 * float(img[y0 + 3, x0])
+        + wx1 * float(img[y0 + 3, x0 + 1])
+        + wx2 * float(img[y0 + 3, x0 + 2])
+        + wx3 * float(img[y0 + 3, x0 + 3])
+    )
+    return 0.25 * (wy0 * line0 + wy1 * line1 + wy2 * line2 + wy3 * line3)
+
+
+@njit(cache=True, nogil=True, fastmath=_FASTMATH, error_model="numpy")
+def _sample_patch_cubic(images, t, a0, a1, a2, b0, b1, b2, half, out):  # pragma: no cover
+    """Sample ``images[t]`` by cubic convolution on the affinely mapped patch grid with a
+    one-pixel border (``out`` is (2 half + 3)²); False if a sample falls outside
+    ``[1, W-2] x [1, H-2]``, where the 4x4 neighbourhood exists (on the last row or column
+    inside, the cell before it is used with t = 1)."""
+    height = images.shape[1]
+    width = images.shape[2]
+    img = images[t]
+    ext = 2 * half + 3
+    # The grid's extremes are its corners: when they keep clear of the limits, no sample needs
+    # a bounds test, the last-cell rule or floor() (truncation is floor there).
+    reach_x = (abs(a1) + abs(a2)) * (half + 1.0)
+    reach_y = (abs(b1) + abs(b2)) * (half + 1.0)
+    margin = 1e-6
+    if (
+        a0 - reach_x >= 1.0 + margin
+        and a0 + reach_x <= width - 2 - margin
+        and b0 - reach_y >= 1.0 + margin
+        and b0 + reach_y <= height - 2 - margin
+    ):
+        for r in range(ext):
+            v = r - half - 1.0
+            row_x = a0 + a2 * v
+            row_y = b0 + b2 * v
+            for c in range(ext):
+                u = c - half - 1.0
+                x = row_x + a1 * u
+                y = row_y + b1 * u
+                xi = int(x)
+                yi = int(y)
+                out[r, c] = _cubic_at(img, xi, yi, x - xi, y - yi)
+        return True
+    for r in range(ext):
+        v = r - half - 1.0
+        row_x = a0 + a2 * v
+        row_y = b0 + b2 * v
+        for c in range(ext):
+            u = c - half - 1.0
+            x = row_x + a1 * u
+            y = row_y + b1 * u
+            if not (x >= 1.0 and x <= width - 2 and y >= 1.0 and y <= height - 2):
+                return False
+            xi = int(np.floor(x))
+            yi = int(np.floor(y))
+            tx = x - xi
+            ty = y - yi
+            if xi >= width - 2:
+                xi = width - 3
+                tx = 1.0
+            if yi >= height - 2:
+                yi = height - 3
+                ty = 1.0
+            out[r, c] = _cubic_at(img, xi, yi, tx, ty)
+    return True
+
+
+@njit(cache=True, nogil=True, fastmath=_FASTMATH, error_model="numpy")
+def _sample_template(images, t, tx, ty, half, out):  # pragma: no cover - numba
+    """The template patch (with its border) around ``(tx, ty)`` of ``images[t]``: copied at a
+    whole-pixel position, else by cubic convolution; False if it leaves the image."""
+    xi = int(np.floor(tx))
+    yi = int(np.floor(ty))
+    if xi != tx or yi != ty:
+        return _sample_patch_cubic(images, t, tx, 1.0, 0.0, ty, 0.0, 1.0, half, out)
+    ext = 2 * half + 3
+    # Whole pixels need no neighbours: the patch must lie within [0, W-1] x [0, H-1].
+    if xi - half - 1 < 0 or yi - half - 1 < 0:
+        return False
+    if xi + half + 1 > images.shape[2] - 1 or yi + half + 1 > images.shape[1] - 1:
+        return False
+    for r in range(ext):
+        for c in range(ext):
+            out[r, c] = float(images[t, yi - half - 1 + r, xi - half - 1 + c])
+    return True
+
+
+@njit(cache=True, nogil=True, fastmath=_FASTMATH, error_model="numpy")
+def _gradients(patch_ext, centre, grad_u, grad_v):  # pragma: no cover - numba
+    """Centre values and central-difference gradients (flattened, row-major) of a patch sampled
+    with a one-pixel border."""
+    side = patch_ext.shape[0] - 2
+    for r in range(side):
+        for c in range(side):
+            p = r * side + c
+            centre[p] = patch_ext[r + 1, c + 1]
+            grad_u[p] = 0.5 * (patch_ext[r + 1, c + 2] - patch_ext[r + 1, c])
+            grad_v[p] = 0.5 * (patch_ext[r + 2, c + 1] - patch_ext[r, c + 1])
+
+
+@njit(cache=True, nogil=True, fastmath=_FASTMATH, error_model="numpy")
+def _fill_design(design, g0, gx, gy, r1, uu, vv, radiometric):  # pragma: no cover - numba
+    """Transposed design matrix (rows da0, da1, da2, db0, db1, db2[, dr0, dr1]) of one patch."""
+    for p in range(uu.shape[0]):
+        sx = r1 * gx[p]
+        sy = r1 * gy[p]
+        design[0, p] = sx
+        design[1, p] = sx * uu[p]
+        design[2, p] = sx * vv[p]
+        design[3, p] = sy
+        design[4, p] = sy * uu[p]
+        design[5, p] = sy * vv[p]
+        if radiometric:
+            design[6, p] = 1.0
+            design[7, p] = g0[p]
+
+
+@njit(cache=True, nogil=True, fastmath=_FASTMATH, error_model="numpy")
+def _normal_equations(design, n_par, resid, normal, rhs):  # pragma: no cover - numba
+    """``normal = A Aᵀ`` and ``rhs = A resid`` for the first ``n_par`` rows of ``design``."""
+    m = design.shape[1]
+    for j in range(n_par):
+        for k in range(j, n_par):
+            s = 0.0
+            for p in range(m):
+                s += design[j, p] * design[k, p]
+            normal[j, k] = s
+            normal[k, j] = s
+        s = 0.0
+        for p in range(m):
+            s += design[j, p] * resid[p]
+        rhs[j] = s
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _cholesky(a, n, low):  # pragma: no cover - numba
+    """Cholesky factor of the leading n x n block of ``a`` into ``low``; False unless positive
+    definite (a singular normal matrix)."""
+    for j in range(n):
+        s = a[j, j]
+        for k in range(j):
+            s -= low[j, k] * low[j, k]
+        if not s > 0.0:
+            return False
+        d = np.sqrt(s)
+        low[j, j] = d
+        for i in range(j + 1, n):
+            s = a[i, j]
+            for k in range(j):
+                s -= low[i, k] * low[j, k]
+            low[i, j] = s / d
+    return True
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _cholesky_solve(low, n, b, x):  # pragma: no cover - numba
+    """Solve ``L Lᵀ x = b`` for the leading n entries."""
+    for i in range(n):
+        s = b[i]
+        for k in range(i):
+            s -= low[i, k] * x[k]
+        x[i] = s / low[i, i]
+    for i in range(n - 1, -1, -1):
+        s = x[i]
+        for k in range(i + 1, n):
+            s -= low[k, i] * x[k]
+        x[i] = s / low[i, i]
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _jacobi_condition(work, n):  # pragma: no cover - numba
+    """Condition number of the symmetric n x n matrix ``work`` (destroyed) from its cyclic
+    Jacobi eigenvalues; inf unless it is positive definite."""
+    for _sweep in range(60):
+        off = 0.0
+        total = 0.0
+        for j in range(n):
+            total += work[j, j] * work[j, j]
+            for k in range(j + 1, n):
+                off += work[j, k] * work[j, k]
+        if off <= 1e-34 * total:
+            break
+        for p in range(n - 1):
+            for q in range(p + 1, n):
+                apq = work[p, q]
+                if apq == 0.0:
+                    continue
+                theta = (work[q, q] - work[p, p]) / (2.0 * apq)
+                t = 1.0 / (abs(theta) + np.sqrt(theta * theta + 1.0))
+                if theta < 0.0:
+                    t = -t
+                c = 1.0 / np.sqrt(t * t + 1.0)
+                s = t * c
+                for k in range(n):
+                    if k != p and k != q:
+                        akp = work[k, p]
+                        akq = work[k, q]
+                        work[k, p] = c * akp - s * akq
+                        work[p, k] = work[k, p]
+                        work[k, q] = s * akp + c * akq
+                        work[q, k] = work[k, q]
+                work[p, p] -= t * apq
+                work[q, q] += t * apq
+                work[p, q] = 0.0
+                work[q, p] = 0.0
+    lo = np.inf
+    hi = -np.inf
+    for j in range(n):
+        lo = min(lo, work[j, j])
+        hi = max(hi, work[j, j])
+    if not lo > 0.0:
+        return np.inf
+    return hi / lo
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _condition(normal, n, limit, work, low, z):  # pragma: no cover - numba
+    """Condition number of the column-equilibrated symmetric n x n matrix, or a bound of it that
+    settles the comparison with ``limit``; inf where a diagonal entry is not positive.
+
+    With unit diagonal, 1 <= lambda_max <= n and trace(A^-1) / n <= 1 / lambda_min <=
+    trace(A^-1), so ``trace(A^-1)`` (from the Cholesky factor) brackets the condition number
+    within a factor n²; only inside that bracket (or without a factor) Jacobi decides.
+    """
+    for j in range(n):
+        if not normal[j, j] > 0.0:
+            return np.inf
+    for j in range(n):
+        for k in range(n):
+            work[j, k] = normal[j, k] / np.sqrt(normal[j, j] * normal[k, k])
+            if not np.isfinite(work[j, k]):
+                return np.inf
+    if _cholesky(work, n, low):
+        # trace(A^-1) = ||L^-1||_F^2, column by column of L^-1.
+        trace_inv = 0.0
+        for j in range(n):
+            for i in range(j, n):
+                s = 1.0 if i == j else 0.0
+                for k in range(j, i):
+                    s -= low[i, k] * z[k]
+                z[i] = s / low[i, i]
+                trace_inv += z[i] * z[i]
+        upper = n * trace_inv
+        lower = trace_inv / n
+        if upper <= limit:
+            return upper
+        if lower > limit:
+            return lower
+    return _jacobi_condition(work, n)
+
+
+#: Shape parameters (a1, a2, b1, b2) in the parameter vector, and the shift each belongs to.
+_SHAPE = (1, 2, 4, 5)
+_SHAPE_SHIFT = (0, 0, 3, 3)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _hold_shape(normal, n_par, min_extent, work, low, unit, col, free):  # pragma: no cover
+    """Mark in ``free`` the parameters to adjust; return their number.
+
+    A shape parameter is held (not adjusted) when the template determines it only through the
+    profiles of its edges: its information conditional on all other parameters, divided by the
+    information of its shift, is the mean square distance (px²) of the gradient energy from
+    where the other parameters explain it -- for texture a good part of the patch's variance
+    of u or v (19 px² for a 15x15 patch; 5-15 px² on the studio texture), but only an edge's
+    blur width squared (< 1 px²) for the scale across a straight edge, where a scale would
+    stand in for a difference in blur (and move the patch centre of an off-centre corner by the
+    scale error times its distance).
+    """
+    for j in range(8):
+        free[j] = j < n_par
+    if not min_extent > 0.0:
+        return n_par
+    for j in range(n_par):
+        for k in range(n_par):
+            work[j, k] = normal[j, k] / np.sqrt(normal[j, j] * normal[k, k])
+    held = 0
+    if not _cholesky(work, n_par, low):
+        for j in _SHAPE:
+            free[j] = False
+        return n_par - 4
+    for s in range(4):
+        j = _SHAPE[s]
+        for k in range(n_par):
+            unit[k] = 0.0
+        unit[j] = 1.0
+        _cholesky_solve(low, n_par, unit, col)
+        # 1 / Q_jj = N_jj / Qs_jj with Qs the inverse of the equilibrated matrix.
+        spread = normal[j, j] / (col[j] * normal[_SHAPE_SHIFT[s], _SHAPE_SHIFT[s]])
+        if not spread >= min_extent * min_extent:
+            free[j] = False
+            held += 1
+    return n_par - held
+
+
+@njit(cache=True, nogil=True, fastmath=_FASTMATH, error_model="numpy")
+def _lsm_kernel(
+    templates,
+    per_point,
+    template_offset,
+    search,
+    search_offset,
+    search_shape,
+    template_pts,
+    initial_pts,
+    init_linear,
+    half,
+    radiometric,
+    max_iter,
+    tol,
+    max_shift,
+    min_texture,
+    max_condition,
+    min_shape_extent,
+    out_affine,
+    out_radio,
+    out_sigma0,
+    out_cov,
+    out_held,
+    status,
+    iterations,
+):  # pragma: no cover - numba
+    """All points of one :func:`lsm_match` call, one after the other (see its Notes)."""
+    n = template_pts.shape[0]
+    side = 2 * half + 1
+    ext = side + 2
+    m = side * side
     n_par = 8 if radiometric else 6
-    out = np.empty((n, n_par, u.size))
-    sx = np.multiply(r1[:, None], gx.reshape(n, -1), out=out[:, 0])
-    sy = np.multiply(r1[:, None], gy.reshape(n, -1), out=out[:, 3])
-    uu = u.reshape(1, -1)
-    vv = v.reshape(1, -1)
-    np.multiply(sx, uu, out=out[:, 1])
-    np.multiply(sx, vv, out=out[:, 2])
-    np.multiply(sy, uu, out=out[:, 4])
-    np.multiply(sy, vv, out=out[:, 5])
-    if radiometric:
-        out[:, 6] = 1.0
-        out[:, 7] = g0.reshape(n, -1)
-    return out
+    # The images may be crops: offsets (x, y) of their first pixel, and the full search image's
+    # (height, width) for the test of the matched point.
+    tox = template_offset[0]
+    toy = template_offset[1]
+    sox = search_offset[0]
+    soy = search_offset[1]
+    s_height = search_shape[0]
+    s_width = search_shape[1]
+    uu = np.empty(m)
+    vv = np.empty(m)
+    for p in range(m):
+        uu[p] = p % side - half
+        vv[p] = p // side - half
+    patch_ext = np.empty((ext, ext))
+    f = np.empty(m)
+    g0 = np.empty(m)
+    gx = np.empty(m)
+    gy = np.empty(m)
+    resid = np.empty(m)
+    design = np.zeros((8, m))
+    normal = np.zeros((8, 8))
+    low = np.zeros((8, 8))
+    work = np.zeros((8, 8))
+    rhs = np.zeros(8)
+    dx = np.zeros(8)
+    unit = np.zeros(8)
+    col = np.zeros(8)
+    free = np.ones(8, dtype=np.bool_)
+    for i in range(n):
+        status[i] = -1
+        iterations[i] = 0
+        t = i if per_point else 0
+        tx = template_pts[i, 0]
+        ty = template_pts[i, 1]
+        x0 = initial_pts[i, 0]
+        y0 = initial_pts[i, 1]
+        if not (np.isfinite(tx) and np.isfinite(ty) and np.isfinite(x0) and np.isfinite(y0)):
+            status[i] = _OUT_OF_IMAGE
+            continue
+        if not _sample_template(templates, t, tx - tox, ty - toy, half, patch_ext):
+            status[i] = _OUT_OF_IMAGE
+            continue
+
+        # Texture test on the template patch: weakest gradient direction, then the condition
+        # of the normal matrix the template alone would give.
+        _gradients(patch_ext, f, gx, gy)
+        sxx = 0.0
+        syy = 0.0
+        sxy = 0.0
+        f_mean = 0.0
+        for p in range(m):
+            sxx += gx[p] * gx[p]
+            syy += gy[p] * gy[p]
+            sxy += gx[p] * gy[p]
+            f_mean += f[p]
+        sxx /= m
+        syy /= m
+        sxy /= m
+        f_mean /= m
+        min_eig = 0.5 * (sxx + syy) - np.sqrt(0.25 * (sxx - syy) ** 2 + sxy * sxy)
+        if np.sqrt(max(min_eig, 0.0)) < min_texture:
+            status[i] = _LOW_TEXTURE
+            continue
+        _fill_design(design, f, gx, gy, 1.0, uu, vv, radiometric)
+        _normal_equations(design, n_par, f, normal, rhs)
+        if _condition(normal, n_par, max_condition, work, low, col) > max_condition:
+            status[i] = _LOW_TEXTURE
+            continue
+        f_var = 0.0
+        for p in range(m):
+            f_var += (f[p] - f_mean) ** 2
+        f_std = np.sqrt(f_var / m)
+        n_free = _hold_shape(normal, n_par, min_shape_extent, work, low, unit, col, free)
+        for j in range(4):
+            out_held[i, j] = not free[_SHAPE[j]]
+
+        a0 = x0
+        a1 = init_linear[i, 0]
+        a2 = init_linear[i, 1]
+        b0 = y0
+        b1 = init_linear[i, 2]
+        b2 = init_linear[i, 3]
+        r0 = 0.0
+        r1 = 1.0
+        prev_step = np.inf
+        prev_dx0 = 0.0
+        prev_dx1 = 0.0
+        growing = 0
+        released = False
+        result = -1
+        for _it in range(max_iter):
+            # Bilinear resampling while only the shifts move (it is cheaper, and its kinks are
+            # tamed by the step halving), cubic convolution for the full adjustment.
+            if released or prev_step < _RELEASE_STEP:
+                inside = _sample_patch_cubic(
+                    search, 0, a0 - sox, a1, a2, b0 - soy, b1, b2, half, patch_ext
+                )
+            else:
+                inside = _sample_patch(
+                    search, 0, a0 - sox, a1, a2, b0 - soy, b1, b2, half, patch_ext
+                )
+            if not inside:
+                result = _OUT_OF_IMAGE
+                break
+            _gradients(patch_ext, g0, gx, gy)
+            # [gx, gy] = [gu, gv] J^-1 with J = [[a1, a2], [b1, b2]].
+            det = a1 * b2 - a2 * b1
+            inv00 = b2 / det
+            inv01 = -a2 / det
+            inv10 = -b1 / det
+            inv11 = a1 / det
+            for p in range(m):
+                gu = gx[p]
+                gv = gy[p]
+                gx[p] = gu * inv00 + gv * inv10
+                gy[p] = gu * inv01 + gv * inv11
+            # Far from the match only the shifts are adjusted, the radiometry set by matching
+            # grey-value means and spreads; all parameters once a shift step is small.
+            if prev_step < _RELEASE_STEP:
+                released = True
+            if radiometric and not released:
+                g_mean = 0.0
+                for p in range(m):
+                    g_mean += g0[p]
+                g_mean /= m
+                g_var = 0.0
+                for p in range(m):
+                    g_var += (g0[p] - g_mean) ** 2
+                spread = np.sqrt(g_var / m)
+                r1 = f_std / spread if spread > 0.0 else 1.0
+                r0 = f_mean - r1 * g_mean
+            for p in range(m):
+                resid[p] = f[p] - (r0 + r1 * g0[p])
+            for j in range(8):
+                dx[j] = 0.0
+            solved = True
+            if released:
+                _fill_design(design, g0, gx, gy, r1, uu, vv, radiometric)
+                _normal_equations(design, n_par, resid, normal, rhs)
+                for j in range(n_par):
+                    if not free[j]:
+                        for k in range(n_par):
+                            normal[j, k] = 0.0
+                            normal[k, j] = 0.0
+                        normal[j, j] = 1.0
+                        rhs[j] = 0.0
+                solved = _cholesky(normal, n_par, low)
+                if solved:
+                    _cholesky_solve(low, n_par, rhs, dx)
+            else:
+                n00 = 0.0
+                n01 = 0.0
+                n11 = 0.0
+                c0 = 0.0
+                c1 = 0.0
+                for p in range(m):
+                    sx = r1 * gx[p]
+                    sy = r1 * gy[p]
+                    n00 += sx * sx
+                    n01 += sx * sy
+                    n11 += sy * sy
+                    c0 += sx * resid[p]
+                    c1 += sy * resid[p]
+                det_n = n00 * n11 - n01 * n01
+                solved = n00 > 0.0 and det_n > 0.0
+                if solved:
+                    dx[0] = (n11 * c0 - n01 * c1) / det_n
+                    dx[3] = (n00 * c1 - n01 * c0) / det_n
+            iterations[i] += 1
+
+            bad = not solved
+            for j in range(n_par):
+                if not np.isfinite(dx[j]):
+                    bad = True
+            if bad:
+                for j in range(8):
+                    dx[j] = 0.0
+            # Bilinear resampling kinks the cost at whole-pixel shifts, where Gauss-Newton
+            # overshoots and alternates: halve a step that reverses the previous shift step.
+            if dx[0] * prev_dx0 + dx[3] * prev_dx1 < 0.0:
+                for j in range(8):
+                    dx[j] *= 0.5
+            prev_dx0 = dx[0]
+            prev_dx1 = dx[3]
+            a0 += dx[0]
+            a1 += dx[1]
+            a2 += dx[2]
+            b0 += dx[3]
+            b1 += dx[4]
+            b2 += dx[5]
+            if radiometric:
+                r0 += dx[6]
+                r1 += dx[7]
+            step = np.hypot(dx[0], dx[3])
+            moved = np.hypot(a0 - x0, b0 - y0)
+            sq = a1 * a1 + a2 * a2 + b1 * b1 + b2 * b2
+            det_new = a1 * b2 - a2 * b1
+            root = np.sqrt(max(sq * sq - 4.0 * det_new * det_new, 0.0))
+            s_min = np.sqrt(max(0.5 * (sq - root), 0.0))
+            s_max = np.sqrt(0.5 * (sq + root))
+            if step > prev_step and step > 1.0:
+                growing += 1
+            else:
+                growing = 0
+            prev_step = step
+            if not bad and (a0 < 0.0 or a0 > s_width - 1 or b0 < 0.0 or b0 > s_height - 1):
+                result = _OUT_OF_IMAGE
+                break
+            if (
+                bad
+                or moved > max_shift
+                or det_new <= 0.0
+                or s_min < _MIN_SCALE
+                or s_max > _MAX_SCALE
+                or growing >= _MAX_GROWING_STEPS
+            ):
+                result = _DIVERGED
+                break
+            if released and step < tol:
+                # Residuals after the last update, sigma0 and the shift block of N^-1.
+                ssq = 0.0
+                for p in range(m):
+                    e = resid[p]
+                    for j in range(n_par):
+                        e -= dx[j] * design[j, p]
+                    ssq += e * e
+                sigma0_sq = ssq / (m - n_free)
+                for j in range(n_par):
+                    unit[j] = 0.0
+                unit[0] = 1.0
+                _cholesky_solve(low, n_par, unit, col)
+                q00 = col[0]
+                q01 = col[3]
+                unit[0] = 0.0
+                unit[3] = 1.0
+                _cholesky_solve(low, n_par, unit, col)
+                q11 = col[3]
+                out_affine[i, 0] = a0
+                out_affine[i, 1] = a1
+                out_affine[i, 2] = a2
+                out_affine[i, 3] = b0
+                out_affine[i, 4] = b1
+                out_affine[i, 5] = b2
+                out_radio[i, 0] = r0
+                out_radio[i, 1] = r1
+                out_sigma0[i] = np.sqrt(sigma0_sq)
+                out_cov[i, 0, 0] = sigma0_sq * q00
+                out_cov[i, 0, 1] = sigma0_sq * q01
+                out_cov[i, 1, 0] = sigma0_sq * q01
+                out_cov[i, 1, 1] = sigma0_sq * q11
+                result = _CONVERGED
+                break
+        status[i] = _MAX_ITER if result < 0 else result
 
 
-def _solve(normal: np.ndarray, rhs: np.ndarray) -> np.ndarray:
-    """Solve batched normal equations; NaN rows where a matrix is singular."""
-    try:
-        return np.linalg.solve(normal, rhs[..., None])[..., 0]
-    except np.linalg.LinAlgError:
-        out = np.full(rhs.shape, np.nan)
-        for i in range(normal.shape[0]):
-            try:
-                out[i] = np.linalg.solve(normal[i], rhs[i])
-            except np.linalg.LinAlgError:
-                continue
-        return out
-
-
-def _condition(normal: np.ndarray) -> np.ndarray:
-    """Condition numbers of column-equilibrated symmetric matrices; inf where singular."""
-    diag = np.einsum("nii->ni", normal)
-    scale = 1.0 / np.sqrt(np.where(diag > 0.0, diag, np.inf))
-    scaled = normal * scale[:, :, None] * scale[:, None, :]
-    finite = np.isfinite(scaled).all(axis=(1, 2)) & (diag > 0.0).all(axis=1)
-    cond = np.full(normal.shape[0], np.inf)
-    if finite.any():
-        eig = np.linalg.eigvalsh(scaled[finite])
-        with np.errstate(divide="ignore"):
-            cond[finite] = np.where(eig[:, 0] > 0.0, eig[:, -1] / eig[:, 0], np.inf)
-    return cond
-
-
-def _singular_values_2x2(
-    a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Smallest and largest singular value of [[a, b], [c, d]] elementwise."""
-    s = a * a + b * b + c * c + d * d
-    det = a * d - b * c
-    root = np.sqrt(np.maximum(s * s - 4.0 * det * det, 0.0))
-    return np.sqrt(np.maximum(0.5 * (s - root), 0.0)), np.sqrt(0.5 * (s + root))
+def _crop(image: np.ndarray, pts: np.ndarray, margin: float) -> tuple[np.ndarray, np.ndarray]:
+    """The part of ``image`` within ``margin`` px of the finite ``pts`` as C-contiguous float64,
+    and the (x, y) offset of its first pixel. Its borders are the image's wherever a patch can
+    reach them, so tests against the crop are tests against the image."""
+    height, width = image.shape
+    if len(pts) == 1:
+        x, y = float(pts[0, 0]), float(pts[0, 1])
+        if not (math.isfinite(x) and math.isfinite(y)):
+            return np.zeros((2, 2)), np.zeros(2, dtype=np.int64)
+        lo_x, lo_y, hi_x, hi_y = x - margin, y - margin, x + margin, y + margin
+    else:
+        good = pts[np.isfinite(pts).all(axis=1)]
+        if not len(good):
+            return np.zeros((2, 2)), np.zeros(2, dtype=np.int64)
+        lo_x, lo_y = (good.min(axis=0) - margin).tolist()
+        hi_x, hi_y = (good.max(axis=0) + margin).tolist()
+    x0 = min(max(math.floor(max(lo_x, -1.0)), 0), width - 2)
+    y0 = min(max(math.floor(max(lo_y, -1.0)), 0), height - 2)
+    x1 = max(min(math.ceil(min(hi_x, width)), width - 1), x0 + 1)
+    y1 = max(min(math.ceil(min(hi_y, height)), height - 1), y0 + 1)
+    crop = np.ascontiguousarray(image[y0 : y1 + 1, x0 : x1 + 1], dtype=np.float64)
+    return crop, np.array([x0, y0], dtype=np.int64)
 
 
 def lsm_match(
@@ -259,16 +926,21 @@ def lsm_match(
     initial_affine: np.ndarray | None = None,
     min_texture: float = 2.0,
     max_condition: float = 1e8,
+    min_shape_extent: float = 1.0,
 ) -> LsmResult:
     """Match template patches into a search image by least squares matching.
 
     Parameters
     ----------
-    template, search : ndarray of shape (H, W) and (H', W')
-        Grey images (uint8 or float; they may differ in size and dtype).
+    template : ndarray of shape (H, W) or (N, h, w)
+        Grey template image (uint8 or float), or a stack of N grey images, one per point (e.g.
+        reference patches); each point's patch is then taken from its own image.
+    search : ndarray of shape (H', W')
+        Grey search image (it may differ from the template in size and dtype).
     template_pts : ndarray of shape (N, 2)
-        ``(x, y)`` centres of the patches in the template (sub-pixel allowed; the template is
-        resampled bilinearly). NaN rows are missing points and get OUT_OF_IMAGE.
+        ``(x, y)`` centres of the patches in the template, or with a stack in each point's own
+        template image (sub-pixel allowed; the template is then resampled by cubic
+        convolution). NaN rows are missing points and get OUT_OF_IMAGE.
     initial_pts : ndarray of shape (N, 2)
         Start positions of the template points in the search image.
     half_size : int
@@ -293,6 +965,14 @@ def lsm_match(
     max_condition : float
         Largest condition number of the (column-equilibrated) normal matrix built from the
         template before the point is LOW_TEXTURE.
+    min_shape_extent : float
+        Least RMS extent (px) of the template structure that determines a shape parameter
+        ``a1, a2, b1, b2``: the square root of the parameter's information, conditional on
+        all others, over that of its shift. Texture filling a 15x15 patch gives about 3-4 px;
+        the scale across a straight edge only its blur width (well under 1 px): such a
+        parameter is held at its start value (``LsmResult.shape_held``), as fitting it would
+        trade a difference in blur for a scale and, with the structure off the patch centre,
+        move the matched point. 0 adjusts every shape parameter.
 
     Returns
     -------
@@ -307,29 +987,61 @@ def lsm_match(
 
     Notes
     -----
-    Each iteration resamples the search image bilinearly on the warped patch grid (with a
-    one-pixel border), takes central differences there and turns them into image-axis gradients
-    through the inverse of the affine map's linear part, builds the design matrix (unit weights)
-    and solves the normal equations of all active points at once. Until a point's shift step
-    falls below 0.5 px only its shifts are adjusted, with the radiometry set by matching patch
-    means and spreads (far from the match a fitted gain collapses and the affine shape is
-    poorly linearised); then all parameters are released. A shift step that reverses the
-    previous one is halved (bilinear resampling kinks the cost at whole-pixel shifts, where
-    Gauss-Newton would alternate). A point DIVERGES when its normal equations are singular, it
-    moves more than ``max_shift``, the affine map flips or scales by more than a factor of two,
-    or its shift steps (above 1 px) grow three times running.
+    Each iteration resamples the search image on the warped patch grid (with a one-pixel
+    border), takes central differences there and turns them into image-axis gradients through
+    the inverse of the affine map's linear part, builds the design matrix (unit weights) and
+    solves the normal equations (Cholesky). Until a point's shift step falls below 0.5 px only
+    its shifts are adjusted, with the radiometry set by matching patch means and spreads (far
+    from the match a fitted gain collapses and the affine shape is poorly linearised), on a
+    bilinear resampling; then all parameters are released and the search image is resampled by
+    cubic convolution (Keys, a = -1/2), whose smaller interpolation error halves the bias of
+    the match (bilinear resampling blurs by an amount that varies with the sub-pixel phase).
+    A sub-pixel template point is resampled the same way; at whole pixels the patch is read as
+    it is. A shift step that reverses the previous one is halved (resampling kinks the cost at
+    whole-pixel shifts, where Gauss-Newton would alternate). A point DIVERGES when its normal
+    equations are singular, it moves more than ``max_shift``, the affine map flips or scales by
+    more than a factor of two, or its shift steps (above 1 px) grow three times running.
+
+    Before iterating, the template patch's own normal matrix decides which shape parameters
+    are determinable (``min_shape_extent``; Gruen's test of parameter determinability): on a
+    straight edge or a corner of flat regions the scale across an edge is fixed only by the
+    edge's blur, and a fitted scale would absorb any difference in blur between the images
+    (resampling, focus, motion), moving an off-centre corner by the scale error times its
+    distance. Held parameters keep their start values and leave the adjustment; ``sigma0``
+    counts only the adjusted ones. ``cov_shift`` is conditional on the held ones.
 
     A start far from the true match can converge to a wrong local minimum; such a match shows a
     ``sigma0`` well above that of good matches (a few times the image noise), which callers
     should threshold.
+
+    The points are processed by a numba kernel, compiled once for float64 images and cached on
+    disk, so only the very first call on a machine pays the compilation (several seconds). The
+    images are converted to float64 as far as the points can reach (a patch's reach around
+    them, plus ``max_shift`` in the search image), so any real dtype costs the same. The kernel
+    releases the GIL: separate calls can run in threads.
     """
-    template = _check_image(template, "template")
+    template = np.asarray(template)
+    stacked = template.ndim == 3
+    if stacked:
+        if template.shape[1] < 2 or template.shape[2] < 2:
+            raise ValueError(
+                f"template stack images must be at least 2x2 pixels, got shape {template.shape}"
+            )
+        if template.dtype.kind not in "uif":
+            raise ValueError(f"template must have a real numeric dtype, got {template.dtype}")
+    else:
+        template = _check_image(template, "template")
     search = _check_image(search, "search")
     template_pts = _check_points(template_pts, "template_pts")
     initial_pts = _check_points(initial_pts, "initial_pts")
     if initial_pts.shape != template_pts.shape:
         raise ValueError(
             f"initial_pts must have the shape of template_pts {template_pts.shape}, got {initial_pts.shape}"
+        )
+    if stacked and template.shape[0] != template_pts.shape[0]:
+        raise ValueError(
+            f"a template stack needs one image per point: {template.shape[0]} images for "
+            f"{template_pts.shape[0]} template_pts"
         )
     if isinstance(half_size, bool) or not isinstance(half_size, (int, np.integer)) or half_size < 1:
         raise ValueError(f"half_size must be a positive int, got {half_size!r}")
@@ -345,182 +1057,89 @@ def lsm_match(
         raise ValueError(f"min_texture must be a non-negative number, got {min_texture!r}")
     if not max_condition > 1:
         raise ValueError(f"max_condition must be a number above 1, got {max_condition!r}")
+    if not np.isfinite(min_shape_extent) or min_shape_extent < 0:
+        raise ValueError(
+            f"min_shape_extent must be a non-negative number, got {min_shape_extent!r}"
+        )
 
     n = template_pts.shape[0]
     n_par = 8 if radiometric else 6
     half_size = int(half_size)
     side = 2 * half_size + 1
-    n_obs = side * side
-    if n_obs <= n_par:
+    if side * side <= n_par:
         raise ValueError(f"half_size={half_size} gives too few pixels for {n_par} parameters")
 
-    affine = np.empty((n, 6))
-    affine[:, [0, 3]] = initial_pts
-    affine[:, [1, 5]] = 1.0
-    affine[:, [2, 4]] = 0.0
+    linear = np.empty((n, 4))
+    linear[:] = (1.0, 0.0, 0.0, 1.0)
     if initial_affine is not None:
         init = np.asarray(initial_affine, dtype=np.float64)
         if init.shape == (6,):
             init = np.broadcast_to(init, (n, 6))
         if init.shape != (n, 6):
             raise ValueError(f"initial_affine must have shape (N, 6) or (6,), got {init.shape}")
-        linear = init[:, [1, 2, 4, 5]]
-        given = np.isfinite(linear).all(axis=1)
-        affine[np.ix_(given, [1, 2, 4, 5])] = linear[given]
-    radio = np.zeros((n, 2))
-    radio[:, 1] = 1.0
+        given = init[:, [1, 2, 4, 5]]
+        ok = np.isfinite(given).all(axis=1)
+        linear[ok] = given[ok]
 
-    status = np.full(n, -1, dtype=np.int8)
-    iterations = np.zeros(n, dtype=np.int32)
-    out_points = np.full((n, 2), np.nan)
     out_affine = np.full((n, 6), np.nan)
     out_radio = np.full((n, 2), np.nan)
     out_sigma0 = np.full(n, np.nan)
     out_cov = np.full((n, 2, 2), np.nan)
-
-    # Patch-local grid with a one-pixel border for central-difference gradients.
-    r_ext = np.arange(-half_size - 1, half_size + 2, dtype=np.float64)
-    v_ext, u_ext = np.meshgrid(r_ext, r_ext, indexing="ij")
-    ext = side + 2
-    basis = np.stack([np.ones(ext * ext), u_ext.ravel(), v_ext.ravel()])
-    u_in = u_ext[1:-1, 1:-1]
-    v_in = v_ext[1:-1, 1:-1]
-
-    # Template patches and the texture test (before iterating).
-    missing = ~np.isfinite(template_pts).all(axis=1) | ~np.isfinite(initial_pts).all(axis=1)
-    f_ext, inside_t = sample_bilinear(
-        template, template_pts[:, 0, None, None] + u_ext, template_pts[:, 1, None, None] + v_ext
+    out_held = np.zeros((n, 4), dtype=bool)
+    status = np.empty(n, dtype=np.int8)
+    iterations = np.zeros(n, dtype=np.int32)
+    # The kernel reads float64 only (one compiled signature, and no conversion on each of the
+    # 16 cubic taps): the images are converted, cropped to what the points can reach.
+    if stacked:
+        templates = np.ascontiguousarray(template, dtype=np.float64)
+        template_offset = np.zeros(2, dtype=np.int64)
+    else:
+        crop, template_offset = _crop(template, template_pts, half_size + 4)
+        templates = crop[None]
+    # Samples of an iteration that is not yet diverged lie within max_shift of the start and
+    # within the patch's reach under a linear part of singular values up to _MAX_SCALE (or the
+    # start's), plus the interpolation's neighbours.
+    spread = math.sqrt(2.0) * _MAX_SCALE
+    if initial_affine is not None and n:
+        spread = max(spread, float(np.abs(linear).reshape(n, 2, 2).sum(axis=2).max()))
+    reach = (half_size + 1) * spread
+    search_crop, search_offset = _crop(search, initial_pts, float(max_shift) + reach + 3.0)
+    _lsm_kernel(
+        templates,
+        stacked,
+        template_offset,
+        search_crop[None],
+        search_offset,
+        np.array(search.shape, dtype=np.int64),
+        np.ascontiguousarray(template_pts),
+        np.ascontiguousarray(initial_pts),
+        linear,
+        half_size,
+        bool(radiometric),
+        int(max_iter),
+        float(tol),
+        float(max_shift),
+        float(min_texture),
+        float(max_condition),
+        float(min_shape_extent),
+        out_affine,
+        out_radio,
+        out_sigma0,
+        out_cov,
+        out_held,
+        status,
+        iterations,
     )
-    outside = missing | ~inside_t.all(axis=(1, 2))
-    status[outside] = LsmStatus.OUT_OF_IMAGE
-    f, fu, fv = _gradients(np.where(np.isnan(f_ext), 0.0, f_ext))
-    sxx = np.mean(fu * fu, axis=(1, 2))
-    syy = np.mean(fv * fv, axis=(1, 2))
-    sxy = np.mean(fu * fv, axis=(1, 2))
-    min_eig = 0.5 * (sxx + syy) - np.sqrt(0.25 * (sxx - syy) ** 2 + sxy**2)
-    weak = np.sqrt(np.maximum(min_eig, 0.0)) < min_texture
-    a_t = _design(f, fu, fv, np.ones(n), u_in, v_in, radiometric)
-    normal_t = a_t @ a_t.transpose(0, 2, 1)
-    weak |= _condition(normal_t) > max_condition
-    status[weak & (status < 0)] = LsmStatus.LOW_TEXTURE
-    f_flat = f.reshape(n, -1)
-    f_mean = f_flat.mean(axis=1)
-    f_std = f_flat.std(axis=1)
-
-    prev_step = np.full(n, np.inf)
-    prev_dx = np.zeros((n, 2))
-    growing = np.zeros(n, dtype=np.int32)
-    released = np.zeros(n, dtype=bool)
-    height, width = search.shape
-    for _ in range(max_iter):
-        idx = np.flatnonzero(status < 0)
-        if idx.size == 0:
-            break
-        a = affine[idx]
-        xs = (a[:, 0:3] @ basis).reshape(-1, ext, ext)
-        ys = (a[:, 3:6] @ basis).reshape(-1, ext, ext)
-        g_ext, inside_s = sample_bilinear(search, xs, ys)
-        left = ~inside_s.all(axis=(1, 2))
-        if left.any():
-            status[idx[left]] = LsmStatus.OUT_OF_IMAGE
-            keep = ~left
-            idx, a, g_ext = idx[keep], a[keep], g_ext[keep]
-            if idx.size == 0:
-                continue
-        g0, gu, gv = _gradients(g_ext)
-        det = a[:, 1] * a[:, 5] - a[:, 2] * a[:, 4]
-        # [gx, gy] = [gu, gv] J^-1 with J = [[a1, a2], [b1, b2]].
-        inv00 = a[:, 5] / det
-        inv01 = -a[:, 2] / det
-        inv10 = -a[:, 4] / det
-        inv11 = a[:, 1] / det
-        gx = gu * inv00[:, None, None] + gv * inv10[:, None, None]
-        gy = gu * inv01[:, None, None] + gv * inv11[:, None, None]
-        # Far from the match the affine shape and the radiometry are poorly linearised (a
-        # misaligned patch correlates weakly, so a fitted r1 collapses): solve for the shifts
-        # alone, with the radiometry set by matching grey-value means and spreads, until the
-        # shift step is small; then release all parameters.
-        released[idx] |= prev_step[idx] < _RELEASE_STEP
-        fixed = np.flatnonzero(~released[idx])
-        if radiometric and fixed.size:
-            g_fixed = g0[fixed].reshape(fixed.size, -1)
-            spread = g_fixed.std(axis=1)
-            gain = np.where(spread > 0, f_std[idx[fixed]] / np.where(spread > 0, spread, 1.0), 1.0)
-            radio[idx[fixed], 1] = gain
-            radio[idx[fixed], 0] = f_mean[idx[fixed]] - gain * g_fixed.mean(axis=1)
-        r = radio[idx]
-        design = _design(g0, gx, gy, r[:, 1], u_in, v_in, radiometric)
-        resid = f_flat[idx] - (r[:, 0, None] + r[:, 1, None] * g0.reshape(idx.size, -1))
-        normal = design @ design.transpose(0, 2, 1)
-        rhs = (design @ resid[:, :, None])[:, :, 0]
-        if fixed.size:
-            frozen = np.array([c for c in range(n_par) if c not in (0, 3)])
-            normal[fixed[:, None], frozen, :] = 0.0
-            normal[fixed[:, None], :, frozen] = 0.0
-            normal[fixed[:, None], frozen, frozen] = 1.0
-            rhs[fixed[:, None], frozen] = 0.0
-        dx = _solve(normal, rhs)
-        iterations[idx] += 1
-
-        bad = ~np.isfinite(dx).all(axis=1)
-        dx = np.where(bad[:, None], 0.0, dx)
-        # Bilinear resampling makes the cost kinked at whole-pixel shifts, where Gauss-Newton
-        # overshoots and alternates; halve a step that reverses the previous shift step.
-        reverses = np.einsum("ni,ni->n", dx[:, [0, 3]], prev_dx[idx]) < 0.0
-        dx[reverses] *= 0.5
-        prev_dx[idx] = dx[:, [0, 3]]
-        affine[idx] += dx[:, :6]
-        if radiometric:
-            radio[idx] += dx[:, 6:]
-        step = np.hypot(dx[:, 0], dx[:, 3])
-        a_new = affine[idx]
-        moved = np.hypot(a_new[:, 0] - initial_pts[idx, 0], a_new[:, 3] - initial_pts[idx, 1])
-        s_min, s_max = _singular_values_2x2(a_new[:, 1], a_new[:, 2], a_new[:, 4], a_new[:, 5])
-        det_new = a_new[:, 1] * a_new[:, 5] - a_new[:, 2] * a_new[:, 4]
-        grows = (step > prev_step[idx]) & (step > 1.0)
-        growing[idx] = np.where(grows, growing[idx] + 1, 0)
-        prev_step[idx] = step
-        diverged = (
-            bad
-            | (moved > max_shift)
-            | (det_new <= 0.0)
-            | (s_min < _MIN_SCALE)
-            | (s_max > _MAX_SCALE)
-            | (growing[idx] >= _MAX_GROWING_STEPS)
-        )
-        left_image = ~bad & (
-            (a_new[:, 0] < 0.0)
-            | (a_new[:, 0] > width - 1)
-            | (a_new[:, 3] < 0.0)
-            | (a_new[:, 3] > height - 1)
-        )
-        status[idx[diverged]] = LsmStatus.DIVERGED
-        status[idx[left_image]] = LsmStatus.OUT_OF_IMAGE
-        diverged |= left_image
-
-        done = ~diverged & released[idx] & (step < tol)
-        if done.any():
-            sel = idx[done]
-            v = resid[done] - (dx[done][:, None, :] @ design[done])[:, 0, :]
-            sigma0_sq = np.sum(v * v, axis=1) / (n_obs - n_par)
-            q = np.linalg.inv(normal[done])
-            out_points[sel] = affine[sel][:, [0, 3]]
-            out_affine[sel] = affine[sel]
-            out_radio[sel] = radio[sel]
-            out_sigma0[sel] = np.sqrt(sigma0_sq)
-            out_cov[sel] = sigma0_sq[:, None, None] * q[:, [0, 3]][:, :, [0, 3]]
-            status[sel] = LsmStatus.CONVERGED
-
-    status[status < 0] = LsmStatus.MAX_ITER
     if logger.isEnabledFor(logging.DEBUG):
         counts = {s.name: int(np.sum(status == s)) for s in LsmStatus}
         logger.debug("lsm_match: %d points, %s", n, counts)
     return LsmResult(
-        points=out_points,
+        points=out_affine[:, [0, 3]],
         affine=out_affine,
         radiometric=out_radio,
         sigma0=out_sigma0,
         cov_shift=out_cov,
         status=status,
         iterations=iterations,
+        shape_held=out_held,
     )

@@ -302,3 +302,237 @@ def test_bad_arguments_raise_value_error_naming_them(kwargs, name):
     positional = [args.pop(k) for k in ("template", "search", "template_pts", "initial_pts")]
     with pytest.raises(ValueError, match=name):
         lsm_match(*positional, **args)
+
+
+# -- per-point template stacks -----------------------------------------------------------------
+
+
+def _tiles(image: np.ndarray, pts: np.ndarray, half: int = 20):
+    """Crops (N, 2 half + 1, 2 half + 1) around the rounded points, and the points in each
+    crop's own coordinates."""
+    corners = np.round(pts).astype(int) - half
+    stack = np.stack([image[y : y + 2 * half + 1, x : x + 2 * half + 1] for x, y in corners])
+    return stack, pts - corners
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.uint8])
+def test_template_stack_gives_the_answers_of_separate_calls(scene, dtype):
+    image, _ = scene
+    rng = np.random.default_rng(21)
+    warped, matrix = warp(image, np.array([[1.04, 0.03], [-0.02, 0.97]]), (1.5, -2.0))
+    template = np.clip(image + rng.normal(0, NOISE, image.shape), 0, 255).astype(dtype)
+    search = np.clip(warped + rng.normal(0, NOISE, image.shape), 0, 255).astype(dtype)
+    # Whole-pixel and sub-pixel template points (the latter are resampled).
+    pts = grid_points(n_side=5) + np.repeat([[0.0, 0.0], [0.3, -0.45]], [13, 12], axis=0)
+    start = apply(matrix, pts) + rng.uniform(-1.5, 1.5, pts.shape)
+    stack, local = _tiles(template, pts)
+
+    together = lsm_match(stack, search, local, start)
+    separate = [lsm_match(template, search, pts[i : i + 1], start[i : i + 1]) for i in range(25)]
+
+    assert np.all(together.status == LsmStatus.CONVERGED)
+    for name in ("points", "affine", "radiometric", "sigma0", "cov_shift", "status",
+                 "iterations", "shape_held"):
+        want = np.concatenate([getattr(r, name) for r in separate])
+        assert_allclose(getattr(together, name), want, rtol=1e-9, atol=1e-9, err_msg=name)
+    assert rms(together.points - apply(matrix, pts)) < 0.05
+
+
+def test_template_stack_tiles_of_different_sources(scene):
+    """Each point's template comes from its own image: here patches of two unrelated textures
+    matched into a search image that holds both."""
+    image, _ = scene
+    other = texture(np.random.default_rng(22))
+    rng = np.random.default_rng(23)
+    search = np.hstack([image[:, :200], other[:, 200:]]) + rng.normal(0, NOISE, (SIZE, SIZE))
+    pts = np.array([[60.0, 100.0], [150.0, 300.0], [260.0, 120.0], [330.0, 280.0]])
+    sources = [image, image, other, other]
+    stack = np.stack([s[int(y) - 20 : int(y) + 21, int(x) - 20 : int(x) + 21]
+                      for s, (x, y) in zip(sources, pts, strict=True)])
+    result = lsm_match(stack, search, np.full((4, 2), 20.0), pts + [1.2, -0.8])
+    assert np.all(result.status == LsmStatus.CONVERGED)
+    assert_allclose(result.points, pts, atol=0.1)
+
+
+def test_template_stack_must_have_one_image_per_point():
+    stack = np.zeros((3, 41, 41))
+    with pytest.raises(ValueError, match="template"):
+        lsm_match(stack, np.zeros((50, 50)), np.full((2, 2), 20.0), np.full((2, 2), 25.0))
+    with pytest.raises(ValueError, match="template"):
+        lsm_match(np.zeros((3, 1, 41)), np.zeros((50, 50)), np.full((3, 2), 0.0),
+                  np.full((3, 2), 25.0))
+
+
+# -- precision on randomly warped noisy texture --------------------------------------------------
+
+
+def _warped_patches(image, n, rng, *, template_noise):
+    """n patches of ``image``, each warped by its own random affine map (shifts ±3 px, scales
+    ±10 %, shears ±5 %, Lanczos resampling) into its own tile of a mosaic, with noise of
+    NOISE grey levels; template tiles as a stack; starts at the unwarped position."""
+    half, side = 20, 41
+    cols = int(np.ceil(np.sqrt(n)))
+    mosaic = np.zeros((cols * side, cols * side))
+    stack = np.empty((n, side, side))
+    truth = np.empty((n, 2))
+    start = np.empty((n, 2))
+    centres = rng.integers(40, image.shape[0] - 40, (n, 2)).astype(float)
+    for i, c in enumerate(centres):
+        a = np.diag(1.0 + rng.uniform(-0.1, 0.1, 2)) + np.fliplr(np.diag(rng.uniform(-0.05, 0.05, 2)))
+        q = half + rng.uniform(-3.0, 3.0, 2)
+        tile = cv2.warpAffine(image, np.hstack([a, (q - a @ c)[:, None]]), (side, side),
+                              flags=cv2.INTER_LANCZOS4)
+        oy, ox = (i // cols) * side, (i % cols) * side
+        mosaic[oy : oy + side, ox : ox + side] = tile + rng.normal(0, NOISE, tile.shape)
+        x0, y0 = int(c[0]) - half, int(c[1]) - half
+        stack[i] = image[y0 : y0 + side, x0 : x0 + side]
+        if template_noise:
+            stack[i] += rng.normal(0, NOISE, (side, side))
+        truth[i] = q + (ox, oy)
+        start[i] = (half + ox, half + oy)
+    return stack, mosaic, np.full((n, 2), float(half)), start, truth
+
+
+@pytest.mark.parametrize(("template_noise", "limit"), [(False, 0.03), (True, 0.04)])
+def test_precision_on_randomly_warped_noisy_texture(template_noise, limit):
+    from shared.body import noise_texture
+
+    image = noise_texture(512, seed=3).astype(np.float64)
+    rng = np.random.default_rng(24)
+    stack, mosaic, local, start, truth = _warped_patches(image, 150, rng,
+                                                         template_noise=template_noise)
+    result = lsm_match(stack, mosaic, local, start)
+    ok = result.ok
+    assert ok.mean() > 0.97
+    err = np.hypot(*(result.points[ok] - truth[ok]).T)
+    assert np.sqrt(np.mean(err**2)) < limit
+    assert err.max() < 0.2
+    # The predicted shift std matches the scatter (noise-limited, little interpolation bias).
+    predicted = np.sqrt(np.mean(np.trace(result.cov_shift[ok], axis1=1, axis2=2)))
+    assert 0.7 < np.sqrt(np.mean(err**2)) / predicted < 1.4
+
+
+# -- each status for its cause ---------------------------------------------------------------------
+
+
+def test_each_status_appears_for_its_cause(scene):
+    image, _ = scene
+    rng = np.random.default_rng(25)
+    template = image + rng.normal(0, NOISE, image.shape)
+    template[20:80, 20:80] = 128.0  # flat
+    search = image + rng.normal(0, NOISE, image.shape)
+    pts = np.array([
+        [200.0, 200.0],  # converged
+        [200.0, 200.0],  # diverged: degenerate start shape (see initial_affine)
+        [150.0, 250.0],  # diverged: started far off, walks beyond max_shift
+        [50.0, 50.0],  # low texture
+        [4.0, 200.0],  # out of image: template patch crosses the border
+        [300.0, 300.0],  # out of image: search patch crosses the border
+        [np.nan, 100.0],  # out of image: missing
+    ])
+    start = pts + [[0.7, -0.4], [0.5, 0.5], [6.0, 6.0], [0.5, 0.5], [0.5, 0.5], [0.0, 0.0],
+                   [0.0, 0.0]]
+    start[5] = (396.5, 300.0)
+    init = np.full((7, 6), np.nan)
+    init[1] = (0.0, 1.0, 1.0, 0.0, 1.0, 1.0)  # singular linear part
+    result = lsm_match(template, search, pts, start, initial_affine=init, max_shift=3.0)
+    assert result.status.tolist() == [
+        LsmStatus.CONVERGED,
+        LsmStatus.DIVERGED,
+        LsmStatus.DIVERGED,
+        LsmStatus.LOW_TEXTURE,
+        LsmStatus.OUT_OF_IMAGE,
+        LsmStatus.OUT_OF_IMAGE,
+        LsmStatus.OUT_OF_IMAGE,
+    ]
+    assert_allclose(result.points[0], pts[0], atol=0.1)
+    assert np.isnan(result.points[1:]).all()
+    assert np.isnan(result.sigma0[1:]).all()
+    assert result.iterations[3:5].tolist() == [0, 0]
+    # The iteration cap: the first iteration adjusts only the shifts, so it cannot converge.
+    capped = lsm_match(template, search, pts[:1], start[:1], max_iter=1)
+    assert capped.status.tolist() == [LsmStatus.MAX_ITER]
+    assert capped.iterations.tolist() == [1]
+    assert np.isnan(capped.points).all()
+
+
+def test_float32_uint8_and_float64_search_images_agree(scene):
+    image, _ = scene
+    rng = np.random.default_rng(26)
+    warped, matrix = warp(image, np.array([[1.03, 0.0], [0.02, 0.98]]), (0.7, 1.2))
+    template = np.rint(np.clip(image + rng.normal(0, NOISE, image.shape), 0, 255))
+    search = np.rint(np.clip(warped + rng.normal(0, NOISE, image.shape), 0, 255))
+    pts = grid_points(n_side=6)
+    start = apply(matrix, pts) + 0.8
+    want = lsm_match(template, search, pts, start)
+    for t_dtype, s_dtype in [(np.uint8, np.uint8), (np.float32, np.float32), (np.int16, np.uint8)]:
+        got = lsm_match(template.astype(t_dtype), search.astype(s_dtype), pts, start)
+        assert_allclose(got.points, want.points, atol=1e-9)
+        assert got.status.tolist() == want.status.tolist()
+        # A single point (no float64 conversion of the search image) gives the same answer.
+        one = lsm_match(template.astype(t_dtype), search.astype(s_dtype), pts[:1], start[:1])
+        assert_allclose(one.points, want.points[:1], atol=1e-9)
+
+
+# -- shape parameters the template does not determine ---------------------------------------------
+
+
+def test_scale_across_straight_edges_is_held():
+    """A corner of flat regions (an X-junction here, off the patch centre) fixes each edge's
+    position and direction but the scale across it only through the edge's blur."""
+    yy, xx = np.mgrid[0:120, 0:120].astype(float)
+    board = 60.0 + 140.0 * ((xx < 63.3) ^ (yy < 57.6))
+    board = gaussian_filter(board, 0.8)
+    rng = np.random.default_rng(27)
+    template = board + rng.normal(0, NOISE, board.shape)
+    # The same board, shifted, with a different blur: a fitted scale would absorb the blur
+    # difference and move the patch centre, 3 px from the corner.
+    search = gaussian_filter(np.roll(board, (2, -1), axis=(0, 1)), 0.9)
+    search += rng.normal(0, NOISE, board.shape)
+    pts = np.array([[60.0, 60.0]])
+    held = lsm_match(template, search, pts, pts + [-0.5, 1.5])
+    assert held.shape_held.tolist() == [[True, False, False, True]]  # a1, b2: across the edges
+    assert held.status.tolist() == [LsmStatus.CONVERGED]
+    assert_allclose(held.affine[0, [1, 5]], [1.0, 1.0])
+    assert_allclose(held.points[0], pts[0] + [-1.0, 2.0], atol=0.05)
+    # Fitting them instead trades the blur for a large scale, and the point goes astray.
+    free = lsm_match(template, search, pts, pts + [-0.5, 1.5], min_shape_extent=0.0)
+    assert not free.shape_held.any()
+    assert np.all(free.affine[0, [1, 5]] > 1.2)
+    assert np.hypot(*(free.points[0] - pts[0] - [-1.0, 2.0])) > 1.0
+
+
+def test_texture_holds_no_shape_parameter(scene):
+    image, _ = scene
+    pts = grid_points()
+    result = lsm_match(image, image, pts, pts + 0.5)
+    assert not result.shape_held.any()
+    assert result.shape_held.shape == (len(pts), 4)
+
+
+def test_min_shape_extent_must_be_non_negative():
+    with pytest.raises(ValueError, match="min_shape_extent"):
+        lsm_match(np.zeros((50, 50)), np.zeros((50, 50)), [[25.0, 25.0]], [[25.0, 25.0]],
+                  min_shape_extent=-1.0)
+
+
+def test_tracking_lsm_bench_reports_its_targets():
+    """The bench `bapcast bench tracking` runs (quick): every issue-4 LSM target is reported."""
+    from benchmarks.common import BenchReport
+    from benchmarks.tracking_lsm import run_lsm
+
+    rep = BenchReport("tracking")
+    run_lsm(rep, seed=0, quick=True)
+    names = {t["name"] for t in rep.targets}
+    assert names == {
+        "lsm_rms_shift_err_studio",
+        "lsm_rms_shift_err_real",
+        "lsm_vs_ecc_precision_ratio_studio",
+        "lsm_vs_ecc_precision_ratio_real",
+        "lsm_speedup_vs_ecc",
+    }
+    measures = {m["name"]: m["value"] for m in rep.measures}
+    assert measures["lsm_patches_studio"] == 80
+    assert all(f"lsm_us_per_match_n{n}" in measures for n in (1, 40, 100, 200))
+    studio = next(t for t in rep.targets if t["name"] == "lsm_rms_shift_err_studio")
+    assert studio["value"] < 0.05
