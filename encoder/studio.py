@@ -36,8 +36,8 @@ log = logging.getLogger(__name__)
 # Cache version. 2: OpenCV pixel centres; 3: the played part of a clip is centred; 4: key points
 # whose matching window lies on the body, 4 per segment; 5: rendered 2x supersampled; 6: quota
 # by segment area, only points whose window lies on the body; 7: at most two best-covered
-# points on segments too thin for a window.
-STUDIO_VERSION = 7
+# points on segments too thin for a window; 8: 5 points per median segment.
+STUDIO_VERSION = 8
 VIEW_NAMES = ("left", "centre", "right")
 
 
@@ -54,7 +54,7 @@ class StudioConfig:
     distance: float = 4.0  # metres from the walk path to the centre camera
     camera_height: float = 1.0
     subject_scale: float = 1.0  # body size relative to the 1.75 m H-Anim default
-    points_per_segment: int = 4
+    points_per_segment: int = 5
     supersample: int = 2  # render at 2x and average down (a camera integrates over its pixels)
     seed: int = 0
     bvh: str | None = None

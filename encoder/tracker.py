@@ -42,6 +42,9 @@ from shared.camera import Rig
 log = logging.getLogger(__name__)
 
 
+UNKNOWN_PART = "unknown"
+
+
 class TrackStatus(enum.IntEnum):
     OK = 0
     LOST = 1  # LSM failed, the view is occluded or the point left the image
@@ -117,9 +120,10 @@ def ncc_search(template: np.ndarray, search: np.ndarray, template_pts: np.ndarra
 
 
 def _coarse_flow(prev: np.ndarray, cur: np.ndarray, pts: np.ndarray, pred: np.ndarray,
-                 half_size: int, max_fb: float = 1.0) -> np.ndarray:
-    """Coarse temporal start (N, 2) by pyramidal Lucas-Kanade from the prediction, kept where
-    the forward-backward error is below ``max_fb`` px; NaN elsewhere. (LSM's pull-in range is a
+                 half_size: int, max_fb: float | None = 1.0) -> np.ndarray:
+    """Coarse temporal start (N, 2) by pyramidal Lucas-Kanade from the prediction, NaN where
+    it fails (or, with ``max_fb``, where the forward-backward error exceeds it; the LSM
+    against the reference patch that follows is the real check). (LSM's pull-in range is a
     few pixels; a swinging foot moves 30 px between frames at 25 fps.)"""
     p0 = np.ascontiguousarray(pts, np.float32).reshape(-1, 1, 2)
     p1 = np.ascontiguousarray(pred, np.float32).reshape(-1, 1, 2)
@@ -127,10 +131,12 @@ def _coarse_flow(prev: np.ndarray, cur: np.ndarray, pts: np.ndarray, pred: np.nd
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.03)
     fwd, st, _ = cv2.calcOpticalFlowPyrLK(prev, cur, p0, p1.copy(), winSize=win, maxLevel=3,
                                           criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
-    back, st2, _ = cv2.calcOpticalFlowPyrLK(cur, prev, fwd, p0.copy(), winSize=win, maxLevel=3,
-                                            criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
-    ok = (st.ravel() == 1) & (st2.ravel() == 1) & (
-        np.linalg.norm((back - p0).reshape(-1, 2), axis=1) < max_fb)
+    ok = st.ravel() == 1
+    if max_fb is not None:
+        back, st2, _ = cv2.calcOpticalFlowPyrLK(cur, prev, fwd, p0.copy(), winSize=win,
+                                                maxLevel=3, criteria=crit,
+                                                flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+        ok &= (st2.ravel() == 1) & (np.linalg.norm((back - p0).reshape(-1, 2), axis=1) < max_fb)
     out = fwd.reshape(-1, 2).astype(float)
     out[~ok] = np.nan
     return out
@@ -186,8 +192,16 @@ class Tracker:
     coast_frames : int
         Frames a lost view keeps being searched for from its last motion.
     max_sigma0 : float
-        Largest LSM sigma0 (grey levels) of an accepted match: a patch that no longer looks
-        like its reference (an arm passing in front) is lost, not followed.
+        Largest LSM sigma0 (grey levels) of an accepted match; a match whose sigma0 more than
+        doubles from the point's last one (an arm passing in front) is lost, not followed.
+    reanchor_sigma0 : float
+        sigma0 above which the reference patch is renewed from the current frame.
+    reacquire_m : float
+        Metres a point found again from a prediction (its part's rigid motion, or the
+        skeleton) may land from it.
+    rigid_tol : float
+        Metres a point may be off its body part's rigid shape (fitted to the part's other
+        tracked points) before it is rejected; parts need four tracked points to be judged.
     fallback : bool
         Where the reference match fails, accept a frame-to-frame match and re-anchor there.
         Off by default: measured on the studio (07_01.bvh, 50 frames) it mostly followed
@@ -199,7 +213,9 @@ class Tracker:
                  max_residual_px: float = 1.0, max_speed: float = 8.0,
                  max_accel: float = 250.0, cluster_tolerance: float = 1.5,
                  search_radius: int = 14, reacquire_px: float = 1.0, coast_frames: int = 12,
-                 reanchor_scale: float = 0.15, max_sigma0: float = 15.0,
+                 reanchor_scale: float = 0.15, max_sigma0: float = 30.0,
+                 reanchor_sigma0: float = 12.0, rigid_tol: float = 0.012,
+                 reacquire_m: float = 0.05,
                  fallback: bool = False) -> None:
         keypoints = np.asarray(keypoints, dtype=float)
         if keypoints.ndim != 2 or keypoints.shape[1] != 2:
@@ -213,6 +229,9 @@ class Tracker:
         self.rig = rig
         self.keypoints = keypoints
         self.parts = np.asarray(parts)
+        # Parts whose points move rigidly together ("unknown" is no part: auto-initialisation
+        # tracks unlabelled points first).
+        self._rigid_parts = [p for p in np.unique(self.parts) if p != UNKNOWN_PART]
         self.fps = fps
         self.half_size = half_size
         self.agree_px = agree_px
@@ -227,6 +246,9 @@ class Tracker:
         self.reanchor_scale = reanchor_scale
         self.max_sigma0 = max_sigma0
         self.fallback = fallback
+        self.reanchor_sigma0 = reanchor_sigma0
+        self.rigid_tol = rigid_tol
+        self.reacquire_m = reacquire_m
         c = rig.centre
         self._sides = [v for v in range(len(rig)) if v != c]
         self._F = {(a, b): fundamental_from_projections(rig.cameras[a].P, rig.cameras[b].P)
@@ -237,6 +259,7 @@ class Tracker:
         self._ref = np.zeros((C, N, S, S), np.float32)
         self._ref_at = np.full((C, N, 2), np.nan)  # patch centre within the crop
         self._lin = np.tile(_IDENTITY, (C, N, 1))
+        self._sigma = np.full((C, N), np.nan)  # last accepted reference-match sigma0
         self._images: np.ndarray | None = None
         self._pixels = np.full((C, N, 2), np.nan)
         self._last = np.full((C, N, 2), np.nan)  # last position seen, per view
@@ -247,6 +270,7 @@ class Tracker:
         self._point_age = np.zeros(N, int)  # frames since the 3-D position was last updated
         self._reanchor_next: dict[int, set] = {}  # view -> points to re-anchor after this frame
         self._history: list[np.ndarray] = []  # 3-D points of recent frames (cluster motion)
+        self._shape = np.full((N, 3), np.nan)  # each point in its part's rigid shape
         self.history_frames = 50
         self.index = -1
 
@@ -343,8 +367,7 @@ class Tracker:
         tracked = np.isfinite(pos[:, 0])
         coast = (~tracked & np.isfinite(self._last[v, :, 0]) & np.isfinite(self._ref_at[v, :, 0])
                  & (self._lost_for[v] < self.coast_frames))
-        if pred3 is not None:  # the skeleton says where to look, however long it has been lost
-            coast |= ~tracked & np.isfinite(self._ref_at[v, :, 0]) & np.isfinite(pred3[:, 0])
+
         out = np.full((len(pos), 2), np.nan)
         start = np.full((len(pos), 2), np.nan)
         idx_t = np.flatnonzero(tracked)
@@ -359,9 +382,6 @@ class Tracker:
         if idx_c.size:
             guess = self._last[v, idx_c] + self._velocity[v, idx_c] * (
                 np.minimum(self._lost_for[v, idx_c], self.coast_frames) + 1)[:, None]
-            if pred3 is not None:
-                proj = self.rig.cameras[v].project(pred3[idx_c])
-                guess = np.where(np.isfinite(proj), proj, guess)
             mosaic, at = self._mosaic(v, idx_c)
             start[idx_c] = ncc_search(mosaic, cur, at, guess, half_size=hs,
                                       radius=self.search_radius, min_ncc=0.7)
@@ -372,10 +392,15 @@ class Tracker:
         mosaic, at = self._mosaic(v, todo)
         res = lsm_match(mosaic, cur, at, start[todo], half_size=hs, max_shift=3.0,
                         initial_affine=_affine6(self._lin[v, todo]))
-        good = res.ok & (res.sigma0 < self.max_sigma0)
+        # sigma0 grows slowly as the appearance drifts from the reference, and jumps when
+        # something covers the point: limit both.
+        last = self._sigma[v, todo]
+        jump = np.where(np.isfinite(last), res.sigma0 > 2.0 * last + 3.0, False)
+        good = res.ok & (res.sigma0 < self.max_sigma0) & ~jump
         ok_idx = todo[good]
         out[ok_idx] = res.points[good]
         self._lin[v, ok_idx] = _linear(res.affine[good])
+        self._sigma[v, ok_idx] = res.sigma0[good]
         # Frame to frame where the reference failed (appearance changed): re-anchor there.
         fail = todo[~good & tracked[todo]] if self.fallback else todo[:0]
         if fail.size:
@@ -386,7 +411,8 @@ class Tracker:
         # Re-anchor where the accumulated shape strays from a similarity of scale ~1.
         lin = self._lin[v, ok_idx].reshape(-1, 2, 2)
         sv = np.linalg.svd(lin, compute_uv=False)
-        far = (np.abs(sv - 1).max(axis=1) > self.reanchor_scale)
+        far = (np.abs(sv - 1).max(axis=1) > self.reanchor_scale) | (
+            res.sigma0[good] > self.reanchor_sigma0)
         self._reanchor_next.setdefault(v, set()).update(ok_idx[far].tolist())
         return out
 
@@ -429,6 +455,7 @@ class Tracker:
             self._ref[v, k] = img[y0:y0 + 2 * r + 1, x0:x0 + 2 * r + 1]
             self._ref_at[v, k] = (x - x0, y - y0)
             self._lin[v, k] = _IDENTITY
+            self._sigma[v, k] = np.nan
 
     def _reacquire(self, images, pixels, status, points, pred3) -> np.ndarray:
         """Views lost by points that the other views (or the skeleton) place: spatial LSM from
@@ -466,6 +493,43 @@ class Tracker:
                 want, proj = want[~sel], proj[~sel]
         return np.array(sorted(changed), int)
 
+    def _rigid_outliers(self, points: np.ndarray) -> np.ndarray:
+        """Indices of points off their part's rigid shape by more than ``rigid_tol`` m.
+
+        Each point's position in its part's shape (``self._shape``) is fixed the first time
+        the part's motion is known with the point in it; per frame the shape is fitted to the
+        tracked members by Kabsch, the worst member dropped while it is off, and members
+        without a shape position get one from the fit."""
+        out: list[int] = []
+        ok = np.isfinite(points[:, 0])
+        for part in self._rigid_parts:
+            members = np.flatnonzero((self.parts == part) & ok)
+            known = members[np.isfinite(self._shape[members, 0])]
+            if known.size < 4:
+                if known.size == 0 and members.size >= 4:
+                    self._shape[members] = points[members]  # the part's shape starts here
+                continue
+            use = known.copy()
+            while use.size >= 4:
+                a, b = self._shape[use], points[use]
+                ca, cb = a.mean(axis=0), b.mean(axis=0)
+                u, _s, vt = np.linalg.svd((a - ca).T @ (b - cb))
+                d = np.sign(np.linalg.det(vt.T @ u.T))
+                R = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+                res = np.linalg.norm((a - ca) @ R.T + cb - b, axis=1)
+                worst = int(np.argmax(res))
+                if res[worst] <= self.rigid_tol:
+                    break
+                out.append(int(use[worst]))
+                use = np.delete(use, worst)
+            else:
+                continue  # too few consistent members left to judge
+            # Members new to the shape join it where the fit puts them.
+            new = members[~np.isfinite(self._shape[members, 0])]
+            if new.size:
+                self._shape[new] = (points[new] - cb) @ R + ca
+        return np.array(sorted(out), int)
+
     def _cluster_targets(self, points: np.ndarray) -> np.ndarray:
         """Where points without a 3-D position now should be (N, 3), NaN where unknown: the
         rigid motion of their body part (the paper's surfaces), fitted by Kabsch to the part's
@@ -481,6 +545,8 @@ class Tracker:
             if not seen_at.size:
                 continue
             t = seen_at[-1]
+            if self.parts[k] not in self._rigid_parts:
+                continue
             mates = np.flatnonzero((self.parts == self.parts[k]) & now_ok
                                    & np.isfinite(hist[t, :, 0]))
             if mates.size < 3:
@@ -555,10 +621,31 @@ class Tracker:
             if pred3 is not None:
                 use = ~np.isfinite(target[:, 0]) & np.isfinite(pred3[:, 0])
                 target[use] = pred3[use]
+            had3d = np.isfinite(points[:, 0])
             found = self._search_references(images, pixels, status, target)
             changed = self._reacquire(images, pixels, status, points, target)
             if changed.size or found.size:
                 points, residuals = self._triangulate(pixels, status)
+                # A point found again from a prediction must land near it.
+                back = np.flatnonzero(~had3d & np.isfinite(points[:, 0]))
+                far = back[~(np.linalg.norm(points[back] - target[back], axis=1)
+                             < self.reacquire_m)]
+                if far.size:
+                    st = status[:, far]
+                    st[np.isfinite(pixels[:, far, 0])] = TrackStatus.REJECTED
+                    status[:, far] = st
+                    pixels[:, far] = np.nan
+                    points[far] = np.nan
+        # Rigid parts: each body part's points keep their shape (the paper's surfaces); a
+        # point that strays from its part's rigid motion follows an occluder or slid.
+        off = self._rigid_outliers(points)
+        if off.size:
+            seen = np.isfinite(pixels[:, off, 0])
+            st = status[:, off]
+            st[seen] = TrackStatus.REJECTED
+            status[:, off] = st
+            pixels[:, off] = np.nan
+            points[off] = np.nan
         # Trajectory filters: velocity and acceleration limits, per-part velocity uniformity.
         if self._points is not None:
             dt = (self._point_age + 1) / self.fps
@@ -567,7 +654,7 @@ class Tracker:
             reject = speed > self.max_speed
             acc = np.linalg.norm(vel - self._point_vel, axis=1) / dt
             reject |= np.isfinite(acc) & (acc > self.max_accel) & (self._point_age == 0)
-            for part in np.unique(self.parts):
+            for part in self._rigid_parts:
                 members = np.flatnonzero((self.parts == part) & np.isfinite(speed))
                 if members.size >= 3:
                     med = np.median(vel[members], axis=0)
