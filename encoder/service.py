@@ -97,6 +97,12 @@ class MotionPipeline:
         self.last_track = track
         if self.body is None:
             self._buffer.append((index, track))
+            # The body estimate starts at a frame that sees enough points (after a bad start
+            # the window slides on; those frames get no BAPs rather than stopping the encoder).
+            while self._buffer and np.isfinite(self._buffer[0][1].points[:, 0]).sum() < 6:
+                dropped, _ = self._buffer.pop(0)
+                log.warning("frame %d: too few key points tracked for the body estimate; "
+                            "skipped", dropped)
             if len(self._buffer) < self.window:
                 return []
             pts = np.stack([t.points for _, t in self._buffer])
