@@ -23,11 +23,9 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import errno
 import html
 import logging
 import math
-import os
 import socket
 import threading
 import time
@@ -43,6 +41,7 @@ from starlette.types import Receive, Scope, Send
 
 from decoder.hub import Frame, FrameHub
 from shared.errors import TransportError
+from shared.net import PortInUseError, listen_socket
 
 logger = logging.getLogger(__name__)
 
@@ -61,10 +60,6 @@ MJPEG_MEDIA_TYPE = f"multipart/x-mixed-replace; boundary={BOUNDARY}"
 _NO_STORE = {"Cache-Control": "no-store, no-cache, must-revalidate", "Pragma": "no-cache"}
 # How often an idle MJPEG stream wakes to check for shutdown when no frames come (seconds).
 _STREAM_POLL_S = 1.0
-
-
-class PortInUseError(TransportError, OSError):
-    """The HTTP port is already taken (``errno`` is ``EADDRINUSE``)."""
 
 
 @dataclass(frozen=True)
@@ -359,27 +354,7 @@ class _BackgroundServer(uvicorn.Server):
 
 def _bind(host: str, port: int) -> socket.socket:
     """A listening TCP socket on ``host:port``; PortInUseError or TransportError on failure."""
-    try:
-        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
-    except socket.gaierror as exc:
-        raise TransportError(f"cannot resolve HTTP host {host!r}: {exc}") from exc
-    family, kind, proto, _, address = infos[0]
-    sock = socket.socket(family, kind, proto)
-    try:
-        if os.name == "nt":
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_EXCLUSIVEADDRUSE, 1)
-        else:  # allows TIME_WAIT re-use, never a second listener
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        sock.bind(address)
-        sock.listen(2048)
-    except OSError as exc:
-        sock.close()
-        if exc.errno == errno.EADDRINUSE:
-            error = PortInUseError(f"port {port} in use on {host}")
-            error.errno = errno.EADDRINUSE
-            raise error from exc
-        raise TransportError(f"cannot listen on {host}:{port}: {exc}") from exc
-    return sock
+    return listen_socket(host, port)
 
 
 class HttpServer:

@@ -22,7 +22,6 @@ pattern of ``decoder/http.py`` is repeated here.
 
 import argparse
 import contextlib
-import errno
 import html
 import json
 import logging
@@ -38,7 +37,7 @@ from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from shared.errors import ConfigError, InputError
+from shared.errors import ConfigError, InputError, TransportError
 
 if TYPE_CHECKING:  # numpy, OpenCV and FastAPI load when used: `bapcast --help` stays quick
     import numpy as np
@@ -408,26 +407,15 @@ def parse_http(address: str) -> tuple[str, int]:
 
 def _bind(host: str, port: int) -> socket.socket:
     """A listening socket on host:port; ConfigError naming the address when it cannot be."""
+    from shared.net import PortInUseError, listen_socket
+
     try:
-        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
-    except socket.gaierror as exc:
-        raise ConfigError(f"--http {host}:{port}: cannot resolve the host ({exc})") from None
-    family, kind, proto, _, address = infos[0]
-    sock = socket.socket(family, kind, proto)
-    try:
-        if os.name == "nt":
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_EXCLUSIVEADDRUSE, 1)
-        else:  # allows TIME_WAIT re-use, never a second listener
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        sock.bind(address)
-        sock.listen(64)
-    except OSError as exc:
-        sock.close()
-        if exc.errno == errno.EADDRINUSE:
-            raise ConfigError(f"--http {host}:{port}: port in use; pick another with "
-                              f"--http") from None
-        raise ConfigError(f"--http {host}:{port}: cannot listen ({exc})") from None
-    return sock
+        return listen_socket(host, port, backlog=64)
+    except PortInUseError:
+        raise ConfigError(f"--http {host}:{port}: port in use; pick another with "
+                          f"--http") from None
+    except TransportError as exc:
+        raise ConfigError(f"--http {host}:{port}: {exc}") from None
 
 
 def _server_class():
