@@ -103,3 +103,21 @@ def test_bad_input(studio16):
     tr.start(seq.images[0])
     with pytest.raises(ValueError, match="predicted_points"):
         tr.step(seq.images[1], predicted_points=np.zeros((2, 3)))
+
+
+def test_tracking_bench_quick_reports_every_target(tmp_path, monkeypatch):
+    import json
+
+    from shared.cli import main
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    path = tmp_path / "bench.json"
+    assert main(["-q", "bench", "tracking", "--quick", "--json", str(path)]) == 0
+    doc = json.loads(path.read_text())
+    names = {t["name"] for t in doc["targets"]}
+    assert {"lsm_speedup_vs_ecc", "studio_tracked_fraction", "studio_rms_3d_err",
+            "studio_max_3d_err", "pipeline_throughput", "real_temporal_kept"} <= names
+    for t in doc["targets"]:
+        assert set(t) == {"name", "value", "unit", "target", "holds"}
+    measures = {m["name"] for m in doc["measures"]}
+    assert "pyrlk_temporal_only_throughput" in measures
