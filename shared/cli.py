@@ -1,5 +1,5 @@
-"""The ``bapcast`` command line: demo, encode, decode, synth, calibrate, pick, track, rig,
-bench.
+"""The ``bapcast`` command line: demo, encode, decode, synth, calibrate, pick, track, fit,
+export, rig, bench.
 
 The encoder and decoder packages are imported lazily inside their subcommands, so neither side
 imports the other; this module is the only place that knows both.
@@ -172,6 +172,20 @@ def _parser() -> argparse.ArgumentParser:
     track_command.add_arguments(p)
     _add_studio(p)
 
+    p = sub.add_parser("fit", help="fit the skeleton to 3-D key points: BAPs and the BDP",
+                       description="Estimate the body (BDP) on the first frames of the "
+                                   "trajectories `bapcast track` wrote, fit every frame, and "
+                                   "write a fit NPZ (BAP values, mask, joint positions, BDP).")
+    from encoder import fitting as fitting_command
+
+    fitting_command.add_fit_arguments(p)
+
+    p = sub.add_parser("export", help="export a fit to BVH, .bap, CSV or TRC",
+                       description="Write a fit as BVH (H-Anim joint names; Blender imports "
+                                   "it), an MPEG-4 .bap text file, or the 3-D points as CSV or "
+                                   "TRC (OpenSim, Mokka).")
+    fitting_command.add_export_arguments(p)
+
     p = sub.add_parser("rig", help="show or convert rig files (bapcast, Anipose, OpenCV, Qualisys)",
                        description="Read a rig file of any supported format and print it, or "
                                    "convert it (bapcast TOML and Anipose calibration.toml out).")
@@ -294,6 +308,18 @@ def cmd_calibrate(args) -> int:
     from encoder.calibration import command
 
     return command.run(args, Progress)
+
+
+def cmd_fit(args) -> int:
+    from encoder import fitting
+
+    return fitting.run_fit(args, Progress)
+
+
+def cmd_export(args) -> int:
+    from encoder import fitting
+
+    return fitting.run_export(args)
 
 
 def cmd_pick(args) -> int:
@@ -433,7 +459,7 @@ def cmd_demo(args) -> int:
 
 COMMANDS = {"demo": cmd_demo, "encode": cmd_encode, "decode": cmd_decode, "synth": cmd_synth,
             "calibrate": cmd_calibrate, "rig": cmd_rig, "bench": cmd_bench, "track": cmd_track,
-            "pick": cmd_pick}
+            "pick": cmd_pick, "fit": cmd_fit, "export": cmd_export}
 
 
 def main(argv: list[str] | None = None) -> int:
