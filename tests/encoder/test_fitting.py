@@ -1,0 +1,47 @@
+"""`bapcast fit` and `bapcast export` on the studio's true key points."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from encoder.fitting import FitResult, fit_points
+from protocol.bdp import Bdp
+from shared.errors import InputError
+
+
+@pytest.fixture(scope="module")
+def fitted(studio16):
+    seq = studio16
+    return fit_points(seq.points, list(seq.point_parts), seq.fps, window=8)
+
+
+def test_fit_of_true_points_follows_the_joints(studio16, fitted):
+    err = np.linalg.norm(fitted.joint_positions - studio16.joint_positions, axis=-1)
+    assert np.mean(err) < 0.05  # the thin fit of issue 2; issue 5 sets 15 mm
+    assert fitted.bap_values.shape == (16, 296) and fitted.mask.sum() == 37
+    assert not fitted.bap_values[:, ~fitted.mask].any()
+    bdp = Bdp.from_bytes(fitted.bdp)
+    assert np.allclose(bdp.centres, fitted.centres)
+
+
+def test_fit_file_round_trip(fitted, tmp_path):
+    path = fitted.save(tmp_path / "fit")
+    back = FitResult.load(path)
+    assert np.array_equal(back.bap_values, fitted.bap_values)
+    assert np.array_equal(back.mask, fitted.mask) and back.bdp == fitted.bdp
+    assert back.parts == fitted.parts and back.fps == fitted.fps
+
+
+def test_fit_bad_input(tmp_path):
+    with pytest.raises(InputError, match="shape"):
+        fit_points(np.zeros((4, 3)), ["torso"] * 3, 25.0)
+    with pytest.raises(InputError, match="part names"):
+        fit_points(np.zeros((4, 3, 3)), ["torso"] * 2, 25.0)
+    with pytest.raises(InputError, match="six or more"):
+        fit_points(np.full((4, 8, 3), np.nan), ["torso"] * 8, 25.0)
+    with pytest.raises(InputError, match="not found"):
+        FitResult.load(tmp_path / "nope.npz")
+    np.savez(tmp_path / "other.npz", x=np.zeros(3))
+    with pytest.raises(InputError, match="not a bapcast fit file"):
+        FitResult.load(tmp_path / "other.npz")
