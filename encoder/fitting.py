@@ -164,11 +164,16 @@ def run_export(args) -> int:
 
         write_bvh_from_baps(out, res.bap_values * 1e-5, res.fps, centres=res.centres)
     elif args.to == "bap":
-        from protocol.bapfile import BapFile, write_bap
-
+        from protocol.bap_table import BAPS
+        from protocol.bapfile import ROTATION_UNITS, BapFile, write_bap
         from protocol.frames import BapFrame
 
-        frames = [BapFrame(res.bap_values[i].astype(np.int32), res.mask,
+        # Our rotations are in 1e-5 rad; a 3.2 file counts them in pi * 1e-5 rad.
+        rot = np.array([b.kind == "rotation" for b in BAPS])
+        values = res.bap_values.astype(float)
+        values[:, rot] *= 1e-5 / ROTATION_UNITS[args.bap_version]
+        values = np.round(values).astype(np.int64)
+        frames = [BapFrame(values[i].astype(np.int32), res.mask,
                            round(i * 1e6 / res.fps)) for i in range(T)]
         write_bap(BapFile(args.bap_version, out.name, res.fps, frames), out)
     else:
