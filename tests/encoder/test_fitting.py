@@ -45,3 +45,34 @@ def test_fit_bad_input(tmp_path):
     np.savez(tmp_path / "other.npz", x=np.zeros(3))
     with pytest.raises(InputError, match="not a bapcast fit file"):
         FitResult.load(tmp_path / "other.npz")
+
+
+@pytest.mark.parametrize("fmt", ["bvh", "bap", "csv", "trc"])
+def test_export_writes_files_that_read_back(fitted, tmp_path, fmt, capsys):
+    from protocol.bapfile import read_bap
+    from shared.bvh import bvh_forward_kinematics, read_bvh
+    from shared.cli import main
+    from shared.motionfiles import read_points_csv, read_trc
+
+    fit = fitted.save(tmp_path / "fit")
+    out = tmp_path / f"out.{fmt}"
+    assert main(["export", str(fit), "--to", fmt, "--out", str(out)]) == 0
+    if fmt == "bvh":
+        bvh = read_bvh(out)
+        assert bvh.num_frames == 16
+        pos = bvh_forward_kinematics(bvh)[0] / 100.0  # cm -> m, joints in file order
+        names = list(bvh.joint_names)
+        from shared.skeleton import JOINT_NAMES
+
+        for j, name in enumerate(JOINT_NAMES):  # the BVH poses the fitted skeleton
+            assert np.allclose(pos[:, names.index(name)], fitted.joint_positions[:, j],
+                               atol=1e-4), name
+    elif fmt == "bap":
+        bap = read_bap(out)
+        assert bap.version == "3.2" and len(bap.frames) == 16 and bap.fps == fitted.fps
+        # 3.2 counts rotations in pi * 1e-5 rad, we in 1e-5 rad.
+        i = int(np.flatnonzero(fitted.mask)[5])
+        assert bap.frames[7].values[i] == pytest.approx(fitted.bap_values[7, i] / np.pi, abs=1)
+    else:
+        series = read_points_csv(out) if fmt == "csv" else read_trc(out)
+        assert np.allclose(series.points, fitted.points, atol=1e-5, equal_nan=True)
