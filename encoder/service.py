@@ -47,6 +47,7 @@ class EncoderSettings:
     cache_dir: str | None = None
     max_frames: int | None = None  # stop after this many frames (tests, benchmarks)
     auto_keypoints: bool = False  # find key points automatically (also when views lack a file)
+    mocap: str | None = None  # send this BVH clip's motion as BAPs (no cameras, no tracking)
 
 
 def part_joints(parts) -> list[str]:
@@ -125,6 +126,44 @@ class MotionPipeline:
         return Bdp(tuple(JOINT_NAMES), self.body.centres, height=height, name="bapcast subject")
 
 
+class MocapPipeline:
+    """A BVH clip as a BAP stream: the :class:`MotionPipeline` interface without cameras.
+
+    The clip is retargeted onto the H-Anim skeleton and resampled to the frame rate; every
+    frame gives the BAPs of the skeleton's joints (root translation included), and the BDP is
+    the H-Anim default body (the retargeting scales the motion to it)."""
+
+    @dataclass(frozen=True)
+    class _Body:
+        scale: float
+
+    def __init__(self, path: str, fps: float) -> None:
+        from shared.bvh import read_bvh, retarget_to_hanim
+        from shared.skeleton import DEFAULT_CENTRES, pose_to_baps
+
+        motion = retarget_to_hanim(read_bvh(path), fps=fps)
+        T = len(motion.local_rotations)
+        if T < 1:
+            raise InputError(f"{path}: no frames after resampling to {fps} fps")
+        self.values = np.zeros((T, 296))
+        for i in range(T):
+            self.values[i], self.mask = pose_to_baps(motion.local_rotations[i],
+                                                     motion.root_translation[i])
+        self.body = self._Body(1.0)
+        self._bdp = Bdp(tuple(JOINT_NAMES), DEFAULT_CENTRES, height=1.7504,
+                        name=f"H-Anim default ({path})")
+        self.last_track = None
+
+    def __len__(self) -> int:
+        return len(self.values)
+
+    def process(self, index: int, images) -> list[tuple[int, np.ndarray, np.ndarray]]:
+        return [(index, self.values[index], self.mask)]
+
+    def bdp(self) -> Bdp:
+        return self._bdp
+
+
 def prepare_source(s: EncoderSettings, progress=None):
     """Frames (T, C, H, W), the rig, key points (N, 2) and parts of the configured source."""
     from encoder.capture import load_views, read_keypoints
@@ -167,8 +206,13 @@ def run_encoder(s: EncoderSettings, stop: threading.Event, progress=None) -> dic
     from encoder.capture import iterate
     from shared.transport import open_session
 
-    frames, rig, kp, parts = prepare_source(s, progress)
-    pipeline = MotionPipeline(rig, kp, parts, fps=s.fps, window=s.window)
+    if s.mocap:
+        pipeline = MocapPipeline(s.mocap, s.fps)
+        frames = np.zeros((len(pipeline), 1, 1, 1), np.uint8)  # no images: the clip's frames
+        log.info("sending %s: %d frames of motion capture as BAPs", s.mocap, len(pipeline))
+    else:
+        frames, rig, kp, parts = prepare_source(s, progress)
+        pipeline = MotionPipeline(rig, kp, parts, fps=s.fps, window=s.window)
     coder = BapEncoder(quant=s.quant, intra_period=s.intra_period)
     bdp_lock = threading.Lock()
     bdp_bytes: list[bytes] = []

@@ -120,6 +120,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--window", type=int, help="frames of the body estimate (default 10)")
     p.add_argument("--cache-dir", help=f"studio cache (default {default_cache_dir()})")
     p.add_argument("--max-frames", type=int, help="stop after sending this many frames")
+    p.add_argument("--mocap", metavar="BVH",
+                   help="send this BVH clip's motion as BAPs directly (no cameras, no tracking)")
     _add_studio(p)
 
     p = sub.add_parser("decode", help="receive BAP packets, render the body, serve video over HTTP",
@@ -217,7 +219,7 @@ def _encoder_settings(args, table):
     over = {k: getattr(args, k, None) for k in ("listen", "connect", "stream", "quant", "fps",
                                                "loop", "rig", "keypoints", "window", "frames",
                                                "seed", "bvh", "cache_dir", "max_frames",
-                                               "auto_keypoints")}
+                                               "auto_keypoints", "mocap")}
     over["intra_period"] = getattr(args, "intra_period", None)
     over["views"] = getattr(args, "views", None)
     s = build(EncoderSettings, table, over, source="[encoder]")

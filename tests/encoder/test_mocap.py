@@ -1,0 +1,68 @@
+"""`bapcast encode --mocap FILE`: a BVH clip sent as BAPs over a real Zenoh session."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from encoder.service import EncoderSettings, MocapPipeline, run_encoder
+from protocol.codec import BapDecoder, dequantise, quantise, quantiser_steps
+from protocol.keys import bap_key
+from shared.transport import open_session
+
+CLIP = Path(__file__).resolve().parents[3] / "shared" / "data" / "mocap" / "07_01.bvh"
+needs_clip = pytest.mark.skipif(not CLIP.exists(), reason="../shared/data/mocap is not present")
+
+
+@needs_clip
+def test_mocap_pipeline_gives_the_clips_baps():
+    from shared.bvh import read_bvh, retarget_to_hanim
+    from shared.skeleton import pose_to_baps
+
+    pipe = MocapPipeline(str(CLIP), 25.0)
+    motion = retarget_to_hanim(read_bvh(CLIP), fps=25.0)
+    assert len(pipe) == len(motion.local_rotations)
+    v, mask = pose_to_baps(motion.local_rotations[7], motion.root_translation[7])
+    (index, values, m), = pipe.process(7, None)
+    assert index == 7 and np.array_equal(values, v) and np.array_equal(m, mask)
+    assert pipe.bdp().joint_names[0] == "HumanoidRoot"
+
+
+@needs_clip
+def test_encode_mocap_sends_the_clip_over_zenoh():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    endpoint = f"tcp/127.0.0.1:{port}"
+    settings = EncoderSettings(listen=[endpoint], mocap=str(CLIP), max_frames=30, loop=False,
+                               stream="mocaptest", quant=2)
+    got: list[bytes] = []
+    stop = threading.Event()
+    worker = threading.Thread(target=run_encoder, args=(settings, stop), daemon=True)
+    worker.start()
+    time.sleep(1.0)
+    with open_session(connect=[endpoint]) as session:
+        sub = session.declare_subscriber(bap_key("mocaptest"),
+                                         lambda sample: got.append(bytes(sample.payload)))
+        worker.join(timeout=30)
+        time.sleep(0.5)
+        sub.undeclare()
+    stop.set()
+    assert got, "no packets arrived"
+    dec = BapDecoder()
+    frames = [f for data in got for f in dec.decode(data)]
+    assert frames
+    pipe = MocapPipeline(str(CLIP), 25.0)
+    last = frames[-1]
+    k = round(last.pts * 25.0 / 1e6)
+    mask = pipe.mask
+    # The decoded values equal the clip's BAPs up to the quantiser (closed-loop coding).
+    expected = dequantise(quantise(pipe.values[k], 2), 2)
+    assert np.array_equal(last.mask, mask)
+    assert np.abs(last.values[mask].astype(int) - expected[mask]).max() <= 2 * quantiser_steps(
+        2)[mask].max()
