@@ -9,4 +9,5 @@ from __future__ import annotations
 BENCHES = {
     "calibration": "benchmarks.calibration",
     "tracking": "benchmarks.tracking",
+    "fitting": "benchmarks.fitting",
 }

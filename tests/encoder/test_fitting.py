@@ -76,3 +76,19 @@ def test_export_writes_files_that_read_back(fitted, tmp_path, fmt, capsys):
     else:
         series = read_points_csv(out) if fmt == "csv" else read_trc(out)
         assert np.allclose(series.points, fitted.points, atol=1e-5, equal_nan=True)
+
+
+def test_fitting_bench_quick_reports_its_targets(tmp_path, monkeypatch):
+    import json
+
+    from shared.cli import main
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    path = tmp_path / "bench.json"
+    assert main(["-q", "bench", "fitting", "--quick", "--json", str(path)]) == 0
+    doc = json.loads(path.read_text())
+    targets = {t["name"]: t for t in doc["targets"]}
+    assert {"mpjpe", "mpjpe_p95", "joint_angle_err", "bdp_segment_err",
+            "mpjpe_true_points"} <= set(targets)
+    # The fit given the true points is at least as good as the fit of tracked points.
+    assert targets["mpjpe_true_points"]["value"] <= targets["mpjpe"]["value"] + 1

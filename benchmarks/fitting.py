@@ -1,0 +1,106 @@
+"""Fitting: the skeleton fitted by the full encoder path against the studio's truth.
+
+Targets (issue 5), on the studio driven by 02_01.bvh and 07_01.bvh (25 fps, three views, the
+full encoder path from images): MPJPE <= 15 mm (mean over joints and frames) and its 95th
+percentile <= 30 mm; mean absolute joint-angle error <= 2 degrees over hips, knees, ankles,
+shoulders and elbows; BDP segment lengths within 1 % of the truth. The same figures are printed
+for the fit given the true 3-D key points, to separate tracking error from fitting error.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from benchmarks.common import BenchReport, data_dir
+
+DESCRIPTION = "skeleton fit (MPJPE, joint angles, BDP lengths) vs the studio truth"
+
+log = logging.getLogger(__name__)
+
+CLIPS = ("02_01", "07_01")
+ANGLE_JOINTS = ("l_hip", "r_hip", "l_knee", "r_knee", "l_ankle", "r_ankle", "l_shoulder",
+                "r_shoulder", "l_elbow", "r_elbow")
+
+
+def run(args) -> BenchReport:
+    rep = BenchReport("fitting")
+    data = data_dir()
+    clips = [args.bvh] if args.bvh else [
+        str(data / "mocap" / f"{c}.bvh") for c in CLIPS
+        if data is not None and (data / "mocap" / f"{c}.bvh").exists()]
+    if not clips:
+        rep.notes.append("no BVH clips (../shared/data/mocap missing): the procedural gait")
+        clips = [None]
+    frames = 20 if args.quick else 50
+    per_clip = {}
+    for clip in clips:
+        per_clip[clip or "gait"] = _clip(clip, frames, args.seed)
+    for source in ("tracked", "true_points"):
+        rows = [m[source] for m in per_clip.values()]
+        err = np.concatenate([r["joint_err"] for r in rows])
+        ang = np.concatenate([r["angle_err"] for r in rows])
+        seg = np.concatenate([r["segment_err"] for r in rows])
+        tag = "" if source == "tracked" else "_true_points"
+        rep.target(f"mpjpe{tag}", 1000 * float(np.mean(err)), "mm", "<= 15")
+        rep.target(f"mpjpe_p95{tag}", 1000 * float(np.percentile(err, 95)), "mm", "<= 30")
+        rep.target(f"joint_angle_err{tag}", float(np.mean(ang)), "deg", "<= 2")
+        rep.target(f"bdp_segment_err{tag}", 100 * float(np.max(seg)), "%", "<= 1")
+    rep.extra["clips"] = {k: {s: {"mpjpe_mm": 1000 * float(np.mean(v[s]["joint_err"])),
+                                  "angle_deg": float(np.mean(v[s]["angle_err"]))}
+                              for s in ("tracked", "true_points")}
+                          for k, v in per_clip.items()}
+    if args.quick:
+        rep.notes.append("--quick: 20 frames per clip; the targets are for the full run")
+    return rep
+
+
+def _clip(clip, frames: int, seed: int) -> dict:
+    from encoder.fitting import fit_points
+    from encoder.service import MotionPipeline
+    from encoder.studio import StudioConfig, load_or_render
+    from shared.cli import default_cache_dir
+
+    seq = load_or_render(StudioConfig(frames=frames, bvh=clip, seed=seed), default_cache_dir())
+    kf = seq.keypoint_file()
+    kp = np.array([[p["x"], p["y"]] for p in kf["points"]])
+    parts = [p["part"] for p in kf["points"]]
+    pipe = MotionPipeline(seq.rig, kp, parts, fps=seq.fps, window=10)
+    values = {}
+    for i in range(len(seq.images)):
+        for index, v, _mask in pipe.process(i, seq.images[i]):
+            values[index] = v
+    idx = np.array(sorted(values))
+    tracked = _errors(seq, idx, np.stack([values[i] for i in idx]) * 1e-5, pipe.body.centres)
+    truth_fit = fit_points(seq.points, list(seq.point_parts), seq.fps, window=10)
+    everything = np.arange(len(seq.images))
+    true_pts = _errors(seq, everything, truth_fit.bap_values * 1e-5, truth_fit.centres)
+    return {"tracked": tracked, "true_points": true_pts}
+
+
+def _errors(seq, idx: np.ndarray, values_si: np.ndarray, centres: np.ndarray) -> dict:
+    """Joint position errors (m), joint angle errors (deg) and segment length errors (ratio)."""
+    from scipy.spatial.transform import Rotation
+
+    from shared.skeleton import JOINT_INDEX, PARENTS, baps_to_pose_batch, forward_kinematics
+
+    rots, trans = baps_to_pose_batch(values_si)
+    pos, _glob = forward_kinematics(rots, trans, centres)
+    joint_err = np.linalg.norm(pos - seq.joint_positions[idx], axis=-1).ravel()
+    ang = []
+    for name in ANGLE_JOINTS:
+        j = JOINT_INDEX[name]
+        # R_fit^T R_true per frame: the angle between the fitted and the true local rotation.
+        rel = Rotation.from_matrix(np.einsum("tji,tjk->tik", rots[:, j],
+                                             seq.joint_rotations[idx, j]))
+        ang.append(np.degrees(rel.magnitude()))
+    seg = []
+    for j, parent in enumerate(PARENTS):
+        if parent < 0:
+            continue
+        true_len = np.linalg.norm(seq.centres[j] - seq.centres[parent])
+        if true_len > 1e-6:
+            seg.append(abs(np.linalg.norm(centres[j] - centres[parent]) / true_len - 1))
+    return {"joint_err": joint_err, "angle_err": np.concatenate(ang),
+            "segment_err": np.array(seg)}
