@@ -36,8 +36,9 @@ log = logging.getLogger(__name__)
 # Cache version. 2: OpenCV pixel centres; 3: the played part of a clip is centred; 4: key points
 # whose matching window lies on the body, 4 per segment; 5: rendered 2x supersampled; 6: quota
 # by segment area, only points whose window lies on the body; 7: at most two best-covered
-# points on segments too thin for a window; 8: 5 points per median segment.
-STUDIO_VERSION = 8
+# points on segments too thin for a window; 8: 5 points per median segment; 9: at least 3 per
+# segment, trackable ones first.
+STUDIO_VERSION = 9
 VIEW_NAMES = ("left", "centre", "right")
 
 
@@ -225,6 +226,9 @@ def _visible(cam, points: np.ndarray, depth: np.ndarray, tol: float = 0.02) -> n
     return out
 
 
+MIN_POINTS_PER_SEGMENT = 3  # the fit needs three points to know a segment's rotation
+
+
 def _window_on_body(cam, points: np.ndarray, depth: np.ndarray, half: int,
                     tol: float = 0.12) -> np.ndarray:
     """Per point: the fraction of the (2*half+1)^2 window around its projection whose depth is
@@ -246,8 +250,8 @@ def _choose_points(body: BodyMesh, verts: np.ndarray, normals: np.ndarray, rig: 
                    depths, images0: np.ndarray, per_segment: int, rng) -> np.ndarray:
     """Vertex indices of the key points: per segment (as many as its area warrants), rigidly
     attached surface points facing the centre camera whose matching window lies on the body,
-    seen by all views where possible, well textured, spread apart. Segments too thin for a
-    window (hands, often forearms) get at most two, the best covered."""
+    seen by all views where possible, well textured, spread apart; at least three per segment
+    (the best covered make up the number on segments too thin for a window)."""
     import cv2
 
     centre = rig.cameras[rig.centre]
@@ -282,14 +286,10 @@ def _choose_points(body: BodyMesh, verts: np.ndarray, normals: np.ndarray, rig: 
                           for cam, d in zip(rig.cameras, depths)])
         others = np.delete(cover, rig.centre, axis=0).max(axis=0)
         keep = (cover[rig.centre] >= 0.98) & (others >= 0.98)
-        per_segment_here = quota[s]
-        if not keep.any():
-            # Too thin for a window on the body (a hand, a forearm): the best-covered points,
-            # fewer of them, so every segment still carries points for the fit.
-            keep = np.minimum(cover[rig.centre], others) >= 0.9 * np.minimum(
-                cover[rig.centre], others).max()
-            per_segment_here = min(per_segment_here, 2)
-        cand, vis, uv = cand[keep], vis[keep], uv[keep]
+        # Every segment needs three points for the fit to know its rotation: where too few
+        # windows lie on the body (a hand, a forearm, a leg seen edge-on) the best-covered
+        # others make up the number, picked after the trackable ones.
+        per_segment_here = max(int(quota[s]), MIN_POINTS_PER_SEGMENT)
         inside = ((uv[:, 0] > margin) & (uv[:, 0] < centre.size[0] - margin) &
                   (uv[:, 1] > margin) & (uv[:, 1] < centre.size[1] - margin))
         score = np.zeros(len(cand))
@@ -298,6 +298,12 @@ def _choose_points(body: BodyMesh, verts: np.ndarray, normals: np.ndarray, rig: 
         iv = np.clip(np.round(uv[:, 1]).astype(int), 0, centre.size[1] - 1)
         score[ok] = corner[iv[ok], iu[ok]]
         score = score * (1 + 2 * vis) + 1e-9 * rng.random(len(cand))
+        if keep.sum() >= per_segment_here:
+            cand, vis, uv, score = cand[keep], vis[keep], uv[keep], score[keep]
+        else:
+            # Trackable first (by texture), then the rest by how much of their window is body.
+            both = np.minimum(cover[rig.centre], others)
+            score = np.where(keep, 10.0 + score / (score.max() + 1e-12), both)
         order = np.argsort(-score)
         picked: list[int] = []
         for idx in order:
