@@ -199,6 +199,8 @@ class Tracker:
     reacquire_m : float
         Metres a point found again from a prediction (its part's rigid motion, or the
         skeleton) may land from it.
+    body_radius : float
+        Metres a point may lie from the median of all tracked points (one person).
     rigid_tol : float
         Metres a point may be off its body part's rigid shape (fitted to the part's other
         tracked points) before it is rejected; parts need four tracked points to be judged.
@@ -215,7 +217,7 @@ class Tracker:
                  search_radius: int = 14, reacquire_px: float = 1.0, coast_frames: int = 12,
                  reanchor_scale: float = 0.15, max_sigma0: float = 30.0,
                  reanchor_sigma0: float = 12.0, rigid_tol: float = 0.012,
-                 reacquire_m: float = 0.05,
+                 reacquire_m: float = 0.05, body_radius: float = 1.3,
                  fallback: bool = False) -> None:
         keypoints = np.asarray(keypoints, dtype=float)
         if keypoints.ndim != 2 or keypoints.shape[1] != 2:
@@ -249,6 +251,7 @@ class Tracker:
         self.reanchor_sigma0 = reanchor_sigma0
         self.rigid_tol = rigid_tol
         self.reacquire_m = reacquire_m
+        self.body_radius = body_radius
         c = rig.centre
         self._sides = [v for v in range(len(rig)) if v != c]
         self._F = {(a, b): fundamental_from_projections(rig.cameras[a].P, rig.cameras[b].P)
@@ -636,6 +639,19 @@ class Tracker:
                     status[:, far] = st
                     pixels[:, far] = np.nan
                     points[far] = np.nan
+        # One body: a point far from the others' median is a mismatch (a person fits in a
+        # sphere of ``body_radius`` around it).
+        ok = np.isfinite(points[:, 0])
+        if ok.sum() >= 6:
+            far = ok & (np.linalg.norm(points - np.median(points[ok], axis=0), axis=1)
+                        > self.body_radius)
+            if far.any():
+                seen = np.isfinite(pixels[:, far, 0])
+                st = status[:, far]
+                st[seen] = TrackStatus.REJECTED
+                status[:, far] = st
+                pixels[:, far] = np.nan
+                points[far] = np.nan
         # Rigid parts: each body part's points keep their shape (the paper's surfaces); a
         # point that strays from its part's rigid motion follows an occluder or slid.
         off = self._rigid_outliers(points)
