@@ -617,7 +617,8 @@ def _body_problem(points: np.ndarray, pj: np.ndarray, point_parts, prior: float,
 
 
 def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: float = 0.02,
-                  surface: float = 0.5, max_nfev: int = 80) -> tuple[Body, np.ndarray]:
+                  surface: float = 0.5, max_nfev: int = 80,
+                  robust_scale: float | None = 0.02) -> tuple[Body, np.ndarray]:
     """Estimate the body (scale, point offsets) and the poses of a window of frames.
 
     Parameters
@@ -634,6 +635,9 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
     max_nfev : int
         Most residual evaluations of the solve (SciPy's trust-region reflective method, with
         the analytic sparse Jacobian).
+    robust_scale : float or None
+        Metres beyond which residuals are down-weighted (SciPy's ``soft_l1`` loss), so a few
+        mistracked points do not bend the body; None solves plain least squares.
 
     Returns
     -------
@@ -648,7 +652,9 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
     prob = _body_problem(points, pj, point_parts, prior, surface)
     sol = least_squares(lambda x: prob.evaluate(x)[0], prob.x0,
                         jac=lambda x: prob.evaluate(x)[1], bounds=(prob.lo, prob.hi),
-                        method="trf", x_scale="jac", max_nfev=max_nfev)
+                        method="trf", x_scale="jac", max_nfev=max_nfev,
+                        loss="linear" if robust_scale is None else "soft_l1",
+                        f_scale=1.0 if robust_scale is None else robust_scale)
     params, offsets, scale = prob.unpack(sol.x)
     n_pts = prob.n_point_residuals
     rms = np.sqrt(np.mean(sol.fun[:n_pts] ** 2)) if n_pts else np.nan
