@@ -676,8 +676,9 @@ class PoseFitter:
 
     def __init__(self, body: Body, *, smooth: float = 0.01, smooth_translation: float = 0.3,
                  prior: float = 0.002, max_nfev: int = 12, xtol: float = 1e-7,
-                 ftol: float = 1e-10) -> None:
+                 ftol: float = 1e-10, outlier_m: float | None = 0.03) -> None:
         self.body = body
+        self.outlier_m = outlier_m  # refit without points the body misses by more (m)
         self._w_smooth = np.where(_IS_TRANSLATION, smooth_translation, smooth)
         self._w_prior = np.where(_IS_TRANSLATION, 0.0, prior)
         self._max_nfev = int(max_nfev)
@@ -726,11 +727,24 @@ class PoseFitter:
             self.last_nfev = 0
         else:
             anchor = np.ascontiguousarray(self._prev, dtype=float)
-            target = np.ascontiguousarray(points[seen])
-            result, ssq, self.last_nfev = _solve_pose(
-                x0, anchor, self._w_smooth ** 2, self._w_prior ** 2, _LOWER, _UPPER, target,
-                self._centres, self._pj[seen], self._off[seen], *_TABLES, self._max_nfev,
-                self._xtol, self._ftol)
+
+            def solve(use):
+                return _solve_pose(
+                    x0, anchor, self._w_smooth ** 2, self._w_prior ** 2, _LOWER, _UPPER,
+                    np.ascontiguousarray(points[use]), self._centres, self._pj[use],
+                    self._off[use], *_TABLES, self._max_nfev, self._xtol, self._ftol)
+
+            result, ssq, self.last_nfev = solve(seen)
+            if self.outlier_m is not None:
+                # Points the fitted body misses by far are mistracked: fit again without them.
+                model = model_points(result, self._centres, self._pj, self._off)[0]
+                miss = np.linalg.norm(model - points, axis=1)
+                limit = max(self.outlier_m, 3.0 * float(np.median(miss[seen])))
+                keep = seen & ~(miss > limit)
+                if keep.sum() >= 3 and keep.sum() < n_seen:
+                    result, ssq, nfev = solve(keep)
+                    self.last_nfev += nfev
+                    n_seen = int(keep.sum())
             self.last_rms = float(np.sqrt(ssq / (3 * n_seen)))
         self._prev2, self._prev = self._prev, result.copy()
         return result
