@@ -39,18 +39,20 @@ def test_encode_mocap_sends_the_clip_over_zenoh():
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     endpoint = f"tcp/127.0.0.1:{port}"
-    settings = EncoderSettings(listen=[endpoint], mocap=str(CLIP), max_frames=30, loop=False,
+    # The test listens, the encoder connects: the subscriber exists before anything is sent.
+    settings = EncoderSettings(connect=[endpoint], mocap=str(CLIP), max_frames=30, loop=False,
                                stream="mocaptest", quant=2)
     got: list[bytes] = []
     stop = threading.Event()
-    worker = threading.Thread(target=run_encoder, args=(settings, stop), daemon=True)
-    worker.start()
-    time.sleep(1.0)
-    with open_session(connect=[endpoint]) as session:
+    with open_session(listen=[endpoint]) as session:
         sub = session.declare_subscriber(bap_key("mocaptest"),
                                          lambda sample: got.append(bytes(sample.payload)))
+        worker = threading.Thread(target=run_encoder, args=(settings, stop), daemon=True)
+        worker.start()
         worker.join(timeout=30)
-        time.sleep(0.5)
+        deadline = time.monotonic() + 5.0
+        while len(got) < 25 and time.monotonic() < deadline:  # the last packets in flight
+            time.sleep(0.05)
         sub.undeclare()
     stop.set()
     assert got, "no packets arrived"
