@@ -737,7 +737,7 @@ class PoseFitter:
             result, ssq, self.last_nfev = solve(seen)
             if self.outlier_m is not None:
                 # Points the fitted body misses by far are mistracked: fit again without them.
-                model = model_points(result, self._centres, self._pj, self._off)[0]
+                model = _kinematics(result, self._centres, self._pj, self._off)[0]
                 miss = np.linalg.norm(model - points, axis=1)
                 limit = max(self.outlier_m, 3.0 * float(np.median(miss[seen])))
                 keep = seen & ~(miss > limit)
