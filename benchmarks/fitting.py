@@ -63,9 +63,7 @@ def _clip(clip, frames: int, seed: int) -> dict:
     from shared.cli import default_cache_dir
 
     seq = load_or_render(StudioConfig(frames=frames, bvh=clip, seed=seed), default_cache_dir())
-    kf = seq.keypoint_file()
-    kp = np.array([[p["x"], p["y"]] for p in kf["points"]])
-    parts = [p["part"] for p in kf["points"]]
+    kp, _ids, parts = seq.keypoints()
     pipe = MotionPipeline(seq.rig, kp, parts, fps=seq.fps, window=10)
     values = {}
     for i in range(len(seq.images)):

@@ -63,10 +63,7 @@ def _studio(rep: BenchReport, args) -> None:
     frames = 24 if args.quick else 50  # 2 s: the walk stays in all three views
     cfg = StudioConfig(frames=frames, bvh=bvh, seed=args.seed)
     seq = load_or_render(cfg, default_cache_dir())
-    kf = seq.keypoint_file()
-    kp = np.array([[p["x"], p["y"]] for p in kf["points"]])
-    ids = np.array([p["id"] for p in kf["points"]])
-    parts = [p["part"] for p in kf["points"]]
+    kp, ids, parts = seq.keypoints()
     T = len(seq.images)
     window = 10
     pipe = MotionPipeline(seq.rig, kp, parts, fps=cfg.fps, window=window)

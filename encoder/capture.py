@@ -66,8 +66,12 @@ def load_views(paths, rig: Rig) -> np.ndarray:
     return np.stack(views, axis=1)
 
 
-def read_keypoints(path: str | Path, image_size: tuple[int, int]) -> tuple[np.ndarray, list[str]]:
-    """Centre-view key points (N, 2) and their body-part labels from a key-point JSON file."""
+KEYPOINTS_FORMAT = "bapcast-keypoints"
+
+
+def load_keypoint_document(path: str | Path) -> dict:
+    """The JSON document of a key-point file (format ``bapcast-keypoints``), unchecked beyond
+    its format; InputError naming the file when it is missing or not one."""
     path = Path(path)
     try:
         d = json.loads(path.read_text(encoding="utf-8"))
@@ -75,8 +79,15 @@ def read_keypoints(path: str | Path, image_size: tuple[int, int]) -> tuple[np.nd
         raise InputError(f"{path}: key-point file not found") from None
     except (OSError, ValueError) as exc:
         raise InputError(f"{path}: not a readable JSON key-point file ({exc})") from None
-    if not isinstance(d, dict) or d.get("format") != "bapcast-keypoints":
+    if not isinstance(d, dict) or d.get("format") != KEYPOINTS_FORMAT:
         raise InputError(f"{path}: not a bapcast key-point file (field 'format')")
+    return d
+
+
+def read_keypoints(path: str | Path, image_size: tuple[int, int]) -> tuple[np.ndarray, list[str]]:
+    """Centre-view key points (N, 2) and their body-part labels from a key-point JSON file."""
+    path = Path(path)
+    d = load_keypoint_document(path)
     pts = d.get("points")
     if not isinstance(pts, list) or len(pts) < 6:
         raise InputError(f"{path}: field 'points' must list at least 6 key points")

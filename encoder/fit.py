@@ -23,15 +23,18 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from scipy.optimize import least_squares
 from scipy.sparse import csr_matrix
 
 from protocol.bap_table import BAP_BY_NAME, NUM_BAPS
+from protocol.bdp import Bdp
 from shared.skeleton import (
     _JOINT_BAPS,
     _ROOT_TRANSLATION_BAPS,
     DEFAULT_CENTRES,
+    DEFAULT_HEIGHT,
     JOINT_INDEX,
     JOINT_NAMES,
     PARENTS,
@@ -41,17 +44,8 @@ from shared.skeleton import (
 
 log = logging.getLogger(__name__)
 
-try:
-    import numba
-except ImportError:  # pragma: no cover - numba is a dependency
-    numba = None
-    log.warning("numba is not installed: the pose fit runs as plain Python, far slower")
-
-
 def _jit(f):
     """Compile ``f`` with numba (cached on disk where a cache directory is writable)."""
-    if numba is None:  # pragma: no cover
-        return f
     try:
         return numba.njit(cache=True, nogil=True)(f)
     except RuntimeError:  # no writable cache location: compile on first use in every process
@@ -111,6 +105,11 @@ class Body:
     point_joint: np.ndarray
     offsets: np.ndarray
     scale: float
+
+    def bdp(self, name: str = "bapcast subject") -> Bdp:
+        """The BDP message of this body (its joint centres and standing height)."""
+        return Bdp(tuple(JOINT_NAMES), self.centres, height=float(self.scale * DEFAULT_HEIGHT),
+                   name=name)
 
 
 def model_points(params: np.ndarray, centres: np.ndarray, point_joint: np.ndarray,

@@ -82,8 +82,6 @@ def fit_points(points: np.ndarray, parts, fps: float, *, window: int = 10,
     from encoder.fit import PoseFitter, estimate_body, fit_mask, model_points, params_to_values
     from encoder.service import part_joints
     from protocol.bap_table import ROTATION_UNIT
-    from protocol.bdp import Bdp
-    from shared.skeleton import JOINT_NAMES
 
     points = np.asarray(points, float)
     if points.ndim != 3 or points.shape[2] != 3:
@@ -117,8 +115,7 @@ def fit_points(points: np.ndarray, parts, fps: float, *, window: int = 10,
     values = np.stack([params_to_values(p) / ROTATION_UNIT for p in all_params])
     joint_pos = np.stack([model_points(p, body.centres, body.point_joint, body.offsets)[1]
                           for p in all_params])
-    bdp = Bdp(tuple(JOINT_NAMES), body.centres, height=float(body.scale * 1.7504),
-              name="bapcast subject").to_bytes()
+    bdp = body.bdp().to_bytes()
     return FitResult(np.round(values).astype(np.int64), fit_mask(), joint_pos, body.centres,
                      bdp, float(fps), points, tuple(parts))
 

@@ -162,15 +162,10 @@ def check_points(points: Any, size: tuple[int, int], parts) -> list[dict]:
 
 def read_existing(path: str | Path, size: tuple[int, int], parts) -> dict:
     """A key-point file to edit: its document with checked points (any number, even none)."""
+    from encoder.capture import load_keypoint_document
+
     path = Path(path)
-    try:
-        d = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError(f"{path}: key-point file not found") from None
-    except (OSError, ValueError) as exc:
-        raise InputError(f"{path}: not a readable JSON key-point file ({exc})") from None
-    if not isinstance(d, dict) or d.get("format") != FORMAT:
-        raise InputError(f"{path}: not a bapcast key-point file (field 'format')")
+    d = load_keypoint_document(path)
     if d.get("version", VERSION) != VERSION:
         raise InputError(f"{path}: key-point file version {d.get('version')!r} (this bapcast "
                          f"reads version {VERSION})")

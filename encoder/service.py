@@ -120,10 +120,7 @@ class MotionPipeline:
         return [(index, self._values(params), self.mask)]
 
     def bdp(self) -> Bdp | None:
-        if self.body is None:
-            return None
-        height = float(self.body.scale * 1.7504)
-        return Bdp(tuple(JOINT_NAMES), self.body.centres, height=height, name="bapcast subject")
+        return None if self.body is None else self.body.bdp()
 
 
 class MocapPipeline:
@@ -133,13 +130,9 @@ class MocapPipeline:
     frame gives the BAPs of the skeleton's joints (root translation included), and the BDP is
     the H-Anim default body (the retargeting scales the motion to it)."""
 
-    @dataclass(frozen=True)
-    class _Body:
-        scale: float
-
     def __init__(self, path: str, fps: float) -> None:
         from shared.bvh import read_bvh, retarget_to_hanim
-        from shared.skeleton import DEFAULT_CENTRES, pose_to_baps
+        from shared.skeleton import DEFAULT_CENTRES, DEFAULT_HEIGHT, pose_to_baps
 
         motion = retarget_to_hanim(read_bvh(path), fps=fps)
         T = len(motion.local_rotations)
@@ -149,8 +142,7 @@ class MocapPipeline:
         for i in range(T):
             self.values[i], self.mask = pose_to_baps(motion.local_rotations[i],
                                                      motion.root_translation[i])
-        self.body = self._Body(1.0)
-        self._bdp = Bdp(tuple(JOINT_NAMES), DEFAULT_CENTRES, height=1.7504,
+        self._bdp = Bdp(tuple(JOINT_NAMES), DEFAULT_CENTRES, height=DEFAULT_HEIGHT,
                         name=f"H-Anim default ({path})")
         self.last_track = None
 
@@ -183,9 +175,8 @@ def prepare_source(s: EncoderSettings, progress=None):
     seq = load_or_render(cfg, s.cache_dir, progress)
     if s.auto_keypoints:
         return seq.images, seq.rig, *_auto(seq.images, seq.rig, s.fps)
-    kf = seq.keypoint_file()
-    kp = np.array([[p["x"], p["y"]] for p in kf["points"]])
-    return seq.images, seq.rig, kp, [p["part"] for p in kf["points"]]
+    kp, _ids, parts = seq.keypoints()
+    return seq.images, seq.rig, kp, parts
 
 
 def _auto(frames: np.ndarray, rig: Rig, fps: float):
@@ -241,14 +232,15 @@ def run_encoder(s: EncoderSettings, stop: threading.Event, progress=None) -> dic
                     break
                 capture_time = time.time()
                 results = pipeline.process(index, images)
-                if not bdp_bytes and pipeline.bdp() is not None:
-                    data = pipeline.bdp().to_bytes()
+                bdp = None if bdp_bytes else pipeline.bdp()
+                if bdp is not None:
+                    data = bdp.to_bytes()
                     with bdp_lock:
                         bdp_bytes.append(data)
                     session.put(bdp_key(s.stream), data)
                     sent_bytes += len(data)
-                    log.info("body estimated (scale %.3f); BDP %d bytes published",
-                             pipeline.body.scale, len(data))
+                    log.info("body estimated (height %.3f m); BDP %d bytes published",
+                             bdp.height, len(data))
                     next_t = time.monotonic()
                 for _, values, mask in results:
                     for packet in coder.encode_values(values, mask, pts,

@@ -119,6 +119,13 @@ class StudioSequence:
         return {"format": "bapcast-keypoints", "version": 1, "view": self.rig.names[c],
                 "frame": 0, "points": pts}
 
+    def keypoints(self) -> tuple[np.ndarray, np.ndarray, list[str]]:
+        """The key-point file's points as the encoder reads them: centre-view pixels (N, 2),
+        their indices into the truth arrays (N,) and their body parts."""
+        pts = self.keypoint_file()["points"]
+        return (np.array([[p["x"], p["y"]] for p in pts]), np.array([p["id"] for p in pts]),
+                [p["part"] for p in pts])
+
 
 def make_rig(cfg: StudioConfig) -> Rig:
     """Three cameras in a row, ``baseline`` apart, looking at the middle of the walk path."""

@@ -163,6 +163,28 @@ def _compose(step: np.ndarray, lin: np.ndarray) -> np.ndarray:
     return (a @ b).reshape(-1, 4)
 
 
+def _kabsch(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The rotation R and centroids (ca, cb) of the rigid motion x -> (x - ca) R^T + cb that
+    best maps points a (M, 3) onto b (M, 3) (Kabsch, no reflection)."""
+    ca, cb = a.mean(axis=0), b.mean(axis=0)
+    u, _s, vt = np.linalg.svd((a - ca).T @ (b - cb))
+    d = np.sign(np.linalg.det(vt.T @ u.T))
+    return vt.T @ np.diag([1.0, 1.0, d]) @ u.T, ca, cb
+
+
+def _reject(idx: np.ndarray, pixels: np.ndarray, status: np.ndarray,
+            points: np.ndarray) -> None:
+    """Points ``idx`` rejected (in place): REJECTED in every view that saw them, no pixels and
+    no 3-D position this frame."""
+    if not len(idx):
+        return
+    st = status[:, idx]
+    st[np.isfinite(pixels[:, idx, 0])] = TrackStatus.REJECTED
+    status[:, idx] = st
+    pixels[:, idx] = np.nan
+    points[idx] = np.nan
+
+
 class Tracker:
     """Tracks key points through a three-view sequence.
 
@@ -460,15 +482,14 @@ class Tracker:
             self._lin[v, k] = _IDENTITY
             self._sigma[v, k] = np.nan
 
-    def _reacquire(self, images, pixels, status, points, pred3) -> np.ndarray:
-        """Views lost by points that the other views (or the skeleton) place: spatial LSM from
-        a view that sees the point, started at the prediction. Returns the indices changed."""
+    def _reacquire(self, images, pixels, status, points, predicted) -> np.ndarray:
+        """Views lost by points that the other views (or, without a 3-D position, ``predicted``)
+        place: spatial LSM from a view that sees the point, started at the prediction. Returns
+        the indices changed."""
         c = self.rig.centre
         C = len(self.rig)
         seen = np.isfinite(pixels[..., 0])
-        target = points.copy()
-        use = ~np.isfinite(target[:, 0]) & np.isfinite(pred3[:, 0])
-        target[use] = pred3[use]
+        target = np.where(np.isfinite(points[:, :1]), points, predicted)
         changed = set()
         for u in range(C):
             want = np.flatnonzero(~seen[u] & np.isfinite(target[:, 0]) & seen.any(axis=0))
@@ -515,10 +536,7 @@ class Tracker:
             use = known.copy()
             while use.size >= 4:
                 a, b = self._shape[use], points[use]
-                ca, cb = a.mean(axis=0), b.mean(axis=0)
-                u, _s, vt = np.linalg.svd((a - ca).T @ (b - cb))
-                d = np.sign(np.linalg.det(vt.T @ u.T))
-                R = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+                R, ca, cb = _kabsch(a, b)
                 res = np.linalg.norm((a - ca) @ R.T + cb - b, axis=1)
                 worst = int(np.argmax(res))
                 if res[worst] <= self.rigid_tol:
@@ -555,10 +573,7 @@ class Tracker:
             if mates.size < 3:
                 continue
             a, b = hist[t, mates], points[mates]
-            ca, cb = a.mean(axis=0), b.mean(axis=0)
-            u, _s, vt = np.linalg.svd((a - ca).T @ (b - cb))
-            d = np.sign(np.linalg.det(vt.T @ u.T))
-            R = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+            R, ca, cb = _kabsch(a, b)
             fit = np.sqrt(np.mean(np.sum(((a - ca) @ R.T + cb - b) ** 2, axis=1)))
             if fit < 0.01:  # the part moved rigidly (within 1 cm)
                 out[k] = (hist[t, k] - ca) @ R.T + cb
@@ -585,8 +600,7 @@ class Tracker:
             if not ok.any():
                 continue
             sel = idx[ok]
-            m_sel, a_sel = self._mosaic(v, sel)
-            res = lsm_match(m_sel, images[v], a_sel, start[ok], half_size=hs, max_shift=3.0,
+            res = lsm_match(mosaic, images[v], at[ok], start[ok], half_size=hs, max_shift=3.0,
                             initial_affine=_affine6(self._lin[v, sel]))
             good = (res.ok & (res.sigma0 < self.max_sigma0)
                     & (np.linalg.norm(res.points - proj[ok], axis=1) < 3 * self.reacquire_px))
@@ -633,35 +647,17 @@ class Tracker:
                 back = np.flatnonzero(~had3d & np.isfinite(points[:, 0]))
                 far = back[~(np.linalg.norm(points[back] - target[back], axis=1)
                              < self.reacquire_m)]
-                if far.size:
-                    st = status[:, far]
-                    st[np.isfinite(pixels[:, far, 0])] = TrackStatus.REJECTED
-                    status[:, far] = st
-                    pixels[:, far] = np.nan
-                    points[far] = np.nan
+                _reject(far, pixels, status, points)
         # One body: a point far from the others' median is a mismatch (a person fits in a
         # sphere of ``body_radius`` around it).
         ok = np.isfinite(points[:, 0])
         if ok.sum() >= 6:
             far = ok & (np.linalg.norm(points - np.median(points[ok], axis=0), axis=1)
                         > self.body_radius)
-            if far.any():
-                seen = np.isfinite(pixels[:, far, 0])
-                st = status[:, far]
-                st[seen] = TrackStatus.REJECTED
-                status[:, far] = st
-                pixels[:, far] = np.nan
-                points[far] = np.nan
+            _reject(np.flatnonzero(far), pixels, status, points)
         # Rigid parts: each body part's points keep their shape (the paper's surfaces); a
         # point that strays from its part's rigid motion follows an occluder or slid.
-        off = self._rigid_outliers(points)
-        if off.size:
-            seen = np.isfinite(pixels[:, off, 0])
-            st = status[:, off]
-            st[seen] = TrackStatus.REJECTED
-            status[:, off] = st
-            pixels[:, off] = np.nan
-            points[off] = np.nan
+        _reject(self._rigid_outliers(points), pixels, status, points)
         # Trajectory filters: velocity and acceleration limits, per-part velocity uniformity.
         if self._points is not None:
             dt = (self._point_age + 1) / self.fps
@@ -676,13 +672,7 @@ class Tracker:
                     med = np.median(vel[members], axis=0)
                     dev = np.linalg.norm(vel[members] - med, axis=1)
                     reject[members[dev > self.cluster_tolerance + 3 * np.median(dev)]] = True
-            if reject.any():
-                points[reject] = np.nan
-                seen = np.isfinite(pixels[:, reject, 0])
-                st = status[:, reject]
-                st[seen] = TrackStatus.REJECTED
-                status[:, reject] = st
-                pixels[:, reject] = np.nan
+            _reject(np.flatnonzero(reject), pixels, status, points)
         else:
             vel = np.full((N, 3), np.nan)
         # State for the next frame.

@@ -69,6 +69,9 @@ END_SITES: dict[str, tuple[str, tuple[float, float, float]]] = {
     "r_toe": ("r_ankle", (-0.1086, 0.0300, 0.1400)),
 }
 
+#: Standing height (m) of the default body: the top of the head in the rest pose.
+DEFAULT_HEIGHT: float = END_SITES["head_top"][1][1]
+
 _EULER_ROOT = "YXZ"  # body turn, then tilt, then roll
 _EULER_JOINT = "XZY"  # flexion/tilt, then abduction/roll, then twisting/torsion (about the bone)
 

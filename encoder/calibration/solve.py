@@ -320,19 +320,15 @@ def calibrate_rig(board: Board, obs: Observations, *,
     cams = tuple(Camera(obs.names[c], Ks[c], dists[c], T[c][:3, :3], T[c][:3, 3], obs.sizes[c])
                  for c in range(C))
     per_image = {obs.names[c]: {} for c in range(C)}
-    for c in range(C):
-        for k in sorted(used[c]):
-            det = obs.detections[c][k]
-            proj = cams[c].project(_apply(poses[k], board.object_points[det.ids]))
-            per_image[obs.names[c]][k] = float(np.sqrt(np.mean(
-                np.sum((proj - det.corners) ** 2, axis=1))))
     per_cam = {}
     for c in range(C):
         sq, n = 0.0, 0
-        for k in used[c]:
+        for k in sorted(used[c]):
             det = obs.detections[c][k]
             proj = cams[c].project(_apply(poses[k], board.object_points[det.ids]))
-            sq += float(np.sum((proj - det.corners) ** 2))
+            err2 = np.sum((proj - det.corners) ** 2, axis=1)
+            per_image[obs.names[c]][k] = float(np.sqrt(np.mean(err2)))
+            sq += float(err2.sum())
             n += len(det.ids)
         per_cam[obs.names[c]] = float(np.sqrt(sq / max(n, 1)))
         if per_cam[obs.names[c]] > HIGH_RMS:

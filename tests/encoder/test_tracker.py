@@ -13,10 +13,7 @@ from encoder.tracker import Tracker, TrackStatus
 
 
 def _keypoints(seq):
-    kf = seq.keypoint_file()
-    kp = np.array([[p["x"], p["y"]] for p in kf["points"]])
-    ids = np.array([p["id"] for p in kf["points"]])
-    return kp, ids, [p["part"] for p in kf["points"]]
+    return seq.keypoints()
 
 
 def test_first_frame_correspondences_match_the_truth(studio16):
