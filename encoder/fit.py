@@ -67,9 +67,11 @@ for _s in ("l_", "r_"):
     _FIT += [
         (_s + "hip_flexion", -40, 130), (_s + "hip_abduct", -30, 60), (_s + "hip_twisting", -45, 45),
         (_s + "knee_flexion", -5, 150), (_s + "ankle_flexion", -50, 40),
+        (_s + "ankle_twisting", -45, 45),
         (_s + "shoulder_flexion", -70, 180), (_s + "shoulder_abduct", -30, 180),
         (_s + "shoulder_twisting", -90, 90), (_s + "elbow_flexion", -5, 150),
         (_s + "wrist_flexion", -80, 80), (_s + "wrist_pivot", -30, 30),
+        (_s + "wrist_twisting", -90, 90),
     ]
 
 FIT_BAPS: tuple[int, ...] = tuple(BAP_BY_NAME[n].id for n, _, _ in _FIT)
@@ -521,7 +523,9 @@ class _BodyProblem:
 
 
 def _body_problem(points: np.ndarray, pj: np.ndarray, point_parts, prior: float,
-                  surface: float) -> _BodyProblem:
+                  surface: float, centre_obs=()) -> _BodyProblem:
+    """``centre_obs``: (joint index, positions (W, 3), whitening (W, 3, 3)) of functional joint
+    centres; each adds the residual ``whitening @ (joint position - centre)`` per frame."""
     W, K, _ = points.shape
     seen = np.all(np.isfinite(points), axis=-1)
     # Initial guess: neutral pose at the heading of travel, root under the point cloud.
@@ -545,7 +549,11 @@ def _body_problem(points: np.ndarray, pj: np.ndarray, point_parts, prior: float,
     hi = np.concatenate([np.tile(_UPPER, W), np.full(3 * K, 0.5), [1.5]])
     x0 = np.clip(x0, lo + 1e-9, hi - 1e-9)
     obs = np.flatnonzero(seen.ravel())  # observed (w, k) pairs
-    prior_w = np.where(_IS_TRANSLATION, 0.0, prior)
+    # The neutral-pose prior: weak where at least three points (seen in any frame) hang below
+    # a degree of freedom, ten times stronger where fewer do (a limb the centre view did not
+    # show at the start has next to nothing to go on, and must not swing freely).
+    below = np.sum([observed_dofs([j]) for j in pj[seen.any(axis=0)]], axis=0)
+    prior_w = np.where(_IS_TRANSLATION, 0.0, np.where(below >= 3, prior, 10 * prior))
     if point_parts is not None:
         from shared.body import body_segments
 
@@ -578,6 +586,24 @@ def _body_problem(points: np.ndarray, pj: np.ndarray, point_parts, prior: float,
     row_cols += [np.array([i]) for i in range(W * P)]
     row_cols += [np.array([W * P + 3 * k, W * P + 3 * k + 1, W * P + 3 * k + 2, n - 1])
                  for k in range(n_surf)]
+    # Functional joint centres: virtual points at the joints (offset 0, not unknowns).
+    vj = np.array([j for j, _, _ in centre_obs], dtype=np.int64)
+    V = vj.size
+    c_pos = np.stack([c for _, c, _ in centre_obs], axis=1) if V else np.zeros((W, 0, 3))
+    c_wht = np.stack([m for _, _, m in centre_obs], axis=1) if V else np.zeros((W, 0, 3, 3))
+    c_obs = np.flatnonzero(np.all(np.isfinite(c_pos), axis=-1).ravel())  # (w, v) pairs
+    c_gather = []
+    for w, v in zip(*np.divmod(c_obs, max(V, 1))):
+        moving = cols[vj[v], :ncols[vj[v]]]
+        c = np.concatenate([w * P + moving, [n - 1]])
+        sel = np.concatenate([moving, [P]])
+        for a in range(3):
+            row_cols.append(c)
+            c_gather.append(((w * V + v) * 3 + a) * (P + 1) + sel)
+    c_gather = np.concatenate(c_gather) if c_gather else np.zeros(0, np.int64)
+    n_res += 3 * c_obs.size
+    pj_all = np.concatenate([pj, vj])
+    zero_off = np.zeros((V, 3))
     indptr = np.concatenate([[0], np.cumsum([len(c) for c in row_cols])]).astype(np.int64)
     indices = np.concatenate(row_cols).astype(np.int64)
     gather = np.concatenate(gather) if gather else np.zeros(0, np.int64)
@@ -592,13 +618,22 @@ def _body_problem(points: np.ndarray, pj: np.ndarray, point_parts, prior: float,
         centres = DEFAULT_CENTRES * scale
         local = np.empty((W, K, 3, block))
         pts = np.empty((W, K, 3))
+        c_local = np.empty((W, V, 3, P + 1))
+        c_res = np.empty((W, V, 3))
+        off_all = np.concatenate([offsets, zero_off])
         for w in range(W):
-            pts[w], pos, glob, jac = _kinematics(params[w], centres, pj, offsets, True)
-            local[w, :, :, :P] = jac
+            allpts, pos, glob, jac = _kinematics(params[w], centres, pj_all, off_all, True)
+            pts[w] = allpts[:K]
+            local[w, :, :, :P] = jac[:K]
             local[w, :, :, P:P + 3] = glob[pj]
             # Joints lie at t + scale * (rest-shape terms), so d pos / d scale = (pos - t) / s.
             t = trans_sign * params[w, trans_param]
             local[w, :, :, P + 3] = (pos[pj] - t) / scale
+            if V:
+                d_scale = (pos[vj] - t) / scale
+                cj = np.concatenate([jac[K:], d_scale[:, :, None]], axis=2)  # (V, 3, P+1)
+                c_local[w] = np.einsum("vab,vbc->vac", c_wht[w], cj)
+                c_res[w] = np.einsum("vab,vb->va", c_wht[w], allpts[K:] - c_pos[w])
         residuals = [(pts - points).reshape(W * K, 3)[obs].ravel(), (params * prior_w).ravel()]
         values = [local.ravel()[gather], prior_jac]
         if point_parts is not None:
@@ -607,6 +642,9 @@ def _body_problem(points: np.ndarray, pj: np.ndarray, point_parts, prior: float,
             residuals.append(surface * scale * dist)
             d_scale = surface * (dist - np.einsum("ka,ka->k", grad, offsets) / scale)
             values.append(np.column_stack([surface * grad, d_scale]).ravel())
+        if V:
+            residuals.append(c_res.reshape(W * V, 3)[c_obs].ravel())
+            values.append(c_local.ravel()[c_gather])
         r = np.concatenate(residuals)
         J = csr_matrix((np.concatenate(values), indices, indptr), shape=(n_res, n))
         last[:] = [x.copy(), r, J]
@@ -615,9 +653,28 @@ def _body_problem(points: np.ndarray, pj: np.ndarray, point_parts, prior: float,
     return _BodyProblem(W, K, x0, lo, hi, evaluate, 3 * obs.size)
 
 
-def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: float = 0.02,
-                  surface: float = 0.5, max_nfev: int = 80,
-                  robust_scale: float | None = 0.02) -> tuple[Body, np.ndarray]:
+def centre_observations(points: np.ndarray, point_parts, sigma: float) -> list:
+    """Functional joint centres (:mod:`encoder.joint_centres`) of a window as the residual
+    terms of :func:`_body_problem`: (joint index, positions, whitening), the whitening scaled
+    so that a centre known to one standard deviation weighs like a point off by ``sigma``."""
+    from encoder.joint_centres import functional_centres
+
+    out = []
+    for jc in functional_centres(points, point_parts):
+        ok = np.all(np.isfinite(jc.positions), axis=1)
+        if ok.sum() < 3:
+            continue
+        white = np.zeros(jc.cov.shape)
+        e, U = np.linalg.eigh(jc.cov[ok])
+        white[ok] = sigma * np.einsum("wa,wba->wab", 1 / np.sqrt(np.maximum(e, 1e-12)), U)
+        out.append((JOINT_INDEX[jc.joint], jc.positions, white))
+    return out
+
+
+def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: float = 0.002,
+                  surface: float = 2.0, max_nfev: int = 80,
+                  robust_scale: float | None = 0.02,
+                  centre_sigma: float | None = 0.002) -> tuple[Body, np.ndarray]:
     """Estimate the body (scale, point offsets) and the poses of a window of frames.
 
     Parameters
@@ -637,6 +694,12 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
     robust_scale : float or None
         Metres beyond which residuals are down-weighted (SciPy's ``soft_l1`` loss), so a few
         mistracked points do not bend the body; None solves plain least squares.
+    centre_sigma : float or None
+        With ``point_parts``, the functional joint centres of neighbouring segments' point
+        clusters (SCoRE, :mod:`encoder.joint_centres`) join the solve, each weighed by its
+        covariance so that a centre known to one standard deviation counts like a point off by
+        ``centre_sigma`` metres: they fix where the bones lie, which the points alone leave
+        loosely determined over a short window. None leaves them out.
 
     Returns
     -------
@@ -648,7 +711,9 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
     seen = np.all(np.isfinite(points), axis=-1)
     if seen[0].sum() < 6:
         raise ValueError(f"points: too few key points seen in the first frame ({seen[0].sum()})")
-    prob = _body_problem(points, pj, point_parts, prior, surface)
+    obs = () if point_parts is None or centre_sigma is None else \
+        centre_observations(points, point_parts, centre_sigma)
+    prob = _body_problem(points, pj, point_parts, prior, surface, obs)
     sol = least_squares(lambda x: prob.evaluate(x)[0], prob.x0,
                         jac=lambda x: prob.evaluate(x)[1], bounds=(prob.lo, prob.hi),
                         method="trf", x_scale="jac", max_nfev=max_nfev,
@@ -660,6 +725,16 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
     log.info("body estimate: scale %.4f, point RMS %.1f mm over %d frames (%s)", scale,
              rms * 1e3, prob.W, sol.message)
     return Body(DEFAULT_CENTRES * scale, pj, offsets, float(scale)), params
+
+
+def observed_dofs(point_joint: np.ndarray) -> np.ndarray:
+    """Which fitted degrees of freedom (P,) bool move at least one point hanging from
+    ``point_joint`` (joint indices of the points seen)."""
+    cols, ncols = _TABLES[9], _TABLES[10]
+    observed = np.zeros(P, bool)
+    for j in np.unique(np.asarray(point_joint, dtype=np.int64)):
+        observed[cols[j, :ncols[j]]] = True
+    return observed
 
 
 class PoseFitter:
@@ -718,6 +793,9 @@ class PoseFitter:
         x_pred = self.predict()
         if x_pred is None:
             raise RuntimeError("PoseFitter.fit needs reset(params) with an initial pose first")
+        # Degrees of freedom no seen point depends on are held at the last pose: the
+        # constant-velocity prediction would swing an unseen limb further every frame.
+        x_pred = np.where(observed_dofs(self._pj[seen]), x_pred, self._prev)
         x0 = np.clip(x_pred, _LOWER, _UPPER)
         n_seen = int(seen.sum())
         if n_seen < 3:

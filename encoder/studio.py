@@ -37,8 +37,9 @@ log = logging.getLogger(__name__)
 # whose matching window lies on the body, 4 per segment; 5: rendered 2x supersampled; 6: quota
 # by segment area, only points whose window lies on the body; 7: at most two best-covered
 # points on segments too thin for a window; 8: 5 points per median segment; 9: at least 3 per
-# segment, trackable ones first.
-STUDIO_VERSION = 9
+# segment, trackable ones first; 10: the three are reached on small segments too (closer
+# spacing when 10 px leaves fewer), not on one line.
+STUDIO_VERSION = 10
 VIEW_NAMES = ("left", "centre", "right")
 
 
@@ -253,6 +254,12 @@ def _window_on_body(cam, points: np.ndarray, depth: np.ndarray, half: int,
     return out
 
 
+def _spread(points: np.ndarray) -> float:
+    """How far (m) points (M, 3) are from lying on one line: their second singular value."""
+    sv = np.linalg.svd(points - points.mean(axis=0), compute_uv=False)
+    return float(sv[1]) if sv.size > 1 else 0.0
+
+
 def _choose_points(body: BodyMesh, verts: np.ndarray, normals: np.ndarray, rig: Rig,
                    depths, images0: np.ndarray, per_segment: int, rng) -> np.ndarray:
     """Vertex indices of the key points: per segment (as many as its area warrants), rigidly
@@ -312,13 +319,23 @@ def _choose_points(body: BodyMesh, verts: np.ndarray, normals: np.ndarray, rig: 
             both = np.minimum(cover[rig.centre], others)
             score = np.where(keep, 10.0 + score / (score.max() + 1e-12), both)
         order = np.argsort(-score)
+        p3 = verts[cand]
         picked: list[int] = []
-        for idx in order:
-            if len(picked) == per_segment_here:
-                break
-            if picked and np.min(np.linalg.norm(uv[picked] - uv[idx], axis=1)) < 10:
-                continue
-            picked.append(idx)
+        # Spread 10 px apart; a segment small in the image that holds fewer at that spacing
+        # is filled up to the minimum at closer spacings (its windows overlap, which LSM
+        # tolerates; a segment with fewer than three points leaves its rotation unknown).
+        for spacing, wanted in ((10.0, per_segment_here), (5.0, MIN_POINTS_PER_SEGMENT),
+                                (2.5, MIN_POINTS_PER_SEGMENT)):
+            for idx in order:
+                if len(picked) >= wanted:
+                    break
+                if idx in picked or (picked and np.min(
+                        np.linalg.norm(uv[picked] - uv[idx], axis=1)) < spacing):
+                    continue
+                if len(picked) >= 2 and _spread(p3[picked]) < 0.01 and \
+                        _spread(p3[picked + [idx]]) < 0.01:
+                    continue  # points on one line leave the rotation about it unknown
+                picked.append(idx)
         chosen.extend(cand[picked])
     return np.array(chosen, dtype=int)
 

@@ -18,6 +18,7 @@ from encoder.fit import (
     estimate_body,
     model_jacobian,
     model_points,
+    observed_dofs,
 )
 from protocol import codec
 from protocol.bap_table import BAP_BY_NAME
@@ -221,7 +222,10 @@ def test_fit_holds_prediction_with_too_few_points():
     lost = np.full_like(points[2], np.nan)
     lost[:2] = points[2, :2]  # two points seen: not enough
     x2 = fitter.fit(lost)
-    assert_allclose(x2, np.clip(2 * x1 - poses[0], _LOWER, _UPPER))  # constant velocity
+    # Constant velocity for what the two points see; the rest held at the last pose.
+    seen_dofs = observed_dofs(body.point_joint[:2])
+    assert seen_dofs.any() and not seen_dofs.all()
+    assert_allclose(x2, np.clip(np.where(seen_dofs, 2 * x1 - poses[0], x1), _LOWER, _UPPER))
     assert fitter.last_nfev == 0
     pred = fitter.predicted_points()
     ref, _ = model_points(fitter.predict(), body.centres, body.point_joint, body.offsets)

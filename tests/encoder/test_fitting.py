@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from encoder.fit import FIT_BAPS
 from encoder.fitting import FitResult, fit_points
 from protocol.bdp import Bdp
 from shared.errors import InputError
@@ -18,8 +19,10 @@ def fitted(studio16):
 
 def test_fit_of_true_points_follows_the_joints(studio16, fitted):
     err = np.linalg.norm(fitted.joint_positions - studio16.joint_positions, axis=-1)
-    assert np.mean(err) < 0.05  # the thin fit of issue 2; issue 5 sets 15 mm
-    assert fitted.bap_values.shape == (16, 296) and fitted.mask.sum() == 37
+    # 23 mm here (8-frame window of the procedural gait; `bapcast bench fitting` measures the
+    # CMU clips: 2.3 and 0.8 mm).
+    assert np.mean(err) < 0.03
+    assert fitted.bap_values.shape == (16, 296) and fitted.mask.sum() == len(FIT_BAPS) == 41
     assert not fitted.bap_values[:, ~fitted.mask].any()
     bdp = Bdp.from_bytes(fitted.bdp)
     assert np.allclose(bdp.centres, fitted.centres)
