@@ -10,4 +10,9 @@ BENCHES = {
     "calibration": "benchmarks.calibration",
     "tracking": "benchmarks.tracking",
     "fitting": "benchmarks.fitting",
+    "loss": "benchmarks.soak",
+    "rd": "benchmarks.rd",
+    "fuzz": "benchmarks.fuzz",
+    "decoder": "benchmarks.decoder",
+    "load": "benchmarks.load",
 }

@@ -1,17 +1,32 @@
 """The decoder's HTTP service: a viewer page, the live MJPEG stream, the latest frame and stats.
 
-``create_app(hub, settings)`` builds the FastAPI app (nothing is built at import time); the hub
-and the per-app resources (client slots, the shutdown event) are put on ``app.state`` by the
-lifespan. One router per resource:
+``create_app(hub, settings, views)`` builds the FastAPI app (nothing is built at import time);
+the hub, the view selector and the per-app resources (client slots, the shutdown event, the
+recording lock) are put on ``app.state`` by the lifespan. One router per resource:
 
-========================  ==========================================================
-``GET /``                 viewer page (MJPEG ``<img>`` and a stats panel polling ``/stats``)
-``GET /video.mjpg``       ``multipart/x-mixed-replace; boundary=frame`` stream, 503 past
-                          ``max_clients``
-``GET /frame.jpg``        the latest frame, 503 before the first
-``GET /stats``            :meth:`decoder.hub.Stats.snapshot` plus ``mjpeg_clients``
-``GET /health``           ``{"status": "ok"}``
-========================  ==========================================================
+===========================  =======================================================
+``GET /``                    viewer page (MJPEG ``<img>``, stats panel polling ``/stats``,
+                             the view chooser)
+``GET /video.mjpg``          ``multipart/x-mixed-replace; boundary=frame`` stream, 503 past
+                             ``max_clients``
+``GET /frame.jpg``           the latest frame, 503 before the first
+``GET /recording.mp4``       ``?seconds=N``: the last N seconds as H.264 MP4 (PyAV, libx264)
+``GET|POST /view``           the current view and the views offered; choose one
+``GET /stats``               :meth:`decoder.hub.Stats.snapshot`, ``mjpeg_clients``, ``recording``
+``GET /health``              ``{"status": "ok"}`` (never needs the token)
+``GET /docs``                OpenAPI docs (``/openapi.json``)
+===========================  =======================================================
+
+Access: when ``HttpSettings.token`` is set every route but ``/health`` needs it, as
+``Authorization: Bearer <token>`` or as a ``?token=<token>`` query parameter (what a browser
+can do: open ``/?token=<token>`` and the viewer page passes it on to its own requests, the
+docs page to ``/openapi.json``); 401 otherwise. Every frame carries ``X-Capture-Time`` (the
+encoder's wall-clock capture time) for latency measurement.
+
+Limits: ``max_clients`` MJPEG streams (503 past it), ``max_connections`` concurrent
+connections in all (uvicorn's ``limit_concurrency``, 503 past it), request bodies of at most
+``max_body_bytes`` (413), request headers of at most 16 KiB (h11's default), one recording
+encode at a time (429 while one runs), recordings no longer than the hub's ring.
 
 :class:`HttpServer` runs uvicorn in a background thread without touching signal handlers (the
 decoder's main thread owns SIGINT/SIGTERM), binds the socket itself so a taken port fails at once
@@ -23,23 +38,29 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import hmac
 import html
+import io
 import logging
 import math
 import socket
 import threading
 import time
-from collections.abc import AsyncIterator, Iterator
+from collections.abc import AsyncIterator, Iterator, Sequence
 from dataclasses import dataclass
+from fractions import Fraction
 from importlib import resources
 from typing import Annotated, Any, Self
+from urllib.parse import parse_qs, quote
 
 import uvicorn
-from fastapi import APIRouter, Depends, FastAPI, HTTPException, Request
-from fastapi.responses import HTMLResponse, Response, StreamingResponse
-from starlette.types import Receive, Scope, Send
+from fastapi import APIRouter, Body, Depends, FastAPI, HTTPException, Query, Request
+from fastapi.openapi.docs import get_swagger_ui_html
+from fastapi.responses import HTMLResponse, JSONResponse, Response, StreamingResponse
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from decoder.hub import Frame, FrameHub
+from decoder.view import ViewSelector
 from shared.errors import TransportError
 from shared.net import PortInUseError, listen_socket
 
@@ -51,12 +72,14 @@ __all__ = [
     "HttpSettings",
     "PortInUseError",
     "create_app",
+    "encode_mp4",
     "request_shutdown",
     "serve",
 ]
 
 BOUNDARY = "frame"
 MJPEG_MEDIA_TYPE = f"multipart/x-mixed-replace; boundary={BOUNDARY}"
+_DELIMITER = f"\r\n--{BOUNDARY}\r\n".encode("ascii")
 _NO_STORE = {"Cache-Control": "no-store, no-cache, must-revalidate", "Pragma": "no-cache"}
 # How often an idle MJPEG stream wakes to check for shutdown when no frames come (seconds).
 _STREAM_POLL_S = 1.0
@@ -78,6 +101,13 @@ class HttpSettings:
         Most simultaneous ``/video.mjpg`` clients; more get 503.
     shutdown_timeout_s : float
         Longest uvicorn waits for open connections on stop before cancelling them.
+    token : str or None
+        Bearer token every route but ``/health`` requires when set (8..256 printable ASCII
+        characters without spaces).
+    max_connections : int
+        Most concurrent connections (uvicorn's ``limit_concurrency``); more get 503.
+    max_body_bytes : int
+        Largest request body accepted (413 past it).
     """
 
     host: str = "127.0.0.1"
@@ -85,6 +115,9 @@ class HttpSettings:
     title: str = "bapcast decoder"
     max_clients: int = 16
     shutdown_timeout_s: float = 1.0
+    token: str | None = None
+    max_connections: int = 256
+    max_body_bytes: int = 16384
 
     def __post_init__(self) -> None:
         if not isinstance(self.host, str) or not self.host:
@@ -110,6 +143,21 @@ class HttpSettings:
         ):
             raise ValueError(
                 f"shutdown_timeout_s must be a finite number >= 0, got {self.shutdown_timeout_s!r}"
+            )
+        if self.token is not None and (
+            not isinstance(self.token, str)
+            or not 8 <= len(self.token) <= 256
+            or not all(33 <= ord(c) <= 126 for c in self.token)
+        ):
+            raise ValueError("token must be 8..256 printable ASCII characters without spaces")
+        for name in ("max_connections", "max_body_bytes"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+        if self.max_connections <= self.max_clients:
+            raise ValueError(
+                f"max_connections ({self.max_connections}) must exceed max_clients "
+                f"({self.max_clients})"
             )
 
 
@@ -137,6 +185,85 @@ def _viewer_html(title: str) -> str:
     return template.replace("{{title}}", html.escape(title))
 
 
+_OPEN_PATHS = frozenset({"/health"})
+
+
+def _token_ok(scope: Scope, token: str) -> bool:
+    """Whether the request carries ``token`` (Bearer header or ``token`` query parameter)."""
+    expected = token.encode("ascii")
+    for name, value in scope.get("headers", ()):
+        if name == b"authorization":
+            scheme, _, given = value.partition(b" ")
+            if scheme.lower() == b"bearer" and hmac.compare_digest(given.strip(), expected):
+                return True
+    query = scope.get("query_string", b"").decode("latin-1")
+    if "token=" in query:
+        for given in parse_qs(query).get("token", ()):
+            if hmac.compare_digest(given.encode("latin-1", "replace"), expected):
+                return True
+    return False
+
+
+class _Guard:
+    """ASGI middleware: the bearer token (every path but ``/health``) and the body size limit."""
+
+    def __init__(self, app: ASGIApp, token: str | None, max_body_bytes: int) -> None:
+        self.app = app
+        self.token = token
+        self.max_body = max_body_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        if self.token is not None and scope["path"] not in _OPEN_PATHS \
+                and not _token_ok(scope, self.token):
+            await JSONResponse(
+                {"detail": "missing or wrong token"}, status_code=401,
+                headers={"WWW-Authenticate": 'Bearer realm="bapcast"'},
+            )(scope, receive, send)
+            return
+        length = None
+        chunked = False
+        for name, value in scope.get("headers", ()):
+            if name == b"content-length":
+                length = int(value) if value.isdigit() else -1
+            elif name == b"transfer-encoding":
+                chunked = b"chunked" in value.lower()
+        if length is not None and (length < 0 or length > self.max_body):
+            await self._too_large(scope, receive, send)
+            return
+        if chunked:  # no length given: read it here, bounded, and replay it
+            body = bytearray()
+            while True:
+                message = await receive()
+                if message["type"] != "http.request":
+                    return
+                body += message.get("body", b"")
+                if len(body) > self.max_body:
+                    await self._too_large(scope, receive, send)
+                    return
+                if not message.get("more_body", False):
+                    break
+            replayed = False
+
+            async def replay() -> Message:
+                nonlocal replayed
+                if not replayed:
+                    replayed = True
+                    return {"type": "http.request", "body": bytes(body), "more_body": False}
+                return await receive()
+
+            await self.app(scope, replay, send)
+            return
+        await self.app(scope, receive, send)
+
+    async def _too_large(self, scope: Scope, receive: Receive, send: Send) -> None:
+        await JSONResponse(
+            {"detail": f"request body larger than {self.max_body} bytes"}, status_code=413
+        )(scope, receive, send)
+
+
 def request_shutdown(app: FastAPI) -> None:
     """Ask every MJPEG stream of ``app`` to end now. Safe from any thread; no-op before startup."""
     loop: asyncio.AbstractEventLoop | None = getattr(app.state, "loop", None)
@@ -156,15 +283,26 @@ def _hub(request: Request) -> FrameHub:
     return request.app.state.hub
 
 
+def _views(request: Request) -> ViewSelector:
+    views = request.app.state.views
+    if views is None:
+        raise HTTPException(status_code=404, detail="this decoder offers no view choice")
+    return views
+
+
 HubDep = Annotated[FrameHub, Depends(_hub)]
+ViewsDep = Annotated[ViewSelector, Depends(_views)]
 
 
 # -- routers, one per resource -------------------------------------------------------------------
 
 viewer_router = APIRouter(tags=["viewer"])
 video_router = APIRouter(tags=["video"])
+recording_router = APIRouter(tags=["recording"])
+view_router = APIRouter(tags=["view"])
 stats_router = APIRouter(tags=["stats"])
 health_router = APIRouter(tags=["health"])
+docs_router = APIRouter(include_in_schema=False)
 
 
 @viewer_router.get("/", response_class=HTMLResponse, summary="Viewer page")
@@ -173,19 +311,41 @@ async def viewer(request: Request) -> HTMLResponse:
     return HTMLResponse(request.app.state.viewer_html, headers={"Cache-Control": "no-cache"})
 
 
+def _capture(frame: Frame) -> str:
+    return "" if frame.capture_time is None else f"{frame.capture_time:.6f}"
+
+
 def _part(frame: Frame) -> bytes:
+    """One part: headers, the JPEG, then the next part's delimiter at once (a browser shows a
+    part when it sees the delimiter after it; sent later, every frame would wait for the next).
+    """
     header = (
-        f"--{BOUNDARY}\r\n"
         "Content-Type: image/jpeg\r\n"
         f"Content-Length: {frame.size}\r\n"
         f"X-Frame-Index: {frame.frame_index}\r\n"
         f"X-Pts-Us: {frame.pts_us}\r\n"
+        f"X-Capture-Time: {_capture(frame)}\r\n"
         "\r\n"
     ).encode("ascii")
-    return header + frame.jpeg + b"\r\n"
+    return header + frame.jpeg + _DELIMITER
 
 
-async def _mjpeg_parts(hub: FrameHub, stopping: asyncio.Event) -> AsyncIterator[bytes]:
+class _PartCache:
+    """The latest frame's multipart part, built once for every MJPEG client (event loop only)."""
+
+    def __init__(self) -> None:
+        self.seq = -1
+        self.part = b""
+
+    def get(self, frame: Frame) -> bytes:
+        if frame.seq != self.seq:
+            self.seq, self.part = frame.seq, _part(frame)
+        return self.part
+
+
+async def _mjpeg_parts(
+    hub: FrameHub, stopping: asyncio.Event, parts: _PartCache | None = None
+) -> AsyncIterator[bytes]:
     """Yield one multipart part per new frame until shutdown or hub close.
 
     A client disconnect cancels this generator (Starlette listens for ``http.disconnect``) or
@@ -193,6 +353,7 @@ async def _mjpeg_parts(hub: FrameHub, stopping: asyncio.Event) -> AsyncIterator[
     """
     stop_task = asyncio.ensure_future(stopping.wait())
     seq = 0
+    yield _DELIMITER[2:]  # the first delimiter; every part ends with the next one
     try:
         while not stopping.is_set():
             next_task = asyncio.ensure_future(hub.wait_next(seq, timeout=_STREAM_POLL_S))
@@ -211,7 +372,7 @@ async def _mjpeg_parts(hub: FrameHub, stopping: asyncio.Event) -> AsyncIterator[
                     return
                 continue
             seq = frame.seq
-            yield _part(frame)
+            yield _part(frame) if parts is None else parts.get(frame)
     finally:
         stop_task.cancel()
         with contextlib.suppress(asyncio.CancelledError):
@@ -255,7 +416,7 @@ async def video_mjpg(request: Request, hub: HubDep) -> StreamingResponse:
             headers={"Retry-After": "5"},
         )
     logger.debug("MJPEG client joined (%d active)", slots.active)
-    return _MjpegResponse(_mjpeg_parts(hub, state.stopping), slots)
+    return _MjpegResponse(_mjpeg_parts(hub, state.stopping, state.parts), slots)
 
 
 @video_router.get(
@@ -277,8 +438,133 @@ async def frame_jpg(hub: HubDep) -> Response:
         "X-Frame-Seq": str(frame.seq),
         "X-Frame-Index": str(frame.frame_index),
         "X-Pts-Us": str(frame.pts_us),
+        "X-Capture-Time": _capture(frame),
     }
     return Response(frame.jpeg, media_type="image/jpeg", headers=headers)
+
+
+def encode_mp4(frames: Sequence[Frame], *, crf: int = 23, preset: str = "veryfast") -> bytes:
+    """H.264 MP4 of JPEG ``frames`` (oldest first) timed by when they were published.
+
+    Frames of another size than the newest are skipped; odd sizes are cropped to even ones
+    (yuv420p). Timestamps are milliseconds since the first frame, strictly increasing.
+    """
+    import av
+    import cv2
+    import numpy as np
+
+    if not frames:
+        raise ValueError("frames must not be empty")
+    images = []
+    for frame in frames:
+        image = cv2.imdecode(np.frombuffer(frame.jpeg, np.uint8), cv2.IMREAD_COLOR)
+        if image is not None:
+            images.append((frame.published_at, image))
+    if not images:
+        raise ValueError("no frame could be decoded")
+    height, width = images[-1][1].shape[:2]
+    images = [(t, im) for t, im in images if im.shape[:2] == (height, width)]
+    width, height = width - width % 2, height - height % 2
+    buf = io.BytesIO()
+    with av.open(buf, mode="w", format="mp4") as container:
+        span = images[-1][0] - images[0][0]
+        rate = round((len(images) - 1) / span) if span > 0 else 25
+        stream = container.add_stream("libx264", rate=max(1, min(rate, 120)))
+        stream.width, stream.height = width, height
+        stream.pix_fmt = "yuv420p"
+        stream.codec_context.time_base = Fraction(1, 1000)
+        stream.options = {"crf": str(crf), "preset": preset, "threads": "2"}
+        t0, last = images[0][0], -1
+        for t, image in images:
+            pts = max(round((t - t0) * 1000), last + 1)
+            last = pts
+            video = av.VideoFrame.from_ndarray(image[:height, :width], format="bgr24")
+            video.pts = pts
+            video.time_base = stream.codec_context.time_base
+            for packet in stream.encode(video):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+    return buf.getvalue()
+
+
+@recording_router.get(
+    "/recording.mp4",
+    summary="Recent video as MP4",
+    response_class=Response,
+    responses={
+        200: {"content": {"video/mp4": {}}, "description": "The last N seconds, H.264 in MP4."},
+        429: {"description": "Another recording is being encoded."},
+        503: {"description": "Nothing recorded yet."},
+    },
+)
+async def recording_mp4(
+    request: Request,
+    hub: HubDep,
+    seconds: Annotated[float, Query(gt=0, le=3600, description="How many seconds back")] = 10.0,
+) -> Response:
+    """The last ``seconds`` of decoded video (at most the ring's span) as H.264 MP4."""
+    limit = hub.record_seconds
+    if seconds > limit:
+        raise HTTPException(
+            status_code=422, detail=f"seconds must be at most {limit:g} (the recording ring)"
+        )
+    frames = hub.recent(seconds)
+    if not frames:
+        raise HTTPException(status_code=503, detail="nothing recorded yet", headers=_NO_STORE)
+    lock: asyncio.Lock = request.app.state.recording_lock
+    if lock.locked():
+        raise HTTPException(
+            status_code=429, detail="a recording is being encoded", headers={"Retry-After": "2"}
+        )
+    async with lock:
+        data = await asyncio.to_thread(encode_mp4, frames)
+    headers = {
+        **_NO_STORE,
+        "Content-Disposition": 'inline; filename="recording.mp4"',
+        "X-Frames": str(len(frames)),
+        "X-Duration-S": f"{frames[-1].published_at - frames[0].published_at:.3f}",
+    }
+    return Response(data, media_type="video/mp4", headers=headers)
+
+
+@view_router.get("/view", summary="Views")
+async def get_view(views: ViewsDep) -> dict[str, Any]:
+    """The current view, every view offered (the rig's cameras and ``orbit``) and the orbit's
+    limits."""
+    return views.describe()
+
+
+@view_router.post(
+    "/view",
+    summary="Choose the view",
+    responses={422: {"description": "Not a view, or an orbit parameter out of range."}},
+)
+async def post_view(
+    views: ViewsDep,
+    choice: Annotated[
+        dict[str, Any],
+        Body(
+            examples=[{"name": "left"},
+                      {"name": "orbit", "azimuth_deg": 45, "elevation_deg": 20,
+                       "distance_m": 4}],
+        ),
+    ],
+) -> dict[str, Any]:
+    """Render from ``name`` from now on (for every viewer); for ``orbit`` also
+    ``azimuth_deg``, ``elevation_deg`` and ``distance_m``."""
+    allowed = {"name", "azimuth_deg", "elevation_deg", "distance_m"}
+    unknown = sorted(set(choice) - allowed)
+    if unknown or "name" not in choice:
+        raise HTTPException(
+            status_code=422, detail=f"give name and optionally {sorted(allowed - {'name'})}; "
+                                    f"unknown {unknown}"
+        )
+    try:
+        views.select(**choice)
+    except (TypeError, ValueError) as exc:
+        raise HTTPException(status_code=422, detail=str(exc)) from None
+    return views.describe()
 
 
 @stats_router.get("/stats", summary="Decoder statistics")
@@ -286,6 +572,9 @@ async def stats(request: Request, hub: HubDep) -> dict[str, Any]:
     """Counters, bit rate (kbit/s), frame rate and latency over the sliding window."""
     snapshot = hub.stats.snapshot()
     snapshot["mjpeg_clients"] = request.app.state.clients.active
+    snapshot["recording"] = hub.recording_info()
+    views = request.app.state.views
+    snapshot["view"] = None if views is None else views.current.name
     return snapshot
 
 
@@ -295,10 +584,20 @@ async def health() -> dict[str, str]:
     return {"status": "ok"}
 
 
+@docs_router.get("/docs")
+async def docs(request: Request) -> HTMLResponse:
+    """Swagger UI, pointed at ``/openapi.json`` with the request's token passed on."""
+    token = request.query_params.get("token")
+    url = "openapi.json" + (f"?token={quote(token, safe='')}" if token else "")
+    return get_swagger_ui_html(openapi_url=url, title=f"{request.app.title} - API docs")
+
+
 # -- the app -------------------------------------------------------------------------------------
 
 
-def create_app(hub: FrameHub, settings: HttpSettings) -> FastAPI:
+def create_app(
+    hub: FrameHub, settings: HttpSettings, views: ViewSelector | None = None
+) -> FastAPI:
     """Build the decoder's FastAPI app serving ``hub``.
 
     Parameters
@@ -306,12 +605,16 @@ def create_app(hub: FrameHub, settings: HttpSettings) -> FastAPI:
     hub : FrameHub
         Where the decoder publishes frames and statistics.
     settings : HttpSettings
-        Title and client limit (host and port are :class:`HttpServer`'s).
+        Title, token and limits (host and port are :class:`HttpServer`'s).
+    views : ViewSelector or None
+        The views ``/view`` offers and chooses (None: ``/view`` answers 404).
     """
     if not isinstance(hub, FrameHub):
         raise TypeError(f"hub must be a FrameHub, got {type(hub).__name__}")
     if not isinstance(settings, HttpSettings):
         raise TypeError(f"settings must be an HttpSettings, got {type(settings).__name__}")
+    if views is not None and not isinstance(views, ViewSelector):
+        raise TypeError(f"views must be a ViewSelector or None, got {type(views).__name__}")
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -319,6 +622,9 @@ def create_app(hub: FrameHub, settings: HttpSettings) -> FastAPI:
         app.state.settings = settings
         app.state.viewer_html = _viewer_html(settings.title)
         app.state.clients = _ClientSlots(settings.max_clients)
+        app.state.views = views
+        app.state.recording_lock = asyncio.Lock()
+        app.state.parts = _PartCache()
         app.state.stopping = asyncio.Event()
         app.state.loop = asyncio.get_running_loop()
         try:
@@ -330,11 +636,17 @@ def create_app(hub: FrameHub, settings: HttpSettings) -> FastAPI:
         title=settings.title,
         summary="Live video of the decoded bapcast body-animation stream.",
         lifespan=lifespan,
+        docs_url=None,  # docs_router's, which passes the token on
+        redoc_url=None,
     )
     app.include_router(viewer_router)
     app.include_router(video_router)
+    app.include_router(recording_router)
+    app.include_router(view_router)
     app.include_router(stats_router)
     app.include_router(health_router)
+    app.include_router(docs_router)
+    app.add_middleware(_Guard, token=settings.token, max_body_bytes=settings.max_body_bytes)
     return app
 
 
@@ -430,6 +742,7 @@ class HttpServer:
             access_log=False,
             lifespan="on",
             timeout_graceful_shutdown=self._settings.shutdown_timeout_s,
+            limit_concurrency=self._settings.max_connections,
         )
         server = _BackgroundServer(config)
         self._server = server

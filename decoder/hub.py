@@ -8,6 +8,10 @@ The decoder thread is the producer: it renders a frame, encodes it as JPEG and c
 latest frame is kept: a slow client skips frames rather than queueing them (the latest-frame
 channel).
 
+The hub also keeps a bounded ring of the most recent frames for ``GET /recording.mp4`` (by
+default the last 30 s, at most 48 MiB of JPEG: about 22 MB for 30 s of 640x480 at 25 frames/s
+and quality 85, 29 KB a frame measured); :meth:`FrameHub.recent` hands out the last N seconds.
+
 :class:`Stats` counts what the decoder sees (packets, bytes, losses, corrupt packets, frames) and
 keeps sliding windows (default 2 s) for bit rate, frame rate and latency; ``snapshot()`` is what
 ``GET /stats`` serves.
@@ -334,6 +338,12 @@ class FrameHub:
     stats : Stats or None
         The statistics the decoder updates and ``GET /stats`` serves; a fresh :class:`Stats`
         when omitted.
+    record_seconds : float
+        Span of the recording ring (0 records nothing).
+    record_bytes : int
+        Most JPEG bytes the ring holds (the oldest frames go first).
+    clock : callable
+        Monotonic clock of ``Frame.published_at`` and the ring (injectable for tests).
 
     Examples
     --------
@@ -346,9 +356,20 @@ class FrameHub:
         frame = await hub.wait_next(last_seq, timeout=1.0)
     """
 
-    def __init__(self, *, stats: Stats | None = None) -> None:
+    def __init__(self, *, stats: Stats | None = None, record_seconds: float = 30.0,
+                 record_bytes: int = 48 << 20,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         if stats is not None and not isinstance(stats, Stats):
             raise TypeError(f"stats must be a Stats or None, got {type(stats).__name__}")
+        if not (isinstance(record_seconds, int | float) and math.isfinite(record_seconds)
+                and record_seconds >= 0):
+            raise ValueError(f"record_seconds must be a finite number >= 0, got "
+                             f"{record_seconds!r}")
+        self.record_seconds = float(record_seconds)
+        self.record_bytes = _count(record_bytes, "record_bytes")
+        self._clock = clock
+        self._ring: deque[Frame] = deque()
+        self._ring_bytes = 0
         self.stats = stats if stats is not None else Stats()
         self._lock = threading.Lock()
         self._cond = threading.Condition(self._lock)
@@ -423,16 +444,50 @@ class FrameHub:
                 frame_index=frame_index,
                 pts_us=pts_us,
                 capture_time=capture_time,
-                published_at=time.monotonic(),
+                published_at=self._clock(),
                 published_wall=time.time(),
             )
             self._frame = frame
+            self._record(frame)
             waiters = self._waiters
             self._waiters = {}
             self._cond.notify_all()
         self.stats.record_frame(capture_time=capture_time)
         self._wake_loops(waiters)
         return frame
+
+    def _record(self, frame: Frame) -> None:
+        """Append to the ring and drop what is too old or over the byte budget (lock held)."""
+        if self.record_seconds <= 0 or self.record_bytes <= 0:
+            return
+        ring = self._ring
+        ring.append(frame)
+        self._ring_bytes += frame.size
+        horizon = frame.published_at - self.record_seconds
+        while ring and (ring[0].published_at < horizon or self._ring_bytes > self.record_bytes):
+            self._ring_bytes -= ring.popleft().size
+
+    def recent(self, seconds: float) -> list[Frame]:
+        """The recorded frames of the last ``seconds`` (oldest first; at most the ring's span).
+
+        Parameters
+        ----------
+        seconds : float
+            > 0; counted back from now (``time.monotonic()``).
+        """
+        if not (isinstance(seconds, int | float) and math.isfinite(seconds) and seconds > 0):
+            raise ValueError(f"seconds must be a finite number > 0, got {seconds!r}")
+        horizon = self._clock() - seconds
+        with self._lock:
+            return [f for f in self._ring if f.published_at >= horizon]
+
+    def recording_info(self) -> dict[str, Any]:
+        """``frames``, ``bytes``, ``span_s`` (oldest to newest) of the ring, and its limits."""
+        with self._lock:
+            ring = self._ring
+            span = ring[-1].published_at - ring[0].published_at if ring else 0.0
+            return {"frames": len(ring), "bytes": self._ring_bytes, "span_s": span,
+                    "max_seconds": self.record_seconds, "max_bytes": self.record_bytes}
 
     def latest(self) -> Frame | None:
         """The latest frame, or None before the first."""

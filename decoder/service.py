@@ -1,4 +1,12 @@
-"""The decoder process: subscribe, query the BDP, decode, pose the BDP body, render, serve HTTP."""
+"""The decoder process: subscribe, query the BDP, decode, pose the BDP body, render, serve HTTP.
+
+Loss handling (:class:`LossAwareDecoder`): sequence gaps are counted by the packet decoder;
+until the next intra frame the pose is extrapolated from the last decoded frames (damped, then
+held: :class:`Concealment`), so the video keeps moving; a desynchronised decoder asks the
+encoder for an intra frame on ``bapcast/<stream>/keyframe`` (:class:`KeyframeRequester`); a new
+stream id in the packets means the encoder restarted: decoding starts afresh and the BDP is
+queried again.
+"""
 
 from __future__ import annotations
 
@@ -12,8 +20,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from protocol.bdp import Bdp
-from protocol.codec import BapDecoder
-from protocol.keys import bap_key, bdp_key
+from protocol.codec import BapDecoder, parse_header
+from protocol.keys import bap_key, bdp_key, keyframe_key
 from shared.errors import BitstreamError
 from shared.transport import CAPTURE_TIME
 
@@ -33,6 +41,17 @@ class DecoderSettings:
     height: int = 480
     jpeg_quality: int = 85
     max_clients: int = 16
+    conceal: str = "extrapolate"  # or "hold": the pose shown while frames cannot be decoded
+    keyframe_requests: bool = True  # ask the encoder for an intra frame when out of sync
+    drop_rate: float = 0.0  # testing: drop this fraction of received packets
+    drop_burst: int = 1  # testing: packets dropped per loss event
+    drop_seed: int | None = None  # testing: seed of the dropping
+    connect_retries: int = 5  # attempts to reach the Zenoh endpoints at start
+    token: str | None = None  # HTTP bearer token (every route but /health), or ?token=
+    rig: str | None = None  # rig file whose cameras are the views (default: the studio's)
+    view: str | None = None  # first view: a rig camera or "orbit" (default: the centre)
+    record_seconds: float = 30.0  # the ring GET /recording.mp4 serves from
+    lighting: str = "vertex"  # or "pbr": pyrender's per-pixel shader, ~3x slower
 
 
 def parse_http(address: str) -> tuple[str, int]:
@@ -100,22 +119,252 @@ class BodyView:
         self.renderer.close()
 
 
+class Concealment:
+    """The pose to show for frames that could not be decoded (lost, or waiting for an intra).
+
+    ``extrapolate`` continues the last decoded frames' velocity, damped by ``damping`` per
+    frame (so it comes to rest at ``damping / (1 - damping)`` frames' worth of motion), per
+    BAP; a BAP moving faster than ``max_step`` units a frame (1.5 rad or 1.5 m: a wrap-around
+    or a jump) is held. (``bapcast bench loss`` chose the default damping: on a CMU walk with
+    10 % loss the concealed poses' MPJPE to the lossless decode is a quarter lower than
+    holding's on average, 70 % lower in the median.)
+    ``hold`` repeats the last decoded frame.
+
+    Parameters
+    ----------
+    mode : {"extrapolate", "hold"}
+    damping : float
+        Velocity kept from one concealed frame to the next, 0 <= damping < 1.
+    max_step : float
+        BAP units per frame above which a BAP's velocity is not trusted.
+    """
+
+    MODES = ("extrapolate", "hold")
+
+    def __init__(self, mode: str = "extrapolate", *, damping: float = 0.9,
+                 max_step: float = 150000.0) -> None:
+        if mode not in self.MODES:
+            raise ValueError(f"conceal must be one of {self.MODES}, got {mode!r}")
+        if not 0.0 <= damping < 1.0:
+            raise ValueError(f"damping must be in [0, 1), got {damping!r}")
+        self.mode = mode
+        self.damping = float(damping)
+        self.max_step = float(max_step)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the history (a new stream)."""
+        self._last: np.ndarray | None = None
+        self._velocity: np.ndarray | None = None
+        self._last_index = 0
+        self._last_pts = 0
+        self._pts_step = 40000  # µs, until two decoded frames tell
+
+    @property
+    def last_index(self) -> int:
+        """Frame number of the last decoded frame."""
+        return self._last_index
+
+    @property
+    def ready(self) -> bool:
+        """Whether a frame was decoded, so that there is a pose to conceal with."""
+        return self._last is not None
+
+    def decoded(self, values: np.ndarray, index: int, pts: int) -> None:
+        """Record a decoded frame: ``values`` (296,) BAP units, ``index`` its frame number."""
+        v = np.asarray(values, dtype=np.float64)
+        if self._last is not None and index > self._last_index:
+            n = index - self._last_index
+            vel = (v - self._last) / n
+            vel[np.abs(vel) > self.max_step] = 0.0
+            self._velocity = vel
+            if pts > self._last_pts:
+                self._pts_step = max(1, (int(pts) - self._last_pts) // n)
+        else:
+            self._velocity = None
+        self._last, self._last_index, self._last_pts = v, index, int(pts)
+
+    def conceal(self, index: int) -> tuple[np.ndarray, int]:
+        """The pose (296,) int32 and pts of frame ``index`` (> the last decoded one)."""
+        if self._last is None:
+            raise ValueError("no decoded frame to conceal with")
+        k = max(index - self._last_index, 0)
+        pts = self._last_pts + k * self._pts_step
+        if self.mode == "hold" or self._velocity is None or k == 0:
+            return np.rint(self._last).astype(np.int32), pts
+        d = self.damping
+        gain = d * (1.0 - d ** k) / (1.0 - d)  # sum of d^i for i = 1..k
+        return np.rint(self._last + self._velocity * gain).astype(np.int32), pts
+
+
+@dataclass(frozen=True)
+class Pose:
+    """One frame to show: BAP ``values`` (296,) int32, ``pts`` µs, and how it came about."""
+
+    values: np.ndarray
+    pts: int
+    concealed: bool
+    seq: int
+
+
+class LossAwareDecoder:
+    """Packets in, one pose per packet out, despite loss, corruption and encoder restarts.
+
+    Wraps :class:`protocol.codec.BapDecoder` (gap detection, intra resynchronisation) with
+    :class:`Concealment`, and follows the stream id: a packet of a new stream id starts a
+    fresh packet decoder (the encoder restarted) and raises ``restarted`` until cleared.
+
+    Attributes
+    ----------
+    stream_id : int or None
+        Stream id of the packets followed.
+    restarts : int
+        Stream id changes seen.
+    frames_decoded, frames_concealed, packets_lost, packets_corrupt : int
+        Totals over every stream followed.
+    """
+
+    def __init__(self, *, conceal: str = "extrapolate") -> None:
+        self.concealment = Concealment(conceal)
+        self.decoder = BapDecoder()
+        self.stream_id: int | None = None
+        self.restarts = 0
+        self.restarted = False
+        self.frames_decoded = 0
+        self.frames_concealed = 0
+        self._lost_before = 0  # packets lost (and corrupt) under earlier streams
+        self._corrupt_before = 0
+        self._index: int | None = None  # unwrapped frame number of the last packet
+
+    @property
+    def packets_lost(self) -> int:
+        return self._lost_before + self.decoder.packets_lost
+
+    @property
+    def packets_corrupt(self) -> int:
+        return self._corrupt_before + self.decoder.corrupt_packets
+
+    @property
+    def synchronised(self) -> bool:
+        """Whether the next inter frame can be decoded (else an intra frame is needed)."""
+        return self.decoder.synchronised
+
+    def _frame_index(self, seq: int) -> int:
+        """Unwrapped frame number of a 16-bit sequence number (nearest to the last one)."""
+        if self._index is None:
+            self._index = seq
+        else:
+            delta = (seq - self._index) & 0xFFFF
+            self._index += delta - 0x10000 if delta >= 0x8000 else delta
+        return self._index
+
+    def push(self, data: bytes) -> Pose | None:
+        """Decode one packet: the pose to show, or None before anything could be decoded.
+
+        Raises ``BitstreamError`` for a corrupt packet (counted; the last pose stays).
+        """
+        try:
+            header = parse_header(data)
+        except BitstreamError:
+            self._corrupt_before += 1
+            raise
+        if self.stream_id is not None and header.stream_id != self.stream_id:
+            log.info("new stream id %d (was %d): the encoder restarted; following it",
+                     header.stream_id, self.stream_id)
+            self._lost_before += self.decoder.packets_lost
+            self._corrupt_before += self.decoder.corrupt_packets
+            self.decoder = BapDecoder()
+            self.concealment.reset()
+            self._index = None
+            self.restarts += 1
+            self.restarted = True
+        self.stream_id = header.stream_id
+        index = self._frame_index(header.seq)
+        frames = self.decoder.decode(data)  # BitstreamError: counted by the decoder
+        if frames:
+            frame = frames[-1]
+            self.frames_decoded += len(frames)
+            self.concealment.decoded(frame.values, index, frame.pts)
+            return Pose(frame.values, frame.pts, False, header.seq)
+        if not self.concealment.ready or index <= self.concealment.last_index:
+            return None  # nothing decoded yet, or a late packet
+        values, pts = self.concealment.conceal(index)
+        self.frames_concealed += 1
+        return Pose(values, pts, True, header.seq)
+
+
+class KeyframeRequester:
+    """When to ask the encoder for an intra frame: at once on a new loss, else every
+    ``interval`` seconds while the decoder is out of sync."""
+
+    def __init__(self, interval: float = 0.25) -> None:
+        self.interval = float(interval)
+        self._last_at: float | None = None
+        self._lost = 0
+        self.requests = 0
+
+    def due(self, now: float, synchronised: bool, packets_lost: int) -> bool:
+        """Whether to send a request now (counts it when True)."""
+        if synchronised:
+            self._lost = packets_lost
+            return False
+        new_loss = packets_lost > self._lost
+        self._lost = packets_lost
+        if new_loss or self._last_at is None or now - self._last_at >= self.interval:
+            self._last_at = now
+            self.requests += 1
+            return True
+        return False
+
+
+def _decoder_stats(stream: str):
+    """The hub's Stats with the loss handler's counters added to ``/stats``."""
+    from decoder.hub import Stats
+
+    class DecoderStats(Stats):
+        def __init__(self, **kw) -> None:
+            super().__init__(**kw)
+            self.extra: dict = {"frames_concealed": 0, "stream_restarts": 0, "stream_id": None,
+                                "synchronised": False, "keyframe_requests": 0,
+                                "packets_dropped_injected": 0}
+            self._extra_lock = threading.Lock()
+
+        def update_extra(self, **values) -> None:
+            with self._extra_lock:
+                self.extra.update(values)
+
+        def snapshot(self):
+            snap = super().snapshot()
+            with self._extra_lock:
+                snap.update(self.extra)
+            return snap
+
+    return DecoderStats(stream=stream)
+
+
 def run_decoder(s: DecoderSettings, stop: threading.Event, *, on_ready=None) -> dict:
     """Run the decoder until ``stop`` is set; ``on_ready(url)`` once HTTP is listening."""
     from decoder.http import HttpServer, HttpSettings, create_app
-    from decoder.hub import FrameHub, Stats
-    from shared.transport import open_session
+    from decoder.hub import FrameHub
+    from decoder.view import FramePipeline, ViewSelector, default_rig
+    from shared.rigfiles import load_rig
+    from shared.transport import LossInjector, open_session
 
     host, port = parse_http(s.http)
-    stats = Stats(stream=s.stream)
-    hub = FrameHub(stats=stats)
-    http = HttpServer(create_app(hub, HttpSettings(host=host, port=port,
-                                                   max_clients=s.max_clients)),
-                      HttpSettings(host=host, port=port, max_clients=s.max_clients))
-    http.start()
+    stats = _decoder_stats(s.stream)
+    hub = FrameHub(stats=stats, record_seconds=s.record_seconds)
+    views = ViewSelector(load_rig(s.rig) if s.rig else default_rig(s.width, s.height),
+                         s.width, s.height, initial=s.view)
+    http_settings = HttpSettings(host=host, port=port, max_clients=s.max_clients,
+                                 token=s.token, max_connections=max(256, 4 * s.max_clients))
+    http = HttpServer(create_app(hub, http_settings, views), http_settings)
     packets: queue.Queue = queue.Queue(maxsize=1000)
+    dropper = LossInjector(s.drop_rate, s.drop_burst, s.drop_seed) if s.drop_rate > 0 else None
+    overflow = [0]
 
     def on_sample(sample) -> None:
+        if dropper is not None and dropper.drop():
+            return
         try:
             att = sample.attachment
             t = CAPTURE_TIME.unpack(bytes(att.to_bytes()))[0] if att is not None else None
@@ -124,21 +373,25 @@ def run_decoder(s: DecoderSettings, stop: threading.Event, *, on_ready=None) -> 
         try:
             packets.put_nowait((sample.payload.to_bytes(), t))
         except queue.Full:
-            stats.record_lost(1)
+            overflow[0] += 1  # counted as lost by the sequence gap it leaves
 
-    view = BodyView(s.width, s.height, jpeg_quality=s.jpeg_quality)
-    decoder = BapDecoder()
+    decoder = LossAwareDecoder(conceal=s.conceal)
+    requester = KeyframeRequester()
     rendered = 0
-    try:
-        with open_session(listen=s.listen, connect=s.connect) as session:
+    with open_session(listen=s.listen, connect=s.connect, retries=s.connect_retries) as session:
+        view = FramePipeline(hub.publish, views, jpeg_quality=s.jpeg_quality,
+                             lighting=s.lighting).start()
+        http.start()
+        try:
             sub = session.declare_subscriber(bap_key(s.stream), on_sample)
+            ask = session.declare_publisher(keyframe_key(s.stream))
             stats.set_connected(True)
             if on_ready is not None:
                 on_ready(http.url)
             log.info("decoder subscribed to %s; video at %s", bap_key(s.stream), http.url)
             bdp: Bdp | None = None
             next_query = 0.0
-            lost_before = 0
+            lost_before = corrupt_before = 0
             while not stop.is_set():
                 if bdp is None and time.monotonic() >= next_query:
                     bdp = _query_bdp(session, s.stream)
@@ -152,8 +405,6 @@ def run_decoder(s: DecoderSettings, stop: threading.Event, *, on_ready=None) -> 
                     data, capture_time = packets.get(timeout=0.1)
                 except queue.Empty:
                     continue
-                if bdp is None:
-                    next_query = 0.0  # packets flow, so the encoder has a body: ask again now
                 # Decode every waiting packet (prediction needs them all); render the newest.
                 batch = [(data, capture_time)]
                 while True:
@@ -165,31 +416,51 @@ def run_decoder(s: DecoderSettings, stop: threading.Event, *, on_ready=None) -> 
                 for data, capture_time in batch:
                     stats.record_packet(len(data))
                     try:
-                        frames = decoder.decode(data)
+                        pose = decoder.push(data)
                     except BitstreamError as exc:
-                        stats.record_corrupt(1)
                         log.warning("corrupt packet skipped: %s", exc)
                         continue
-                    if frames:
-                        stats.record_decoded(len(frames))
-                        newest = (frames[-1], capture_time)
-                lost = decoder.packets_lost
+                    if pose is not None:
+                        newest = (pose, capture_time)
+                        if not pose.concealed:
+                            stats.record_decoded(1)
+                if decoder.restarted:
+                    decoder.restarted = False
+                    bdp, next_query = None, 0.0  # a restarted encoder may have a new body
+                    stats.set_bdp_received(False)
+                if bdp is None:
+                    next_query = min(next_query, time.monotonic() + 0.2)
+                lost, corrupt = decoder.packets_lost, decoder.packets_corrupt
                 if lost > lost_before:
                     stats.record_lost(lost - lost_before)
-                    lost_before = lost
+                if corrupt > corrupt_before:
+                    stats.record_corrupt(corrupt - corrupt_before)
+                lost_before, corrupt_before = lost, corrupt
+                if s.keyframe_requests and requester.due(time.monotonic(),
+                                                          decoder.synchronised, lost):
+                    ask.put(b"k")
+                    log.debug("keyframe requested (packets lost so far: %d)", lost)
+                stats.update_extra(frames_concealed=decoder.frames_concealed,
+                                   stream_restarts=decoder.restarts, stream_id=decoder.stream_id,
+                                   synchronised=decoder.synchronised,
+                                   keyframe_requests=requester.requests,
+                                   packets_dropped_injected=dropper.dropped if dropper else 0)
                 if newest is not None:
-                    frame, capture_time = newest
-                    jpeg = view.render(frame.values)
-                    hub.publish(jpeg, frame_index=rendered, pts_us=frame.pts,
+                    pose, capture_time = newest
+                    # Posed here; rendered and JPEG-encoded in the pipeline's threads, which
+                    # drop (never queue) poses they cannot keep up with.
+                    view.submit(pose.values, frame_index=rendered, pts_us=pose.pts,
                                 capture_time=capture_time)
-                    stats.record_frame(capture_time=capture_time)
                     rendered += 1
             sub.undeclare()
-    finally:
-        hub.close()
-        http.stop()
-        view.close()
-    return {"frames_rendered": rendered, "frames_decoded": decoder.frames_decoded}
+            ask.undeclare()
+        finally:
+            hub.close()
+            http.stop()
+            view.close()
+    return {"frames_rendered": rendered, "frames_decoded": decoder.frames_decoded,
+            "frames_concealed": decoder.frames_concealed, "packets_lost": decoder.packets_lost,
+            "stream_restarts": decoder.restarts}
 
 
 def _query_bdp(session, stream: str) -> Bdp | None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import secrets
 import threading
 import time
 from dataclasses import dataclass, field
@@ -14,7 +15,7 @@ from encoder.tracker import Tracker, TrackFrame
 from protocol.bap_table import ROTATION_UNIT
 from protocol.bdp import Bdp
 from protocol.codec import BapEncoder
-from protocol.keys import bap_key, bdp_key
+from protocol.keys import bap_key, bdp_key, keyframe_key
 from shared.body import body_segments
 from shared.camera import Rig
 from shared.errors import InputError
@@ -48,6 +49,37 @@ class EncoderSettings:
     max_frames: int | None = None  # stop after this many frames (tests, benchmarks)
     auto_keypoints: bool = False  # find key points automatically (also when views lack a file)
     mocap: str | None = None  # send this BVH clip's motion as BAPs (no cameras, no tracking)
+    keyframe_min_interval: int = 5  # frames between intra frames decoders ask for (0: ignore)
+    stream_id: int | None = None  # 0..255 in every packet; None: random per start (restarts)
+    connect_retries: int = 5  # attempts to reach the Zenoh endpoints at start
+    mode: str = "bapcast"  # BAP coding mode: "bapcast" (own) or "mpeg4" (the standard's)
+    frames_per_packet: int = 1  # frames coded into one packet (less overhead, more latency)
+    rate_kbps: float | None = None  # rate control: hold this bitrate over a 1 s window
+    target_error_mm: float | None = None  # rate control: coarsest quantiser within this error
+
+    def __post_init__(self) -> None:
+        # Checked before anything starts (a bad value must not surface after the studio
+        # has rendered); ValueError becomes a one-line ConfigError in shared.config.build.
+        checks = [("quant", 0 <= self.quant <= 31, "0..31"),
+                  ("intra_period", self.intra_period >= 1, "at least 1"),
+                  ("fps", self.fps > 0, "positive"),
+                  ("window", self.window >= 3, "at least 3"),
+                  ("frames", self.frames >= 2, "at least 2"),
+                  ("keyframe_min_interval", self.keyframe_min_interval >= 0, "0 or more"),
+                  ("connect_retries", self.connect_retries >= 1, "at least 1"),
+                  ("max_frames", self.max_frames is None or self.max_frames >= 1, "at least 1"),
+                  ("stream_id", self.stream_id is None or 0 <= self.stream_id <= 255, "0..255"),
+                  ("mode", self.mode in ("bapcast", "mpeg4"), "'bapcast' or 'mpeg4'"),
+                  ("frames_per_packet", 1 <= self.frames_per_packet <= 64, "1..64"),
+                  ("rate_kbps", self.rate_kbps is None or self.rate_kbps > 0, "positive"),
+                  ("target_error_mm", self.target_error_mm is None or self.target_error_mm > 0,
+                   "positive")]
+        for name, ok, want in checks:
+            if not ok:
+                raise ValueError(f"[encoder] {name} must be {want}, got {getattr(self, name)!r}")
+        if self.views and len(self.views) != 3:
+            raise ValueError(f"[encoder] views must list three videos or folders, got "
+                             f"{len(self.views)}")
 
 
 def part_joints(parts) -> list[str]:
@@ -193,9 +225,22 @@ def _auto(frames: np.ndarray, rig: Rig, fps: float):
 
 
 def run_encoder(s: EncoderSettings, stop: threading.Event, progress=None) -> dict:
-    """Run the encoder until ``stop`` is set (or the source ends); returns a summary."""
-    from encoder.capture import iterate
+    """Run the encoder until ``stop`` is set (or the source ends); returns a summary.
+
+    The Zenoh session opens first (an unreachable endpoint fails before any rendering, and
+    decoders can connect while the source is prepared). Every start draws a new stream id
+    (unless ``s.stream_id`` is set), so decoders recognise a restarted encoder. Keyframe
+    requests from decoders (``bapcast/<stream>/keyframe``) make the next frame intra, at most
+    once per ``keyframe_min_interval`` frames.
+    """
     from shared.transport import open_session
+
+    with open_session(listen=s.listen, connect=s.connect, retries=s.connect_retries) as session:
+        return _run_encoder(s, stop, session, progress)
+
+
+def _run_encoder(s: EncoderSettings, stop: threading.Event, session, progress) -> dict:
+    from encoder.capture import iterate
 
     if s.mocap:
         pipeline = MocapPipeline(s.mocap, s.fps)
@@ -204,7 +249,17 @@ def run_encoder(s: EncoderSettings, stop: threading.Event, progress=None) -> dic
     else:
         frames, rig, kp, parts = prepare_source(s, progress)
         pipeline = MotionPipeline(rig, kp, parts, fps=s.fps, window=s.window)
-    coder = BapEncoder(quant=s.quant, intra_period=s.intra_period)
+    coder = BapEncoder(quant=s.quant, intra_period=s.intra_period, fps=s.fps, mode=s.mode,
+                       frames_per_packet=s.frames_per_packet, rate_kbps=s.rate_kbps,
+                       target_error_mm=s.target_error_mm)
+    stream_id = secrets.randbelow(256) if s.stream_id is None else s.stream_id
+    if not 0 <= stream_id <= 255:
+        raise ValueError(f"stream_id must be in 0..255, got {stream_id!r}")
+    coder.stream_id = stream_id
+    keyframe_asked = threading.Event()
+    keyframe_requests = 0
+    keyframes_forced = 0
+    last_intra = -(10**9)
     bdp_lock = threading.Lock()
     bdp_bytes: list[bytes] = []
     sent_bytes = 0
@@ -218,52 +273,74 @@ def run_encoder(s: EncoderSettings, stop: threading.Event, progress=None) -> dic
         if payload is not None:
             query.reply(bdp_key(s.stream), payload)
 
-    with open_session(listen=s.listen, connect=s.connect) as session:
-        pub = session.declare_publisher(bap_key(s.stream))
-        queryable = session.declare_queryable(bdp_key(s.stream), on_query)
-        log.info("encoder publishing on %s (listen %s, connect %s)", bap_key(s.stream),
-                 s.listen, s.connect)
-        period = 1.0 / s.fps
-        next_t = time.monotonic()
-        pts = 0
+    def on_keyframe_request(sample) -> None:
+        nonlocal keyframe_requests
+        keyframe_requests += 1
+        keyframe_asked.set()
+
+    pub = session.declare_publisher(bap_key(s.stream))
+    queryable = session.declare_queryable(bdp_key(s.stream), on_query)
+    keyframe_sub = (session.declare_subscriber(keyframe_key(s.stream), on_keyframe_request)
+                    if s.keyframe_min_interval > 0 else None)
+    log.info("encoder publishing on %s, stream id %d (listen %s, connect %s)",
+             bap_key(s.stream), stream_id, s.listen, s.connect)
+    period = 1.0 / s.fps
+    next_t = time.monotonic()
+    pts = 0
+    try:
+        for index, images in iterate(frames, loop=s.loop):
+            if stop.is_set() or (s.max_frames is not None and sent >= s.max_frames):
+                break
+            capture_time = time.time()
+            results = pipeline.process(index, images)
+            bdp = None if bdp_bytes else pipeline.bdp()
+            if bdp is not None:
+                data = bdp.to_bytes()
+                with bdp_lock:
+                    bdp_bytes.append(data)
+                session.put(bdp_key(s.stream), data)
+                sent_bytes += len(data)
+                log.info("body estimated (height %.3f m); BDP %d bytes published",
+                         bdp.height, len(data))
+                next_t = time.monotonic()
+            for _, values, mask in results:
+                forced = (keyframe_asked.is_set()
+                          and sent - last_intra >= s.keyframe_min_interval)
+                if forced:
+                    keyframe_asked.clear()
+                    coder.request_keyframe()
+                for packet in coder.encode_values(values, mask, pts,
+                                                  keyframe=(index == 0)):
+                    if packet.is_keyframe:
+                        last_intra = sent
+                        keyframes_forced += int(forced)
+                    pub.put(packet.data, attachment=CAPTURE_TIME.pack(capture_time))
+                    sent_bytes += len(packet.data)
+                    bytes_report += len(packet.data)
+                pts += round(1e6 / s.fps)
+                sent += 1
+            now = time.monotonic()
+            if now - t_report >= 5.0:
+                log.info("encoder: %d frames sent, %.2f kbit/s over the last %.0f s", sent,
+                         bytes_report * 8 / (now - t_report) / 1e3, now - t_report)
+                t_report, bytes_report = now, 0
+            next_t += period
+            delay = next_t - time.monotonic()
+            if delay > 0:
+                stop.wait(delay)
+            else:
+                next_t = time.monotonic()  # behind: do not try to catch up
+    finally:
         try:
-            for index, images in iterate(frames, loop=s.loop):
-                if stop.is_set() or (s.max_frames is not None and sent >= s.max_frames):
-                    break
-                capture_time = time.time()
-                results = pipeline.process(index, images)
-                bdp = None if bdp_bytes else pipeline.bdp()
-                if bdp is not None:
-                    data = bdp.to_bytes()
-                    with bdp_lock:
-                        bdp_bytes.append(data)
-                    session.put(bdp_key(s.stream), data)
-                    sent_bytes += len(data)
-                    log.info("body estimated (height %.3f m); BDP %d bytes published",
-                             bdp.height, len(data))
-                    next_t = time.monotonic()
-                for _, values, mask in results:
-                    for packet in coder.encode_values(values, mask, pts,
-                                                      keyframe=(index == 0)):
-                        pub.put(packet.data, attachment=CAPTURE_TIME.pack(capture_time))
-                        sent_bytes += len(packet.data)
-                        bytes_report += len(packet.data)
-                    pts += round(1e6 / s.fps)
-                    sent += 1
-                now = time.monotonic()
-                if now - t_report >= 5.0:
-                    log.info("encoder: %d frames sent, %.2f kbit/s over the last %.0f s", sent,
-                             bytes_report * 8 / (now - t_report) / 1e3, now - t_report)
-                    t_report, bytes_report = now, 0
-                next_t += period
-                delay = next_t - time.monotonic()
-                if delay > 0:
-                    stop.wait(delay)
-                else:
-                    next_t = time.monotonic()  # behind: do not try to catch up
+            for packet in coder.flush():  # the frames of a part-filled packet (N > 1)
+                pub.put(packet.data, attachment=CAPTURE_TIME.pack(time.time()))
+                sent_bytes += len(packet.data)
         finally:
+            if keyframe_sub is not None:
+                keyframe_sub.undeclare()
             queryable.undeclare()
             pub.undeclare()
     seconds = sent / s.fps if sent else 0.0
-    return {"frames": sent, "bytes": sent_bytes,
+    return {"frames": sent, "bytes": sent_bytes, "stream_id": stream_id,
+            "keyframe_requests": keyframe_requests, "keyframes_forced": keyframes_forced,
             "kbit_per_s": (sent_bytes * 8 / seconds / 1e3) if seconds else 0.0}

@@ -218,6 +218,10 @@ class Tracker:
         doubles from the point's last one (an arm passing in front) is lost, not followed.
     reanchor_sigma0 : float
         sigma0 above which the reference patch is renewed from the current frame.
+    initial_sigma0 : float
+        Largest sigma0 of a first-frame (or re-initialised) spatial match: the match anchors
+        the whole track, so it must be clearly good (on the studio the one match above 20
+        grey levels among 56 was 1.3 px off along the epipolar line, 77 mm in depth).
     reacquire_m : float
         Metres a point found again from a prediction (its part's rigid motion, or the
         skeleton) may land from it.
@@ -238,7 +242,8 @@ class Tracker:
                  max_accel: float = 250.0, cluster_tolerance: float = 1.5,
                  search_radius: int = 14, reacquire_px: float = 1.0, coast_frames: int = 12,
                  reanchor_scale: float = 0.15, max_sigma0: float = 30.0,
-                 reanchor_sigma0: float = 12.0, rigid_tol: float = 0.012,
+                 reanchor_sigma0: float = 12.0, initial_sigma0: float = 20.0,
+                 rigid_tol: float = 0.012,
                  reacquire_m: float = 0.05, body_radius: float = 1.3,
                  fallback: bool = False) -> None:
         keypoints = np.asarray(keypoints, dtype=float)
@@ -271,6 +276,7 @@ class Tracker:
         self.max_sigma0 = max_sigma0
         self.fallback = fallback
         self.reanchor_sigma0 = reanchor_sigma0
+        self.initial_sigma0 = initial_sigma0
         self.rigid_tol = rigid_tol
         self.reacquire_m = reacquire_m
         self.body_radius = body_radius
@@ -313,7 +319,8 @@ class Tracker:
                               cams[c].P, cams[left].P, cams[right].P, half_size=self.half_size)
         C, N = len(self.rig), len(kp)
         pixels = np.full((C, N, 2), np.nan)
-        ok3 = np.asarray(m.ok)
+        ok3 = (np.asarray(m.ok) & (m.lsm_left.sigma0 < self.initial_sigma0)
+               & (m.lsm_right.sigma0 < self.initial_sigma0))
         pixels[c] = kp
         pixels[left, ok3] = m.left[ok3]
         pixels[right, ok3] = m.right[ok3]
@@ -329,7 +336,7 @@ class Tracker:
                 idx = rest[ok]
                 res = lsm_match(images[c], images[v], kp[idx], best[ok],
                                 half_size=self.half_size, max_shift=3.0)
-                good = res.ok & (res.sigma0 < self.max_sigma0)
+                good = res.ok & (res.sigma0 < self.initial_sigma0)
                 pixels[v, idx[good]] = res.points[good]
         n2 = int((np.isfinite(pixels[:, :, 0]).sum(axis=0) >= 2).sum())
         log.info("initial correspondences: %d of %d points in three views, %d in two or more",

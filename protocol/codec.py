@@ -1,11 +1,22 @@
-"""The ``bapcast`` BAP coding mode: quantiser, closed-loop prediction, adaptive arithmetic coding.
+"""BAP packets and the two coding modes: ``bapcast`` (the project's) and ``mpeg4`` (the standard's).
 
-Quantiser
----------
-BAP ``i`` at quantiser ``quant`` (1..31) has step ``BQP[i] * SCALE[quant]`` BAP units, with the
-standard's BQP (``protocol.bap_table``) and MPEG-4's 32-entry scale table ``SCALE``; ``quant = 0``
-means lossless (step 1). A value ``v`` becomes the index ``q = rint(v / step)``, clamped so that
-``q * step`` fits in int32, and is rebuilt as ``q * step``: the error is at most half a step.
+The packet header is the project's for both modes; the payload is the mode's. :class:`BapEncoder`
+codes one mode (``mode="bapcast"`` or ``"mpeg4"``); :class:`BapDecoder` decodes either, as each
+packet's header says. The ``mpeg4`` payload is described in :mod:`protocol.mpeg4`; this module
+holds the header and the ``bapcast`` mode.
+
+Quantiser (``bapcast``)
+-----------------------
+BAP ``i`` at quantiser ``quant`` (1..31) has a step in BAP units from MPEG-4's 32-entry scale
+table ``SCALE``; ``quant = 0`` means lossless (step 1). With the standard's steps it is
+``BQP[i] * SCALE[quant]`` (``protocol.bap_table``). With the **lever** steps (the default) a
+skeleton BAP's step is ``SCALE[quant] * 128 * 250 mm / lever_i`` instead, ``lever_i`` the RMS
+displacement of the H-Anim body's joints and end sites per radian of that BAP (1000 mm for a
+translation; see :data:`LEVER_REFERENCE_MM`): every step then moves the joints about equally,
+which is what the codec error (MPJPE) measures; at equal MPJPE it needs about a quarter fewer
+payload bits than the standard's steps on CMU walks. A value ``v`` becomes the index
+``q = rint(v / step)``, clamped so that ``q * step`` fits in int32, and is rebuilt as
+``q * step``: the error is at most half a step.
 
 Prediction (closed loop)
 ------------------------
@@ -26,33 +37,60 @@ adaptive probabilities. The context of a BAP's bins is its class, the bit length
 mean of its own past absolute residuals, and the sign of its previous residual, so statistics
 are shared between BAPs that move alike. All models restart at every intra frame, which a
 decoder can therefore join at. Trailing zero bytes of the arithmetic code are not sent: the
-decoder reads zeros past the end.
+decoder reads zeros past the end. The frames of a packet share one arithmetic code; a packet
+holds at most :data:`MAX_PACKET_BINS` coded bins (the encoder starts a new packet first), so a
+decoder given hostile bytes stops there.
 
-Packet byte layout (big-endian)
--------------------------------
+Several frames per packet (``bapcast``)
+---------------------------------------
+``frames_per_packet = n`` puts up to ``n`` frames (2..64) behind one header and one checksum, at
+``n - 1`` frames of latency: at 25 fps the 8 bytes of overhead cost 1.6 kbit/s with one frame a
+packet, 0.32 with five, 0.064 with 25. Only a packet's first frame may be intra (an intra frame
+that falls due closes the packet being filled). Timing: the first frame's field as below; then,
+at a steady rate, nothing more for an inter packet (every further frame keeps the step) and
+one varint, the pts step of the further frames, for an intra packet (a decoder that joins there
+knows no step yet); with the irregular timing flag, one varint per further frame, its change of
+the pts step.
+
+Packet byte layout (big-endian, both modes)
+-------------------------------------------
 =========  ============  =====================================================================
 offset     size          field
 =========  ============  =====================================================================
 0          1             magic/version: ``0xB1`` (magic nibble ``0xB``, version 1)
-1          1             flags: bits 0-2 mode (1 = bapcast; 0 = mpeg4, not coded here), bit 3
-                         intra, bit 4 full mask (intra only), bit 5 adaptive prediction, bits
-                         6-7 zero
+1          1             flags: bits 0-2 mode (0 = mpeg4, 1 = bapcast; others invalid), bit 3
+                         intra; ``bapcast`` only (0 in ``mpeg4``): bit 4 full mask (intra
+                         only), bit 5 adaptive prediction, bit 6 several frames, bit 7
+                         irregular timing (only with bit 6)
 2          1             stream id, 0..255
-3          2             sequence number, uint16, wraps
-5          1..10         timestamp, zigzag LEB128 varint: intra the pts (microseconds), inter
-                         the change of the pts step (``(pts - pts1) - (pts1 - pts2)``, 0 for a
-                         steady frame rate; the step before an intra frame's successor is 0)
-intra      1             quantiser, 0..31
-intra      37 or 3..43   mask. Full: 296 bits, MSB first, BAP id order. Group mask: 24 bits,
-                         one per BAP group present; per present group one bit "all members",
-                         and when 0 one bit per member (id order); zero-padded to a byte
-...        rest          arithmetic-coded residuals of the masked BAPs (id order); inter
-                         frames use the last intra frame's mask and quantiser
+3          2             sequence number (of packets), uint16, wraps
+5          1..10         first frame's timestamp, zigzag LEB128 varint: intra the pts
+                         (microseconds), inter the change of the pts step
+                         (``(pts - pts1) - (pts1 - pts2)``, 0 for a steady frame rate; the step
+                         before an intra frame's successor is 0)
+bit 6      1             frame count, 2..64
+bit 6      0..10 each    bit 7 clear: intra, one varint, the pts step of frames 2..n; inter,
+                         none (steady). Bit 7 set: one varint per frame 2..n, its change of the
+                         pts step
+intra      1             quantiser: bits 0-4 ``quant`` 0..31; bit 5 lever steps (``bapcast``);
+                         bits 6-7 zero
+bapcast    37 or 3..43   intra only: mask. Full: 296 bits, MSB first, BAP id order. Group
+                         mask: 24 bits, one per BAP group present; per present group one bit
+                         "all members", and when 0 one bit per member (id order); zero-padded
+                         to a byte
+...        rest          payload. ``bapcast``: the arithmetic-coded indices/residuals of the
+                         masked BAPs (id order), frame after frame; inter frames use the last
+                         intra frame's mask and quantiser. ``mpeg4``: one ``fba_object_plane``
+                         of the standard (its own mask, quantiser and arithmetic code; see
+                         :mod:`protocol.mpeg4`)
 last 2     2             CRC-16/CCITT (``binascii.crc_hqx``, initial 0xFFFF) of all bytes before
 =========  ============  =====================================================================
 
-A steady-rate inter packet costs 8 bytes of overhead (header 6, checksum 2). A packet holds at
-most :data:`MAX_PACKET_BYTES` bytes.
+A steady-rate one-frame inter packet costs 8 bytes of overhead (header 6, checksum 2); an
+``n``-frame inter packet 9 (header 6, count 1, checksum 2) for all ``n`` (an intra one 3 more
+for the step, then quantiser and mask). A packet
+holds at most :data:`MAX_PACKET_BYTES` bytes. :attr:`BapEncoder.header_bytes_sent` counts the
+header and checksum bytes apart from the payload.
 """
 
 from __future__ import annotations
@@ -64,14 +102,14 @@ from functools import cache
 
 import numpy as np
 
+from protocol import mpeg4
 from protocol.bap_table import BAPS, NUM_BAPS, NUM_GROUPS, group_members
 from protocol.frames import BapFrame, BapPacket
 from shared.errors import BitstreamError
 
 logger = logging.getLogger(__name__)
 
-SCALE: tuple[int, ...] = (0, 1, 2, 3, 5, 7, 9, 11, 14, 17, 20, 23, 27, 31, 35, 39, 43, 47, 52, 57,
-                          62, 67, 72, 77, 82, 88, 94, 100, 106, 113, 120, 127)
+SCALE: tuple[int, ...] = mpeg4.SCALE
 """MPEG-4's BAP quantiser scale table (``fba_cooondef_bap_pred_scale``), indexed by quant."""
 
 MAGIC_VERSION = 0xB1
@@ -85,7 +123,9 @@ _FLAG_MODE = 0x07
 _FLAG_INTRA = 0x08
 _FLAG_FULL_MASK = 0x10
 _FLAG_ADAPTIVE = 0x20
-_FLAG_RESERVED = 0xC0
+_FLAG_MULTI = 0x40
+_QUANT_LEVER = 0x20
+_FLAG_IRREGULAR = 0x80
 _FIXED_HEADER = 5
 _CRC_BYTES = 2
 _MASK_BYTES = (NUM_BAPS + 7) // 8
@@ -93,6 +133,13 @@ _INT32_MAX = 2**31 - 1
 _INT64_MIN = -(2**63)
 _INT64_MAX = 2**63 - 1
 _PREDICTIONS = ("previous", "adaptive")
+_MODES = {"mpeg4": MODE_MPEG4, "bapcast": MODE_BAPCAST}
+MAX_FRAMES_PER_PACKET = 64
+MAX_PACKET_BINS = NUM_BAPS * 69
+"""Most binary decisions one packet's arithmetic code holds: a frame of 296 BAPs has at most 69
+each (zero, sign, 34 exponent, 34 mantissa), and the encoder starts a new packet rather than
+pass it, so a decoder can stop there (hostile input cannot keep it busy)."""
+_EARLY_FINISH_BYTES = 512
 
 
 # ---------------------------------------------------------------------------------------------
@@ -113,9 +160,33 @@ def _check_quant(quant: int) -> int:
     return int(quant)
 
 
+# Lever arms (mm) of the skeleton's BAPs: the RMS displacement per radian of the H-Anim default
+# body's 17 joint centres and 5 end sites (hand 80 mm below the wrist, toe 130 mm before and
+# 50 mm below the ankle, head top 150 mm above the skull base) when the BAP turns at the rest
+# pose, floored at 40 mm (a twist about the bone moves nothing at rest but does in motion);
+# translations 1000 (a unit moves every joint by a unit). Computed once from shared.skeleton's
+# DEFAULT_CENTRES; fixed here because it is part of the wire format.
+_LEVER_MM = {1: 396, 2: 69, 3: 400, 4: 279, 5: 279, 6: 278, 7: 278, 8: 40, 9: 40, 10: 137,
+             11: 137, 12: 40, 13: 40, 14: 40, 15: 40, 16: 40, 17: 40, 32: 196, 33: 196, 34: 196,
+             35: 196, 36: 40, 37: 40, 38: 94, 39: 94, 40: 40, 41: 40, 42: 40, 43: 40, 44: 40,
+             45: 40, 46: 40, 47: 40, 48: 40, 49: 40, 50: 40, 72: 335, 73: 123, 74: 314, 120: 291,
+             121: 126, 122: 267, 181: 1000, 182: 1000, 183: 1000, 184: 152, 185: 527, 186: 513}
+LEVER_REFERENCE_MM = 250
+"""Lever steps: ``SCALE[quant] * 128 * LEVER_REFERENCE_MM / lever`` (a BAP with a 250 mm lever
+gets the step of a BQP-128 BAP); BAPs without a lever (fingers, other vertebrae, extension
+BAPs) keep ``BQP * SCALE[quant]``."""
+
+
 @cache
-def _steps(quant: int) -> np.ndarray:
-    out = _bqp() * SCALE[quant] if quant else np.ones(NUM_BAPS, dtype=np.int64)
+def _steps(quant: int, lever: bool = False) -> np.ndarray:
+    if not quant:
+        out = np.ones(NUM_BAPS, dtype=np.int64)
+    else:
+        out = _bqp() * SCALE[quant]
+        if lever:
+            for bap_id, mm in _LEVER_MM.items():
+                num = SCALE[quant] * 128 * LEVER_REFERENCE_MM
+                out[bap_id - 1] = max(1, (num + mm // 2) // mm)
     out.setflags(write=False)
     return out
 
@@ -136,12 +207,13 @@ def quantiser_step(bap_id: int, quant: int) -> int:
     return int(_steps(_check_quant(quant))[int(bap_id) - 1])
 
 
-def quantiser_steps(quant: int) -> np.ndarray:
-    """Quantiser steps of all BAPs, ndarray of shape (296,) int64 (read-only)."""
-    return _steps(_check_quant(quant))
+def quantiser_steps(quant: int, *, lever: bool = False) -> np.ndarray:
+    """Quantiser steps of all BAPs, ndarray of shape (296,) int64 (read-only); ``lever``: the
+    ``bapcast`` lever steps (see :data:`LEVER_REFERENCE_MM`) instead of the standard's."""
+    return _steps(_check_quant(quant), bool(lever))
 
 
-def quantise(values: np.ndarray, quant: int) -> np.ndarray:
+def quantise(values: np.ndarray, quant: int, *, lever: bool = False) -> np.ndarray:
     """Quantiser indices of BAP values.
 
     Parameters
@@ -150,13 +222,15 @@ def quantise(values: np.ndarray, quant: int) -> np.ndarray:
         BAP values in BAP units, int or float, finite.
     quant : int
         Quantiser, 0..31.
+    lever : bool
+        Lever steps instead of the standard's.
 
     Returns
     -------
     ndarray of shape (296,) int64
         ``rint(values / step)``, clamped so that ``index * step`` fits in int32.
     """
-    steps = _steps(_check_quant(quant))
+    steps = _steps(_check_quant(quant), bool(lever))
     v = np.asarray(values, dtype=np.float64)
     if v.shape != (NUM_BAPS,):
         raise ValueError(f"values must have shape ({NUM_BAPS},), got {v.shape}")
@@ -166,9 +240,9 @@ def quantise(values: np.ndarray, quant: int) -> np.ndarray:
     return np.clip(np.rint(v / steps), -limit, limit).astype(np.int64)
 
 
-def dequantise(indices: np.ndarray, quant: int) -> np.ndarray:
+def dequantise(indices: np.ndarray, quant: int, *, lever: bool = False) -> np.ndarray:
     """BAP values of quantiser indices: ndarray of shape (296,) int32, ``indices * step``."""
-    steps = _steps(_check_quant(quant))
+    steps = _steps(_check_quant(quant), bool(lever))
     q = np.asarray(indices)
     if q.shape != (NUM_BAPS,) or not np.issubdtype(q.dtype, np.integer):
         raise ValueError(f"indices must be integers of shape ({NUM_BAPS},), got {q.dtype} {q.shape}")
@@ -346,11 +420,12 @@ class _BitEncoder:
 
 
 class _BitDecoder:
-    __slots__ = ("ctx", "data", "high", "limit", "low", "pos", "value")
+    __slots__ = ("bins", "ctx", "data", "high", "limit", "low", "pos", "value")
 
     def __init__(self, ctx: _Contexts, data: bytes) -> None:
         self.ctx = ctx
         self.data = data
+        self.bins = 0
         self.limit = len(data) * 8
         self.low, self.high = 0, _TOP
         self.pos = 0
@@ -367,6 +442,9 @@ class _BitDecoder:
         return (self.data[pos >> 3] >> (7 - (pos & 7))) & 1
 
     def _code(self, p1: int) -> int:
+        self.bins += 1
+        if self.bins > MAX_PACKET_BINS:
+            raise BitstreamError(f"more than {MAX_PACKET_BINS} coded bins in a packet")
         low, high, value = self.low, self.high, self.value
         split = ((high - low + 1) * p1) >> _PREC
         if value < low + split:
@@ -448,14 +526,16 @@ def _code_int(coder: _BitEncoder | _BitDecoder, base: int, sign_ctx: int, value:
 class _State:
     """What both sides know after the last frame: rebuilt indices, predictor costs, contexts."""
 
-    __slots__ = ("cost", "ctx", "ids", "limit", "mag", "mask", "pts1", "pts_step", "q1", "q2",
-                 "q3", "quant", "sign")
+    __slots__ = ("cost", "ctx", "ids", "lever", "limit", "mag", "mask", "pts1", "pts_step", "q1",
+                 "q2", "q3", "quant", "sign")
 
-    def __init__(self, quant: int, mask: np.ndarray, q: np.ndarray, pts: int) -> None:
+    def __init__(self, quant: int, mask: np.ndarray, q: np.ndarray, pts: int,
+                 lever: bool = False) -> None:
         self.quant = quant
+        self.lever = lever
         self.mask = mask
         self.ids = np.flatnonzero(mask)
-        self.limit = (_INT32_MAX // _steps(quant))[self.ids]
+        self.limit = (_INT32_MAX // _steps(quant, lever))[self.ids]
         n = self.ids.size
         self.q1 = q[self.ids].astype(np.int64)
         self.q2 = self.q1.copy()
@@ -554,10 +634,6 @@ def _encode_intra(coder: _BitEncoder, q: list[int]) -> None:
     coder.code_bins(*_binarise([_NUM_CLASSES * _CTX_PER_CLASS] * len(q), [0] * len(q), q))
 
 
-def _encode_inter(coder: _BitEncoder, cls: np.ndarray, sign: np.ndarray, r: list[int]) -> None:
-    """:func:`_code_inter` for the encoder, fast."""
-    coder.code_bins(*_binarise((cls * _CTX_PER_CLASS).tolist(), sign.tolist(), r))
-
 
 # ---------------------------------------------------------------------------------------------
 # Header fields
@@ -650,9 +726,13 @@ def _read_group_mask(data: bytes, pos: int, end: int) -> tuple[np.ndarray, int]:
 class PacketHeader:
     """What a packet says about itself before its payload; see the module docstring.
 
-    ``pts_field`` is the pts (intra) or the change of the pts step (inter); ``quant`` and
-    ``mask`` (ndarray of shape (296,) bool) are ``None`` in inter packets; ``payload`` is the
-    arithmetic code (checksum removed).
+    ``pts_field`` is the first frame's pts (intra) or change of the pts step (inter);
+    ``pts_step`` the constant pts step of the further frames of a regular several-frame intra
+    packet (``None`` otherwise); ``pts_steps`` the change of the pts step of each further frame
+    of other several-frame packets (``frames - 1`` of them, zeros when regular; else empty);
+    ``quant`` is ``None`` in inter packets; ``mask`` (ndarray of shape (296,) bool) is
+    ``None`` in inter packets and in ``mpeg4`` packets (whose payload carries the standard's
+    mask); ``payload`` is the coded frames (checksum removed).
     """
 
     version: int
@@ -665,6 +745,10 @@ class PacketHeader:
     quant: int | None
     mask: np.ndarray | None
     payload: bytes
+    frames: int = 1
+    pts_steps: tuple[int, ...] = ()
+    lever: bool = False
+    pts_step: int | None = None
 
 
 def parse_header(data: bytes) -> PacketHeader:
@@ -685,17 +769,45 @@ def parse_header(data: bytes) -> PacketHeader:
     if version != MAGIC_VERSION & 0x0F:
         raise BitstreamError(f"unsupported packet version {version}")
     flags = data[1]
-    if flags & _FLAG_RESERVED:
-        raise BitstreamError("reserved flag bits are set")
     mode = flags & _FLAG_MODE
+    if mode not in (MODE_MPEG4, MODE_BAPCAST):
+        raise BitstreamError(f"unknown coding mode {mode}")
     intra = bool(flags & _FLAG_INTRA)
     full = bool(flags & _FLAG_FULL_MASK)
+    multi = bool(flags & _FLAG_MULTI)
+    irregular = bool(flags & _FLAG_IRREGULAR)
+    if mode == MODE_MPEG4 and flags & (_FLAG_FULL_MASK | _FLAG_ADAPTIVE | _FLAG_MULTI
+                                       | _FLAG_IRREGULAR):
+        raise BitstreamError("bapcast-only flags in an mpeg4 packet")
     if full and not intra:
         raise BitstreamError("full-mask flag in an inter packet")
+    if irregular and not multi:
+        raise BitstreamError("irregular-timing flag in a one-frame packet")
     stream_id = data[2]
     seq = int.from_bytes(data[3:5], "big")
     pts_field, pos = _get_varint(data, _FIXED_HEADER, end)
+    frames = 1
+    pts_steps: tuple[int, ...] = ()
+    pts_step = None
+    if multi:
+        if pos >= end:
+            raise BitstreamError("truncated frame count")
+        frames = data[pos]
+        pos += 1
+        if not 2 <= frames <= MAX_FRAMES_PER_PACKET:
+            raise BitstreamError(f"frame count {frames} out of range")
+        if irregular:
+            steps = []
+            for _ in range(frames - 1):
+                v, pos = _get_varint(data, pos, end)
+                steps.append(v)
+            pts_steps = tuple(steps)
+        elif intra:
+            pts_step, pos = _get_varint(data, pos, end)
+        else:
+            pts_steps = (0,) * (frames - 1)
     quant = mask = None
+    lever = False
     if intra:
         if not _INT64_MIN <= pts_field <= _INT64_MAX:
             raise BitstreamError("timestamp out of range")
@@ -703,72 +815,140 @@ def parse_header(data: bytes) -> PacketHeader:
             raise BitstreamError("truncated quantiser")
         quant = data[pos]
         pos += 1
+        if mode == MODE_BAPCAST:
+            lever = bool(quant & _QUANT_LEVER)
+            quant &= ~_QUANT_LEVER
         if quant > MAX_QUANT:
             raise BitstreamError(f"quantiser {quant} out of range")
-        if full:
-            if end - pos < _MASK_BYTES:
-                raise BitstreamError("truncated mask")
-            raw = np.frombuffer(data, dtype=np.uint8, count=_MASK_BYTES, offset=pos)
-            mask = np.unpackbits(raw)[:NUM_BAPS].astype(bool)
-            pos += _MASK_BYTES
-        else:
-            mask, pos = _read_group_mask(data, pos, end)
+        if mode == MODE_BAPCAST:
+            if full:
+                if end - pos < _MASK_BYTES:
+                    raise BitstreamError("truncated mask")
+                raw = np.frombuffer(data, dtype=np.uint8, count=_MASK_BYTES, offset=pos)
+                mask = np.unpackbits(raw)[:NUM_BAPS].astype(bool)
+                pos += _MASK_BYTES
+            else:
+                mask, pos = _read_group_mask(data, pos, end)
     return PacketHeader(version, mode, intra, bool(flags & _FLAG_ADAPTIVE), stream_id, seq,
-                        pts_field, quant, mask, data[pos:end])
+                        pts_field, quant, mask, data[pos:end], frames, pts_steps, lever,
+                        pts_step)
 
 
 # ---------------------------------------------------------------------------------------------
 # Encoder and decoder
 
 
+def _check_int(name: str, value, lo: int, hi: int | None = None) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lo \
+            or (hi is not None and value > hi):
+        rng = f"in {lo}..{hi}" if hi is not None else f">= {lo}"
+        raise ValueError(f"{name} must be an int {rng}, got {value!r}")
+    return int(value)
+
+
 class BapEncoder:
-    """Encode BAP frames into ``bapcast`` packets, one packet per frame.
+    """Encode BAP frames into packets of one coding mode.
 
     Parameters
     ----------
     quant : int
-        Quantiser, 1..31 (0 = lossless).
+        Quantiser, 1..31 (0 = lossless in ``bapcast``, unquantised in ``mpeg4``).
     intra_period : int
-        An intra frame at least every ``intra_period`` frames (1 = all intra).
+        An intra frame at least every ``intra_period`` frames (1 = all intra; default 25,
+        one second at 25 fps).
     stream_id : int
         0..255, written into every packet.
     prediction : {"adaptive", "previous"}
-        Inter prediction; ``"previous"`` is the standard's (difference from the last frame).
+        ``bapcast`` inter prediction; ``"previous"`` is the standard's (difference from the
+        last frame). Ignored by ``mpeg4``.
+    mode : {"bapcast", "mpeg4"}
+        ``"mpeg4"``: the standard's predictive coding (:mod:`protocol.mpeg4`), one frame per
+        packet.
+    frames_per_packet : int
+        ``bapcast``: frames carried by one packet (1..64). More frames share one header and
+        one arithmetic code, at ``frames_per_packet - 1`` frames of extra latency; a packet is
+        also sent early when the next frame must be intra, on :meth:`flush`, and when its code
+        passes 512 bytes.
+    steps : {"lever", "standard"}
+        ``bapcast`` quantiser steps: ``"standard"`` is ``BQP * SCALE[quant]``; ``"lever"``
+        scales each skeleton BAP's step by its lever arm (:data:`LEVER_REFERENCE_MM`), so every
+        BAP moves the joints about equally per step. Ignored by ``mpeg4`` (always standard).
+    rate_kbps, target_error_mm : float, optional
+        Rate control (:mod:`protocol.ratecontrol`): hold this bit rate (kbit/s, over a 1 s
+        window) and/or keep the modelled codec error at or below this (mm), choosing the
+        quantiser of each intra period; ``quant`` is the first one.
+    fps : float
+        Frame rate, for rate control (default 25).
+    rate_control : protocol.ratecontrol.RateController, optional
+        A controller of one's own (instead of ``rate_kbps``/``target_error_mm``).
+
+    Attributes
+    ----------
+    reconstructed : ndarray of shape (296,) int32
+        The values a decoder rebuilds for the last frame encoded (0 outside the mask).
+    frames_encoded, keyframes_encoded, bytes_sent, header_bytes_sent : int
+        Counters; ``header_bytes_sent`` is the header and checksum part of ``bytes_sent``.
     """
 
     def __init__(self, *, quant: int = DEFAULT_QUANT, intra_period: int = 25, stream_id: int = 0,
-                 prediction: str = "adaptive") -> None:
+                 prediction: str = "adaptive", mode: str = "bapcast",
+                 frames_per_packet: int = 1, steps: str = "lever",
+                 rate_kbps: float | None = None, target_error_mm: float | None = None,
+                 fps: float = 25.0, rate_control=None) -> None:
         self.quant = _check_quant(quant)
-        if isinstance(intra_period, bool) or not isinstance(intra_period, (int, np.integer)) \
-                or intra_period < 1:
-            raise ValueError(f"intra_period must be an int >= 1, got {intra_period!r}")
-        if isinstance(stream_id, bool) or not isinstance(stream_id, (int, np.integer)) \
-                or not 0 <= stream_id <= 255:
-            raise ValueError(f"stream_id must be in 0..255, got {stream_id!r}")
+        self.intra_period = _check_int("intra_period", intra_period, 1)
+        self.stream_id = _check_int("stream_id", stream_id, 0, 255)
         if prediction not in _PREDICTIONS:
             raise ValueError(f"prediction must be one of {_PREDICTIONS}, got {prediction!r}")
-        self.intra_period = int(intra_period)
-        self.stream_id = int(stream_id)
+        if mode not in _MODES:
+            raise ValueError(f"mode must be one of {tuple(_MODES)}, got {mode!r}")
+        self.frames_per_packet = _check_int("frames_per_packet", frames_per_packet, 1,
+                                            MAX_FRAMES_PER_PACKET)
+        if mode == "mpeg4" and self.frames_per_packet != 1:
+            raise ValueError("frames_per_packet must be 1 in mode mpeg4 (one plane per packet)")
+        if steps not in ("lever", "standard"):
+            raise ValueError(f"steps must be 'lever' or 'standard', got {steps!r}")
         self.prediction = prediction
-        self._state: _State | None = None
+        self.mode = mode
+        self.steps = steps
+        self._lever = steps == "lever" and mode == "bapcast"
+        if rate_control is None and (rate_kbps is not None or target_error_mm is not None):
+            from protocol.ratecontrol import RateController
+
+            rate_control = RateController(
+                target_kbps=rate_kbps, target_error_mm=target_error_mm, fps=fps,
+                steps="lever" if self._lever else "standard")
+        self.rate_control = rate_control
+        self._state = None  # _State (bapcast) or mpeg4.Mpeg4State
+        self._mask: np.ndarray | None = None
+        self._state_quant: int | None = None
+        self._pts1 = 0
+        self._pts_step = 0
         self._since_intra = 0
         self._seq = 0
         self._force = False
+        self._pending: _Pending | None = None
+        self.reconstructed = np.zeros(NUM_BAPS, dtype=np.int32)
         self.frames_encoded = 0
         self.keyframes_encoded = 0
         self.bytes_sent = 0
+        self.header_bytes_sent = 0
 
     def request_keyframe(self) -> None:
         """Make the next frame an intra frame (e.g. when a decoder joins)."""
         self._force = True
 
     def encode(self, frame: BapFrame | None, *, keyframe: bool = False) -> list[BapPacket]:
-        """Encode one frame (its int32 values); ``None`` flushes and gives ``[]``."""
+        """Encode one frame (its int32 values); ``None`` flushes (the packet being filled)."""
         if frame is None:
-            return []
+            return self.flush()
         if not isinstance(frame, BapFrame):
             raise TypeError(f"frame must be a BapFrame, got {type(frame).__name__}")
         return self.encode_values(frame.values, frame.mask, frame.pts, keyframe=keyframe)
+
+    def flush(self) -> list[BapPacket]:
+        """The packet being filled, if any (``frames_per_packet > 1``), as a list."""
+        return [self._finish()] if self._pending is not None else []
 
     def encode_values(self, values: np.ndarray, mask: np.ndarray, pts: int, *,
                       keyframe: bool = False) -> list[BapPacket]:
@@ -788,7 +968,8 @@ class BapEncoder:
         Returns
         -------
         list of BapPacket
-            Exactly one packet.
+            The packets completed by this frame: exactly one with ``frames_per_packet == 1``;
+            otherwise zero, one, or (rarely) two.
         """
         m = np.asarray(mask)
         if m.shape != (NUM_BAPS,) or m.dtype != np.bool_:
@@ -797,62 +978,150 @@ class BapEncoder:
         if v.shape != (NUM_BAPS,):
             raise ValueError(f"values must have shape ({NUM_BAPS},), got {v.shape}")
         v = np.where(m, v, 0.0)
+        if not np.all(np.isfinite(v)):
+            raise ValueError("values must be finite")
         if isinstance(pts, bool) or not isinstance(pts, (int, np.integer)) \
                 or not _INT64_MIN <= pts <= _INT64_MAX:
             raise ValueError(f"pts must be an int64 (microseconds), got {pts!r}")
         pts = int(pts)
-        q = quantise(v, self.quant)
-        state = self._state
-        intra = (keyframe or self._force or state is None or self._since_intra >= self.intra_period
-                 or not np.array_equal(state.mask, m) or state.quant != self.quant)
+        out: list[BapPacket] = []
+        due = self._state is None or self._since_intra >= self.intra_period
+        if due and self.rate_control is not None and self._state is not None:
+            self.quant = _check_quant(self.rate_control.next_quant(self.quant))
+        intra = (keyframe or self._force or due or not np.array_equal(self._mask, m)
+                 or self._state_quant != self.quant)
+        step = 0
         if not intra:
-            step = pts - state.pts1
+            step = pts - self._pts1
             intra = not (_INT64_MIN <= step <= _INT64_MAX
-                         and _INT64_MIN <= step - state.pts_step <= _INT64_MAX)
-        adaptive = self.prediction == "adaptive"
-        out = bytearray((MAGIC_VERSION, 0, self.stream_id)) + self._seq.to_bytes(2, "big")
-        flags = MODE_BAPCAST | (_FLAG_ADAPTIVE if adaptive else 0)
+                         and _INT64_MIN <= step - self._pts_step <= _INT64_MAX)
+        if intra and self._pending is not None:
+            out.append(self._finish())
+        pre = None
+        if self.mode == "bapcast" and not intra:
+            state = self._state
+            qm = quantise(v, self.quant, lever=self._lever)[state.ids]
+            pred, cls, sign = state.predict(self.prediction == "adaptive")
+            pre = (qm, pred, *_binarise((cls * _CTX_PER_CLASS).tolist(), sign.tolist(),
+                                        (qm - pred).tolist()))
+            if self._pending is not None and \
+                    self._pending.coder.coded + len(pre[3]) > MAX_PACKET_BINS:
+                out.append(self._finish())
         if intra:
-            flags |= _FLAG_INTRA
-            state = _State(self.quant, m.copy(), q, pts)
-            _put_varint(out, pts)
-            out.append(self.quant)
-            group = _group_mask_bytes(m)
-            if len(group) < _MASK_BYTES:
-                out += group
-            else:
-                flags |= _FLAG_FULL_MASK
-                out += _pack_bits(m.astype(np.uint8).tolist())
-            coder = _BitEncoder(state.ctx)
-            _encode_intra(coder, state.q1.tolist())
+            self._mask = m.copy()
+            self._state_quant = self.quant
+            pts_field = pts
+            self._pts_step = 0
             self._since_intra = 1
         else:
-            _put_varint(out, step - state.pts_step)
-            qm = q[state.ids]
-            pred, cls, sign = state.predict(adaptive)
-            coder = _BitEncoder(state.ctx)
-            _encode_inter(coder, cls, sign, (qm - pred).tolist())
-            state.update(qm, pred)
-            state.pts_step = step
-            state.pts1 = pts
+            pts_field = step - self._pts_step
+            self._pts_step = step
             self._since_intra += 1
-        out[1] = flags
-        out += coder.finish()
-        out += binascii.crc_hqx(bytes(out), 0xFFFF).to_bytes(2, "big")
-        if len(out) > MAX_PACKET_BYTES:  # cannot happen: 296 values of at most 70 bins
-            raise RuntimeError(f"packet of {len(out)} bytes exceeds {MAX_PACKET_BYTES}")
-        self._state = state
+        self._pts1 = pts
+        if self._pending is None:
+            self._pending = _Pending(intra, pts, pts_field, self.quant, m.copy())
+            if self.mode == "bapcast" and intra:
+                self._state = _State(self.quant, m.copy(),
+                                     quantise(v, self.quant, lever=self._lever), pts, self._lever)
+            if self.mode == "bapcast":
+                self._pending.coder = _BitEncoder(self._state.ctx)
+        else:
+            self._pending.pts_steps.append(pts_field)
+            self._pending.pts_list.append(pts)
+        self._code_frame(v, intra, pre)
+        self._pending.count += 1
         self._force = False
-        packet = BapPacket(bytes(out), pts, self._seq, intra)
-        self._seq = (self._seq + 1) & 0xFFFF
         self.frames_encoded += 1
         self.keyframes_encoded += int(intra)
+        p = self._pending
+        if p.count >= self.frames_per_packet or (p.coder is not None
+                                                 and len(p.coder.out) > _EARLY_FINISH_BYTES):
+            out.append(self._finish())
+        return out
+
+    def _code_frame(self, v: np.ndarray, intra: bool, pre) -> None:
+        p = self._pending
+        rebuilt = np.zeros(NUM_BAPS, dtype=np.int64)
+        if self.mode == "mpeg4":
+            iv = np.rint(np.clip(v, -_INT32_MAX, _INT32_MAX)).astype(np.int64)
+            self._state, p.payload = mpeg4.encode_plane(self._state, iv, self._mask, self.quant,
+                                                        intra)
+            rebuilt[self._state.ids] = self._state.prev
+        else:
+            state = self._state
+            if intra:
+                _encode_intra(p.coder, state.q1.tolist())
+            else:
+                qm, pred, ctxs, bits = pre
+                p.coder.code_bins(ctxs, bits)
+                state.update(qm, pred)
+            rebuilt[state.ids] = state.q1 * _steps(self.quant, self._lever)[state.ids]
+        self.reconstructed = rebuilt.astype(np.int32)
+
+    def _finish(self) -> BapPacket:
+        p = self._pending
+        self._pending = None
+        mpeg = self.mode == "mpeg4"
+        flags = (MODE_MPEG4 if mpeg else MODE_BAPCAST | (
+            _FLAG_ADAPTIVE if self.prediction == "adaptive" else 0))
+        out = bytearray((MAGIC_VERSION, 0, self.stream_id)) + self._seq.to_bytes(2, "big")
+        _put_varint(out, p.pts_field)
+        if p.count > 1:
+            flags |= _FLAG_MULTI
+            out.append(p.count)
+            diffs = {b - a for a, b in zip(p.pts_list, p.pts_list[1:])}
+            if p.intra and len(diffs) == 1:
+                _put_varint(out, diffs.pop())
+            elif not p.intra and not any(p.pts_steps):
+                pass  # a steady rate: every further frame's step is the one before
+            else:
+                flags |= _FLAG_IRREGULAR
+                for s in p.pts_steps:
+                    _put_varint(out, s)
+        if p.intra:
+            flags |= _FLAG_INTRA
+            out.append(p.quant | (_QUANT_LEVER if self._lever else 0))
+            if not mpeg:
+                group = _group_mask_bytes(p.mask)
+                if len(group) < _MASK_BYTES:
+                    out += group
+                else:
+                    flags |= _FLAG_FULL_MASK
+                    out += _pack_bits(p.mask.astype(np.uint8).tolist())
+        out[1] = flags
+        header = len(out) + _CRC_BYTES
+        out += p.payload if mpeg else p.coder.finish()
+        out += binascii.crc_hqx(bytes(out), 0xFFFF).to_bytes(2, "big")
+        if len(out) > MAX_PACKET_BYTES:  # cannot happen: see _EARLY_FINISH_BYTES
+            raise RuntimeError(f"packet of {len(out)} bytes exceeds {MAX_PACKET_BYTES}")
+        packet = BapPacket(bytes(out), p.pts, self._seq, p.intra)
+        self._seq = (self._seq + 1) & 0xFFFF
         self.bytes_sent += len(out)
-        return [packet]
+        self.header_bytes_sent += header
+        if self.rate_control is not None:
+            self.rate_control.record(len(out) * 8, p.count)
+        return packet
+
+
+class _Pending:
+    """The packet being filled: its first frame's header fields, the coder, the frame count."""
+
+    __slots__ = ("coder", "count", "intra", "mask", "payload", "pts", "pts_field", "pts_list",
+                 "pts_steps", "quant")
+
+    def __init__(self, intra: bool, pts: int, pts_field: int, quant: int, mask: np.ndarray
+                 ) -> None:
+        self.intra, self.pts, self.pts_field, self.quant, self.mask = intra, pts, pts_field, \
+            quant, mask
+        self.pts_steps: list[int] = []
+        self.pts_list: list[int] = [pts]
+        self.coder: _BitEncoder | None = None
+        self.payload = b""
+        self.count = 0
 
 
 class BapDecoder:
-    """Decode ``bapcast`` packets into BAP frames, aware of loss.
+    """Decode packets of either coding mode (as each header says) into BAP frames, aware of loss.
 
     After a sequence gap (or a corrupt packet) inter frames are dropped, and counted in
     ``frames_dropped``, until the next intra frame. A packet with a sequence number at or
@@ -878,7 +1147,10 @@ class BapDecoder:
                                       or not 0 <= stream_id <= 255):
             raise ValueError(f"stream_id must be None or in 0..255, got {stream_id!r}")
         self.stream_id = stream_id
-        self._state: _State | None = None
+        self._state = None
+        self._mode: int | None = None
+        self._pts1 = 0
+        self._pts_step = 0
         self._last_seq: int | None = None
         self.frames_decoded = 0
         self.packets_lost = 0
@@ -893,9 +1165,8 @@ class BapDecoder:
         return self._state is not None
 
     def decode(self, packet: bytes | BapPacket | None) -> list[BapFrame]:
-        """Decode one packet into zero or one frame; raises only ``BitstreamError`` on bad input.
-
-        ``None`` flushes and gives ``[]``.
+        """Decode one packet into its frames (zero or more); raises only ``BitstreamError`` on
+        bad input. ``None`` flushes and gives ``[]``.
         """
         if packet is None:
             return []
@@ -904,8 +1175,6 @@ class BapDecoder:
             self.bytes_received += len(data)
         try:
             header = parse_header(data)
-            if header.mode != MODE_BAPCAST:
-                raise BitstreamError(f"coding mode {header.mode} is not bapcast")
             if self.stream_id is not None and header.stream_id != self.stream_id:
                 raise BitstreamError(f"stream id {header.stream_id}, expected {self.stream_id}")
         except BitstreamError:
@@ -922,48 +1191,76 @@ class BapDecoder:
                 self._state = None
                 logger.debug("sequence gap of %d before packet %d", gap, seq)
         self._last_seq = seq
-        if not header.is_intra and self._state is None:
-            self.frames_dropped += 1
+        if not header.is_intra and (self._state is None or self._mode != header.mode):
+            self._state = None
+            self.frames_dropped += header.frames
             return []
         try:
-            frame = self._decode(header)
+            frames = self._decode(header)
         except BitstreamError:
             self._state = None
             self.corrupt_packets += 1
             raise
-        self.frames_decoded += 1
-        return [frame]
+        self.frames_decoded += len(frames)
+        return frames
 
-    def _decode(self, h: PacketHeader) -> BapFrame:
+    def _next_pts(self, change: int) -> int:
+        step = self._pts_step + change
+        pts = self._pts1 + step
+        if not (_INT64_MIN <= pts <= _INT64_MAX and _INT64_MIN <= step <= _INT64_MAX
+                and _INT64_MIN <= change <= _INT64_MAX):
+            raise BitstreamError("timestamp out of range")
+        self._pts_step, self._pts1 = step, pts
+        return pts
+
+    def _decode(self, h: PacketHeader) -> list[BapFrame]:
+        if h.mode == MODE_MPEG4:
+            return [self._decode_mpeg4(h)]
+        frames = []
+        state = self._state
         if h.is_intra:
-            state = _State(h.quant, h.mask, np.zeros(NUM_BAPS, dtype=np.int64), h.pts_field)
-            coder = _BitDecoder(state.ctx, h.payload)
-            q = np.array(_code_intra(coder, [0] * state.ids.size), dtype=np.int64)
-            if np.any(np.abs(q) > state.limit):
-                raise BitstreamError("decoded value out of range")
-            state.q1 = q
-            state.q2 = q.copy()
-            state.q3 = q.copy()
+            state = _State(h.quant, h.mask, np.zeros(NUM_BAPS, dtype=np.int64), h.pts_field,
+                           h.lever)
+        coder = _BitDecoder(state.ctx, h.payload)
+        steps = _steps(state.quant, state.lever)[state.ids]
+        for k in range(h.frames):
+            if k == 0 and h.is_intra:
+                q = np.array(_code_intra(coder, [0] * state.ids.size), dtype=np.int64)
+                if np.any(np.abs(q) > state.limit):
+                    raise BitstreamError("decoded value out of range")
+                state.q1 = q
+                state.q2 = q.copy()
+                state.q3 = q.copy()
+                pts = h.pts_field
+                self._pts1, self._pts_step = pts, 0
+                self._state, self._mode = state, MODE_BAPCAST
+            else:
+                if k == 0:
+                    pts = self._next_pts(h.pts_field)
+                elif h.pts_step is None:
+                    pts = self._next_pts(h.pts_steps[k - 1])
+                else:
+                    pts = self._next_pts(h.pts_step - self._pts_step)
+                pred, cls, sign = state.predict(h.adaptive)
+                r = np.array(_code_inter(coder, cls, sign, [0] * state.ids.size), dtype=np.int64)
+                if np.any(np.abs(r) > 2 * state.limit):
+                    raise BitstreamError("decoded residual out of range")
+                q = pred + r
+                if np.any(np.abs(q) > state.limit):
+                    raise BitstreamError("decoded value out of range")
+                state.update(q, pred)
+            values = np.zeros(NUM_BAPS, dtype=np.int64)
+            values[state.ids] = q * steps
+            frames.append(BapFrame(values.astype(np.int32), state.mask, pts))
+        return frames
+
+    def _decode_mpeg4(self, h: PacketHeader) -> BapFrame:
+        state, values, mask = mpeg4.decode_plane(None if h.is_intra else self._state, h.payload,
+                                                 h.is_intra, h.quant)
+        if h.is_intra:
             pts = h.pts_field
-            self._state = state
+            self._pts1, self._pts_step = pts, 0
         else:
-            state = self._state
-            step = state.pts_step + h.pts_field
-            pts = state.pts1 + step
-            if not (_INT64_MIN <= pts <= _INT64_MAX and _INT64_MIN <= step <= _INT64_MAX
-                    and _INT64_MIN <= h.pts_field <= _INT64_MAX):
-                raise BitstreamError("timestamp out of range")
-            pred, cls, sign = state.predict(h.adaptive)
-            coder = _BitDecoder(state.ctx, h.payload)
-            r = np.array(_code_inter(coder, cls, sign, [0] * state.ids.size), dtype=np.int64)
-            if np.any(np.abs(r) > 2 * state.limit):
-                raise BitstreamError("decoded residual out of range")
-            q = pred + r
-            if np.any(np.abs(q) > state.limit):
-                raise BitstreamError("decoded value out of range")
-            state.update(q, pred)
-            state.pts_step = step
-            state.pts1 = pts
-        values = np.zeros(NUM_BAPS, dtype=np.int64)
-        values[state.ids] = q * _steps(state.quant)[state.ids]
-        return BapFrame(values.astype(np.int32), state.mask, pts)
+            pts = self._next_pts(h.pts_field)
+        self._state, self._mode = state, MODE_MPEG4
+        return BapFrame(values.astype(np.int32), mask, pts)

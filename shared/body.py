@@ -10,7 +10,9 @@ non-repeating structure for least squares matching, as clothing and skin give a 
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -35,13 +37,29 @@ def _c(centres: np.ndarray, joint: str) -> np.ndarray:
     return centres[JOINT_INDEX[joint]]
 
 
-def body_segments(centres: np.ndarray = DEFAULT_CENTRES) -> tuple[Segment, ...]:
+SEGMENT_NAMES = ("pelvis", "torso", "shoulders", "neck", "head",
+                 *(side + part for side in ("l_", "r_")
+                   for part in ("upper_arm", "forearm", "hand", "thigh", "shank", "foot")))
+"""The body's 17 segments in mesh order (one capsule and one atlas tile each)."""
+
+
+def body_segments(centres: np.ndarray = DEFAULT_CENTRES,
+                  girths: Mapping[str, float] | None = None) -> tuple[Segment, ...]:
     """The body's capsules for a skeleton with rest joint centres ``centres`` (J, 3).
 
-    End sites (head top, hand tips, toes) move with the joint they end, scaled by the skeleton's
-    size relative to the default body.
+    Segment lengths follow the centres. Girths (capsule radii) scale with the skeleton's size
+    relative to the default body, times ``girths[segment]`` where given (a multiplier per
+    segment name of :data:`SEGMENT_NAMES`, > 0; missing names keep 1). End sites (head top,
+    hand tips, toes) move with the joint they end, scaled by the skeleton's size.
     """
     centres = np.asarray(centres, dtype=float)
+    girths = dict(girths or {})
+    unknown = sorted(set(girths) - set(SEGMENT_NAMES))
+    if unknown:
+        raise ValueError(f"girths: unknown segment(s) {unknown}; known: {list(SEGMENT_NAMES)}")
+    for name, g in girths.items():
+        if not (isinstance(g, int | float | np.floating) and np.isfinite(g) and g > 0):
+            raise ValueError(f"girths[{name!r}] must be a finite number > 0, got {g!r}")
     scale = (np.linalg.norm(_c(centres, "skullbase") - _c(centres, "l_ankle")) /
              np.linalg.norm(_c(DEFAULT_CENTRES, "skullbase") - _c(DEFAULT_CENTRES, "l_ankle")))
 
@@ -82,6 +100,10 @@ def body_segments(centres: np.ndarray = DEFAULT_CENTRES) -> tuple[Segment, ...]:
         heel = np.array([ankle[0], 0.045 * s, ankle[2] - 0.05 * s])
         segs.append(Segment(side + "foot", side + "ankle", heel, toe, 0.042 * s, 0.03 * s,
                             None, None))
+    if girths:
+        segs = [Segment(g.name, g.joint, g.start, g.end, g.r_start * girths.get(g.name, 1.0),
+                        g.r_end * girths.get(g.name, 1.0), g.blend_start, g.blend_end)
+                for g in segs]
     return tuple(segs)
 
 
@@ -99,6 +121,26 @@ class BodyMesh:
     merge: np.ndarray
     segments: tuple[Segment, ...]
     centres: np.ndarray
+
+    @cached_property
+    def sparse_weights(self):
+        """``weights`` as a sparse (V, J) matrix (at most three joints per vertex): skinning
+        without BLAS, whose threads cost 30x when the cores are busy (measured)."""
+        from scipy import sparse
+
+        return sparse.csr_matrix(self.weights)
+
+    @cached_property
+    def normal_matrix(self):
+        """Sparse (V, F) matrix summing each face's normal into its (seam-merged) vertices:
+        ``normal_matrix @ face_normals`` are :func:`vertex_normals` before normalising."""
+        from scipy import sparse
+
+        idx = self.merge[self.faces]  # (F, 3) merged vertex of each corner
+        n_faces = len(self.faces)
+        summed = sparse.csr_matrix((np.ones(idx.size), (idx.ravel(), np.repeat(
+            np.arange(n_faces), 3))), shape=(len(self.vertices), n_faces))
+        return summed[self.merge]  # every vertex takes its merged twin's sum
 
 
 def _capsule(seg: Segment, n_around: int, n_along: int, n_cap: int):
@@ -167,10 +209,13 @@ _BLEND = 0.25  # fraction of a segment near each end that blends into the neighb
 
 
 def build_body(centres: np.ndarray = DEFAULT_CENTRES, *, n_around: int = 20, n_along: int = 10,
-               n_cap: int = 4) -> BodyMesh:
-    """The skinned body mesh for a skeleton with rest joint centres ``centres`` (J, 3)."""
+               n_cap: int = 4, girths: Mapping[str, float] | None = None) -> BodyMesh:
+    """The skinned body mesh for a skeleton with rest joint centres ``centres`` (J, 3) and
+    per-segment girth multipliers ``girths`` (see :func:`body_segments`). The topology (faces,
+    uv, vertex count) depends only on ``n_around``, ``n_along`` and ``n_cap``, so bodies of
+    different BDPs can share one vertex buffer."""
     centres = np.asarray(centres, dtype=float)
-    segs = body_segments(centres)
+    segs = body_segments(centres, girths)
     if len(segs) > ATLAS_TILES ** 2:
         raise ValueError("more segments than atlas tiles")
     vs, uvs, ws, fs, sid = [], [], [], [], []
@@ -219,8 +264,24 @@ def skin(body: BodyMesh, positions: np.ndarray, global_rotations: np.ndarray) ->
     """Linear blend skinning: posed vertices (V, 3) from FK ``positions`` (J, 3) and
     ``global_rotations`` (J, 3, 3) of a skeleton with the body's rest centres."""
     T = joint_transforms(positions, global_rotations, body.centres)  # (J, 3, 4)
-    blended = (body.weights @ T.reshape(len(T), 12)).reshape(-1, 3, 4)
+    blended = (body.sparse_weights @ T.reshape(len(T), 12)).reshape(-1, 3, 4)
     return np.einsum("vab,vb->va", blended[:, :, :3], body.vertices) + blended[:, :, 3]
+
+
+def body_normals(body: BodyMesh, vertices: np.ndarray) -> np.ndarray:
+    """:func:`vertex_normals` of the posed ``vertices`` (V, 3) of ``body`` through its cached
+    sparse :attr:`BodyMesh.normal_matrix` (about 10x faster than ``np.add.at``)."""
+    f = body.faces
+    p0 = vertices[f[:, 0]]
+    a = vertices[f[:, 1]] - p0
+    b = vertices[f[:, 2]] - p0
+    fn = np.empty_like(a)
+    fn[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    fn[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    fn[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    n = body.normal_matrix @ fn
+    norm = np.linalg.norm(n, axis=1, keepdims=True)
+    return n / np.maximum(norm, 1e-12)
 
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray, merge: np.ndarray | None = None

@@ -1,4 +1,4 @@
-"""The ``bapcast`` command line: demo, encode, decode, synth, calibrate, pick, track, fit,
+"""The ``bapcast`` command line: demo, encode, decode, router, synth, calibrate, pick, track, fit,
 export, rig, bench.
 
 The encoder and decoder packages are imported lazily inside their subcommands, so neither side
@@ -68,6 +68,8 @@ def _add_zenoh(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help="Zenoh endpoint to connect to (repeatable)")
     p.add_argument("--stream", help="stream name (key bapcast/<stream>/...), default studio")
+    p.add_argument("--connect-retries", type=int, metavar="N",
+                   help="attempts to reach the endpoints at start, 2 s each (default 5)")
 
 
 def _add_studio(p: argparse.ArgumentParser) -> None:
@@ -106,6 +108,20 @@ def _parser() -> argparse.ArgumentParser:
     _add_zenoh(p)
     p.add_argument("--quant", type=int, help="BAP quantiser 1..31 (default 2)")
     p.add_argument("--intra-period", type=int, help="frames between intra frames (default 25)")
+    p.add_argument("--mode", choices=("bapcast", "mpeg4"),
+                   help="BAP coding: the project's own (default) or the standard's predictive "
+                        "mode with its arithmetic coder")
+    p.add_argument("--frames-per-packet", type=int, metavar="N",
+                   help="frames per packet 1..64 (default 1): less overhead, N-1 frames more "
+                        "latency")
+    p.add_argument("--rate-kbps", type=float, metavar="KBPS",
+                   help="rate control: hold this bitrate over a sliding 1 s window")
+    p.add_argument("--target-error-mm", type=float, metavar="MM",
+                   help="rate control: the coarsest quantiser whose modelled error stays "
+                        "within this (mm)")
+    p.add_argument("--stream-id", type=int, metavar="ID",
+                   help="stream id 0..255 in every packet (default: random per start, so "
+                        "decoders recognise a restart)")
     p.add_argument("--views", nargs=3, metavar=("LEFT", "CENTRE", "RIGHT"),
                    help="three videos or image folders in rig order")
     p.add_argument("--rig", help="rig file of the three cameras (bapcast or Anipose TOML, "
@@ -132,6 +148,31 @@ def _parser() -> argparse.ArgumentParser:
     _add_zenoh(p)
     p.add_argument("--http", help="HTTP address HOST:PORT (default 127.0.0.1:8080)")
     p.add_argument("--jpeg-quality", type=int, help="JPEG quality 1..100 (default 85)")
+    p.add_argument("--token", help="HTTP bearer token every route but /health requires "
+                                   "(browsers: open /?token=TOKEN); default none")
+    p.add_argument("--rig", help="rig file whose cameras are the views (default: the studio's)")
+    p.add_argument("--view", help="first view: a rig camera name or 'orbit' (default: centre)")
+    p.add_argument("--record-seconds", type=float,
+                   help="seconds of video kept for /recording.mp4 (default 30)")
+    p.add_argument("--max-clients", type=int, help="most MJPEG viewers at once (default 16)")
+    p.add_argument("--conceal", choices=("extrapolate", "hold"),
+                   help="pose shown while frames cannot be decoded (default extrapolate)")
+    p.add_argument("--no-keyframe-requests", dest="keyframe_requests", action="store_const",
+                   const=False, help="never ask the encoder for an intra frame after a loss")
+    p.add_argument("--drop-rate", type=float, metavar="FRACTION",
+                   help="testing: drop this fraction of the packets received (0..1)")
+    p.add_argument("--drop-burst", type=int, metavar="N",
+                   help="testing: packets dropped per loss event (default 1)")
+    p.add_argument("--drop-seed", type=int, help="testing: seed of --drop-rate")
+
+    p = sub.add_parser("router", help="run a Zenoh router for fan-out between hosts",
+                       description="A Zenoh router (router mode, multicast scouting off) on "
+                                   "explicit endpoints: encoders and decoders --connect to it. "
+                                   "Ctrl-C or SIGTERM stops it.")
+    p.add_argument("--listen", action="append", metavar="ENDPOINT",
+                   help="endpoint to listen on (repeatable; default tcp/0.0.0.0:7447)")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="another router to connect to (repeatable)")
 
     p = sub.add_parser("synth", help="render a studio sequence to disk",
                        description="Render a studio sequence: one PNG folder per view, "
@@ -210,6 +251,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--bvh", help="motion to drive the studio (default: the bench's own)")
     p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
     p.add_argument("--quick", action="store_true", help="a smaller run (CI's smoke test)")
+    p.add_argument("--minutes", type=float,
+                   help="length of a soak (bench loss: default 10, --quick 0.5)")
+    p.add_argument("--plot-dir",
+                   help="bench rd: write its PNG plots here (default: beside --json, else "
+                        "./bench-rd/)")
     return ap
 
 
@@ -221,6 +267,10 @@ def _encoder_settings(args, table):
                                                "seed", "bvh", "cache_dir", "max_frames",
                                                "auto_keypoints", "mocap")}
     over["intra_period"] = getattr(args, "intra_period", None)
+    for k in ("mode", "frames_per_packet", "rate_kbps", "target_error_mm"):
+        over[k] = getattr(args, k, None)
+    over["stream_id"] = getattr(args, "stream_id", None)
+    over["connect_retries"] = getattr(args, "connect_retries", None)
     over["views"] = getattr(args, "views", None)
     s = build(EncoderSettings, table, over, source="[encoder]")
     if s.cache_dir is None:
@@ -245,7 +295,11 @@ def cmd_decode(args) -> int:
 
     table = load_toml(args.config).get("decoder", {})
     over = {k: getattr(args, k, None) for k in ("listen", "connect", "stream", "http",
-                                               "jpeg_quality")}
+                                               "jpeg_quality", "conceal", "keyframe_requests",
+                                               "drop_rate", "drop_burst", "drop_seed",
+                                               "connect_retries",
+                                               "token", "rig", "view", "record_seconds",
+                                               "max_clients")}
     s = build(DecoderSettings, table, over, source="[decoder]")
     if not s.listen and not s.connect:
         s.connect = ["tcp/127.0.0.1:7447"]
@@ -256,6 +310,19 @@ def cmd_decode(args) -> int:
 
     summary = run_decoder(s, stop, on_ready=ready)
     log.info("decoder stopped: %d frames rendered", summary["frames_rendered"])
+    return 0
+
+
+def cmd_router(args) -> int:
+    from shared.transport import run_router
+
+    listen = args.listen or ["tcp/0.0.0.0:7447"]
+    stop = _stop_on_signals()
+
+    def ready() -> None:
+        print(f"zenoh router listening on {', '.join(listen)}", flush=True)
+
+    run_router(listen, args.connect or [], stop, on_ready=ready)
     return 0
 
 
@@ -459,7 +526,8 @@ def cmd_demo(args) -> int:
     return 0 if all(p.returncode in (0, -signal.SIGINT) for p in procs) else 1
 
 
-COMMANDS = {"demo": cmd_demo, "encode": cmd_encode, "decode": cmd_decode, "synth": cmd_synth,
+COMMANDS = {"demo": cmd_demo, "encode": cmd_encode, "decode": cmd_decode, "router": cmd_router,
+            "synth": cmd_synth,
             "calibrate": cmd_calibrate, "rig": cmd_rig, "bench": cmd_bench, "track": cmd_track,
             "pick": cmd_pick, "fit": cmd_fit, "export": cmd_export}
 

@@ -8,6 +8,14 @@ Pixel convention: OpenCV puts pixel centres at integer coordinates, OpenGL's vie
 the principal point handed to pyrender is shifted by +0.5 px in x and y so that a world point
 is drawn at exactly ``camera.project(point)`` (pinhole part; distortion is not rendered).
 Textured planes (:meth:`Renderer.set_plane`, e.g. a calibration board) can be added and moved.
+
+The decoder's fast path (:meth:`Renderer.update_body`, :meth:`Renderer.render_layers`,
+:func:`composite`): the body's vertex buffer is overwritten in place (``glBufferSubData``; no new
+mesh, VAO or node per frame), and the static background (floor, wall) is rendered once per
+camera and cached with its depth, so a frame renders only the body (with its
+depth) and is composited over the cached background by depth. The lights are directional,
+there are no shadows and OSMesa renders without multisampling, so the composite is the
+one-pass render pixel for pixel (ties of equal depth aside).
 """
 
 from __future__ import annotations
@@ -76,12 +84,17 @@ class Renderer:
         self.width, self.height = int(width), int(height)
         self._znear, self._zfar = znear, zfar
         self._renderer = pr.OffscreenRenderer(self.width, self.height)
+        _stable_program_cache(self._renderer._renderer._program_cache)
         self.scene = pr.Scene(ambient_light=np.full(3, ambient), bg_color=np.zeros(4))
         self._body_material = pr.MetallicRoughnessMaterial(
             baseColorTexture=pr.Texture(source=_rgb(body_texture), source_channels="RGB",
                                         sampler=pr.Sampler(wrapS=33071, wrapT=33071)),
             metallicFactor=0.0, roughnessFactor=1.0)
         self._body_node = None
+        self._body_prim = None
+        self._body_upload: np.ndarray | None = None  # (V, 8) float32: position, normal, uv
+        self._background_nodes: list = []
+        self._background_cache: tuple[bytes, np.ndarray, np.ndarray] | None = None
         self._planes: dict[str, object] = {}
         if background_textures is not None:
             self._add_background(*background_textures)
@@ -92,6 +105,9 @@ class Renderer:
         fill = np.eye(4)
         fill[:3, :3] = _rot_towards(np.array([-0.5, -0.3, -0.8]))
         self.scene.add(pr.DirectionalLight(color=np.ones(3), intensity=light * 0.35), pose=fill)
+        # (unit direction towards the light, intensity) per light, for vertex_shade().
+        self._lights = [(key[:3, 2].copy(), light), (fill[:3, 2].copy(), light * 0.35)]
+        self._ambient = float(ambient)
         self._cam_node = self.scene.add(pr.IntrinsicsCamera(500, 500, width / 2, height / 2,
                                                             znear, zfar))
 
@@ -108,15 +124,33 @@ class Renderer:
             mat = pr.MetallicRoughnessMaterial(
                 baseColorTexture=pr.Texture(source=_rgb(tex), source_channels="RGB"),
                 metallicFactor=0.0, roughnessFactor=1.0)
-            self.scene.add(pr.Mesh.from_trimesh(mesh, material=mat, smooth=False))
+            self._background_nodes.append(
+                self.scene.add(pr.Mesh.from_trimesh(mesh, material=mat, smooth=False)))
+
+    def vertex_shade(self, normals: np.ndarray) -> np.ndarray:
+        """Per-vertex colour multipliers (V, 4) float32 that light the body like the scene's
+        lights do (Lambert term of the diffuse BRDF plus ambient, gamma 2.2), for a body
+        rendered unlit (``flat``): Gouraud shading computed on the CPU, about 3x cheaper on
+        llvmpipe than the per-pixel PBR shader. ``normals`` (V, 3) are unit vertex normals."""
+        normals = np.asarray(normals, dtype=np.float32)
+        s = np.full(len(normals), self._ambient, np.float32)
+        for towards, intensity in self._lights:
+            tx, ty, tz = (np.float32(c) for c in towards)  # no BLAS: its threads cost here
+            lambert = normals[:, 0] * tx + normals[:, 1] * ty + normals[:, 2] * tz
+            s += np.float32(intensity * 0.96 / np.pi) * np.maximum(lambert, 0)
+        out = np.ones((len(normals), 4), np.float32)
+        out[:, :3] = (s ** np.float32(1 / 2.2))[:, None]
+        return out
 
     def set_body(self, vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray,
-                 normals: np.ndarray) -> None:
-        """Replace the body by a posed mesh (one node, re-uploaded on the next render)."""
+                 normals: np.ndarray, colors: np.ndarray | None = None) -> None:
+        """Replace the body by a posed mesh (one node, re-uploaded on the next render);
+        ``colors`` (V, 4) multiply the texture (see :meth:`vertex_shade`)."""
         pr = self._pr
         prim = pr.Primitive(positions=np.asarray(vertices, dtype=np.float32),
                             normals=np.asarray(normals, dtype=np.float32),
                             texcoord_0=np.asarray(uv, dtype=np.float32),
+                            color_0=None if colors is None else np.asarray(colors, np.float32),
                             indices=np.asarray(faces, dtype=np.uint32),
                             material=self._body_material)
         mesh = pr.Mesh([prim])
@@ -124,6 +158,106 @@ class Renderer:
             self._body_node = self.scene.add(mesh)
         else:
             self._body_node.mesh = mesh  # the old mesh's buffers are freed on the next render
+        self._body_prim = prim
+        self._body_upload = None
+
+    def set_body_texture(self, texture: np.ndarray) -> None:
+        """Replace the body's texture atlas (H, W) or (H, W, 3) uint8 (e.g. one a BDP carries).
+
+        Takes effect on the next :meth:`set_body` / :meth:`update_body`: the material is shared
+        by every later body mesh.
+        """
+        pr = self._pr
+        self._body_material = pr.MetallicRoughnessMaterial(
+            baseColorTexture=pr.Texture(source=_rgb(texture), source_channels="RGB",
+                                        sampler=pr.Sampler(wrapS=33071, wrapT=33071)),
+            metallicFactor=0.0, roughnessFactor=1.0)
+        prim = self._body_prim
+        if prim is not None:
+            self.set_body(prim.positions, prim.indices, prim.texcoord_0, prim.normals,
+                          prim.color_0)
+
+    def update_body(self, vertices: np.ndarray, normals: np.ndarray,
+                    colors: np.ndarray | None = None) -> None:
+        """Move the body's vertices (V, 3), normals (V, 3) and, when :meth:`set_body` had them,
+        colours (V, 4) in place: same faces and uv as the last :meth:`set_body`, written into
+        its vertex buffer (``glBufferSubData``) on this thread, which must be the one that
+        renders. Before the first render (no buffer yet) the primitive's arrays are replaced."""
+        prim = self._body_prim
+        if prim is None:
+            raise RuntimeError("update_body before set_body")
+        vertices = np.asarray(vertices, dtype=np.float32)
+        normals = np.asarray(normals, dtype=np.float32)
+        n = len(prim.positions)
+        if vertices.shape != (n, 3) or normals.shape != (n, 3):
+            raise ValueError(f"vertices and normals must be ({n}, 3), got {vertices.shape} and "
+                             f"{normals.shape}")
+        has_colors = prim.color_0 is not None
+        if has_colors and colors is None:
+            raise ValueError("colors must be given: the body was set with colours")
+        if prim._vaid is None:  # not uploaded yet: pyrender uploads these on the next render
+            prim.positions = vertices
+            prim.normals = normals
+            if has_colors:
+                prim.color_0 = np.asarray(colors, np.float32)
+            return
+        from OpenGL import GL as gl
+
+        buf = self._body_upload
+        if buf is None:  # pyrender's interleaved layout: position, normal, uv[, colour]
+            buf = np.empty((n, 12 if has_colors else 8), np.float32)
+            buf[:, 6:8] = prim.texcoord_0
+            self._body_upload = buf
+        buf[:, :3] = vertices
+        buf[:, 3:6] = normals
+        if has_colors:
+            buf[:, 8:12] = colors
+        self._renderer._platform.make_current()
+        gl.glBindBuffer(gl.GL_ARRAY_BUFFER, prim._buffers[0])
+        gl.glBufferSubData(gl.GL_ARRAY_BUFFER, 0, buf.nbytes, buf)
+        gl.glBindBuffer(gl.GL_ARRAY_BUFFER, 0)
+
+    def render_layers(self, camera: Camera, *, flat_body: bool = False
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The body alone and the static background seen by ``camera``, for :func:`composite`;
+        ``flat_body`` draws the body unlit (its vertex colours light it, see
+        :meth:`vertex_shade`), the background is always lit.
+
+        Returns
+        -------
+        body : ndarray of shape (H, W, 3), uint8
+            The body over black.
+        body_depth : ndarray of shape (H, W), float32
+            The body's window depth in [0, 1] (1 where empty; not linear: only compared).
+        background : ndarray of shape (H, W, 3), uint8
+            Floor, wall and planes without the body: rendered once per camera and cached.
+        background_depth : ndarray of shape (H, W), float32
+            Its window depth (1 where empty).
+        """
+        key = _camera_key(camera)
+        body_mesh = None if self._body_node is None else self._body_node.mesh
+        cache = self._background_cache
+        if cache is None or cache[0] != key:
+            if body_mesh is not None:
+                body_mesh.is_visible = False
+            try:
+                self._set_camera(camera)
+                bg, bg_depth = self._draw(flat=False, depth=True)
+            finally:
+                if body_mesh is not None:
+                    body_mesh.is_visible = True
+            cache = self._background_cache = (key, bg, bg_depth)
+        others = [node.mesh for node in self._background_nodes]
+        others += [node.mesh for node in self._planes.values()]
+        for mesh in others:
+            mesh.is_visible = False
+        try:
+            self._set_camera(camera)
+            body, depth = self._draw(flat=flat_body, depth=True)
+        finally:
+            for mesh in others:
+                mesh.is_visible = True
+        return body, depth, cache[1], cache[2]
 
     def set_plane(self, key: str, texture: np.ndarray | None = None,
                   extent: tuple[float, float, float, float] | None = None,
@@ -180,6 +314,53 @@ class Renderer:
         """Colour (H, W, 3) uint8 and, if asked, depth (H, W) float32 (0 where empty) of the
         scene seen by ``camera``; ``flat`` renders unlit texture colours (no lights, no
         shading: textures come out exactly as given)."""
+        self._set_camera(camera)
+        colour, raw = self._draw(flat=flat, depth=depth)
+        if not depth:
+            return colour, None
+        z = np.zeros(raw.shape, np.float32)  # linear depth as pyrender gives it, 0 where empty
+        hit = raw < 1.0
+        ndc = 2.0 * raw[hit] - 1.0
+        zn, zf = self._znear, self._zfar
+        z[hit] = 2.0 * zn * zf / (zf + zn - ndc * (zf - zn))
+        return colour, z
+
+    def _draw(self, *, flat: bool, depth: bool) -> tuple[np.ndarray, np.ndarray | None]:
+        """Draw the scene (camera already set) and read colour (H, W, 3) uint8 and, if asked,
+        window depth (H, W) float32 in [0, 1] (1 where empty), both top row first.
+
+        pyrender's own read-back (``OffscreenRenderer.render`` on OSMesa) goes through
+        PyOpenGL's ``glReadPixels`` wrapper, which leaks its output buffers (about 1 MB per
+        640x480 frame, measured); this reads with the raw entry point into numpy arrays.
+        """
+        import ctypes
+
+        from OpenGL import GL as gl
+        from OpenGL.raw.GL.VERSION.GL_1_0 import glReadPixels as raw_read_pixels
+
+        pr = self._pr
+        off = self._renderer
+        off._platform.make_current()
+        inner = off._renderer
+        inner.viewport_width, inner.viewport_height = self.width, self.height
+        inner.point_size = off.point_size
+        inner.render(self.scene, pr.RenderFlags.FLAT if flat else pr.RenderFlags.NONE)
+        gl.glBindFramebuffer(gl.GL_READ_FRAMEBUFFER, 0)
+        gl.glReadBuffer(gl.GL_FRONT)
+        gl.glPixelStorei(gl.GL_PACK_ALIGNMENT, 1)
+        w, h = self.width, self.height
+        colour = np.empty((h, w, 3), np.uint8)
+        raw_read_pixels(0, 0, w, h, gl.GL_RGB, gl.GL_UNSIGNED_BYTE,
+                        colour.ctypes.data_as(ctypes.c_void_p))
+        raw = None
+        if depth:
+            raw = np.empty((h, w), np.float32)
+            raw_read_pixels(0, 0, w, h, gl.GL_DEPTH_COMPONENT, gl.GL_FLOAT,
+                            raw.ctypes.data_as(ctypes.c_void_p))
+            raw = raw[::-1]
+        return colour[::-1], raw
+
+    def _set_camera(self, camera: Camera) -> None:
         pr = self._pr
         w, h = camera.size
         if (w, h) != (self.width, self.height):
@@ -195,11 +376,9 @@ class Renderer:
         pose[:3, :3] = camera.R.T
         pose[:3, 3] = camera.centre
         self.scene.set_pose(self._cam_node, pose @ _CV_TO_GL)
-        flags = pr.RenderFlags.FLAT if flat else pr.RenderFlags.NONE
-        colour, z = self._renderer.render(self.scene, flags=flags)
-        return colour, (z if depth else None)
 
     def close(self) -> None:
+        self._background_cache = None
         if self._renderer is not None:
             self._renderer.delete()
             self._renderer = None
@@ -209,6 +388,67 @@ class Renderer:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _stable_program_cache(cache) -> None:
+    """Make pyrender's shader-program cache hit on OSMesa.
+
+    pyrender keys its cache by ``OpenGL.contextdata.getContext()``, which on OSMesa is a new
+    ``OSMesaContext_pointer`` per call that never compares equal to the last one: every draw of
+    every primitive compiled and linked a new program (about 2 ms and 1 MB, never freed, per
+    primitive per frame; measured). One renderer has one context, so this instance's programs
+    are keyed by shaders and defines alone.
+    """
+    original = cache.get_program
+    programs: dict = {}
+
+    def get_program(vertex_shader, fragment_shader, geometry_shader=None, defines=None):
+        key = (vertex_shader, fragment_shader, geometry_shader,
+               tuple(sorted((defines or {}).items())))
+        program = programs.get(key)
+        if program is None:
+            program = programs[key] = original(vertex_shader, fragment_shader,
+                                               geometry_shader, defines)
+        return program
+
+    cache.get_program = get_program
+
+
+def _camera_key(camera: Camera) -> bytes:
+    return b"".join(np.ascontiguousarray(a, dtype=np.float64).tobytes()
+                    for a in (camera.K, camera.R, camera.t)) + repr(camera.size).encode()
+
+
+def composite(body: np.ndarray, body_depth: np.ndarray, background: np.ndarray,
+              background_depth: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """The body layer over the background by depth: colour (H, W, 3) uint8.
+
+    A pixel shows the body where the body is drawn (``body_depth < 1``) and the background is
+    empty or farther; else the background. OSMesa renders without multisampling, so this is
+    the z-buffer test of a one-pass render, pixel for pixel. Only the body's bounding box is
+    tested, so the cost follows the body's size on screen.
+
+    Parameters
+    ----------
+    body, background : ndarray of shape (H, W, 3), uint8
+    body_depth, background_depth : ndarray of shape (H, W), float32
+        Window depths from :meth:`Renderer.render_layers`, 1 where empty.
+    out : ndarray of shape (H, W, 3), uint8, optional
+        Written and returned (a fresh array otherwise).
+    """
+    if out is None:
+        out = background.copy()
+    else:
+        np.copyto(out, background)
+    drawn = body_depth < 1.0
+    rows = np.flatnonzero(drawn.any(axis=1))
+    if rows.size == 0:
+        return out
+    cols = np.flatnonzero(drawn[rows[0]:rows[-1] + 1].any(axis=0))
+    box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
+    front = drawn[box] & (body_depth[box] <= background_depth[box])
+    out[box][front] = body[box][front]
+    return out
 
 
 def _rgb(tex: np.ndarray) -> np.ndarray:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import errno
+import io
 import socket
 import threading
 import time
@@ -368,15 +369,16 @@ def test_create_app_validates() -> None:
 
 def test_docs_and_viewer(client: httpx.Client) -> None:
     spec = client.get("/openapi.json").json()
-    assert {"/", "/video.mjpg", "/frame.jpg", "/stats", "/health"} <= set(spec["paths"])
+    assert {"/", "/video.mjpg", "/frame.jpg", "/recording.mp4", "/view", "/stats",
+            "/health"} <= set(spec["paths"])
     assert spec["info"]["title"] == "bapcast <test>"
     assert client.get("/docs").status_code == 200
     page = client.get("/")
     assert page.status_code == 200
     assert page.headers["content-type"].startswith("text/html")
     assert "<title>bapcast &lt;test&gt;</title>" in page.text  # title escaped
-    assert 'src="video.mjpg"' in page.text
-    assert 'fetch("stats"' in page.text
+    assert 'video.src = withToken("video.mjpg")' in page.text
+    assert 'fetch(withToken("stats")' in page.text
     # nothing downloaded from elsewhere: no absolute URLs in the page
     assert "http://" not in page.text and "https://" not in page.text and "//cdn" not in page.text
 
@@ -579,3 +581,181 @@ def test_serve_until_stop_event(hub: FrameHub) -> None:
         stop_event.set()
         runner.join(TIMEOUT)
     assert not runner.is_alive()
+
+
+# -- issue 7: token, recording, views, limits ----------------------------------------------------
+
+TOKEN = "s3cret-token"
+
+
+@pytest.fixture
+def views():
+    from decoder.view import ViewSelector, default_rig
+
+    return ViewSelector(default_rig(640, 480), 640, 480)
+
+
+@pytest.fixture
+def guarded(hub: FrameHub, views) -> Iterator[HttpServer]:
+    settings = HttpSettings(port=0, token=TOKEN, max_body_bytes=256)
+    http_server = HttpServer(create_app(hub, settings, views), settings)
+    http_server.start()
+    try:
+        yield http_server
+    finally:
+        http_server.stop()
+
+
+def test_token_required_everywhere_but_health(hub: FrameHub, guarded: HttpServer) -> None:
+    hub.publish(make_jpeg(1), frame_index=1, pts_us=0, capture_time=1234.5)
+    with httpx.Client(base_url=guarded.url, timeout=TIMEOUT) as c:
+        assert c.get("/health").json() == {"status": "ok"}
+        for path in ("/", "/stats", "/frame.jpg", "/view", "/openapi.json", "/docs",
+                     "/recording.mp4?seconds=1", "/video.mjpg"):
+            refused = c.get(path)
+            assert refused.status_code == 401, path
+            assert refused.headers["www-authenticate"].startswith("Bearer")
+        assert c.get("/stats", headers={"Authorization": "Bearer wrong-token"}).status_code == 401
+        assert c.get("/stats", params={"token": "wrong-token"}).status_code == 401
+        ok = c.get("/frame.jpg", headers={"Authorization": f"Bearer {TOKEN}"})
+        assert ok.status_code == 200 and ok.content == make_jpeg(1)
+        assert ok.headers["x-capture-time"] == "1234.500000"
+        assert c.get("/stats", params={"token": TOKEN}).json()["frames_published"] == 1
+        page = c.get("/", params={"token": TOKEN})
+        assert page.status_code == 200 and "withToken" in page.text
+        docs = c.get("/docs", params={"token": TOKEN})
+        assert docs.status_code == 200 and f"openapi.json?token={TOKEN}" in docs.text
+        spec = c.get("/openapi.json", params={"token": TOKEN}).json()
+        assert "/recording.mp4" in spec["paths"]
+
+
+def test_body_size_limit(guarded: HttpServer) -> None:
+    auth = {"Authorization": f"Bearer {TOKEN}"}
+    with httpx.Client(base_url=guarded.url, timeout=TIMEOUT, headers=auth) as c:
+        big = c.post("/view", content=b"{" + b" " * 300 + b"}",
+                     headers={"Content-Type": "application/json"})
+        assert big.status_code == 413
+        chunked = c.post("/view", content=iter([b'{"name": ', b" " * 300, b'"left"}']),
+                         headers={"Content-Type": "application/json"})
+        assert chunked.status_code == 413
+        small = c.post("/view", content=iter([b'{"name": ', b'"left"}']),
+                       headers={"Content-Type": "application/json"})
+        assert small.status_code == 200 and small.json()["current"]["name"] == "left"
+
+
+def test_view_routes(hub: FrameHub, views, guarded: HttpServer) -> None:
+    auth = {"Authorization": f"Bearer {TOKEN}"}
+    with httpx.Client(base_url=guarded.url, timeout=TIMEOUT, headers=auth) as c:
+        got = c.get("/view").json()
+        assert [v["name"] for v in got["views"]] == ["left", "centre", "right", "orbit"]
+        assert got["current"]["name"] == "centre"
+        r = c.post("/view", json={"name": "orbit", "azimuth_deg": 90, "elevation_deg": 20,
+                                  "distance_m": 5})
+        assert r.status_code == 200
+        assert views.current.name == "orbit" and views.current.azimuth_deg == 90.0
+        assert_allclose(views.camera().centre, [5 * np.cos(np.radians(20)), 0.9
+                                                + 5 * np.sin(np.radians(20)), 0], atol=1e-9)
+        assert c.get("/stats").json()["view"] == "orbit"
+        for bad in ({"name": "top"}, {"name": "orbit", "elevation_deg": 95},
+                    {"name": "left", "zoom": 2}, {"azimuth_deg": 3}):
+            refused = c.post("/view", json=bad)
+            assert refused.status_code == 422, bad
+        assert views.current.name == "orbit"  # unchanged by the refused requests
+
+
+def test_view_404_without_selector(client: httpx.Client) -> None:
+    assert client.get("/view").status_code == 404
+
+
+def test_recording_mp4_known_frames() -> None:
+    import av
+
+    clock = FakeClock(100.0)
+    hub = FrameHub(record_seconds=4.0, clock=clock)
+    settings = HttpSettings(port=0)
+    levels = []
+    for i in range(150):  # 6 s at 25 frames/s of flat grey frames, level i
+        clock.t = 100.0 + i * 0.04
+        level = (i * 7) % 200 + 20
+        levels.append(level)
+        _, buf = cv2.imencode(".jpg", np.full((96, 128, 3), level, np.uint8))
+        hub.publish(buf.tobytes(), frame_index=i, pts_us=i * 40_000)
+    info = hub.recording_info()
+    assert info["frames"] == 101  # 4 s at 25 frames/s, both ends
+    assert_allclose(info["span_s"], 4.0, atol=1e-6)
+    with HttpServer(create_app(hub, settings), settings) as server, \
+            httpx.Client(base_url=server.url, timeout=TIMEOUT * 4) as c:
+        r = c.get("/recording.mp4", params={"seconds": 2})
+        assert r.status_code == 200 and r.headers["content-type"] == "video/mp4"
+        assert r.headers["x-frames"] == "51"  # frames within 2 s of the clock, both ends
+        with av.open(io.BytesIO(r.content)) as container:
+            stream = container.streams.video[0]
+            assert stream.codec_context.name == "h264"
+            assert (stream.width, stream.height) == (128, 96)
+            frames = [f.to_ndarray(format="gray") for f in container.decode(video=0)]
+            assert_allclose(float(stream.duration * stream.time_base), 2.04, atol=0.05)
+        assert len(frames) == 51
+        assert_allclose([f.mean() for f in frames], levels[-51:], atol=3.0)
+        too_long = c.get("/recording.mp4", params={"seconds": 5})
+        assert too_long.status_code == 422 and "at most 4" in too_long.json()["detail"]
+        assert c.get("/recording.mp4", params={"seconds": 0}).status_code == 422
+
+
+def test_recording_503_when_empty(client: httpx.Client) -> None:
+    r = client.get("/recording.mp4", params={"seconds": 1})
+    assert r.status_code == 503 and r.json() == {"detail": "nothing recorded yet"}
+
+
+def test_hub_ring_is_bounded_by_bytes_and_time() -> None:
+    clock = FakeClock(0.0)
+    jpeg = make_jpeg(0)
+    hub = FrameHub(record_seconds=10.0, record_bytes=10 * len(jpeg), clock=clock)
+    for i in range(50):
+        clock.t = i * 0.04
+        hub.publish(jpeg, frame_index=i, pts_us=0)
+    info = hub.recording_info()
+    assert info["frames"] == 10 and info["bytes"] == 10 * len(jpeg)  # the byte budget
+    assert [f.frame_index for f in hub.recent(100)] == list(range(40, 50))
+    clock.t = 100.0
+    hub.publish(jpeg, frame_index=50, pts_us=0)
+    assert [f.frame_index for f in hub.recent(5)] == [50]  # the old ones aged out
+    off = FrameHub(record_seconds=0)
+    off.publish(jpeg, frame_index=0, pts_us=0)
+    assert off.recording_info()["frames"] == 0
+    with pytest.raises(ValueError, match="record_seconds"):
+        FrameHub(record_seconds=-1)
+    with pytest.raises(ValueError, match="seconds"):
+        hub.recent(0)
+
+
+def test_slow_viewer_gets_latest_not_backlog(hub: FrameHub, server: HttpServer) -> None:
+    """A viewer that stops reading gets newer frames when it resumes, not a queue of old ones."""
+    big = [make_jpeg(i, shape=(240, 320)) for i in range(4)]
+    with socket.create_connection(("127.0.0.1", server.port), timeout=TIMEOUT) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+        sock.sendall(b"GET /video.mjpg HTTP/1.1\r\nHost: x\r\n\r\n")
+        hub.publish(big[0], frame_index=0, pts_us=0)
+        assert wait_until(lambda: hub.stats.snapshot()["frames_published"] == 1)
+        for i in range(1, 400):  # the viewer reads nothing meanwhile
+            hub.publish(big[i % 4], frame_index=i, pts_us=0)
+        hub.publish(make_jpeg(99), frame_index=1000, pts_us=0)
+        data = b""
+        deadline = time.monotonic() + TIMEOUT
+        while b"X-Frame-Index: 1000" not in data and time.monotonic() < deadline:
+            data += sock.recv(65536)
+    indices = [int(line.split(b":")[1]) for line in data.split(b"\r\n")
+               if line.startswith(b"X-Frame-Index")]
+    assert indices[-1] == 1000
+    assert len(indices) < 20  # of 401 frames published: the rest were dropped, not queued
+
+
+def test_settings_validate_issue7() -> None:
+    with pytest.raises(ValueError, match="token"):
+        HttpSettings(token="short")
+    with pytest.raises(ValueError, match="token"):
+        HttpSettings(token="has spaces in it")
+    with pytest.raises(ValueError, match="max_connections"):
+        HttpSettings(max_clients=16, max_connections=16)
+    with pytest.raises(ValueError, match="max_body_bytes"):
+        HttpSettings(max_body_bytes=0)
+    assert HttpSettings().host == "127.0.0.1"  # loopback by default

@@ -64,7 +64,8 @@ def test_encode_mocap_sends_the_clip_over_zenoh():
     k = round(last.pts * 25.0 / 1e6)
     mask = pipe.mask
     # The decoded values equal the clip's BAPs up to the quantiser (closed-loop coding).
-    expected = dequantise(quantise(pipe.values[k], 2), 2)
+    # The encoder codes with the own mode's lever steps (its default).
+    expected = dequantise(quantise(pipe.values[k], 2, lever=True), 2, lever=True)
     assert np.array_equal(last.mask, mask)
-    assert np.abs(last.values[mask].astype(int) - expected[mask]).max() <= 2 * quantiser_steps(
-        2)[mask].max()
+    err = np.abs(last.values[mask].astype(int) - expected[mask])
+    assert np.all(err <= quantiser_steps(2, lever=True)[mask])

@@ -150,7 +150,7 @@ def test_round_trip_within_half_step(quant, prediction):
     packets = encode_all(encoder, values, mask)
     assert [p.is_keyframe for p in packets] == [i % 25 == 0 for i in range(100)]
     assert [p.seq for p in packets] == list(range(100))
-    steps = quantiser_steps(quant)
+    steps = quantiser_steps(quant, lever=True)  # the encoder's default step table
     for i, packet in enumerate(packets):
         (frame,) = decoder.decode(packet.data)
         assert frame.pts == i * FRAME_US == packet.pts
@@ -177,7 +177,7 @@ def test_encode_int_frames_matches_encode_values():
         assert pa == pb
         (out,) = decoder.decode(pa)  # a BapPacket is accepted as well as bytes
         assert_allclose(out.values[mask], frame.values[mask], rtol=0,
-                        atol=float(quantiser_steps(3)[mask].max()) / 2)
+                        atol=float(quantiser_steps(3, lever=True)[mask].max()) / 2)
     assert a.encode(None) == [] and decoder.decode(None) == []
 
 
@@ -213,7 +213,7 @@ def test_header_layout_known_answer():
     assert intra.data[2] == 7
     assert intra.data[3:5] == b"\x00\x00" and steady.data[3:5] == b"\x00\x02"
     assert intra.data[5:7] == bytes([0xD0, 0x0F])  # zigzag varint of 1000
-    assert intra.data[7] == 2  # quantiser
+    assert intra.data[7] == 2 | 0x20  # quantiser 2, lever steps
     assert inter.data[1] == 0x01 | 0x20
     assert int.from_bytes(intra.data[-2:], "big") == binascii.crc_hqx(intra.data[:-2], 0xFFFF)
     assert steady.data[5] == 0  # the pts step did not change
@@ -299,7 +299,7 @@ def test_mask_change_forces_intra():
     mask_a = body_mask()
     mask_b = body_mask(BODY_IDS[:30])
     encoder, decoder = BapEncoder(quant=2, intra_period=100), BapDecoder()
-    steps = quantiser_steps(2)
+    steps = quantiser_steps(2, lever=True)
     for i, v in enumerate(values):
         mask = mask_a if i < 10 or i >= 20 else mask_b
         (packet,) = encoder.encode_values(v, mask, i * FRAME_US)
@@ -400,3 +400,177 @@ def test_smooth_walk_costs_far_less_than_raw():
     previous = encode_all(BapEncoder(quant=2, intra_period=25, prediction="previous"), values,
                           mask)
     assert sum(len(p) for p in packets) < sum(len(p) for p in previous)
+
+
+# --- lever steps -----------------------------------------------------------------------------
+
+def test_lever_steps_known_answers():
+    lever = quantiser_steps(1, lever=True)
+    # SCALE[1] * 128 * 250 mm / lever, rounded: hip flexion 279 mm, knee 137, wrist 40 (floor),
+    # root translation 1000; a finger BAP keeps its BQP (512).
+    assert lever[4 - 1] == (32000 + 139) // 279 == 115
+    assert lever[10 - 1] == 234 and lever[42 - 1] == 800 and lever[183 - 1] == 32
+    assert lever[123 - 1] == 512
+    assert quantiser_steps(8, lever=True)[4 - 1] == (14 * 32000 + 139) // 279
+    assert np.all(quantiser_steps(0, lever=True) == 1)
+    (p,) = BapEncoder(quant=3, steps="standard").encode_values(np.zeros(NUM_BAPS), body_mask(), 0)
+    assert p.data[6] == 3 and not parse_header(p.data).lever  # pts 0: a one-byte varint
+    (p,) = BapEncoder(quant=3).encode_values(np.zeros(NUM_BAPS), body_mask(), 0)
+    assert p.data[6] == 3 | 0x20 and parse_header(p.data).lever
+
+
+# --- several frames per packet ---------------------------------------------------------------
+
+def encode_stream(encoder: BapEncoder, values: np.ndarray, mask: np.ndarray, pts=None):
+    packets = []
+    for i, v in enumerate(values):
+        packets += encoder.encode_values(v, mask, i * FRAME_US if pts is None else pts[i])
+    return packets + encoder.flush()
+
+
+def test_frames_per_packet_round_trip_matches_one_frame_packets():
+    values = smooth_trajectories(60, seed=21, noise=20.0)
+    mask = body_mask()
+    one, many = BapEncoder(quant=3), BapEncoder(quant=3, frames_per_packet=8)
+    d1, d8 = BapDecoder(), BapDecoder()
+    ref = [f for p in encode_stream(one, values, mask) for f in d1.decode(p)]
+    packets = encode_stream(many, values, mask)
+    # intra every 25 frames: 0-7, 8-15, 16-23, 24 (cut: 25 is intra), 25-32, ..., 50-57, 58-59
+    counts = [parse_header(p.data).frames for p in packets]
+    assert counts == [8, 8, 8, 1, 8, 8, 8, 1, 8, 2]
+    assert [p.is_keyframe for p in packets] == [c in (0, 4, 8) for c in range(10)]
+    got = [f for p in packets for f in d8.decode(p)]
+    assert got == ref
+    assert d8.frames_decoded == 60
+    header = parse_header(packets[1].data)
+    assert packets[1].data[1] & 0x40 and not packets[1].data[1] & 0x80
+    assert header.pts_step is None and header.pts_steps == (0,) * 7  # steady: nothing sent
+    assert packets[1].data[6] == 8  # frame count after the one-byte timestamp field
+    intra = parse_header(packets[0].data)  # an intra packet sends the step (joiners need it)
+    assert intra.pts_step == FRAME_US
+    # pts 0 (1 byte), count 8, step: zigzag varint of 40000, then the quantiser
+    assert packets[0].data[6:11] == bytes([8, 0x80, 0xF1, 0x04, 3 | 0x20])
+    assert sum(map(len, packets)) < sum(map(len, encode_stream(BapEncoder(quant=3), values,
+                                                                mask)))
+    assert many.header_bytes_sent < one.header_bytes_sent
+
+
+def test_frames_per_packet_irregular_timing_and_loss():
+    values = smooth_trajectories(20, seed=22)
+    mask = body_mask()
+    pts = np.cumsum([0] + [40000 + (i % 3) * 100 for i in range(19)])
+    packets = encode_stream(BapEncoder(quant=2, frames_per_packet=5, intra_period=10), values,
+                            mask, pts)
+    assert [parse_header(p.data).frames for p in packets] == [5, 5, 5, 5]
+    assert packets[0].data[1] & 0x80  # irregular timing: one varint per further frame
+    dec = BapDecoder()
+    frames = [f for p in packets for f in dec.decode(p)]
+    assert [f.pts for f in frames] == pts.tolist()
+    lossy = BapDecoder()
+    out = [f for k, p in enumerate(packets) if k != 0 for f in lossy.decode(p)]
+    assert [f.pts for f in out] == pts[10:].tolist()  # packet 1 dropped until the intra
+    assert lossy.frames_dropped == 5
+
+
+def test_one_decoder_follows_both_modes():
+    values = smooth_trajectories(30, seed=23)
+    mask = body_mask()
+    dec = BapDecoder()
+    for mode in ("mpeg4", "bapcast", "mpeg4"):
+        enc = BapEncoder(mode=mode, quant=5)
+        for i, v in enumerate(values[:10]):
+            (p,) = enc.encode_values(v, mask, i * FRAME_US)
+            (f,) = dec.decode(p)
+            assert_array_equal(f.values, enc.reconstructed)
+
+
+def test_mode_arguments_and_flags_validated():
+    with pytest.raises(ValueError, match="mode"):
+        BapEncoder(mode="h264")
+    with pytest.raises(ValueError, match="frames_per_packet"):
+        BapEncoder(frames_per_packet=0)
+    with pytest.raises(ValueError, match="frames_per_packet"):
+        BapEncoder(frames_per_packet=65)
+    with pytest.raises(ValueError, match="frames_per_packet"):
+        BapEncoder(mode="mpeg4", frames_per_packet=2)
+    with pytest.raises(ValueError, match="steps"):
+        BapEncoder(steps="coarse")
+    (p,) = BapEncoder(mode="mpeg4").encode_values(np.zeros(NUM_BAPS), body_mask(), 0)
+    for flags, what in ((0x08 | 0x20, "bapcast-only"), (0x01 | 0x80, "irregular"),
+                        (0x02, "unknown coding mode")):
+        data = bytearray(p.data)
+        data[1] = flags
+        with pytest.raises(BitstreamError, match=what):
+            parse_header(refix_crc(bytes(data)))
+    assert BapEncoder(frames_per_packet=2).encode_values(np.zeros(NUM_BAPS), body_mask(), 0) == []
+    data = bytearray(refix_crc(b"\xb1\x41\x00\x00\x00\x00\x01" + b"\0\0"))
+    with pytest.raises(BitstreamError, match="frame count"):
+        parse_header(bytes(data))
+
+
+# --- rate control ----------------------------------------------------------------------------
+
+def test_rate_controller_known_answers():
+    from protocol.ratecontrol import RateController
+
+    with pytest.raises(ValueError, match="target"):
+        RateController()
+    with pytest.raises(ValueError, match="target_kbps"):
+        RateController(target_kbps=-1)
+    # Error target: 0.365 mm per SCALE unit; SCALE[7] = 11 -> 4.0 mm, SCALE[8] = 14 -> 5.1 mm.
+    assert RateController(target_error_mm=5.0).next_quant(2) == 7
+    assert RateController(target_error_mm=5.0, steps="standard").next_quant(2) == 7
+    assert RateController(target_error_mm=0.1).next_quant(9) == 1
+    # Rate target: measured 2x the target -> step x 2**2 = 56 ~ SCALE[19] = 57, limited to +4.
+    rc = RateController(target_kbps=2.0, fps=25)
+    for _ in range(25):
+        rc.record(160, 1)  # 160 bits a frame at 25 fps: 4 kbit/s
+    assert rc.rate_kbps == pytest.approx(4.0)
+    assert rc.next_quant(8) == 12
+    assert RateController(target_kbps=4.1, fps=25).next_quant(8) == 8  # no packet yet
+    rc = RateController(target_kbps=4.1, fps=25)
+    rc.record(160 * 25, 25)
+    assert rc.next_quant(8) == 8  # within the 5 % dead band
+    rc.record(8000, 25)  # the window keeps the last second only
+    assert rc.rate_kbps == pytest.approx(8.0)
+
+
+def test_encoder_holds_target_rate():
+    values = smooth_trajectories(300, seed=24, noise=40.0)
+    mask = body_mask()
+    enc = BapEncoder(quant=2, rate_kbps=4.0)  # quant 2 gives 5.3 kbit/s here
+    sizes = [len(p) for i, v in enumerate(values) for p in enc.encode_values(v, mask,
+                                                                            i * FRAME_US)]
+    late = sum(sizes[150:]) * 8 * FPS / 150 / 1000
+    assert 4.0 * 0.85 <= late <= 4.0 * 1.15, late
+    assert enc.rate_control.decisions[0] != 2  # moved away from the first quantiser
+
+
+# --- the bapcast binary arithmetic coder, worked by hand ----------------------------------------
+
+def test_binary_coder_hand_worked_sequence():
+    from protocol.codec import _BitDecoder, _BitEncoder, _Contexts
+
+    # Two bypass bins (P(1) = 1/2), 1 then 0, on 32-bit registers low = 0, high = 2**32 - 1.
+    # Bin 1: split = 2**32 * 32768 >> 16 = 2**31; a one takes the lower part: high = 2**31 - 1
+    #   < 2**31: emit 0, double: low 0, high 2**32 - 1.                         bits: 0
+    # Bin 0: the upper part: low = 2**31 >= 2**31: emit 1, low 0, high 2**31 - 1, double:
+    #   low 0, high 2**32 - 1.                                                  bits: 01
+    # Finish: one pending bit; low = 0 < 2**30: emit 0 and the pending 1.       bits: 0101
+    # Padded with zeros to 0101 0000 = 0x50 (trailing zero bytes are dropped: none here).
+    enc = _BitEncoder(_Contexts(4))
+    enc.bypass(1)
+    enc.bypass(0)
+    assert enc.finish() == b"\x50"
+    # Decoder: value = 0x50000000 < low + split = 2**31: a one; doubled, 0xA0000000 >= 2**31:
+    # a zero.
+    dec = _BitDecoder(_Contexts(4), b"\x50")
+    assert dec.value == 0x50000000
+    assert [dec.bypass(), dec.bypass()] == [1, 0]
+    # An adaptive context moves P(1) from 1/2 by 1/2 of the distance after its first one
+    # (shift 1), then by 1/4 (shift 2): 32768 -> 49152 -> 53248.
+    ctx = _Contexts(1)
+    ctx.update(0, 1)
+    assert ctx.p[0] == 49152
+    ctx.update(0, 1)
+    assert ctx.p[0] == 53248

@@ -1,0 +1,121 @@
+"""Bad input to `bapcast track` and `bapcast encode`: a one-line error naming the problem, a
+non-zero exit status, and no output file half-written."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import pytest
+
+from shared.cli import main
+
+
+@pytest.fixture(scope="module")
+def views(tmp_path_factory) -> Path:
+    """Three views of three studio frames on disk, with their rig and key-point files."""
+    out = tmp_path_factory.mktemp("views")
+    assert main(["-q", "synth", str(out / "seq"), "--frames", "3"]) == 0
+    return out / "seq"
+
+
+def _copy(views: Path, tmp_path: Path) -> Path:
+    dst = tmp_path / "seq"
+    shutil.copytree(views, dst)
+    return dst
+
+
+def _track(seq: Path, tmp_path: Path, *extra: str, views=None) -> list[str]:
+    v = views or [str(seq / n) for n in ("left", "centre", "right")]
+    return ["-q", "track", "--out", str(tmp_path / "out" / "traj"), "--views", *v,
+            "--rig", str(seq / "rig.toml"), "--keypoints", str(seq / "keypoints.json"), *extra]
+
+
+def _fails(argv: list[str], capsys, pattern: str, tmp_path: Path) -> None:
+    import re
+
+    code = main(argv)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code != 0
+    assert err, "no error message"
+    assert len(err) == 1, err  # one line
+    assert re.search(pattern, err[-1]), err[-1]
+    written = list((tmp_path / "out").glob("*")) if (tmp_path / "out").exists() else []
+    assert written == [], f"half-written output: {written}"
+
+
+def test_missing_video(views, tmp_path, capsys):
+    argv = _track(views, tmp_path, views=[str(tmp_path / "nope.mp4"), str(views / "centre"),
+                                          str(views / "right")])
+    _fails(argv, capsys, r"nope\.mp4: no such video or image folder", tmp_path)
+
+
+def test_unreadable_video(views, tmp_path, capsys):
+    junk = tmp_path / "junk.mp4"
+    junk.write_bytes(b"this is not a video" * 100)
+    argv = _track(views, tmp_path, views=[str(junk), str(views / "centre"),
+                                          str(views / "right")])
+    _fails(argv, capsys, r"junk\.mp4: unreadable video", tmp_path)
+
+
+def test_views_of_different_lengths(views, tmp_path, capsys):
+    seq = _copy(views, tmp_path)
+    (seq / "right" / "000002.png").unlink()
+    _fails(_track(seq, tmp_path), capsys, r"views of different lengths", tmp_path)
+
+
+def test_views_of_different_frame_sizes(views, tmp_path, capsys):
+    seq = _copy(views, tmp_path)
+    for f in (seq / "left").glob("*.png"):
+        img = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+        cv2.imwrite(str(f), cv2.resize(img, (320, 240)))
+    _fails(_track(seq, tmp_path), capsys, r"left: frames are 320x240 but rig camera 'left'",
+           tmp_path)
+
+
+def test_rig_that_does_not_match_the_videos(views, tmp_path, capsys):
+    seq = _copy(views, tmp_path)
+    rig = (seq / "rig.toml").read_text()
+    (seq / "rig.toml").write_text(rig.replace("640,\n    480,", "1280,\n    720,", 1))
+    _fails(_track(seq, tmp_path), capsys, r"frames are 640x480 but rig camera 'left' is 1280x720",
+           tmp_path)
+
+
+def test_keypoint_outside_the_image(views, tmp_path, capsys):
+    seq = _copy(views, tmp_path)
+    doc = json.loads((seq / "keypoints.json").read_text())
+    doc["points"][3]["x"] = 900.0
+    (seq / "keypoints.json").write_text(json.dumps(doc))
+    _fails(_track(seq, tmp_path), capsys, r"keypoints\.json: point 3 .* lies outside the "
+           r"640x480 image", tmp_path)
+
+
+def test_invalid_config_value(views, tmp_path, capsys):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text('[encoder]\nquant = "high"\n')
+    _fails(_track(views, tmp_path, "--config", str(cfg)), capsys,
+           r"quant must be an integer, got 'high'", tmp_path)
+    cfg.write_text("[encoder]\nquant = 99\n")
+    _fails(["-q", "encode", "--config", str(cfg), "--max-frames", "1"], capsys,
+           r"quant must be 0..31, got 99", tmp_path)
+
+
+def test_unknown_config_option(tmp_path, capsys):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text("[encoder]\nqant = 3\n")
+    _fails(["-q", "encode", "--config", str(cfg), "--max-frames", "1"], capsys,
+           r"unknown option\(s\) \['qant'\]", tmp_path)
+
+
+def test_port_in_use(tmp_path, capsys):
+    from shared.net import listen_socket
+
+    sock = listen_socket("127.0.0.1", 0)
+    try:
+        port = sock.getsockname()[1]
+        _fails(["-q", "decode", "--http", f"127.0.0.1:{port}", "--listen",
+                "tcp/127.0.0.1:0"], capsys, rf"port {port} in use on 127\.0\.0\.1", tmp_path)
+    finally:
+        sock.close()
