@@ -205,8 +205,9 @@ class BodyPoser:
     """The BDP-customised body mesh and its posing (no OpenGL; safe in any one thread).
 
     Segment lengths come from the BDP's joint centres; girths scale with the skeleton's size
-    and by ``girths`` (per segment, see :func:`shared.body.body_segments`); the BDP message
-    carries no girths yet (see ``docs/ARCHITECTURE.md``).
+    and by the BDP's girths (per segment, see :func:`shared.body.body_segments`), or by
+    ``girths`` where given (which wins). Segments the girths do not name (or unknown to this
+    body) keep the generic radii.
     """
 
     def __init__(self, bdp: Bdp | None = None, *, girths: Mapping[str, float] | None = None
@@ -222,8 +223,12 @@ class BodyPoser:
             for name, c in zip(bdp.joint_names, bdp.centres, strict=True):
                 if name in JOINT_INDEX:
                     centres[JOINT_INDEX[name]] = c
+        if girths is None and bdp is not None and bdp.girths is not None:
+            from shared.body import SEGMENT_NAMES
+
+            girths = {k: v for k, v in bdp.girths if k in SEGMENT_NAMES}
         self.centres = centres
-        self.body = build_body(centres, girths=girths)
+        self.body = build_body(centres, girths=girths or None)
 
     def pose(self, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Posed vertices (V, 3) and unit normals (V, 3), float32, from BAP values (296,) in BAP

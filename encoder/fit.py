@@ -107,11 +107,12 @@ class Body:
     point_joint: np.ndarray
     offsets: np.ndarray
     scale: float
+    girths: dict | None = None  # segment -> multiplier of the generic radii (>= 3 points)
 
     def bdp(self, name: str = "bapcast subject") -> Bdp:
-        """The BDP message of this body (its joint centres and standing height)."""
+        """The BDP message of this body (its joint centres, standing height and girths)."""
         return Bdp(tuple(JOINT_NAMES), self.centres, height=float(self.scale * DEFAULT_HEIGHT),
-                   name=name)
+                   name=name, girths=self.girths or None)
 
 
 def model_points(params: np.ndarray, centres: np.ndarray, point_joint: np.ndarray,
@@ -653,6 +654,31 @@ def _body_problem(points: np.ndarray, pj: np.ndarray, point_parts, prior: float,
     return _BodyProblem(W, K, x0, lo, hi, evaluate, 3 * obs.size)
 
 
+def estimate_girths(pj: np.ndarray, offsets: np.ndarray, scale: float, point_parts, *,
+                    min_points: int = 3) -> dict[str, float]:
+    """Per segment with ``min_points`` or more key points, the median ratio of the points'
+    distance from the bone to the generic body's radius there (in the rest pose, the body
+    scaled out), clipped to 0.5..2. The body-surface prior of :func:`estimate_body` pulls
+    points towards the generic surface, so these err towards 1."""
+    from shared.body import body_segments
+
+    segs = {sg.name: sg for sg in body_segments(DEFAULT_CENTRES)}
+    parts = np.asarray(list(point_parts))
+    rest = DEFAULT_CENTRES[pj] + offsets / scale
+    out = {}
+    for name in np.unique(parts):
+        sel = np.flatnonzero(parts == name)
+        if sel.size < min_points or name not in segs:
+            continue
+        sg = segs[name]
+        axis = sg.end - sg.start
+        t = np.clip((rest[sel] - sg.start) @ axis / (axis @ axis), 0, 1)
+        d = np.linalg.norm(rest[sel] - (sg.start + t[:, None] * axis), axis=1)
+        r = sg.r_start + (sg.r_end - sg.r_start) * t
+        out[str(name)] = float(np.clip(np.median(d / r), 0.5, 2.0))
+    return out
+
+
 def centre_observations(points: np.ndarray, point_parts, sigma: float) -> list:
     """Functional joint centres (:mod:`encoder.joint_centres`) of a window as the residual
     terms of :func:`_body_problem`: (joint index, positions, whitening), the whitening scaled
@@ -724,7 +750,8 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
     rms = np.sqrt(np.mean(sol.fun[:n_pts] ** 2)) if n_pts else np.nan
     log.info("body estimate: scale %.4f, point RMS %.1f mm over %d frames (%s)", scale,
              rms * 1e3, prob.W, sol.message)
-    return Body(DEFAULT_CENTRES * scale, pj, offsets, float(scale)), params
+    girths = None if point_parts is None else estimate_girths(pj, offsets, scale, point_parts)
+    return Body(DEFAULT_CENTRES * scale, pj, offsets, float(scale), girths), params
 
 
 def observed_dofs(point_joint: np.ndarray) -> np.ndarray:

@@ -1,7 +1,8 @@
 """Body Definition Parameters (BDP): the body a stream's BAPs animate, as one binary message.
 
 MPEG-4 carries body dimensions as the H-Anim joint centres of the body's scene graph; bapcast
-sends just those: each joint's name and rest-pose centre, plus an optional height and a name.
+sends just those: each joint's name and rest-pose centre, plus an optional height, a name, and
+optional girths (per body segment, a multiplier of the generic body's radii).
 
 Byte layout (big-endian)
 ------------------------
@@ -9,12 +10,15 @@ Byte layout (big-endian)
 size        field      meaning
 ==========  =========  ====================================================================
 4           magic      ``b"BDP"`` and the version byte, 1
-1           flags      bit 0: height present; other bits zero
+1           flags      bit 0: height present; bit 1: girths present; other bits zero
 1 + n       name       length n (0..255), then n bytes of UTF-8
 8           height     float64 metres, only with flag bit 0
 2           J          number of joints, 1..256
 J x (1+k)   joints     per joint: length k (1..64), then k ASCII bytes
 J x 24      centres    J x 3 float64 metres (x, y, z per joint)
+1           G          number of girths, 1..64 (only with flag bit 1)
+G x (1+k+4) girths     per segment: length k (1..64), k ASCII bytes of its name, float32
+                       multiplier (finite, 0.1..10)
 2           crc        CRC-16/CCITT (``binascii.crc_hqx``, initial 0xFFFF) of all bytes before
 ==========  =========  ====================================================================
 """
@@ -36,9 +40,12 @@ VERSION = 1
 MAX_JOINTS = 256
 MAX_JOINT_NAME = 64
 MAX_NAME_BYTES = 255
-MAX_BDP_BYTES = 4 + 1 + 1 + MAX_NAME_BYTES + 8 + 2 + MAX_JOINTS * (1 + MAX_JOINT_NAME + 24) + 2
+MAX_BDP_BYTES = (4 + 1 + 1 + MAX_NAME_BYTES + 8 + 2 + MAX_JOINTS * (1 + MAX_JOINT_NAME + 24)
+                 + 1 + 64 * (1 + MAX_JOINT_NAME + 4) + 2)
 
 _FLAG_HEIGHT = 0x01
+_FLAG_GIRTHS = 0x02
+MAX_GIRTHS = 64
 _JOINT_NAME = re.compile(r"[A-Za-z0-9_]{1,64}")
 
 
@@ -58,12 +65,16 @@ class Bdp:
         Body height in metres, if known.
     name : str
         Free name of the body (at most 255 bytes of UTF-8).
+    girths : mapping of str to float, or None
+        Per body segment (``shared.body`` segment names), the multiplier of the generic body's
+        radii; segments not named keep 1. Stored as a sorted tuple of (name, float32 value).
     """
 
     joint_names: tuple[str, ...]
     centres: np.ndarray
     height: float | None = None
     name: str = ""
+    girths: object = None
 
     def __post_init__(self) -> None:
         names = self.joint_names
@@ -95,9 +106,28 @@ class Bdp:
             raise TypeError(f"name must be a str, got {type(self.name).__name__}")
         if len(self.name.encode("utf-8")) > MAX_NAME_BYTES:
             raise ValueError(f"name must be at most {MAX_NAME_BYTES} bytes of UTF-8")
+        girths = self.girths
+        if girths is not None:
+            items = sorted(dict(girths).items())
+            if not 1 <= len(items) <= MAX_GIRTHS:
+                raise ValueError(f"girths must name 1..{MAX_GIRTHS} segments, got {len(items)}")
+            checked = []
+            for seg, g in items:
+                if not isinstance(seg, str) or not _JOINT_NAME.fullmatch(seg):
+                    raise ValueError(f"girths: bad segment name {seg!r}")
+                g = float(np.float32(g))
+                if not (math.isfinite(g) and 0.1 <= g <= 10):
+                    raise ValueError(f"girths[{seg!r}] must be within 0.1..10, got {g}")
+                checked.append((seg, g))
+            girths = tuple(checked)
         object.__setattr__(self, "joint_names", names)
         object.__setattr__(self, "centres", centres)
         object.__setattr__(self, "height", height)
+        object.__setattr__(self, "girths", girths)
+
+    def girth_map(self) -> dict[str, float] | None:
+        """The girths as a dict (segment -> multiplier), or None when the BDP has none."""
+        return None if self.girths is None else dict(self.girths)
 
     def centre(self, joint: str) -> np.ndarray:
         """Centre of one joint, ndarray of shape (3,); ``ValueError`` if the joint is absent."""
@@ -110,16 +140,19 @@ class Bdp:
         if not isinstance(other, Bdp):
             return NotImplemented
         return (self.joint_names == other.joint_names and self.height == other.height
-                and self.name == other.name and np.array_equal(self.centres, other.centres))
+                and self.name == other.name and np.array_equal(self.centres, other.centres)
+                and self.girths == other.girths)
 
     def __hash__(self) -> int:
-        return hash((self.joint_names, self.height, self.name, self.centres.tobytes()))
+        return hash((self.joint_names, self.height, self.name, self.centres.tobytes(),
+                     self.girths))
 
     def to_bytes(self) -> bytes:
         """The message; see the module docstring for its layout."""
         out = bytearray(MAGIC)
         out.append(VERSION)
-        out.append(_FLAG_HEIGHT if self.height is not None else 0)
+        out.append((_FLAG_HEIGHT if self.height is not None else 0)
+                   | (_FLAG_GIRTHS if self.girths is not None else 0))
         name = self.name.encode("utf-8")
         out.append(len(name))
         out += name
@@ -131,6 +164,13 @@ class Bdp:
             out.append(len(raw))
             out += raw
         out += self.centres.astype(">f8").tobytes()
+        if self.girths is not None:
+            out.append(len(self.girths))
+            for seg, g in self.girths:
+                raw = seg.encode("ascii")
+                out.append(len(raw))
+                out += raw
+                out += struct.pack(">f", g)
         out += binascii.crc_hqx(bytes(out), 0xFFFF).to_bytes(2, "big")
         return bytes(out)
 
@@ -153,7 +193,7 @@ class Bdp:
             raise BitstreamError("BDP checksum mismatch")
         reader = _Reader(data, 4, end)
         flags = reader.byte()
-        if flags & ~_FLAG_HEIGHT:
+        if flags & ~(_FLAG_HEIGHT | _FLAG_GIRTHS):
             raise BitstreamError("reserved BDP flag bits are set")
         try:
             name = reader.take(reader.byte()).decode("utf-8")
@@ -171,10 +211,22 @@ class Bdp:
                 raise BitstreamError(f"bad BDP joint name {raw!r}")
             joints.append(joint)
         centres = np.frombuffer(reader.take(count * 24), dtype=">f8").reshape(count, 3)
+        girths = None
+        if flags & _FLAG_GIRTHS:
+            n = reader.byte()
+            if not 1 <= n <= MAX_GIRTHS:
+                raise BitstreamError(f"BDP girth count {n} out of 1..{MAX_GIRTHS}")
+            girths = {}
+            for _ in range(n):
+                raw = reader.take(reader.byte())
+                seg = raw.decode("ascii", errors="replace")
+                if not _JOINT_NAME.fullmatch(seg) or seg in girths:
+                    raise BitstreamError(f"bad BDP girth segment {raw!r}")
+                girths[seg] = struct.unpack(">f", reader.take(4))[0]
         if reader.pos != end:
             raise BitstreamError(f"{end - reader.pos} unexpected bytes after the BDP centres")
         try:
-            return cls(tuple(joints), centres.astype(np.float64), height, name)
+            return cls(tuple(joints), centres.astype(np.float64), height, name, girths)
         except ValueError as exc:  # duplicates, non-finite values, bad height
             raise BitstreamError(f"invalid BDP: {exc}") from None
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import binascii
+import struct
 
 import numpy as np
 import pytest
@@ -107,6 +108,48 @@ def test_bdp_corrupt_input_raises_only_bitstream_error():
         Bdp.from_bytes(bytes(10**6))
     with pytest.raises(BitstreamError):
         Bdp.from_bytes("BDP")  # type: ignore[arg-type]
+
+
+def test_bdp_girths_round_trip_and_known_layout():
+    plain = Bdp(JOINTS, CENTRES, height=1.75, name="body")
+    with_g = Bdp(JOINTS, CENTRES, height=1.75, name="body",
+                 girths={"l_thigh": 1.25, "head": 0.9})
+    data = with_g.to_bytes()
+    back = Bdp.from_bytes(data)
+    assert back == with_g and back != plain
+    # Sorted by segment name, stored as float32.
+    assert back.girths == (("head", float(np.float32(0.9))), ("l_thigh", 1.25))
+    assert back.girth_map() == {"head": float(np.float32(0.9)), "l_thigh": 1.25}
+    # Flag bit 1; after the centres: count, then per segment its name and a float32.
+    assert data[4] == 0x03
+    tail = bytes([2, 4]) + b"head" + struct.pack(">f", 0.9) + bytes([7]) + b"l_thigh" \
+        + struct.pack(">f", 1.25)
+    assert data[-2 - len(tail):-2] == tail
+    assert len(data) == len(plain.to_bytes()) + len(tail)
+    # A message without girths reads as before (None), and corrupt girths are bitstream errors.
+    assert Bdp.from_bytes(plain.to_bytes()).girths is None
+    bad = bytearray(data)
+    bad[-2 - len(tail)] = 0  # zero girths
+    with pytest.raises(BitstreamError, match="girth count"):
+        Bdp.from_bytes(refix_crc(bytes(bad)))
+    with pytest.raises(ValueError, match="0.1..10"):
+        Bdp(JOINTS, CENTRES, girths={"head": 50.0})
+    with pytest.raises(ValueError, match="segment name"):
+        Bdp(JOINTS, CENTRES, girths={"bad name": 1.0})
+
+
+def test_decoder_body_takes_the_bdp_girths():
+    from decoder.view import BodyPoser
+    from shared.skeleton import DEFAULT_CENTRES, JOINT_NAMES
+
+    def radius(poser, seg):
+        return next(s for s in poser.body.segments if s.name == seg).r_start
+
+    generic = BodyPoser(Bdp(tuple(JOINT_NAMES), DEFAULT_CENTRES))
+    thick = BodyPoser(Bdp(tuple(JOINT_NAMES), DEFAULT_CENTRES, girths={"l_thigh": 1.5,
+                                                                        "not_a_segment": 2.0}))
+    assert radius(thick, "l_thigh") == pytest.approx(1.5 * radius(generic, "l_thigh"))
+    assert radius(thick, "r_thigh") == pytest.approx(radius(generic, "r_thigh"))
 
 
 # --- Zenoh key expressions -------------------------------------------------------------------
