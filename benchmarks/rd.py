@@ -855,17 +855,19 @@ def _plots(args, points: list[dict], video: list[dict], ref: dict | None) -> lis
     fig.savefig(paths[-1], dpi=120)
     plt.close(fig)
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    for mode, style, colour in (("bapcast", "-", "C0"), ("mpeg4", "--", "C1")):
-        pts = sorted((p for p in points if p["mode"] == mode), key=lambda p: p["bitrate_bps"])
+    for mode, style, colour in (("bapcast", "-", "C0"), ("bapcast-1s", ":", "C2"),
+                                ("mpeg4", "--", "C1")):
+        pts = sorted((p for p in points if p["mode"] == mode),
+                     key=lambda p: p["payload_bitrate_bps"])
         if pts:
-            r = [p["bitrate_bps"] / 1e3 for p in pts]
+            r = [p["payload_bitrate_bps"] / 1e3 for p in pts]
             ax.plot(r, [p["mpjpe_codec_mm"] for p in pts], "o" + style, color=colour,
                     label=f"{mode} codec (vs the fit)")
             ax.plot(r, [p["mpjpe_system_mm"] for p in pts], "x" + style, color=colour,
                     alpha=0.6, label=f"{mode} system (vs the truth)")
     ax.set_xscale("log")
     ax.set_yscale("log")
-    ax.set_xlabel("bitrate (kbit/s, payloads + BDP)")
+    ax.set_xlabel("bitrate (kbit/s: the BAP packets Zenoh delivered; the BDP goes once)")
     ax.set_ylabel("MPJPE (mm)")
     ax.set_title("rate-distortion: joint positions")
     ax.grid(True, which="both", alpha=0.3)
