@@ -219,9 +219,10 @@ class Tracker:
     reanchor_sigma0 : float
         sigma0 above which the reference patch is renewed from the current frame.
     initial_sigma0 : float
-        Largest sigma0 of a first-frame (or re-initialised) spatial match: the match anchors
-        the whole track, so it must be clearly good (on the studio the one match above 20
-        grey levels among 56 was 1.3 px off along the epipolar line, 77 mm in depth).
+        Largest sigma0 of a first-frame spatial match: the match anchors the whole track, so
+        it must be clearly good (on the procedural gait the one match above 20.2 grey levels
+        among 56, at 25.7, was 1.3 px off along the epipolar line, 77 mm in depth; on the CMU
+        walks 23 keeps every match 30 would, 20 lost 3 % of the tracked pairs).
     reacquire_m : float
         Metres a point found again from a prediction (its part's rigid motion, or the
         skeleton) may land from it.
@@ -242,7 +243,7 @@ class Tracker:
                  max_accel: float = 250.0, cluster_tolerance: float = 1.5,
                  search_radius: int = 14, reacquire_px: float = 1.0, coast_frames: int = 12,
                  reanchor_scale: float = 0.15, max_sigma0: float = 30.0,
-                 reanchor_sigma0: float = 12.0, initial_sigma0: float = 20.0,
+                 reanchor_sigma0: float = 12.0, initial_sigma0: float = 23.0,
                  rigid_tol: float = 0.012,
                  reacquire_m: float = 0.05, body_radius: float = 1.3,
                  fallback: bool = False) -> None:
