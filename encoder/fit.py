@@ -655,11 +655,15 @@ def _body_problem(points: np.ndarray, pj: np.ndarray, point_parts, prior: float,
 
 
 def estimate_girths(pj: np.ndarray, offsets: np.ndarray, scale: float, point_parts, *,
-                    min_points: int = 3) -> dict[str, float]:
+                    min_points: int = 3, max_spread: float = 0.1,
+                    limits: tuple[float, float] = (0.7, 1.4)) -> dict[str, float]:
     """Per segment with ``min_points`` or more key points, the median ratio of the points'
     distance from the bone to the generic body's radius there (in the rest pose, the body
-    scaled out), clipped to 0.5..2. The body-surface prior of :func:`estimate_body` pulls
-    points towards the generic surface, so these err towards 1."""
+    scaled out), where the points agree on it (median absolute deviation of the ratios at
+    most ``max_spread``) and within ``limits``; other segments keep the generic girth (a guess
+    from a few noisy points would deform the decoded body more than the generic one does).
+    The body-surface prior of :func:`estimate_body` pulls points towards the generic surface,
+    so these err towards 1."""
     from shared.body import body_segments
 
     segs = {sg.name: sg for sg in body_segments(DEFAULT_CENTRES)}
@@ -675,7 +679,10 @@ def estimate_girths(pj: np.ndarray, offsets: np.ndarray, scale: float, point_par
         t = np.clip((rest[sel] - sg.start) @ axis / (axis @ axis), 0, 1)
         d = np.linalg.norm(rest[sel] - (sg.start + t[:, None] * axis), axis=1)
         r = sg.r_start + (sg.r_end - sg.r_start) * t
-        out[str(name)] = float(np.clip(np.median(d / r), 0.5, 2.0))
+        ratio = d / r
+        g = float(np.median(ratio))
+        if np.median(np.abs(ratio - g)) <= max_spread and limits[0] <= g <= limits[1]:
+            out[str(name)] = g
     return out
 
 

@@ -1,6 +1,7 @@
 """Functional joint centres (SCoRE) on clusters moving about known centres."""
 
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
 from encoder.joint_centres import cluster_poses, functional_centre, functional_centres
@@ -92,3 +93,34 @@ def test_studio_centres_match_truth(studio16):
                              axis=1)
         if jc.sigma < 0.02:
             assert np.nanmean(err) < 0.003, jc.joint
+
+
+def test_girths_from_points_around_their_bones():
+    from encoder.fit import estimate_girths
+    from shared.body import body_segments
+    from shared.skeleton import DEFAULT_CENTRES, JOINT_INDEX
+
+    seg = {s.name: s for s in body_segments(DEFAULT_CENTRES)}["l_thigh"]
+    axis = (seg.end - seg.start) / np.linalg.norm(seg.end - seg.start)
+    side = np.cross(axis, [0.0, 0.0, 1.0])
+    side /= np.linalg.norm(side)
+    front = np.cross(axis, side)
+    r = 0.5 * (seg.r_start + seg.r_end)  # at the middle of the bone
+    mid = 0.5 * (seg.start + seg.end)
+
+    def points(radii):
+        dirs = [side, front, -side, (side + front) / np.sqrt(2)]
+        return np.array([mid + k * r * d for k, d in zip(radii, dirs)])
+
+    j = JOINT_INDEX["l_hip"]
+    pj = np.full(4, j)
+    for scale in (1.0, 1.1):
+        rest = points([1.2, 1.2, 1.2, 1.2])
+        offsets = (rest - DEFAULT_CENTRES[j]) * scale
+        g = estimate_girths(pj, offsets, scale, ["l_thigh"] * 4)
+        assert g == {"l_thigh": pytest.approx(1.2)}
+    # Points that disagree (one at the bone, one far out) give no girth; nor do two points.
+    rest = points([0.3, 1.0, 1.6, 2.2])
+    assert estimate_girths(pj, rest - DEFAULT_CENTRES[j], 1.0, ["l_thigh"] * 4) == {}
+    assert estimate_girths(pj[:2], (points([1.2] * 4) - DEFAULT_CENTRES[j])[:2], 1.0,
+                           ["l_thigh"] * 2) == {}
