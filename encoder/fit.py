@@ -28,6 +28,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.sparse import csr_matrix
 
+from encoder.lsm import _cholesky, _cholesky_solve
 from protocol.bap_table import BAP_BY_NAME, NUM_BAPS
 from protocol.bdp import Bdp
 from shared.skeleton import (
@@ -290,37 +291,6 @@ def _normal_equations(x, anchor, ws2, wp2, target, centres, pj, off, parents, do
 
 
 @_jit
-def _cholesky_solve(A, b):
-    """Solve A x = b for symmetric positive definite A (m, m) in place of copies; returns
-    (x, ok)."""
-    m = b.shape[0]
-    L = np.zeros((m, m))
-    for i in range(m):
-        for j in range(i + 1):
-            s = A[i, j]
-            for k in range(j):
-                s -= L[i, k] * L[j, k]
-            if i == j:
-                if not s > 0.0:
-                    return b, False
-                L[i, i] = np.sqrt(s)
-            else:
-                L[i, j] = s / L[j, j]
-    y = np.empty(m)
-    for i in range(m):
-        s = b[i]
-        for k in range(i):
-            s -= L[i, k] * y[k]
-        y[i] = s / L[i, i]
-    for i in range(m - 1, -1, -1):
-        s = y[i]
-        for k in range(i + 1, m):
-            s -= L[k, i] * y[k]
-        y[i] = s / L[i, i]
-    return y, True
-
-
-@_jit
 def _bounded_step(x, H, g, lo, hi, lam, step):
     """Levenberg-Marquardt step ``step`` (P,) of the model ``g.h + h.H.h / 2`` damped by
     ``lam diag(H)`` within the box: variables on a bound whose gradient points out are held,
@@ -353,9 +323,11 @@ def _bounded_step(x, H, g, lo, hi, lam, step):
                 if held[j]:
                     s -= H[i, j] * step[j]
             b[u] = s
-        h, ok = _cholesky_solve(A, b)
-        if not ok:
+        L = np.empty((m, m))
+        if not _cholesky(A, m, L):
             return False
+        h = np.empty(m)
+        _cholesky_solve(L, m, b, h)
         crossed = False
         for u in range(m):
             i = free[u]

@@ -168,22 +168,20 @@ def functional_centres(points: np.ndarray, parts, *, ridge: float = 1e-6,
             continue
         Ra, ta, ref_a, ma = pa
         Rb, tb, ref_b, mb = pb
-        # Express both in frame ref_a's world coordinates: child coords at ref_b map to world
-        # at t by (Rb, tb); a world point at ref_b is itself, so no change of frame is needed
-        # (both clusters' reference coordinates are world coordinates of their ref frames),
-        # but the unknown b must then be the centre's world position at ref_b.
-        ca = np.nanmean(points[ref_a, ma], axis=0)
-        cb = np.nanmean(points[ref_b, mb], axis=0)
-        prior = 0.5 * (ca + cb) if ref_a == ref_b else ca
+        # Each cluster's poses map the world at its own reference frame to frame t; re-base the
+        # child's on the parent's frame ref_a: X_t = Rb Rr^T (X - tr) + tb, (Rr, tr) its pose
+        # at ref_a.
         if ref_a != ref_b:
-            # Re-base the child's poses on ref_a: X_t = Rb (Rb,ref_a^T (X_ref_a - tb,ref_a)) + tb
             if not np.all(np.isfinite(tb[ref_a])):
                 continue
             Rr, tr = Rb[ref_a], tb[ref_a]
             Rb = np.einsum("wab,cb->wac", Rb, Rr)
             tb = tb - np.einsum("wab,b->wa", Rb, tr)
-            prior = 0.5 * (ca + np.nanmean(points[ref_a, mb], axis=0)) \
-                if np.isfinite(points[ref_a, mb]).all(axis=-1).any() else prior
+        # The ridge's target: midway between the two clusters at frame ref_a.
+        ca = np.nanmean(points[ref_a, ma], axis=0)
+        child_seen = np.isfinite(points[ref_a, mb]).all(axis=-1)
+        prior = 0.5 * (ca + points[ref_a, mb[child_seen]].mean(axis=0)) if child_seen.any() \
+            else ca
         pos, cov, sigma = functional_centre(Ra, ta, Rb, tb, prior, ridge=ridge)
         out.append(JointCentre(joint, pos, cov, sigma))
     return out
