@@ -418,22 +418,25 @@ class Tracker:
             mosaic, at = self._mosaic(v, idx_c)
             start[idx_c] = ncc_search(mosaic, cur, at, guess, half_size=hs,
                                       radius=self.search_radius, min_ncc=0.7)
+        predicted = np.full((len(pos), 2), np.nan)
+        if idx_t.size:
+            predicted[idx_t] = pred
         todo = np.flatnonzero(np.isfinite(start[:, 0]))
-        if not todo.size:
-            return out
-        # Against the reference patches (drift-free), from the accumulated shape.
-        mosaic, at = self._mosaic(v, todo)
-        res = lsm_match(mosaic, cur, at, start[todo], half_size=hs, max_shift=3.0,
-                        initial_affine=_affine6(self._lin[v, todo]))
-        # sigma0 grows slowly as the appearance drifts from the reference, and jumps when
-        # something covers the point: limit both.
-        last = self._sigma[v, todo]
-        jump = np.where(np.isfinite(last), res.sigma0 > 2.0 * last + 3.0, False)
-        good = res.ok & (res.sigma0 < self.max_sigma0) & ~jump
-        ok_idx = todo[good]
-        out[ok_idx] = res.points[good]
-        self._lin[v, ok_idx] = _linear(res.affine[good])
-        self._sigma[v, ok_idx] = res.sigma0[good]
+        sigma0 = np.full(len(pos), np.nan)
+        good = self._reference_match(v, cur, todo, start, out, sigma0)
+        # Retry from the plain prediction where the coarse start led nowhere: a point that
+        # moved as it did (within LSM's pull-in range) while the pyramid's flow slid onto a
+        # neighbour or an occluder, or found nothing (on the studio's walks, 58 of the 107
+        # temporal losses of visible points whose flow was > 3 px off had a prediction
+        # within 3 px).
+        found = np.zeros(len(pos), bool)
+        found[todo[good]] = True
+        retry = idx_t[~found[idx_t]]
+        retry = retry[~(np.linalg.norm(start[retry] - predicted[retry], axis=1) < 1.0)]
+        if retry.size:
+            self._reference_match(v, cur, retry, predicted, out, sigma0)
+        ok_idx = np.flatnonzero(np.isfinite(out[:, 0]))
+        good = np.isin(todo, ok_idx)
         # Frame to frame where the reference failed (appearance changed): re-anchor there.
         fail = todo[~good & tracked[todo]] if self.fallback else todo[:0]
         if fail.size:
@@ -445,9 +448,31 @@ class Tracker:
         lin = self._lin[v, ok_idx].reshape(-1, 2, 2)
         sv = np.linalg.svd(lin, compute_uv=False)
         far = (np.abs(sv - 1).max(axis=1) > self.reanchor_scale) | (
-            res.sigma0[good] > self.reanchor_sigma0)
+            sigma0[ok_idx] > self.reanchor_sigma0)
         self._reanchor_next.setdefault(v, set()).update(ok_idx[far].tolist())
         return out
+
+    def _reference_match(self, v: int, cur: np.ndarray, idx: np.ndarray, start: np.ndarray,
+                         out: np.ndarray, sigma0: np.ndarray) -> np.ndarray:
+        """LSM of points ``idx`` against their reference patches (drift-free), from the
+        accumulated shape and ``start[idx]``; accepted matches go into ``out`` and ``sigma0``
+        and update the shape. Returns which of ``idx`` were accepted."""
+        if not idx.size:
+            return np.zeros(0, bool)
+        mosaic, at = self._mosaic(v, idx)
+        res = lsm_match(mosaic, cur, at, start[idx], half_size=self.half_size, max_shift=3.0,
+                        initial_affine=_affine6(self._lin[v, idx]))
+        # sigma0 grows slowly as the appearance drifts from the reference, and jumps when
+        # something covers the point: limit both.
+        last = self._sigma[v, idx]
+        jump = np.where(np.isfinite(last), res.sigma0 > 2.0 * last + 3.0, False)
+        good = res.ok & (res.sigma0 < self.max_sigma0) & ~jump
+        ok = idx[good]
+        out[ok] = res.points[good]
+        sigma0[ok] = res.sigma0[good]
+        self._lin[v, ok] = _linear(res.affine[good])
+        self._sigma[v, ok] = res.sigma0[good]
+        return good
 
     def _spatial(self, images, a, b, a_px, start_px, hs) -> np.ndarray:
         """Spatial LSM view a -> view b; NaN where it fails or leaves the epipolar band."""

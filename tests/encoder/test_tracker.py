@@ -68,6 +68,34 @@ def test_occluded_view_is_lost_then_reacquired(studio16):
     assert np.median(err) < 0.5
 
 
+def test_a_point_whose_coarse_flow_slides_off_is_found_from_its_prediction(studio16,
+                                                                            monkeypatch):
+    """The pyramid's flow lands 6 px off (beyond LSM's pull-in) for every point: the temporal step's reference match from the constant-velocity prediction still
+    tracks most of them."""
+    import encoder.tracker as tracker_mod
+
+    seq = studio16
+    kp, ids, parts = _keypoints(seq)
+    tr = Tracker(seq.rig, kp, parts)
+    tr.start(seq.images[0])
+    for i in range(1, 4):
+        tr.step(seq.images[i])
+    before = np.isfinite(tr._pixels[seq.rig.centre, :, 0])
+    real = tracker_mod._coarse_flow
+
+    def sliding(prev, cur, pts, pred, half_size, max_fb=1.0):
+        return real(prev, cur, pts, pred, half_size, max_fb) + (6.0, 0.0)
+
+    monkeypatch.setattr(tracker_mod, "_coarse_flow", sliding)
+    c = seq.rig.centre
+    temporal = tr._temporal(seq.images[4], c, None)  # the temporal step alone
+    kept = np.isfinite(temporal[:, 0]) & before
+    assert before.sum() >= 10
+    assert kept.sum() >= 0.6 * before.sum()  # 35 of 48; without the retry 5
+    err = np.linalg.norm(temporal[kept] - seq.projections[4, c, ids[kept]], axis=1)
+    assert np.median(err) < 0.3
+
+
 def test_trajectories_written_as_csv_and_npz(studio16, tmp_path):
     seq = studio16
     kp, _ids, parts = _keypoints(seq)
