@@ -771,6 +771,7 @@ class PoseFitter:
         self._prev2: np.ndarray | None = None
         self.last_rms = np.nan
         self.last_nfev = 0
+        self.last_outliers = np.zeros(0, dtype=np.int64)  # points the last fit left out
 
     def reset(self, params: np.ndarray | None = None) -> None:
         self._prev = None if params is None else np.asarray(params, float).copy()
@@ -804,6 +805,7 @@ class PoseFitter:
         x_pred = np.where(observed_dofs(self._pj[seen]), x_pred, self._prev)
         x0 = np.clip(x_pred, _LOWER, _UPPER)
         n_seen = int(seen.sum())
+        self.last_outliers = np.zeros(0, dtype=np.int64)
         if n_seen < 3:
             log.debug("only %d points seen: holding the predicted pose", n_seen)
             result = x0
@@ -819,15 +821,22 @@ class PoseFitter:
 
             result, ssq, self.last_nfev = solve(seen)
             if self.outlier_m is not None:
-                # Points the fitted body misses by far are mistracked: fit again without them.
-                model = _kinematics(result, self._centres, self._pj, self._off)[0]
-                miss = np.linalg.norm(model - points, axis=1)
-                limit = max(self.outlier_m, 3.0 * float(np.median(miss[seen])))
-                keep = seen & ~(miss > limit)
-                if keep.sum() >= 3 and keep.sum() < n_seen:
+                # Points the fitted body misses by far are mistracked: fit again without them;
+                # then points the new fit reaches (a gross outlier had bent the first fit
+                # away from its neighbours too) come back, once.
+                keep = seen
+                for _ in range(2):
+                    model = _kinematics(result, self._centres, self._pj, self._off)[0]
+                    miss = np.linalg.norm(model - points, axis=1)
+                    limit = max(self.outlier_m, 3.0 * float(np.median(miss[keep])))
+                    new_keep = seen & ~(miss > limit)
+                    if new_keep.sum() < 3 or np.array_equal(new_keep, keep):
+                        break
+                    keep = new_keep
                     result, ssq, nfev = solve(keep)
                     self.last_nfev += nfev
-                    n_seen = int(keep.sum())
+                n_seen = int(keep.sum())
+                self.last_outliers = np.flatnonzero(seen & ~keep)
             self.last_rms = float(np.sqrt(ssq / (3 * n_seen)))
         self._prev2, self._prev = self._prev, result.copy()
         return result

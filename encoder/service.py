@@ -149,6 +149,12 @@ class MotionPipeline:
         if index == 0:
             self.fitter.reset(self._first_pose)
         params = self.fitter.fit(track.points)
+        # Points the fitted body misses by far are mistracked (on the CMU walks 13 of the 15
+        # the fit left out were > 50 mm off the truth, none < 20 mm): the tracker drops them
+        # from this frame's output and its state, so they are searched for again where the
+        # skeleton puts them instead of followed.
+        if self.fitter.last_outliers.size:
+            self.tracker.reject(self.fitter.last_outliers, track)
         return [(index, self._values(params), self.mask)]
 
     def bdp(self) -> Bdp | None:

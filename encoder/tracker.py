@@ -390,6 +390,32 @@ class Tracker:
         self.index += 1
         return self._finish(images, pixels, status, pred3)
 
+    def reject(self, idx, frame: TrackFrame | None = None) -> None:
+        """Drop points ``idx`` found mistracked after the step (e.g. far from the fitted
+        skeleton): lost in every view from now on, with no last position to coast from or to
+        judge speeds by, and no place in their part's rigid shape (learned again when they
+        are found), so that they are searched for where the skeleton predicts them rather
+        than followed. With ``frame`` (the step's result) they are also REJECTED there."""
+        idx = np.asarray(idx, dtype=np.int64)
+        if not idx.size:
+            return
+        seen = np.isfinite(self._pixels[:, idx, 0])
+        self._pixels[:, idx] = np.nan
+        self._last[:, idx] = np.nan
+        self._velocity[:, idx] = 0.0
+        if self._points is not None:
+            self._points[idx] = np.nan
+            self._point_vel[idx] = np.nan
+        if self._history:
+            self._history[-1][idx] = np.nan
+        self._shape[idx] = np.nan
+        if frame is not None:
+            st = frame.status[:, idx]
+            st[seen | np.isfinite(frame.pixels[:, idx, 0])] = TrackStatus.REJECTED
+            frame.status[:, idx] = st
+            frame.pixels[:, idx] = np.nan
+            frame.points[idx] = np.nan
+
     # -- the pieces ----------------------------------------------------------------------------
     def _temporal(self, images, v, pred3) -> np.ndarray:
         """Temporal matches (N, 2) in view v (NaN where lost)."""

@@ -161,6 +161,23 @@ def test_fit_with_noise_and_missing_points():
     assert err.mean() < 0.003 and err.max() < 0.006
 
 
+def test_fit_reports_the_points_it_left_out():
+    """A point moved 20 cm off its segment is left out of the fit and reported; the pose
+    stays where the others put it."""
+    body = synthetic_body()
+    poses = walk(3)
+    points, _ = model_points(poses, body.centres, body.point_joint, body.offsets)
+    fitter = PoseFitter(body)
+    fitter.reset(poses[0])
+    fitter.fit(points[1])
+    assert fitter.last_outliers.size == 0
+    bad = points[2].copy()
+    bad[7] += (0.2, 0.0, 0.0)
+    x = fitter.fit(bad)
+    assert_array_equal(fitter.last_outliers, [7])
+    assert joint_errors(x[None], poses[2][None], body)[0] < 0.002
+
+
 def test_fit_matches_scipy_reference_cost():
     """The compiled solver reaches the cost of SciPy's trust-region reflective solve of the same
     objective (or a lower one)."""

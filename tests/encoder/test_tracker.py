@@ -96,6 +96,28 @@ def test_a_point_whose_coarse_flow_slides_off_is_found_from_its_prediction(studi
     assert np.median(err) < 0.3
 
 
+def test_rejected_points_are_dropped_and_searched_for_again(studio16):
+    """Points the caller finds mistracked (the fit's outliers) are REJECTED in the frame and
+    lost in the tracker's state; the next steps find some of them again from the skeleton's
+    prediction (here the truth) and their reference patches."""
+    seq = studio16
+    kp, ids, parts = _keypoints(seq)
+    tr = Tracker(seq.rig, kp, parts)
+    tr.start(seq.images[0])
+    for i in range(1, 4):
+        f = tr.step(seq.images[i])
+    drop = np.flatnonzero(np.isfinite(f.points[:, 0]))[:6]
+    tr.reject(drop, f)
+    assert np.isnan(f.points[drop]).all() and np.isnan(f.pixels[:, drop]).all()
+    assert (f.status[:, drop] == TrackStatus.REJECTED).any(axis=0).all()
+    g = tr.step(seq.images[4], predicted_points=seq.points[4, ids])
+    back = drop[np.isfinite(g.points[drop, 0])]
+    assert back.size >= 3
+    assert (g.status[:, back] == TrackStatus.REACQUIRED).any(axis=0).all()
+    err = np.linalg.norm(g.points[back] - seq.points[4, ids[back]], axis=1)
+    assert err.max() < 0.02
+
+
 def test_trajectories_written_as_csv_and_npz(studio16, tmp_path):
     seq = studio16
     kp, _ids, parts = _keypoints(seq)
