@@ -209,6 +209,13 @@ class Tracker:
     cluster_tolerance : float
         m/s a point's velocity may differ from its part's median velocity (plus three median
         deviations) before it is rejected.
+    search_radius : int
+        Pixels around the prediction an NCC search covers where the pyramid's flow fails
+        (twice this) and for a coasting point.
+    retry_radius : int
+        Pixels around the constant-velocity prediction the reference patch is searched by NCC
+        where neither the flow's start nor the prediction itself leads LSM to a match (3 px
+        found a third fewer of these on 07_01 than 7; 14 no more than 7).
     reacquire_px : float
         Largest distance of a re-acquired view from where the other views predict it.
     coast_frames : int
@@ -241,7 +248,8 @@ class Tracker:
                  half_size: int = 7, agree_px: float = 0.6, epipolar_px: float = 1.5,
                  max_residual_px: float = 1.0, max_speed: float = 8.0,
                  max_accel: float = 250.0, cluster_tolerance: float = 1.5,
-                 search_radius: int = 14, reacquire_px: float = 1.0, coast_frames: int = 12,
+                 search_radius: int = 14, retry_radius: int = 7, reacquire_px: float = 1.0,
+                 coast_frames: int = 12,
                  reanchor_scale: float = 0.15, max_sigma0: float = 30.0,
                  reanchor_sigma0: float = 12.0, initial_sigma0: float = 23.0,
                  rigid_tol: float = 0.012,
@@ -271,6 +279,7 @@ class Tracker:
         self.max_accel = max_accel
         self.cluster_tolerance = cluster_tolerance
         self.search_radius = search_radius
+        self.retry_radius = retry_radius
         self.reacquire_px = reacquire_px
         self.coast_frames = coast_frames
         self.reanchor_scale = reanchor_scale
@@ -454,13 +463,21 @@ class Tracker:
         # moved as it did (within LSM's pull-in range) while the pyramid's flow slid onto a
         # neighbour or an occluder, or found nothing (on the studio's walks, 58 of the 107
         # temporal losses of visible points whose flow was > 3 px off had a prediction
-        # within 3 px).
+        # within 3 px); then from the reference patch's NCC peak near the prediction.
         found = np.zeros(len(pos), bool)
         found[todo[good]] = True
         retry = idx_t[~found[idx_t]]
         retry = retry[~(np.linalg.norm(start[retry] - predicted[retry], axis=1) < 1.0)]
         if retry.size:
             self._reference_match(v, cur, retry, predicted, out, sigma0)
+            rest = retry[~np.isfinite(out[retry, 0])]
+            if rest.size:
+                mosaic, at = self._mosaic(v, rest)
+                wide = np.full((len(pos), 2), np.nan)
+                wide[rest] = ncc_search(mosaic, cur, at, predicted[rest], half_size=hs,
+                                        radius=self.retry_radius, min_ncc=0.7)
+                rest = rest[np.isfinite(wide[rest, 0])]
+                self._reference_match(v, cur, rest, wide, out, sigma0)
         ok_idx = np.flatnonzero(np.isfinite(out[:, 0]))
         good = np.isin(todo, ok_idx)
         # Frame to frame where the reference failed (appearance changed): re-anchor there.

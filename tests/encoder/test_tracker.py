@@ -96,6 +96,30 @@ def test_a_point_whose_coarse_flow_slides_off_is_found_from_its_prediction(studi
     assert np.median(err) < 0.3
 
 
+def test_a_point_whose_flow_and_prediction_both_miss_is_found_by_ncc(studio16, monkeypatch):
+    """Flow 6 px off and the constant-velocity prediction 5 px off (both beyond LSM's
+    pull-in): the reference patch's NCC peak near the prediction still leads LSM there."""
+    import encoder.tracker as tracker_mod
+
+    seq = studio16
+    kp, ids, parts = _keypoints(seq)
+    tr = Tracker(seq.rig, kp, parts)
+    tr.start(seq.images[0])
+    for i in range(1, 4):
+        tr.step(seq.images[i])
+    c = seq.rig.centre
+    before = np.isfinite(tr._pixels[c, :, 0])
+    real = tracker_mod._coarse_flow
+    monkeypatch.setattr(tracker_mod, "_coarse_flow",
+                        lambda *a, **k: real(*a, **k) + (6.0, 0.0))
+    tr._velocity[c] += (-5.0, 0.0)
+    temporal = tr._temporal(seq.images[4], c, None)
+    kept = np.isfinite(temporal[:, 0]) & before
+    assert kept.sum() >= 0.6 * before.sum()
+    err = np.linalg.norm(temporal[kept] - seq.projections[4, c, ids[kept]], axis=1)
+    assert np.median(err) < 0.3
+
+
 def test_rejected_points_are_dropped_and_searched_for_again(studio16):
     """Points the caller finds mistracked (the fit's outliers) are REJECTED in the frame and
     lost in the tracker's state; the next steps find some of them again from the skeleton's
