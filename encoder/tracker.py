@@ -348,6 +348,18 @@ class Tracker:
                                 half_size=self.half_size, max_shift=3.0)
                 good = res.ok & (res.sigma0 < self.initial_sigma0)
                 pixels[v, idx[good]] = res.points[good]
+            # Matched in both side views one at a time, a point the trinocular matching turned
+            # down must still pass its third-view test, else neither match is trusted (on
+            # 02_01 both side matches of a hand point, each NCC 0.8 and 1.45 px apart in the
+            # transfer, put it 0.4 m behind the hand, onto the backdrop).
+            both = rest[np.isfinite(pixels[left, rest, 0]) & np.isfinite(pixels[right, rest, 0])]
+            if both.size:
+                worst = np.max([_epipolar_distance(self._F[(a, b)], pixels[a, both],
+                                                   pixels[b, both])
+                                for a, b in ((c, left), (c, right), (left, right))], axis=0)
+                off = both[~(worst <= self.max_residual_px)]
+                pixels[left, off] = np.nan
+                pixels[right, off] = np.nan
         n2 = int((np.isfinite(pixels[:, :, 0]).sum(axis=0) >= 2).sum())
         log.info("initial correspondences: %d of %d points in three views, %d in two or more",
                  int(ok3.sum()), N, n2)

@@ -4,12 +4,15 @@ occlusion and re-acquisition, trajectories on disk, bad input."""
 from __future__ import annotations
 
 import csv
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from encoder.track import Trajectories, track_sequence
 from encoder.tracker import Tracker, TrackStatus
+
+WALK_02_01 = Path(__file__).resolve().parents[3] / "shared" / "data" / "mocap" / "02_01.bvh"
 
 
 def _keypoints(seq):
@@ -27,6 +30,21 @@ def test_first_frame_correspondences_match_the_truth(studio16):
     err = np.linalg.norm(frame.points - seq.points[0, ids], axis=1)
     assert np.nanmedian(err) < 0.01  # 1 cm
     assert np.nanmax(err) < 0.05  # and no gross mismatch
+
+
+@pytest.mark.skipif(not WALK_02_01.exists(), reason="../shared/data/mocap/02_01.bvh missing")
+def test_first_frame_has_no_gross_mismatch_on_a_cmu_walk():
+    """02_01's first frame has a hand point whose two side views, each matched alone (NCC
+    0.8), fail the third-view test by 1.45 px: 0.4 m behind the hand. The two-view fallback
+    must not accept it; every point the first frame gives is within 7 cm of the truth."""
+    from encoder.studio import StudioConfig, render_sequence
+
+    seq = render_sequence(StudioConfig(frames=50, bvh=str(WALK_02_01)))
+    kp, ids, parts = _keypoints(seq)
+    frame = Tracker(seq.rig, kp, parts).start(seq.images[0])
+    err = np.linalg.norm(frame.points - seq.points[0, ids], axis=1)
+    assert np.isfinite(err).sum() >= 45
+    assert np.nanmax(err) < 0.07  # 69 mm worst (a torso point); 399 mm before
 
 
 def test_tracking_follows_the_truth(studio16):
