@@ -8,7 +8,8 @@ six-parameter affine map of patch-local coordinates ``(u, v)``::
 
 and, optionally, a radiometric shift and scale, ``f(u, v) - e(u, v) = r0 + r1 g(x', y')``.
 The observation equations are linearised with the gradients of the resampled search patch and
-solved as a Gauss-Markov model (unit weights) for the parameter updates; the search image is
+solved as a Gauss-Markov model (unit weights, or per-pixel observation weights) for the
+parameter updates; the search image is
 resampled (cubic convolution once the shape is adjusted) and the linearisation repeated until
 the shift update vanishes. ``(a0, b0)`` is then the position of the template point in the
 search image. Shape parameters the template patch cannot determine (the scale across a
@@ -33,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-__all__ = ["LsmResult", "LsmStatus", "lsm_match", "sample_bilinear"]
+__all__ = ["LsmResult", "LsmStatus", "gaussian_weights", "lsm_match", "sample_bilinear"]
 
 logger = logging.getLogger(__name__)
 
@@ -423,9 +424,23 @@ def _fill_design(design, g0, gx, gy, r1, uu, vv, radiometric):  # pragma: no cov
 
 
 @njit(cache=True, nogil=True, fastmath=_FASTMATH, error_model="numpy")
-def _normal_equations(design, n_par, resid, normal, rhs):  # pragma: no cover - numba
-    """``normal = A Aᵀ`` and ``rhs = A resid`` for the first ``n_par`` rows of ``design``."""
+def _normal_equations(design, n_par, resid, normal, rhs, weights, weighted):  # pragma: no cover
+    """``normal = A P Aᵀ`` and ``rhs = A P resid`` for the first ``n_par`` rows of ``design``,
+    ``P`` the diagonal of ``weights`` where ``weighted`` (else the identity)."""
     m = design.shape[1]
+    if weighted:
+        for j in range(n_par):
+            for k in range(j, n_par):
+                s = 0.0
+                for p in range(m):
+                    s += design[j, p] * design[k, p] * weights[p]
+                normal[j, k] = s
+                normal[k, j] = s
+            s = 0.0
+            for p in range(m):
+                s += design[j, p] * resid[p] * weights[p]
+            rhs[j] = s
+        return
     for j in range(n_par):
         for k in range(j, n_par):
             s = 0.0
@@ -619,6 +634,8 @@ def _lsm_kernel(
     min_texture,
     max_condition,
     min_shape_extent,
+    weights,
+    weighted,
     out_affine,
     out_radio,
     out_sigma0,
@@ -697,7 +714,7 @@ def _lsm_kernel(
             status[i] = _LOW_TEXTURE
             continue
         _fill_design(design, f, gx, gy, 1.0, uu, vv, radiometric)
-        _normal_equations(design, n_par, f, normal, rhs)
+        _normal_equations(design, n_par, f, normal, rhs, weights, weighted)
         if _condition(normal, n_par, max_condition, work, low, col) > max_condition:
             status[i] = _LOW_TEXTURE
             continue
@@ -771,7 +788,7 @@ def _lsm_kernel(
             solved = True
             if released:
                 _fill_design(design, g0, gx, gy, r1, uu, vv, radiometric)
-                _normal_equations(design, n_par, resid, normal, rhs)
+                _normal_equations(design, n_par, resid, normal, rhs, weights, weighted)
                 for j in range(n_par):
                     if not free[j]:
                         for k in range(n_par):
@@ -791,11 +808,12 @@ def _lsm_kernel(
                 for p in range(m):
                     sx = r1 * gx[p]
                     sy = r1 * gy[p]
-                    n00 += sx * sx
-                    n01 += sx * sy
-                    n11 += sy * sy
-                    c0 += sx * resid[p]
-                    c1 += sy * resid[p]
+                    wp = weights[p] if weighted else 1.0
+                    n00 += wp * sx * sx
+                    n01 += wp * sx * sy
+                    n11 += wp * sy * sy
+                    c0 += wp * sx * resid[p]
+                    c1 += wp * sy * resid[p]
                 det_n = n00 * n11 - n01 * n01
                 solved = n00 > 0.0 and det_n > 0.0
                 if solved:
@@ -858,7 +876,7 @@ def _lsm_kernel(
                     e = resid[p]
                     for j in range(n_par):
                         e -= dx[j] * design[j, p]
-                    ssq += e * e
+                    ssq += (weights[p] if weighted else 1.0) * e * e
                 sigma0_sq = ssq / (m - n_free)
                 for j in range(n_par):
                     unit[j] = 0.0
@@ -912,6 +930,19 @@ def _crop(image: np.ndarray, pts: np.ndarray, margin: float) -> tuple[np.ndarray
     return crop, np.array([x0, y0], dtype=np.int64)
 
 
+def gaussian_weights(half_size: int, sigma: float) -> np.ndarray:
+    """Observation weights for :func:`lsm_match`: a Gaussian of ``sigma`` px around the patch
+    centre, shape ``(2 half_size + 1,) * 2``, peak 1."""
+    if isinstance(half_size, bool) or not isinstance(half_size, (int, np.integer)) \
+            or half_size < 1:
+        raise ValueError(f"half_size must be a positive int, got {half_size!r}")
+    if not np.isfinite(sigma) or sigma <= 0:
+        raise ValueError(f"sigma must be a positive number, got {sigma!r}")
+    u = np.arange(-half_size, half_size + 1, dtype=float)
+    g = np.exp(-0.5 * (u / sigma) ** 2)
+    return np.outer(g, g)
+
+
 def lsm_match(
     template: np.ndarray,
     search: np.ndarray,
@@ -927,6 +958,7 @@ def lsm_match(
     min_texture: float = 2.0,
     max_condition: float = 1e8,
     min_shape_extent: float = 1.0,
+    weights: np.ndarray | None = None,
 ) -> LsmResult:
     """Match template patches into a search image by least squares matching.
 
@@ -973,6 +1005,12 @@ def lsm_match(
         parameter is held at its start value (``LsmResult.shape_held``), as fitting it would
         trade a difference in blur for a scale and, with the structure off the patch centre,
         move the matched point. 0 adjusts every shape parameter.
+    weights : ndarray of shape (2 half_size + 1, 2 half_size + 1), optional
+        Weights of the patch's observations (the diagonal weight matrix ``P`` of the
+        Gauss-Markov model: ``N = A^T P A``, ``sigma0^2 = v^T P v / r``), e.g.
+        :func:`gaussian_weights` to let the centre of the patch, where the point is, count
+        more than its rim, which may lie on another surface. Non-negative and finite, scaled
+        to mean 1 (so ``sigma0`` stays in grey levels per unit weight); None is unit weights.
 
     Returns
     -------
@@ -989,8 +1027,8 @@ def lsm_match(
     -----
     Each iteration resamples the search image on the warped patch grid (with a one-pixel
     border), takes central differences there and turns them into image-axis gradients through
-    the inverse of the affine map's linear part, builds the design matrix (unit weights) and
-    solves the normal equations (Cholesky). Until a point's shift step falls below 0.5 px only
+    the inverse of the affine map's linear part, builds the design matrix and
+    solves the (weighted) normal equations (Cholesky). Until a point's shift step falls below 0.5 px only
     its shifts are adjusted, with the radiometry set by matching patch means and spreads (far
     from the match a fitted gain collapses and the affine shape is poorly linearised), on a
     bilinear resampling; then all parameters are released and the search image is resampled by
@@ -1068,6 +1106,19 @@ def lsm_match(
     side = 2 * half_size + 1
     if side * side <= n_par:
         raise ValueError(f"half_size={half_size} gives too few pixels for {n_par} parameters")
+    weighted = weights is not None
+    if weighted:
+        w = np.asarray(weights, dtype=np.float64)
+        if w.shape != (side, side):
+            raise ValueError(f"weights must have shape ({side}, {side}) for half_size="
+                             f"{half_size}, got {w.shape}")
+        if not np.all(np.isfinite(w)) or np.any(w < 0):
+            raise ValueError("weights must be finite and non-negative")
+        if np.count_nonzero(w) <= n_par:
+            raise ValueError(f"weights: more than {n_par} pixels must have weight")
+        w = np.ascontiguousarray((w / w.mean()).ravel())
+    else:
+        w = np.ones(side * side)
 
     linear = np.empty((n, 4))
     linear[:] = (1.0, 0.0, 0.0, 1.0)
@@ -1122,6 +1173,8 @@ def lsm_match(
         float(min_texture),
         float(max_condition),
         float(min_shape_extent),
+        w,
+        weighted,
         out_affine,
         out_radio,
         out_sigma0,

@@ -6,7 +6,7 @@ import pytest
 from numpy.testing import assert_allclose
 from scipy.ndimage import gaussian_filter
 
-from encoder.lsm import LsmResult, LsmStatus, lsm_match, sample_bilinear
+from encoder.lsm import LsmResult, LsmStatus, gaussian_weights, lsm_match, sample_bilinear
 
 SIZE = 400
 NOISE = 2.0
@@ -289,6 +289,10 @@ def test_sample_bilinear_matches_linear_function():
         ({"tol": 0.0}, "tol"),
         ({"max_shift": -1.0}, "max_shift"),
         ({"initial_affine": np.zeros((3, 4))}, "initial_affine"),
+        ({"weights": np.ones((5, 5))}, "weights"),
+        ({"weights": -np.ones((15, 15))}, "weights"),
+        ({"weights": np.full((15, 15), np.nan)}, "weights"),
+        ({"weights": np.zeros((15, 15))}, "weights"),
     ],
 )
 def test_bad_arguments_raise_value_error_naming_them(kwargs, name):
@@ -536,3 +540,60 @@ def test_tracking_lsm_bench_reports_its_targets():
     assert all(f"lsm_us_per_match_n{n}" in measures for n in (1, 40, 100, 200))
     studio = next(t for t in rep.targets if t["name"] == "lsm_rms_shift_err_studio")
     assert studio["value"] < 0.05
+
+
+# -- observation weights -----------------------------------------------------------------------
+
+
+def test_unit_weights_give_the_unweighted_answer(scene):
+    image, _ = scene
+    moved, matrix = warp(image, np.array([[1.04, 0.02], [-0.03, 0.97]]), (1.2, -0.8))
+    pts = grid_points()
+    plain = lsm_match(image, moved, pts, apply(matrix, pts))
+    for w in (np.ones((15, 15)), np.full((15, 15), 3.0)):
+        weighted = lsm_match(image, moved, pts, apply(matrix, pts), weights=w)
+        assert_allclose(weighted.points, plain.points, atol=1e-9)
+        assert_allclose(weighted.sigma0, plain.sigma0, atol=1e-9)
+        assert_allclose(weighted.cov_shift, plain.cov_shift, rtol=1e-9, atol=1e-15)
+
+
+def test_weights_follow_the_surface_they_favour(scene):
+    """A patch across the border of two surfaces: left of the point the texture moved by
+    (+1.5, 0), right of it not (measured: 1.53 px weighted, 0.98 unweighted). Weight on the left half only recovers the left surface's
+    shift; unit weights land between the two."""
+    image, _ = scene
+    moved, _ = warp(image, np.eye(2), (1.5, 0.0))
+    search = image.copy()
+    x0 = int(CENTRE[0])
+    search[:, : x0 + 3] = moved[:, : x0 + 3]  # the left surface moved (and covers 1.5 px)
+    pt = np.array([[CENTRE[0] - 0.0, CENTRE[1]]])
+    left = np.zeros((15, 15))
+    left[:, :7] = 1.0  # u < 0: left of the point
+    w = lsm_match(image, search, pt, pt + (1.5, 0.0), weights=left, max_shift=4.0)
+    plain = lsm_match(image, search, pt, pt + (0.7, 0.0), max_shift=4.0)
+    assert w.status[0] == LsmStatus.CONVERGED
+    assert abs(w.points[0, 0] - (pt[0, 0] + 1.5)) < 0.05
+    assert abs(plain.points[0, 0] - (pt[0, 0] + 1.5)) > 0.3  # 0.98 px
+
+
+def test_weighted_sigma0_estimates_the_noise(scene):
+    """sigma0 is per unit weight: Gaussian-weighted matches of a noisy copy still estimate the
+    noise's standard deviation (weights scaled to mean 1)."""
+    image, rng = scene
+    noisy = image + rng.normal(0.0, NOISE, image.shape)
+    pts = grid_points(9)
+    res = lsm_match(image, noisy, pts, pts + 0.3, weights=gaussian_weights(7, 3.0))
+    assert np.all(res.status == LsmStatus.CONVERGED)
+    assert 0.8 * NOISE < np.median(res.sigma0) < 1.2 * NOISE
+    err = np.linalg.norm(res.points - pts, axis=1)
+    assert np.sqrt(np.mean(err ** 2)) < 0.05
+
+
+def test_gaussian_weights():
+    g = gaussian_weights(7, 3.0)
+    assert g.shape == (15, 15) and g[7, 7] == 1.0
+    assert_allclose(g, g.T)
+    assert g[7, 0] == pytest.approx(np.exp(-0.5 * (7 / 3.0) ** 2))
+    for bad in ((0, 3.0), (7, 0.0), (7, np.nan)):
+        with pytest.raises(ValueError):
+            gaussian_weights(*bad)
