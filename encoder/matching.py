@@ -534,6 +534,7 @@ def match_three_views(
     max_shift: float = 3.0,
     radiometric: bool = True,
     max_iter: int = 30,
+    weights: np.ndarray | None = None,
 ) -> ThreeViewMatch:
     """Find the left and right correspondences of centre-view points (trinocular matching).
 
@@ -565,7 +566,7 @@ def match_three_views(
         Largest epipolar/transfer error (px) of the refined points.
     max_shift : float
         Largest move (px) of LSM from the NCC candidate.
-    radiometric, max_iter
+    radiometric, max_iter, weights
         Passed to :func:`encoder.lsm.lsm_match`.
 
     Returns
@@ -667,6 +668,7 @@ def match_three_views(
         "radiometric": radiometric,
         "max_iter": max_iter,
         "max_shift": max_shift,
+        "weights": weights,
     }
     res_l = lsm_match(center, left, pts, start_l, **lsm_options)
     res_r = lsm_match(center, right, pts, start_r, **lsm_options)

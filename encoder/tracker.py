@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from encoder.lsm import lsm_match
+from encoder.lsm import gaussian_weights, lsm_match
 from encoder.matching import fundamental_from_projections, match_three_views, ncc_along_epipolar
 from shared.camera import Rig
 
@@ -220,6 +220,12 @@ class Tracker:
         Largest distance of a re-acquired view from where the other views predict it.
     coast_frames : int
         Frames a lost view keeps being searched for from its last motion.
+    lsm_sigma : float or None
+        Every LSM match weighs its patch by a Gaussian of this many pixels around the point
+        (scaled with a larger retry patch), so that the rim, which may lie on the background or
+        another limb, counts less than where the point is; None gives unit weights. Measured on
+        the studio's walks and gait (50 frames): 4 px against unit weights kept 1-8 % more of
+        the visible pairs, with lower 3-D RMS on all three and the worst error halved on two.
     max_sigma0 : float
         Largest LSM sigma0 (grey levels) of an accepted match; a match whose sigma0 more than
         doubles from the point's last one (an arm passing in front) is lost, not followed.
@@ -249,7 +255,7 @@ class Tracker:
                  max_residual_px: float = 1.0, max_speed: float = 8.0,
                  max_accel: float = 250.0, cluster_tolerance: float = 1.5,
                  search_radius: int = 14, retry_radius: int = 7, reacquire_px: float = 1.0,
-                 coast_frames: int = 12,
+                 coast_frames: int = 12, lsm_sigma: float | None = 4.0,
                  reanchor_scale: float = 0.15, max_sigma0: float = 30.0,
                  reanchor_sigma0: float = 12.0, initial_sigma0: float = 23.0,
                  rigid_tol: float = 0.012,
@@ -280,6 +286,10 @@ class Tracker:
         self.cluster_tolerance = cluster_tolerance
         self.search_radius = search_radius
         self.retry_radius = retry_radius
+        if lsm_sigma is not None and not lsm_sigma > 0:
+            raise ValueError(f"lsm_sigma must be positive or None, got {lsm_sigma!r}")
+        self.lsm_sigma = lsm_sigma
+        self._weight_cache: dict[int, np.ndarray | None] = {}
         self.reacquire_px = reacquire_px
         self.coast_frames = coast_frames
         self.reanchor_scale = reanchor_scale
@@ -326,7 +336,8 @@ class Tracker:
         cams = self.rig.cameras
         kp = self.keypoints
         m = match_three_views(images[c], images[left], images[right], kp,
-                              cams[c].P, cams[left].P, cams[right].P, half_size=self.half_size)
+                              cams[c].P, cams[left].P, cams[right].P, half_size=self.half_size,
+                              weights=self._weights(self.half_size))
         C, N = len(self.rig), len(kp)
         pixels = np.full((C, N, 2), np.nan)
         ok3 = (np.asarray(m.ok) & (m.lsm_left.sigma0 < self.initial_sigma0)
@@ -345,7 +356,8 @@ class Tracker:
                     continue
                 idx = rest[ok]
                 res = lsm_match(images[c], images[v], kp[idx], best[ok],
-                                half_size=self.half_size, max_shift=3.0)
+                                half_size=self.half_size, max_shift=3.0,
+                                weights=self._weights(self.half_size))
                 good = res.ok & (res.sigma0 < self.initial_sigma0)
                 pixels[v, idx[good]] = res.points[good]
             # Matched in both side views one at a time, a point the trinocular matching turned
@@ -495,7 +507,8 @@ class Tracker:
         # Frame to frame where the reference failed (appearance changed): re-anchor there.
         fail = todo[~good & tracked[todo]] if self.fallback else todo[:0]
         if fail.size:
-            r2 = lsm_match(prev, cur, pos[fail], start[fail], half_size=hs, max_shift=3.0)
+            r2 = lsm_match(prev, cur, pos[fail], start[fail], half_size=hs, max_shift=3.0,
+                           weights=self._weights(hs))
             g2 = r2.ok & (r2.sigma0 < self.max_sigma0)
             out[fail[g2]] = r2.points[g2]
             self._reanchor_next.setdefault(v, set()).update(fail[g2].tolist())
@@ -516,7 +529,8 @@ class Tracker:
             return np.zeros(0, bool)
         mosaic, at = self._mosaic(v, idx)
         res = lsm_match(mosaic, cur, at, start[idx], half_size=self.half_size, max_shift=3.0,
-                        initial_affine=_affine6(self._lin[v, idx]))
+                        initial_affine=_affine6(self._lin[v, idx]),
+                        weights=self._weights(self.half_size))
         # sigma0 grows slowly as the appearance drifts from the reference, and jumps when
         # something covers the point: limit both.
         last = self._sigma[v, idx]
@@ -529,9 +543,17 @@ class Tracker:
         self._sigma[v, ok] = res.sigma0[good]
         return good
 
+    def _weights(self, hs: int) -> np.ndarray | None:
+        """LSM observation weights of a patch of half size ``hs`` (see ``lsm_sigma``)."""
+        if hs not in self._weight_cache:
+            self._weight_cache[hs] = None if self.lsm_sigma is None else gaussian_weights(
+                hs, self.lsm_sigma * hs / self.half_size)
+        return self._weight_cache[hs]
+
     def _spatial(self, images, a, b, a_px, start_px, hs) -> np.ndarray:
         """Spatial LSM view a -> view b; NaN where it fails or leaves the epipolar band."""
-        res = lsm_match(images[a], images[b], a_px, start_px, half_size=hs, max_shift=3.0)
+        res = lsm_match(images[a], images[b], a_px, start_px, half_size=hs, max_shift=3.0,
+                        weights=self._weights(hs))
         out = np.where((res.ok & (res.sigma0 < self.max_sigma0))[:, None], res.points, np.nan)
         ok = np.isfinite(out[:, 0])
         if ok.any():
@@ -689,7 +711,7 @@ class Tracker:
                 continue
             sel = idx[ok]
             res = lsm_match(mosaic, images[v], at[ok], start[ok], half_size=hs, max_shift=3.0,
-                            initial_affine=_affine6(self._lin[v, sel]))
+                            initial_affine=_affine6(self._lin[v, sel]), weights=self._weights(hs))
             good = (res.ok & (res.sigma0 < self.max_sigma0)
                     & (np.linalg.norm(res.points - proj[ok], axis=1) < 3 * self.reacquire_px))
             for k, p in zip(sel[good], res.points[good]):

@@ -47,10 +47,11 @@ def test_first_frame_has_no_gross_mismatch_on_a_cmu_walk():
     assert np.nanmax(err) < 0.07  # 69 mm worst (a torso point); 399 mm before
 
 
-def test_tracking_follows_the_truth(studio16):
+@pytest.mark.parametrize("lsm_sigma", [4.0, None])
+def test_tracking_follows_the_truth(studio16, lsm_sigma):
     seq = studio16
     kp, ids, parts = _keypoints(seq)
-    tr = Tracker(seq.rig, kp, parts)
+    tr = Tracker(seq.rig, kp, parts, lsm_sigma=lsm_sigma)
     frames = [tr.start(seq.images[0])] + [tr.step(seq.images[i]) for i in range(1, 12)]
     P = np.stack([f.points for f in frames])
     eligible = seq.visible[:12, :, ids].sum(axis=1) >= 2
@@ -184,6 +185,8 @@ def test_bad_input(studio16):
         Tracker(seq.rig, kp[:, :1], parts)
     with pytest.raises(ValueError, match="parts"):
         Tracker(seq.rig, kp, parts[:-1])
+    with pytest.raises(ValueError, match="lsm_sigma"):
+        Tracker(seq.rig, kp, parts, lsm_sigma=0.0)
     tr = Tracker(seq.rig, kp, parts)
     with pytest.raises(RuntimeError, match="before"):
         tr.step(seq.images[1])
