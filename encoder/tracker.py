@@ -229,6 +229,9 @@ class Tracker:
     max_sigma0 : float
         Largest LSM sigma0 (grey levels) of an accepted match; a match whose sigma0 more than
         doubles from the point's last one (an arm passing in front) is lost, not followed.
+        With the Gaussian weights, 24 against 30 kept more pairs on 07_01, 02_01 and the gait
+        (0.546 -> 0.581, 0.539 -> 0.558, 0.603 -> 0.640) at lower 3-D RMS and fit MPJPE; 20
+        gave lower worst errors but fewer pairs and a worse fit on 07_01.
     reanchor_sigma0 : float
         sigma0 above which the reference patch is renewed from the current frame.
     initial_sigma0 : float
@@ -256,7 +259,7 @@ class Tracker:
                  max_accel: float = 250.0, cluster_tolerance: float = 1.5,
                  search_radius: int = 14, retry_radius: int = 7, reacquire_px: float = 1.0,
                  coast_frames: int = 12, lsm_sigma: float | None = 4.0,
-                 reanchor_scale: float = 0.15, max_sigma0: float = 30.0,
+                 reanchor_scale: float = 0.15, max_sigma0: float = 24.0,
                  reanchor_sigma0: float = 12.0, initial_sigma0: float = 23.0,
                  rigid_tol: float = 0.012,
                  reacquire_m: float = 0.05, body_radius: float = 1.3,
