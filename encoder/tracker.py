@@ -142,6 +142,10 @@ def _coarse_flow(prev: np.ndarray, cur: np.ndarray, pts: np.ndarray, pred: np.nd
     return out
 
 
+_REFERENCE_SEARCH_PX = 8
+"""Half width (px) of the window a lost point's reference patch is searched in around its
+predicted projection."""
+
 _IDENTITY = np.array([1.0, 0.0, 0.0, 1.0])  # (a1, a2, b1, b2)
 
 
@@ -693,8 +697,10 @@ class Tracker:
         return out
 
     def _search_references(self, images, pixels, status, target) -> np.ndarray:
-        """Points lost in every view searched for with their reference patches where ``target``
-        (N, 3) projects; returns the indices found in at least one view."""
+        """Points lost in every view searched for with their reference patches within
+        :data:`_REFERENCE_SEARCH_PX` of where ``target`` (N, 3) projects (the match may land
+        anywhere in that window: the 3-D check against ``reacquire_m`` judges it); returns the
+        indices found in at least one view."""
         hs = self.half_size
         lost = np.flatnonzero(~np.isfinite(pixels[..., 0]).any(axis=0)
                               & np.isfinite(target[:, 0]))
@@ -707,8 +713,8 @@ class Tracker:
                 continue
             proj = self.rig.cameras[v].project(target[idx])
             mosaic, at = self._mosaic(v, idx)
-            start = ncc_search(mosaic, images[v], at, proj, half_size=hs, radius=8,
-                               min_ncc=0.7)
+            start = ncc_search(mosaic, images[v], at, proj, half_size=hs,
+                               radius=_REFERENCE_SEARCH_PX, min_ncc=0.7)
             ok = np.isfinite(start[:, 0])
             if not ok.any():
                 continue
@@ -716,7 +722,7 @@ class Tracker:
             res = lsm_match(mosaic, images[v], at[ok], start[ok], half_size=hs, max_shift=3.0,
                             initial_affine=_affine6(self._lin[v, sel]), weights=self._weights(hs))
             good = (res.ok & (res.sigma0 < self.max_sigma0)
-                    & (np.linalg.norm(res.points - proj[ok], axis=1) < 3 * self.reacquire_px))
+                    & (np.linalg.norm(res.points - proj[ok], axis=1) < _REFERENCE_SEARCH_PX))
             for k, p in zip(sel[good], res.points[good]):
                 pixels[v, k] = p
                 status[v, k] = TrackStatus.REACQUIRED
