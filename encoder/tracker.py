@@ -221,7 +221,10 @@ class Tracker:
         where neither the flow's start nor the prediction itself leads LSM to a match (3 px
         found a third fewer of these on 07_01 than 7; 14 no more than 7).
     reacquire_px : float
-        Largest distance of a re-acquired view from where the other views predict it.
+        Largest distance of a re-acquired view from where the other views predict it (the
+        spatial match must also keep to the epipolar band). 3 px against 1 kept 0.3-2.7 % more
+        of the visible pairs on five studio sequences (07_01, 02_01, three gait seeds), at
+        0.3-0.8 mm more 3-D RMS on four of them.
     coast_frames : int
         Frames a lost view keeps being searched for from its last motion.
     lsm_sigma : float or None
@@ -261,7 +264,7 @@ class Tracker:
                  half_size: int = 7, agree_px: float = 0.6, epipolar_px: float = 1.5,
                  max_residual_px: float = 1.0, max_speed: float = 8.0,
                  max_accel: float = 250.0, cluster_tolerance: float = 1.5,
-                 search_radius: int = 14, retry_radius: int = 7, reacquire_px: float = 1.0,
+                 search_radius: int = 14, retry_radius: int = 7, reacquire_px: float = 3.0,
                  coast_frames: int = 12, lsm_sigma: float | None = 4.0,
                  reanchor_scale: float = 0.15, max_sigma0: float = 24.0,
                  reanchor_sigma0: float = 12.0, initial_sigma0: float = 23.0,
