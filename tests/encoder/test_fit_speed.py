@@ -11,6 +11,7 @@ from encoder.fit import (
     _LOWER,
     _UPPER,
     FIT_BAPS,
+    HELD_DECAY,
     Body,
     P,
     PoseFitter,
@@ -239,14 +240,41 @@ def test_fit_holds_prediction_with_too_few_points():
     lost = np.full_like(points[2], np.nan)
     lost[:2] = points[2, :2]  # two points seen: not enough
     x2 = fitter.fit(lost)
-    # Constant velocity for what the two points see; the rest held at the last pose.
+    # Constant velocity for what the two points see; the rest relaxes from the last pose
+    # towards the rest pose (rotations) or stays (the root).
     seen_dofs = observed_dofs(body.point_joint[:2])
     assert seen_dofs.any() and not seen_dofs.all()
-    assert_allclose(x2, np.clip(np.where(seen_dofs, 2 * x1 - poses[0], x1), _LOWER, _UPPER))
+    unseen = np.where(_IS_TRANSLATION, x1, HELD_DECAY * x1)
+    assert_allclose(x2, np.clip(np.where(seen_dofs, 2 * x1 - poses[0], unseen), _LOWER, _UPPER))
     assert fitter.last_nfev == 0
     pred = fitter.predicted_points()
     ref, _ = model_points(fitter.predict(), body.centres, body.point_joint, body.offsets)
     assert_allclose(pred, ref, atol=1e-12)
+
+
+def test_unseen_limb_relaxes_towards_rest():
+    """A knee whose shank and foot points are all lost relaxes from its last flexion towards
+    the rest pose (by HELD_DECAY a frame, and the rest-pose prior), while the seen rest of
+    the body follows its points."""
+    body = synthetic_body()
+    poses = walk(25)
+    poses[:, KNEE] = 0.6
+    points, _ = model_points(poses, body.centres, body.point_joint, body.offsets)
+    below = observed_dofs(np.array([JOINT_NAMES.index("l_knee")]))
+    assert below[KNEE]
+    hidden = np.flatnonzero([observed_dofs(np.array([j]))[KNEE] for j in body.point_joint])
+    fitter = PoseFitter(body)
+    fitter.reset(poses[0])
+    fitter.fit(points[1])
+    for t in range(2, 22):
+        p = points[t].copy()
+        p[hidden] = np.nan
+        x = fitter.fit(p)
+    # Each frame: the decay, then the rest-pose prior against the smoothness to the decayed
+    # pose (defaults 0.002 and 0.01 m/rad): x = a s^2 / (s^2 + p^2).
+    rate = HELD_DECAY * 0.01 ** 2 / (0.01 ** 2 + 0.002 ** 2)
+    assert x[KNEE] == pytest.approx(0.6 * rate ** 20, rel=0.02)
+    assert joint_errors(x[None], poses[21][None], body)[0] < 0.2  # the knee alone is off
 
 
 def test_fit_needs_reset():
