@@ -86,8 +86,6 @@ def ncc_search(template: np.ndarray, search: np.ndarray, template_pts: np.ndarra
     out = np.full((len(predicted), 2), np.nan)
     H, W = search.shape
     th, tw = template.shape
-    t32 = np.asarray(template, np.float32)
-    s32 = np.asarray(search, np.float32)
     size = 2 * half_size + 1
     for k, ((tx, ty), (px, py)) in enumerate(zip(template_pts, predicted)):
         if not (np.isfinite(tx) and np.isfinite(ty) and np.isfinite(px) and np.isfinite(py)):
@@ -101,8 +99,9 @@ def ncc_search(template: np.ndarray, search: np.ndarray, template_pts: np.ndarra
         ax1, ay1 = min(sx0 + size + 2 * radius, W), min(sy0 + size + 2 * radius, H)
         if ax1 - ax0 < size or ay1 - ay0 < size:
             continue
-        patch = t32[ty0:ty0 + size, tx0:tx0 + size]
-        area = s32[ay0:ay1, ax0:ax1]
+        # Only the windows are converted (the images are whole frames).
+        patch = np.asarray(template[ty0:ty0 + size, tx0:tx0 + size], np.float32)
+        area = np.asarray(search[ay0:ay1, ax0:ax1], np.float32)
         score = cv2.matchTemplate(area, patch, cv2.TM_CCOEFF_NORMED)
         iy, ix = np.unravel_index(np.argmax(score), score.shape)
         if not score[iy, ix] >= min_ncc:
