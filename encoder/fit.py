@@ -780,6 +780,7 @@ class PoseFitter:
         self.last_rms = np.nan
         self.last_nfev = 0
         self.last_outliers = np.zeros(0, dtype=np.int64)  # points the last fit left out
+        self._observed: np.ndarray | None = None  # DOFs the last fit's seen points moved
 
     def reset(self, params: np.ndarray | None = None) -> None:
         self._prev = None if params is None else np.asarray(params, float).copy()
@@ -801,6 +802,21 @@ class PoseFitter:
         pts, _, _, _ = _kinematics(pred, self._centres, self._pj, self._off)
         return pts
 
+    def prediction_reliable(self) -> np.ndarray:
+        """Which key points' predictions (K,) bool rest on a seen skeleton: every degree of
+        freedom that moves the point, but those of its own segment's joint, was determined by
+        seen points in the last fit (a lost foot on a tracked shank: its place is known up to
+        the ankle's turn). False for all before the first fit."""
+        if self._observed is None:
+            return np.zeros(len(self._pj), bool)
+        start, dof_param, cols, ncols = _TABLES[1], _TABLES[3], _TABLES[9], _TABLES[10]
+        out = np.zeros(len(self._pj), bool)
+        for j in np.unique(self._pj):
+            own = dof_param[start[j]:start[j + 1]]
+            chain = cols[j, :ncols[j]]
+            out[self._pj == j] = self._observed[np.setdiff1d(chain, own)].all()
+        return out
+
     def fit(self, points: np.ndarray) -> np.ndarray:
         """Pose parameters (P,) for one frame of key points (K, 3), NaN = missing."""
         points = np.asarray(points, dtype=float)
@@ -813,7 +829,8 @@ class PoseFitter:
         # relax from the last pose towards the rest pose by HELD_DECAY a frame (solve and
         # smoothness anchor alike), so a limb unseen for long stands as at rest rather than
         # frozen mid-swing.
-        unseen = ~observed_dofs(self._pj[seen])
+        self._observed = observed_dofs(self._pj[seen])
+        unseen = ~self._observed
         held = unseen & ~_IS_TRANSLATION
         x_pred = np.where(held, HELD_DECAY * self._prev,
                           np.where(unseen, self._prev, x_pred))  # an unseen root stays

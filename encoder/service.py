@@ -125,8 +125,10 @@ class MotionPipeline:
             self.tracker = Tracker(self.rig, self.keypoints, self.parts, fps=self.fps)
             track = self.tracker.start(images)
         else:
-            pred = self.fitter.predicted_points() if self.fitter is not None else None
-            track = self.tracker.step(images, predicted_points=pred)
+            pred = rel = None
+            if self.fitter is not None:
+                pred, rel = self.fitter.predicted_points(), self.fitter.prediction_reliable()
+            track = self.tracker.step(images, predicted_points=pred, predicted_reliable=rel)
         self.last_track = track
         if self.body is None:
             self._buffer.append((index, track))

@@ -392,19 +392,30 @@ class Tracker:
         return self._finish(images, pixels, status, None)
 
     # -- every later frame ---------------------------------------------------------------------
-    def step(self, images: np.ndarray, predicted_points: np.ndarray | None = None) -> TrackFrame:
+    def step(self, images: np.ndarray, predicted_points: np.ndarray | None = None,
+             predicted_reliable: np.ndarray | None = None) -> TrackFrame:
         """Track from the previous frame into ``images`` (C, H, W); ``predicted_points`` (N, 3),
-        e.g. from the fitted skeleton, helps find lost points again."""
+        e.g. from the fitted skeleton, helps find lost points again. ``predicted_reliable``
+        (N,) bool marks the predictions to trust without an NCC peak (the skeleton above the
+        point's own joint seen, e.g. a lost foot on a tracked shank): there the reference
+        match is also tried from the prediction itself."""
         if self._images is None:
             raise RuntimeError("Tracker.step called before Tracker.start")
         images = self._check(images)
         C, N = self._pixels.shape[:2]
         c = self.rig.centre
         pred3 = None
+        self._pred_reliable = np.zeros(N, bool)
         if predicted_points is not None:
             pred3 = np.asarray(predicted_points, float)
             if pred3.shape != (N, 3):
                 raise ValueError(f"predicted_points must have shape ({N}, 3), got {pred3.shape}")
+            if predicted_reliable is not None:
+                rel = np.asarray(predicted_reliable)
+                if rel.shape != (N,) or rel.dtype != bool:
+                    raise ValueError(f"predicted_reliable must be a bool array of shape ({N},), "
+                                     f"got {rel.dtype} {rel.shape}")
+                self._pred_reliable = rel.copy()
         status = np.full((C, N), TrackStatus.LOST, dtype=int)
         temporal = np.full((C, N, 2), np.nan)
         for v in range(C):
@@ -698,11 +709,13 @@ class Tracker:
                 out[k] = (hist[t, k] - ca) @ R.T + cb
         return out
 
-    def _search_references(self, images, pixels, status, target) -> np.ndarray:
+    def _search_references(self, images, pixels, status, target, trusted=None) -> np.ndarray:
         """Points lost in every view searched for with their reference patches within
         :data:`_REFERENCE_SEARCH_PX` of where ``target`` (N, 3) projects (the match may land
         anywhere in that window: the 3-D check against ``reacquire_m`` judges it); returns the
-        indices found in at least one view."""
+        indices found in at least one view. Where ``target`` is ``trusted`` (N,) and NCC finds
+        no peak (the patch has turned since it was taken), LSM starts from the projected target
+        itself, allowed to move as far as the window."""
         hs = self.half_size
         lost = np.flatnonzero(~np.isfinite(pixels[..., 0]).any(axis=0)
                               & np.isfinite(target[:, 0]))
@@ -718,17 +731,22 @@ class Tracker:
             start = ncc_search(mosaic, images[v], at, proj, half_size=hs,
                                radius=_REFERENCE_SEARCH_PX, min_ncc=0.7)
             ok = np.isfinite(start[:, 0])
-            if not ok.any():
-                continue
-            sel = idx[ok]
-            res = lsm_match(mosaic, images[v], at[ok], start[ok], half_size=hs, max_shift=3.0,
-                            initial_affine=_affine6(self._lin[v, sel]), weights=self._weights(hs))
-            good = (res.ok & (res.sigma0 < self.max_sigma0)
-                    & (np.linalg.norm(res.points - proj[ok], axis=1) < _REFERENCE_SEARCH_PX))
-            for k, p in zip(sel[good], res.points[good]):
-                pixels[v, k] = p
-                status[v, k] = TrackStatus.REACQUIRED
-                found.add(int(k))
+            direct = ~ok & trusted[idx] if trusted is not None else np.zeros(len(idx), bool)
+            for sub, shift in ((ok, 3.0), (direct, float(_REFERENCE_SEARCH_PX))):
+                if not sub.any():
+                    continue
+                sel = idx[sub]
+                from_px = np.where(sub[:, None] & ok[:, None], start, proj)[sub]
+                res = lsm_match(mosaic, images[v], at[sub], from_px, half_size=hs,
+                                max_shift=shift, initial_affine=_affine6(self._lin[v, sel]),
+                                weights=self._weights(hs))
+                good = (res.ok & (res.sigma0 < self.max_sigma0)
+                        & (np.linalg.norm(res.points - proj[sub], axis=1)
+                           < _REFERENCE_SEARCH_PX))
+                for k, p in zip(sel[good], res.points[good]):
+                    pixels[v, k] = p
+                    status[v, k] = TrackStatus.REACQUIRED
+                    found.add(int(k))
         return np.array(sorted(found), int)
 
     def _triangulate(self, pixels, status) -> tuple[np.ndarray, np.ndarray]:
@@ -756,11 +774,13 @@ class Tracker:
         # Re-acquire lost views where the others (or the skeleton) place the point.
         if self.index > 0 or pred3 is not None:
             target = self._cluster_targets(points)
+            trusted = np.isfinite(target[:, 0])  # a part's rigid motion
             if pred3 is not None:
                 use = ~np.isfinite(target[:, 0]) & np.isfinite(pred3[:, 0])
                 target[use] = pred3[use]
+                trusted |= use & self._pred_reliable
             had3d = np.isfinite(points[:, 0])
-            found = self._search_references(images, pixels, status, target)
+            found = self._search_references(images, pixels, status, target, trusted)
             changed = self._reacquire(images, pixels, status, points, target)
             if changed.size or found.size:
                 points, residuals = self._triangulate(pixels, status)

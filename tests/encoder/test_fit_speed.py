@@ -277,6 +277,32 @@ def test_unseen_limb_relaxes_towards_rest():
     assert joint_errors(x[None], poses[21][None], body)[0] < 0.2  # the knee alone is off
 
 
+def test_prediction_reliable_where_the_skeleton_above_is_seen():
+    """A lost foot hanging from a seen shank is predicted reliably (only the ankle's own turn
+    is unknown); with the shank lost too it is not; seen points are."""
+    body = synthetic_body()
+    poses = walk(3)
+    points, _ = model_points(poses, body.centres, body.point_joint, body.offsets)
+    fitter = PoseFitter(body)
+    assert not fitter.prediction_reliable().any()  # nothing fitted yet
+    fitter.reset(poses[0])
+    ankle, knee = JOINT_NAMES.index("l_ankle"), JOINT_NAMES.index("l_knee")
+    foot = np.flatnonzero(body.point_joint == ankle)
+    shank = np.flatnonzero(body.point_joint == knee)
+    p = points[1].copy()
+    p[foot] = np.nan
+    fitter.fit(p)
+    rel = fitter.prediction_reliable()
+    assert rel[foot].all() and rel[shank].all()
+    p = points[2].copy()
+    p[np.r_[foot, shank]] = np.nan
+    fitter.fit(p)
+    rel = fitter.prediction_reliable()
+    assert not rel[foot].any()
+    assert rel[shank].all()  # the thigh is seen: only the knee's own turn is unknown
+    assert rel.sum() == len(rel) - len(foot)
+
+
 def test_fit_needs_reset():
     fitter = PoseFitter(synthetic_body())
     assert fitter.predicted_points() is None

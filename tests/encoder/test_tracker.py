@@ -139,7 +139,8 @@ def test_a_point_whose_flow_and_prediction_both_miss_is_found_by_ncc(studio16, m
     assert np.median(err) < 0.3
 
 
-def test_rejected_points_are_dropped_and_searched_for_again(studio16):
+@pytest.mark.parametrize("reliable", [False, True])
+def test_rejected_points_are_dropped_and_searched_for_again(studio16, reliable):
     """Points the caller finds mistracked (the fit's outliers) are REJECTED in the frame and
     lost in the tracker's state; the next steps find some of them again from the skeleton's
     prediction (here the truth) and their reference patches."""
@@ -153,7 +154,8 @@ def test_rejected_points_are_dropped_and_searched_for_again(studio16):
     tr.reject(drop, f)
     assert np.isnan(f.points[drop]).all() and np.isnan(f.pixels[:, drop]).all()
     assert (f.status[:, drop] == TrackStatus.REJECTED).any(axis=0).all()
-    g = tr.step(seq.images[4], predicted_points=seq.points[4, ids])
+    g = tr.step(seq.images[4], predicted_points=seq.points[4, ids],
+                predicted_reliable=np.full(len(ids), reliable))
     back = drop[np.isfinite(g.points[drop, 0])]
     assert back.size >= 3
     assert (g.status[:, back] == TrackStatus.REACQUIRED).any(axis=0).all()
@@ -197,6 +199,9 @@ def test_bad_input(studio16):
     tr.start(seq.images[0])
     with pytest.raises(ValueError, match="predicted_points"):
         tr.step(seq.images[1], predicted_points=np.zeros((2, 3)))
+    with pytest.raises(ValueError, match="predicted_reliable"):
+        tr.step(seq.images[1], predicted_points=np.zeros((len(kp), 3)),
+                predicted_reliable=np.ones(len(kp)))
 
 
 def test_tracking_bench_quick_reports_every_target(tmp_path, monkeypatch):
