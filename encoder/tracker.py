@@ -330,6 +330,7 @@ class Tracker:
         self._point_age = np.zeros(N, int)  # frames since the 3-D position was last updated
         self._reanchor_next: dict[int, set] = {}  # view -> points to re-anchor after this frame
         self._history: list[np.ndarray] = []  # 3-D points of recent frames (cluster motion)
+        self._pred_reliable = np.zeros(N, bool)  # step()'s predicted_reliable
         self._shape = np.full((N, 3), np.nan)  # each point in its part's rigid shape
         self.history_frames = 50
         self.index = -1
@@ -713,9 +714,10 @@ class Tracker:
         """Points lost in every view searched for with their reference patches within
         :data:`_REFERENCE_SEARCH_PX` of where ``target`` (N, 3) projects (the match may land
         anywhere in that window: the 3-D check against ``reacquire_m`` judges it); returns the
-        indices found in at least one view. Where ``target`` is ``trusted`` (N,) and NCC finds
-        no peak (the patch has turned since it was taken), LSM starts from the projected target
-        itself, allowed to move as far as the window."""
+        indices found in at least one view. Where ``target`` is ``trusted`` (N,: the part's
+        rigid motion, or a skeleton prediction the caller marks reliable) and NCC finds no peak
+        (the patch has turned since it was taken), LSM starts from the projected target itself,
+        allowed to move as far as the window."""
         hs = self.half_size
         lost = np.flatnonzero(~np.isfinite(pixels[..., 0]).any(axis=0)
                               & np.isfinite(target[:, 0]))
@@ -732,12 +734,12 @@ class Tracker:
                                radius=_REFERENCE_SEARCH_PX, min_ncc=0.7)
             ok = np.isfinite(start[:, 0])
             direct = ~ok & trusted[idx] if trusted is not None else np.zeros(len(idx), bool)
-            for sub, shift in ((ok, 3.0), (direct, float(_REFERENCE_SEARCH_PX))):
+            for sub, begin, shift in ((ok, start, 3.0),
+                                      (direct, proj, float(_REFERENCE_SEARCH_PX))):
                 if not sub.any():
                     continue
                 sel = idx[sub]
-                from_px = np.where(sub[:, None] & ok[:, None], start, proj)[sub]
-                res = lsm_match(mosaic, images[v], at[sub], from_px, half_size=hs,
+                res = lsm_match(mosaic, images[v], at[sub], begin[sub], half_size=hs,
                                 max_shift=shift, initial_affine=_affine6(self._lin[v, sel]),
                                 weights=self._weights(hs))
                 good = (res.ok & (res.sigma0 < self.max_sigma0)
@@ -774,7 +776,9 @@ class Tracker:
         # Re-acquire lost views where the others (or the skeleton) place the point.
         if self.index > 0 or pred3 is not None:
             target = self._cluster_targets(points)
-            trusted = np.isfinite(target[:, 0])  # a part's rigid motion
+            # Trusted without an NCC peak: a part's rigid motion, and skeleton predictions the
+            # caller marks reliable.
+            trusted = np.isfinite(target[:, 0])
             if pred3 is not None:
                 use = ~np.isfinite(target[:, 0]) & np.isfinite(pred3[:, 0])
                 target[use] = pred3[use]
