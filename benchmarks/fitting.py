@@ -10,6 +10,7 @@ for the fit given the true 3-D key points, to separate tracking error from fitti
 from __future__ import annotations
 
 import logging
+from pathlib import Path
 
 import numpy as np
 
@@ -47,6 +48,12 @@ def run(args) -> BenchReport:
         rep.target(f"mpjpe_p95{tag}", 1000 * float(np.percentile(err, 95)), "mm", "<= 30")
         rep.target(f"joint_angle_err{tag}", float(np.mean(ang)), "deg", "<= 2")
         rep.target(f"bdp_segment_err{tag}", 100 * float(np.max(seg)), "%", "<= 1")
+    # Per clip through tracking: the figures above mix clips whose unseen limbs differ.
+    for name, v in per_clip.items():
+        short = Path(name).stem if name != "gait" else name
+        rep.measure(f"mpjpe_{short}", 1000 * float(np.mean(v["tracked"]["joint_err"])), "mm")
+        rep.measure(f"bdp_segment_err_{short}", 100 * float(np.max(v["tracked"]["segment_err"])),
+                    "%")
     rep.extra["clips"] = {k: {s: {"mpjpe_mm": 1000 * float(np.mean(v[s]["joint_err"])),
                                   "angle_deg": float(np.mean(v[s]["angle_err"]))}
                               for s in ("tracked", "true_points")}
