@@ -19,6 +19,17 @@ def _keypoints(seq):
     return seq.keypoints()
 
 
+def _tracked_through(seq, last: int, **kwargs):
+    """A tracker started on frame 0 and stepped through frame ``last``; (tracker, ids, its
+    result for ``last``)."""
+    kp, ids, parts = _keypoints(seq)
+    tr = Tracker(seq.rig, kp, parts, **kwargs)
+    frame = tr.start(seq.images[0])
+    for i in range(1, last + 1):
+        frame = tr.step(seq.images[i])
+    return tr, ids, frame
+
+
 def test_first_frame_correspondences_match_the_truth(studio16):
     seq = studio16
     kp, ids, parts = _keypoints(seq)
@@ -64,12 +75,7 @@ def test_tracking_follows_the_truth(studio16, lsm_sigma):
 
 def test_occluded_view_is_lost_then_reacquired(studio16):
     seq = studio16
-    kp, ids, parts = _keypoints(seq)
-    tr = Tracker(seq.rig, kp, parts)
-    tr.start(seq.images[0])
-    for i in range(1, 4):
-        tr.step(seq.images[i])
-    before = tr.step(seq.images[4])
+    tr, ids, before = _tracked_through(seq, 4)
     alive = np.flatnonzero(np.isfinite(before.pixels[:, :, 0]).all(axis=0))
     assert alive.size >= 5
     # The right camera is blinded (a uniform grey frame) for two frames.
@@ -89,16 +95,12 @@ def test_occluded_view_is_lost_then_reacquired(studio16):
 
 def test_a_point_whose_coarse_flow_slides_off_is_found_from_its_prediction(studio16,
                                                                             monkeypatch):
-    """The pyramid's flow lands 6 px off (beyond LSM's pull-in) for every point: the temporal step's reference match from the constant-velocity prediction still
-    tracks most of them."""
+    """The pyramid's flow lands 6 px off (beyond LSM's pull-in) for every point: the temporal
+    step's reference match from the constant-velocity prediction still tracks most of them."""
     import encoder.tracker as tracker_mod
 
     seq = studio16
-    kp, ids, parts = _keypoints(seq)
-    tr = Tracker(seq.rig, kp, parts)
-    tr.start(seq.images[0])
-    for i in range(1, 4):
-        tr.step(seq.images[i])
+    tr, ids, _ = _tracked_through(seq, 3)
     before = np.isfinite(tr._pixels[seq.rig.centre, :, 0])
     real = tracker_mod._coarse_flow
 
@@ -121,11 +123,7 @@ def test_a_point_whose_flow_and_prediction_both_miss_is_found_by_ncc(studio16, m
     import encoder.tracker as tracker_mod
 
     seq = studio16
-    kp, ids, parts = _keypoints(seq)
-    tr = Tracker(seq.rig, kp, parts)
-    tr.start(seq.images[0])
-    for i in range(1, 4):
-        tr.step(seq.images[i])
+    tr, ids, _ = _tracked_through(seq, 3)
     c = seq.rig.centre
     before = np.isfinite(tr._pixels[c, :, 0])
     real = tracker_mod._coarse_flow
@@ -145,11 +143,7 @@ def test_rejected_points_are_dropped_and_searched_for_again(studio16, reliable):
     lost in the tracker's state; the next steps find some of them again from the skeleton's
     prediction (here the truth) and their reference patches."""
     seq = studio16
-    kp, ids, parts = _keypoints(seq)
-    tr = Tracker(seq.rig, kp, parts)
-    tr.start(seq.images[0])
-    for i in range(1, 4):
-        f = tr.step(seq.images[i])
+    tr, ids, f = _tracked_through(seq, 3)
     drop = np.flatnonzero(np.isfinite(f.points[:, 0]))[:6]
     tr.reject(drop, f)
     assert np.isnan(f.points[drop]).all() and np.isnan(f.pixels[:, drop]).all()
