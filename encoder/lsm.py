@@ -424,20 +424,33 @@ def _fill_design(design, g0, gx, gy, r1, uu, vv, radiometric):  # pragma: no cov
 
 
 @njit(cache=True, nogil=True, fastmath=_FASTMATH, error_model="numpy")
-def _normal_equations(design, n_par, resid, normal, rhs, weights):  # pragma: no cover - numba
+def _normal_equations(design, n_par, resid, normal, rhs, weights, weighted):  # pragma: no cover
     """``normal = A P Aᵀ`` and ``rhs = A P resid`` for the first ``n_par`` rows of ``design``,
-    ``P`` the diagonal of ``weights``."""
+    ``P`` the diagonal of ``weights`` where ``weighted`` (else the identity)."""
     m = design.shape[1]
+    if weighted:
+        for j in range(n_par):
+            for k in range(j, n_par):
+                s = 0.0
+                for p in range(m):
+                    s += design[j, p] * design[k, p] * weights[p]
+                normal[j, k] = s
+                normal[k, j] = s
+            s = 0.0
+            for p in range(m):
+                s += design[j, p] * resid[p] * weights[p]
+            rhs[j] = s
+        return
     for j in range(n_par):
         for k in range(j, n_par):
             s = 0.0
             for p in range(m):
-                s += design[j, p] * design[k, p] * weights[p]
+                s += design[j, p] * design[k, p]
             normal[j, k] = s
             normal[k, j] = s
         s = 0.0
         for p in range(m):
-            s += design[j, p] * resid[p] * weights[p]
+            s += design[j, p] * resid[p]
         rhs[j] = s
 
 
@@ -622,6 +635,7 @@ def _lsm_kernel(
     max_condition,
     min_shape_extent,
     weights,
+    weighted,
     out_affine,
     out_radio,
     out_sigma0,
@@ -700,7 +714,7 @@ def _lsm_kernel(
             status[i] = _LOW_TEXTURE
             continue
         _fill_design(design, f, gx, gy, 1.0, uu, vv, radiometric)
-        _normal_equations(design, n_par, f, normal, rhs, weights)
+        _normal_equations(design, n_par, f, normal, rhs, weights, weighted)
         if _condition(normal, n_par, max_condition, work, low, col) > max_condition:
             status[i] = _LOW_TEXTURE
             continue
@@ -774,7 +788,7 @@ def _lsm_kernel(
             solved = True
             if released:
                 _fill_design(design, g0, gx, gy, r1, uu, vv, radiometric)
-                _normal_equations(design, n_par, resid, normal, rhs, weights)
+                _normal_equations(design, n_par, resid, normal, rhs, weights, weighted)
                 for j in range(n_par):
                     if not free[j]:
                         for k in range(n_par):
@@ -794,7 +808,7 @@ def _lsm_kernel(
                 for p in range(m):
                     sx = r1 * gx[p]
                     sy = r1 * gy[p]
-                    wp = weights[p]
+                    wp = weights[p] if weighted else 1.0
                     n00 += wp * sx * sx
                     n01 += wp * sx * sy
                     n11 += wp * sy * sy
@@ -862,7 +876,7 @@ def _lsm_kernel(
                     e = resid[p]
                     for j in range(n_par):
                         e -= dx[j] * design[j, p]
-                    ssq += weights[p] * e * e
+                    ssq += (weights[p] if weighted else 1.0) * e * e
                 sigma0_sq = ssq / (m - n_free)
                 for j in range(n_par):
                     unit[j] = 0.0
@@ -1013,8 +1027,8 @@ def lsm_match(
     -----
     Each iteration resamples the search image on the warped patch grid (with a one-pixel
     border), takes central differences there and turns them into image-axis gradients through
-    the inverse of the affine map's linear part, builds the design matrix and solves the
-    weighted normal equations (Cholesky). Until a point's shift step falls below 0.5 px only
+    the inverse of the affine map's linear part, builds the design matrix and
+    solves the (weighted) normal equations (Cholesky). Until a point's shift step falls below 0.5 px only
     its shifts are adjusted, with the radiometry set by matching patch means and spreads (far
     from the match a fitted gain collapses and the affine shape is poorly linearised), on a
     bilinear resampling; then all parameters are released and the search image is resampled by
@@ -1092,7 +1106,8 @@ def lsm_match(
     side = 2 * half_size + 1
     if side * side <= n_par:
         raise ValueError(f"half_size={half_size} gives too few pixels for {n_par} parameters")
-    if weights is not None:
+    weighted = weights is not None
+    if weighted:
         w = np.asarray(weights, dtype=np.float64)
         if w.shape != (side, side):
             raise ValueError(f"weights must have shape ({side}, {side}) for half_size="
@@ -1103,7 +1118,7 @@ def lsm_match(
             raise ValueError(f"weights: more than {n_par} pixels must have weight")
         w = np.ascontiguousarray((w / w.mean()).ravel())
     else:
-        w = np.ones(side * side)  # unit weights (multiplying by 1 changes nothing)
+        w = np.ones(side * side)
 
     linear = np.empty((n, 4))
     linear[:] = (1.0, 0.0, 0.0, 1.0)
@@ -1159,6 +1174,7 @@ def lsm_match(
         float(max_condition),
         float(min_shape_extent),
         w,
+        weighted,
         out_affine,
         out_radio,
         out_sigma0,
