@@ -182,6 +182,20 @@ def _kinematic_tables():
 _TABLES = _kinematic_tables()
 
 
+def _above_table() -> np.ndarray:
+    """``[j, p]``: fitted parameter p moves joint j's points and is not a DOF of joint j itself
+    (the skeleton above the segment, root translation included)."""
+    start, dof_param, cols, ncols = _TABLES[1], _TABLES[3], _TABLES[9], _TABLES[10]
+    out = np.zeros((len(JOINT_NAMES), len(FIT_BAPS)), bool)
+    for j in range(len(JOINT_NAMES)):
+        out[j, cols[j, :ncols[j]]] = True
+        out[j, dof_param[start[j]:start[j + 1]]] = False
+    return out
+
+
+_ABOVE = _above_table()
+
+
 @_jit
 def _forward(x, centres, pj, off, parents, dof_start, dof_joint, dof_param, dof_axis, dof_sign,
              trans_param, trans_sign, anc, pts, pos, glob, jac):
@@ -809,13 +823,7 @@ class PoseFitter:
         the ankle's turn). False for all before the first fit."""
         if self._observed is None:
             return np.zeros(len(self._pj), bool)
-        start, dof_param, cols, ncols = _TABLES[1], _TABLES[3], _TABLES[9], _TABLES[10]
-        out = np.zeros(len(self._pj), bool)
-        for j in np.unique(self._pj):
-            own = dof_param[start[j]:start[j + 1]]
-            chain = cols[j, :ncols[j]]
-            out[self._pj == j] = self._observed[np.setdiff1d(chain, own)].all()
-        return out
+        return ~(_ABOVE[self._pj] & ~self._observed).any(axis=1)
 
     def fit(self, points: np.ndarray) -> np.ndarray:
         """Pose parameters (P,) for one frame of key points (K, 3), NaN = missing."""
