@@ -330,7 +330,6 @@ class Tracker:
         self._point_age = np.zeros(N, int)  # frames since the 3-D position was last updated
         self._reanchor_next: dict[int, set] = {}  # view -> points to re-anchor after this frame
         self._history: list[np.ndarray] = []  # 3-D points of recent frames (cluster motion)
-        self._pred_reliable = np.zeros(N, bool)  # step()'s predicted_reliable
         self._shape = np.full((N, 3), np.nan)  # each point in its part's rigid shape
         self.history_frames = 50
         self.index = -1
@@ -406,7 +405,7 @@ class Tracker:
         C, N = self._pixels.shape[:2]
         c = self.rig.centre
         pred3 = None
-        self._pred_reliable = np.zeros(N, bool)
+        reliable = np.zeros(N, bool)
         if predicted_points is not None:
             pred3 = np.asarray(predicted_points, float)
             if pred3.shape != (N, 3):
@@ -416,7 +415,7 @@ class Tracker:
                 if rel.shape != (N,) or rel.dtype != bool:
                     raise ValueError(f"predicted_reliable must be a bool array of shape ({N},), "
                                      f"got {rel.dtype} {rel.shape}")
-                self._pred_reliable = rel.copy()
+                reliable = rel
         status = np.full((C, N), TrackStatus.LOST, dtype=int)
         temporal = np.full((C, N, 2), np.nan)
         for v in range(C):
@@ -442,7 +441,7 @@ class Tracker:
                 pixels[v, retry[~agree2]] = np.nan
                 status[v, retry[~agree2]] = TrackStatus.REJECTED
         self.index += 1
-        return self._finish(images, pixels, status, pred3)
+        return self._finish(images, pixels, status, pred3, reliable)
 
     def reject(self, idx, frame: TrackFrame | None = None) -> None:
         """Drop points ``idx`` found mistracked after the step (e.g. far from the fitted
@@ -484,8 +483,10 @@ class Tracker:
         out = np.full((len(pos), 2), np.nan)
         start = np.full((len(pos), 2), np.nan)
         idx_t = np.flatnonzero(tracked)
+        predicted = np.full((len(pos), 2), np.nan)  # constant velocity
+        predicted[idx_t] = pos[idx_t] + self._velocity[v, idx_t]
         if idx_t.size:
-            pred = pos[idx_t] + self._velocity[v, idx_t]
+            pred = predicted[idx_t]
             start[idx_t] = _coarse_flow(prev, cur, pos[idx_t], pred, hs)
             miss = np.flatnonzero(~np.isfinite(start[idx_t, 0]))
             if miss.size:  # where the pyramid fails, NCC over a wide window
@@ -498,20 +499,15 @@ class Tracker:
             mosaic, at = self._mosaic(v, idx_c)
             start[idx_c] = ncc_search(mosaic, cur, at, guess, half_size=hs,
                                       radius=self.search_radius, min_ncc=0.7)
-        predicted = np.full((len(pos), 2), np.nan)
-        if idx_t.size:
-            predicted[idx_t] = pred
         todo = np.flatnonzero(np.isfinite(start[:, 0]))
         sigma0 = np.full(len(pos), np.nan)
-        good = self._reference_match(v, cur, todo, start, out, sigma0)
+        self._reference_match(v, cur, todo, start, out, sigma0)
         # Retry from the plain prediction where the coarse start led nowhere: a point that
         # moved as it did (within LSM's pull-in range) while the pyramid's flow slid onto a
         # neighbour or an occluder, or found nothing (on the studio's walks, 58 of the 107
         # temporal losses of visible points whose flow was > 3 px off had a prediction
         # within 3 px); then from the reference patch's NCC peak near the prediction.
-        found = np.zeros(len(pos), bool)
-        found[todo[good]] = True
-        retry = idx_t[~found[idx_t]]
+        retry = idx_t[~np.isfinite(out[idx_t, 0])]
         retry = retry[~(np.linalg.norm(start[retry] - predicted[retry], axis=1) < 1.0)]
         if retry.size:
             self._reference_match(v, cur, retry, predicted, out, sigma0)
@@ -524,9 +520,8 @@ class Tracker:
                 rest = rest[np.isfinite(wide[rest, 0])]
                 self._reference_match(v, cur, rest, wide, out, sigma0)
         ok_idx = np.flatnonzero(np.isfinite(out[:, 0]))
-        good = np.isin(todo, ok_idx)
         # Frame to frame where the reference failed (appearance changed): re-anchor there.
-        fail = todo[~good & tracked[todo]] if self.fallback else todo[:0]
+        fail = todo[~np.isfinite(out[todo, 0]) & tracked[todo]] if self.fallback else todo[:0]
         if fail.size:
             r2 = lsm_match(prev, cur, pos[fail], start[fail], half_size=hs, max_shift=3.0,
                            weights=self._weights(hs))
@@ -542,12 +537,12 @@ class Tracker:
         return out
 
     def _reference_match(self, v: int, cur: np.ndarray, idx: np.ndarray, start: np.ndarray,
-                         out: np.ndarray, sigma0: np.ndarray) -> np.ndarray:
+                         out: np.ndarray, sigma0: np.ndarray) -> None:
         """LSM of points ``idx`` against their reference patches (drift-free), from the
         accumulated shape and ``start[idx]``; accepted matches go into ``out`` and ``sigma0``
-        and update the shape. Returns which of ``idx`` were accepted."""
+        and update the shape."""
         if not idx.size:
-            return np.zeros(0, bool)
+            return
         mosaic, at = self._mosaic(v, idx)
         res = lsm_match(mosaic, cur, at, start[idx], half_size=self.half_size, max_shift=3.0,
                         initial_affine=_affine6(self._lin[v, idx]),
@@ -562,7 +557,6 @@ class Tracker:
         sigma0[ok] = res.sigma0[good]
         self._lin[v, ok] = _linear(res.affine[good])
         self._sigma[v, ok] = res.sigma0[good]
-        return good
 
     def _weights(self, hs: int) -> np.ndarray | None:
         """LSM observation weights of a patch of half size ``hs`` (see ``lsm_sigma``)."""
@@ -770,7 +764,7 @@ class Tracker:
             points[behind] = np.nan
         return points, residuals
 
-    def _finish(self, images, pixels, status, pred3) -> TrackFrame:
+    def _finish(self, images, pixels, status, pred3, reliable=None) -> TrackFrame:
         C, N = status.shape
         points, residuals = self._triangulate(pixels, status)
         # Re-acquire lost views where the others (or the skeleton) place the point.
@@ -782,7 +776,8 @@ class Tracker:
             if pred3 is not None:
                 use = ~np.isfinite(target[:, 0]) & np.isfinite(pred3[:, 0])
                 target[use] = pred3[use]
-                trusted |= use & self._pred_reliable
+                if reliable is not None:
+                    trusted |= use & reliable
             had3d = np.isfinite(points[:, 0])
             found = self._search_references(images, pixels, status, target, trusted)
             changed = self._reacquire(images, pixels, status, points, target)
