@@ -844,16 +844,9 @@ def _plots(args, points: list[dict], video: list[dict], ref: dict | None) -> lis
     if ref is not None:
         ax.axhline(ref["psnr_db"], color="grey", lw=0.8, ls=":",
                    label=f"render PSNR (q={ref['quant']})")
-    ax.set_xscale("log")
-    ax.set_xlabel("bitrate (kbit/s)")
-    ax.set_ylabel("PSNR, centre view, grey (dB)")
-    ax.set_title("rate-distortion: BAP render vs video codecs")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    paths.append(out / "rd_psnr.png")
-    fig.savefig(paths[-1], dpi=120)
-    plt.close(fig)
+    paths.append(_save_plot(plt, fig, ax, out / "rd_psnr.png", "bitrate (kbit/s)",
+                            "PSNR, centre view, grey (dB)",
+                            "rate-distortion: BAP render vs video codecs"))
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for mode, style, colour in (("bapcast", "-", "C0"), ("bapcast-1s", ":", "C2"),
                                 ("mpeg4", "--", "C1")):
@@ -865,16 +858,23 @@ def _plots(args, points: list[dict], video: list[dict], ref: dict | None) -> lis
                     label=f"{mode} codec (vs the fit)")
             ax.plot(r, [p["mpjpe_system_mm"] for p in pts], "x" + style, color=colour,
                     alpha=0.6, label=f"{mode} system (vs the truth)")
-    ax.set_xscale("log")
     ax.set_yscale("log")
-    ax.set_xlabel("bitrate (kbit/s: the BAP packets Zenoh delivered; the BDP goes once)")
-    ax.set_ylabel("MPJPE (mm)")
-    ax.set_title("rate-distortion: joint positions")
+    paths.append(_save_plot(plt, fig, ax, out / "rd_mpjpe.png",
+                            "bitrate (kbit/s: the BAP packets Zenoh delivered; the BDP goes once)",
+                            "MPJPE (mm)", "rate-distortion: joint positions"))
+    return paths
+
+
+def _save_plot(plt, fig, ax, path: Path, xlabel: str, ylabel: str, title: str) -> Path:
+    """Log bitrate axis, labels, grid and legend; write ``path`` (120 dpi) and close."""
+    ax.set_xscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    paths.append(out / "rd_mpjpe.png")
-    fig.savefig(paths[-1], dpi=120)
+    fig.savefig(path, dpi=120)
     plt.close(fig)
-    return paths
+    return path
 
