@@ -276,7 +276,9 @@ def test_pipeline_drops_frames_a_slow_stage_cannot_take(views) -> None:
             assert time.monotonic() < deadline, pipe.counters()
             pipe.submit(_values(l_elbow_flexion=90_000), frame_index=30, pts_us=30)
             hub.wait_next_blocking(hub.seq, timeout=0.5)
-        counters = pipe.counters()
+    # Read after close has joined the threads: the JPEG thread counts a frame only after the
+    # hub has it, so a read inside the block can fall between the two.
+    counters = pipe.counters()
     assert counters["published"] <= 5  # of 31+ poses submitted
     assert counters["dropped_before_render"] + counters["dropped_before_jpeg"] >= 25
     assert hub.stats.snapshot()["frames_published"] == counters["published"]
