@@ -109,6 +109,7 @@ class Body:
     offsets: np.ndarray
     scale: float
     girths: dict | None = None  # segment -> multiplier of the generic radii (>= 3 points)
+    known: np.ndarray | None = None  # (K,) bool: offsets estimated from data (None: all)
 
     def bdp(self, name: str = "bapcast subject") -> Bdp:
         """The BDP message of this body (its joint centres, standing height and girths)."""
@@ -744,7 +745,13 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
     log.info("body estimate: scale %.4f, point RMS %.1f mm over %d frames (%s)", scale,
              rms * 1e3, prob.W, sol.message)
     girths = None if point_parts is None else estimate_girths(pj, offsets, scale, point_parts)
-    return Body(DEFAULT_CENTRES * scale, pj, offsets, float(scale), girths), params
+    # A point the window never saw has an offset made up by the priors (its joint's surface):
+    # it is not known, so the fit neither uses nor predicts it.
+    known = seen.any(axis=0)
+    if not known.all():
+        log.info("body estimate: %d of %d key points never seen in the window; the fit "
+                 "leaves them out", int((~known).sum()), len(known))
+    return Body(DEFAULT_CENTRES * scale, pj, offsets, float(scale), girths, known), params
 
 
 def observed_dofs(point_joint: np.ndarray) -> np.ndarray:
@@ -778,8 +785,10 @@ class PoseFitter:
 
     def __init__(self, body: Body, *, smooth: float = 0.01, smooth_translation: float = 0.3,
                  prior: float = 0.002, max_nfev: int = 12, xtol: float = 1e-7,
-                 ftol: float = 1e-10, outlier_m: float | None = 0.03) -> None:
+                 ftol: float = 1e-10, outlier_m: float | None = 0.03,
+                 anchor_velocity: bool = False) -> None:
         self.body = body
+        self._anchor_velocity = bool(anchor_velocity)
         self.outlier_m = outlier_m  # refit without points the body misses by more (m)
         self._w_smooth = np.where(_IS_TRANSLATION, smooth_translation, smooth)
         self._w_prior = np.where(_IS_TRANSLATION, 0.0, prior)
@@ -789,6 +798,8 @@ class PoseFitter:
         self._centres = np.ascontiguousarray(body.centres, dtype=float)
         self._pj = np.ascontiguousarray(body.point_joint, dtype=np.int64)
         self._off = np.ascontiguousarray(body.offsets, dtype=float)
+        self._known = (np.ones(len(self._pj), bool) if body.known is None
+                       else np.asarray(body.known, bool))
         self._prev: np.ndarray | None = None
         self._prev2: np.ndarray | None = None
         self.last_rms = np.nan
@@ -814,6 +825,7 @@ class PoseFitter:
         if pred is None:
             return None
         pts, _, _, _ = _kinematics(pred, self._centres, self._pj, self._off)
+        pts[~self._known] = np.nan  # no offset known: no place to predict
         return pts
 
     def prediction_reliable(self) -> np.ndarray:
@@ -823,12 +835,12 @@ class PoseFitter:
         the ankle's turn). False for all before the first fit."""
         if self._observed is None:
             return np.zeros(len(self._pj), bool)
-        return ~(_ABOVE[self._pj] & ~self._observed).any(axis=1)
+        return ~(_ABOVE[self._pj] & ~self._observed).any(axis=1) & self._known
 
     def fit(self, points: np.ndarray) -> np.ndarray:
         """Pose parameters (P,) for one frame of key points (K, 3), NaN = missing."""
         points = np.asarray(points, dtype=float)
-        seen = np.all(np.isfinite(points), axis=-1)
+        seen = np.all(np.isfinite(points), axis=-1) & self._known
         x_pred = self.predict()
         if x_pred is None:
             raise RuntimeError("PoseFitter.fit needs reset(params) with an initial pose first")
@@ -850,7 +862,8 @@ class PoseFitter:
             result = x0
             self.last_nfev = 0
         else:
-            anchor = np.ascontiguousarray(np.where(held, x_pred, self._prev), dtype=float)
+            anchor = np.ascontiguousarray(
+                np.where(held, x_pred, x0 if self._anchor_velocity else self._prev), dtype=float)
 
             def solve(use):
                 return _solve_pose(

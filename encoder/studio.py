@@ -38,8 +38,9 @@ log = logging.getLogger(__name__)
 # by segment area, only points whose window lies on the body; 7: at most two best-covered
 # points on segments too thin for a window; 8: 5 points per median segment; 9: at least 3 per
 # segment, trackable ones first; 10: the three are reached on small segments too (closer
-# spacing when 10 px leaves fewer), not on one line.
-STUDIO_VERSION = 10
+# spacing when 10 px leaves fewer), not on one line; 11: none within 12 px of the centre
+# view's edge.
+STUDIO_VERSION = 11
 VIEW_NAMES = ("left", "centre", "right")
 
 
@@ -319,6 +320,13 @@ def _choose_points(body: BodyMesh, verts: np.ndarray, normals: np.ndarray, rig: 
             both = np.minimum(cover[rig.centre], others)
             score = np.where(keep, 10.0 + score / (score.max() + 1e-12), both)
         order = np.argsort(-score)
+        if keep.sum() < per_segment_here:
+            # Nor does a careful picker click within `margin` px of the centre view's edge,
+            # where the matching window (and the side views' search) leaves the image: on
+            # 07_01 the walker starts there, and three such points were never matched.
+            order = order[inside[order]]
+        else:
+            order = order[inside[keep][order]]
         p3 = verts[cand]
         picked: list[int] = []
         # Spread 10 px apart; a segment small in the image that holds fewer at that spacing

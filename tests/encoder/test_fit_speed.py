@@ -303,6 +303,53 @@ def test_prediction_reliable_where_the_skeleton_above_is_seen():
     assert rel.sum() == len(rel) - len(foot)
 
 
+def test_points_of_unknown_offset_are_neither_fitted_nor_predicted():
+    """A point whose offset no frame of the body estimate saw (``Body.known`` False) has a
+    made-up offset: the fit leaves it out wherever it is tracked later (here 0.3 m off, as a
+    late match on the other leg was on 02_01), and it gets no predicted place."""
+    from dataclasses import replace
+
+    body = synthetic_body()
+    poses = walk(4)
+    points, _ = model_points(poses, body.centres, body.point_joint, body.offsets)
+    ankle = JOINT_NAMES.index("l_ankle")
+    odd = int(np.flatnonzero(body.point_joint == ankle)[0])
+    known = np.ones(len(body.point_joint), bool)
+    known[odd] = False
+    partial = replace(body, known=known)
+    runs = {}
+    for name, b, off in (("all known", body, 0.0), ("one unknown", partial, 0.3)):
+        fitter = PoseFitter(b)
+        fitter.reset(poses[0])
+        xs = []
+        for t in range(1, 4):
+            p = points[t].copy()
+            if name == "all known":
+                p[odd] = np.nan  # the reference: that point simply not tracked
+            else:
+                p[odd] += off
+            xs.append(fitter.fit(p))
+        runs[name] = (np.array(xs), fitter.predicted_points(), fitter.prediction_reliable(),
+                      fitter.last_outliers)
+    assert_allclose(runs["one unknown"][0], runs["all known"][0], atol=1e-12)
+    pred, rel, outliers = runs["one unknown"][1:]
+    assert np.isnan(pred[odd]).all() and np.isfinite(np.delete(pred, odd, axis=0)).all()
+    assert not rel[odd] and odd not in outliers
+
+
+def test_body_estimate_marks_points_the_window_never_saw():
+    body0 = synthetic_body()
+    poses = walk(6)
+    points, _ = model_points(poses, body0.centres, body0.point_joint, body0.offsets)
+    points[:, [4, 10]] = np.nan  # never seen in the window
+    points[:3, 20] = np.nan  # seen from frame 3 on: known
+    joints = [JOINT_NAMES[j] for j in body0.point_joint]
+    body, _params = estimate_body(points, joints)
+    expected = np.ones(len(joints), bool)
+    expected[[4, 10]] = False
+    assert_array_equal(body.known, expected)
+
+
 def test_fit_needs_reset():
     fitter = PoseFitter(synthetic_body())
     assert fitter.predicted_points() is None

@@ -28,6 +28,20 @@ def test_studio_truth_is_consistent(seq):
     assert np.abs(seq.images[0].astype(int) - seq.images[8]).mean() > 1
 
 
+def test_studio_key_points_keep_off_the_image_edge():
+    """The studio's picker clicks no point within 12 px of the centre view's edge, where the
+    matching window and the side views' search leave the image: with the cameras at 2.6 m the
+    body fills the frame, and points 6.6 and 10.7 px from the edge were picked before."""
+    from encoder.studio import StudioConfig, render_sequence
+
+    seq = render_sequence(StudioConfig(frames=2, supersample=1, distance=2.6))
+    kp, _ids, parts = seq.keypoints()
+    H, W = seq.images.shape[-2:]
+    edge = np.minimum.reduce([kp[:, 0], W - 1 - kp[:, 0], kp[:, 1], H - 1 - kp[:, 1]])
+    assert len(kp) >= 40 and len(set(parts)) >= 10
+    assert edge.min() > 12 - 0.01  # key-point files keep two decimals
+
+
 def test_fit_on_true_points_recovers_joints(seq):
     body, params = estimate_body(seq.points[:8], seq.point_joints, seq.point_parts)
     assert abs(body.scale - 1.0) < 0.03
