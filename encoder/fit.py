@@ -785,10 +785,8 @@ class PoseFitter:
 
     def __init__(self, body: Body, *, smooth: float = 0.01, smooth_translation: float = 0.3,
                  prior: float = 0.002, max_nfev: int = 12, xtol: float = 1e-7,
-                 ftol: float = 1e-10, outlier_m: float | None = 0.03,
-                 anchor_velocity: bool = False) -> None:
+                 ftol: float = 1e-10, outlier_m: float | None = 0.03) -> None:
         self.body = body
-        self._anchor_velocity = bool(anchor_velocity)
         self.outlier_m = outlier_m  # refit without points the body misses by more (m)
         self._w_smooth = np.where(_IS_TRANSLATION, smooth_translation, smooth)
         self._w_prior = np.where(_IS_TRANSLATION, 0.0, prior)
@@ -862,8 +860,7 @@ class PoseFitter:
             result = x0
             self.last_nfev = 0
         else:
-            anchor = np.ascontiguousarray(
-                np.where(held, x_pred, x0 if self._anchor_velocity else self._prev), dtype=float)
+            anchor = np.ascontiguousarray(np.where(held, x_pred, self._prev), dtype=float)
 
             def solve(use):
                 return _solve_pose(
