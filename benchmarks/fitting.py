@@ -4,7 +4,9 @@ Targets (issue 5), on the studio driven by 02_01.bvh and 07_01.bvh (25 fps, thre
 full encoder path from images): MPJPE <= 15 mm (mean over joints and frames) and its 95th
 percentile <= 30 mm; mean absolute joint-angle error <= 2 degrees over hips, knees, ankles,
 shoulders and elbows; BDP segment lengths within 1 % of the truth. The same figures are printed
-for the fit given the true 3-D key points, to separate tracking error from fitting error.
+for the fit given the true 3-D key points (the key-point file's points, every frame: tracking
+error apart from fitting error), and given every point the studio placed (also those no
+key-point file holds: the fit's own accuracy where every segment carries points).
 """
 
 from __future__ import annotations
@@ -21,6 +23,8 @@ DESCRIPTION = "skeleton fit (MPJPE, joint angles, BDP lengths) vs the studio tru
 log = logging.getLogger(__name__)
 
 CLIPS = ("02_01", "07_01")
+# The fit of tracked key points; of the key points' true positions; of every studio point's.
+SOURCES = ("tracked", "true_keypoints", "all_true_points")
 ANGLE_JOINTS = ("l_hip", "r_hip", "l_knee", "r_knee", "l_ankle", "r_ankle", "l_shoulder",
                 "r_shoulder", "l_elbow", "r_elbow")
 
@@ -38,12 +42,12 @@ def run(args) -> BenchReport:
     per_clip = {}
     for clip in clips:
         per_clip[clip or "gait"] = _clip(clip, frames, args.seed)
-    for source in ("tracked", "true_points"):
+    for source in SOURCES:
         rows = [m[source] for m in per_clip.values()]
         err = np.concatenate([r["joint_err"] for r in rows])
         ang = np.concatenate([r["angle_err"] for r in rows])
         seg = np.concatenate([r["segment_err"] for r in rows])
-        tag = "" if source == "tracked" else "_true_points"
+        tag = "" if source == "tracked" else f"_{source}"
         rep.target(f"mpjpe{tag}", 1000 * float(np.mean(err)), "mm", "<= 15")
         rep.target(f"mpjpe_p95{tag}", 1000 * float(np.percentile(err, 95)), "mm", "<= 30")
         rep.target(f"joint_angle_err{tag}", float(np.mean(ang)), "deg", "<= 2")
@@ -52,11 +56,13 @@ def run(args) -> BenchReport:
     for name, v in per_clip.items():
         short = Path(name).stem if name != "gait" else name
         rep.measure(f"mpjpe_{short}", 1000 * float(np.mean(v["tracked"]["joint_err"])), "mm")
+        rep.measure(f"mpjpe_true_keypoints_{short}",
+                    1000 * float(np.mean(v["true_keypoints"]["joint_err"])), "mm")
         rep.measure(f"bdp_segment_err_{short}", 100 * float(np.max(v["tracked"]["segment_err"])),
                     "%")
     rep.extra["clips"] = {k: {s: {"mpjpe_mm": 1000 * float(np.mean(v[s]["joint_err"])),
                                   "angle_deg": float(np.mean(v[s]["angle_err"]))}
-                              for s in ("tracked", "true_points")}
+                              for s in SOURCES}
                           for k, v in per_clip.items()}
     if args.quick:
         rep.notes.append("--quick: 20 frames per clip; the targets are for the full run")
@@ -70,7 +76,7 @@ def _clip(clip, frames: int, seed: int) -> dict:
     from shared.cli import default_cache_dir
 
     seq = load_or_render(StudioConfig(frames=frames, bvh=clip, seed=seed), default_cache_dir())
-    kp, _ids, parts = seq.keypoints()
+    kp, ids, parts = seq.keypoints()
     pipe = MotionPipeline(seq.rig, kp, parts, fps=seq.fps, window=10)
     values = {}
     for i in range(len(seq.images)):
@@ -78,10 +84,13 @@ def _clip(clip, frames: int, seed: int) -> dict:
             values[index] = v
     idx = np.array(sorted(values))
     tracked = _errors(seq, idx, np.stack([values[i] for i in idx]) * 1e-5, pipe.body.centres)
-    truth_fit = fit_points(seq.points, list(seq.point_parts), seq.fps, window=10)
     everything = np.arange(len(seq.images))
-    true_pts = _errors(seq, everything, truth_fit.bap_values * 1e-5, truth_fit.centres)
-    return {"tracked": tracked, "true_points": true_pts}
+    out = {"tracked": tracked}
+    for source, pts, pts_parts in (("true_keypoints", seq.points[:, ids], parts),
+                                   ("all_true_points", seq.points, list(seq.point_parts))):
+        truth_fit = fit_points(pts, pts_parts, seq.fps, window=10)
+        out[source] = _errors(seq, everything, truth_fit.bap_values * 1e-5, truth_fit.centres)
+    return out
 
 
 def _errors(seq, idx: np.ndarray, values_si: np.ndarray, centres: np.ndarray) -> dict:

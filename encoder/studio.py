@@ -38,10 +38,11 @@ log = logging.getLogger(__name__)
 # by segment area, only points whose window lies on the body; 7: at most two best-covered
 # points on segments too thin for a window; 8: 5 points per median segment; 9: at least 3 per
 # segment, trackable ones first; 10: the three are reached on small segments too (closer
-# spacing when 10 px leaves fewer), not on one line; 11: none within 12 px of the centre
-# view's edge.
-STUDIO_VERSION = 11
+# spacing when 10 px leaves fewer), not on one line.
+STUDIO_VERSION = 10
 VIEW_NAMES = ("left", "centre", "right")
+KEYPOINT_MARGIN_PX = 12
+"""Nearest a key point of the studio's key-point file lies to the centre view's edge (px)."""
 
 
 @dataclass(frozen=True)
@@ -111,10 +112,18 @@ class StudioSequence:
         return self.config.fps
 
     def keypoint_file(self) -> dict:
-        """The key-point file of frame 0 (centre view), as a person clicking them would write."""
+        """The key-point file of frame 0 (centre view), as a person clicking them would write:
+        the points visible there, but none within :data:`KEYPOINT_MARGIN_PX` of the image's
+        edge, where the matching window and the side views' search leave the image (on 07_01
+        the walker starts there, and the three such points were never matched)."""
         c = self.rig.centre
+        W, H = self.rig.cameras[c].size
+        uv = self.projections[0, c]
+        m = KEYPOINT_MARGIN_PX
+        inside = ((uv[:, 0] > m) & (uv[:, 0] < W - 1 - m) & (uv[:, 1] > m)
+                  & (uv[:, 1] < H - 1 - m))
         pts = []
-        for k in np.flatnonzero(self.visible[0, c]):
+        for k in np.flatnonzero(self.visible[0, c] & inside):
             x, y = self.projections[0, c, k]
             pts.append({"id": int(k), "part": self.point_parts[k], "x": round(float(x), 2),
                         "y": round(float(y), 2)})
@@ -320,13 +329,6 @@ def _choose_points(body: BodyMesh, verts: np.ndarray, normals: np.ndarray, rig: 
             both = np.minimum(cover[rig.centre], others)
             score = np.where(keep, 10.0 + score / (score.max() + 1e-12), both)
         order = np.argsort(-score)
-        if keep.sum() < per_segment_here:
-            # Nor does a careful picker click within `margin` px of the centre view's edge,
-            # where the matching window (and the side views' search) leaves the image: on
-            # 07_01 the walker starts there, and three such points were never matched.
-            order = order[inside[order]]
-        else:
-            order = order[inside[keep][order]]
         p3 = verts[cand]
         picked: list[int] = []
         # Spread 10 px apart; a segment small in the image that holds fewer at that spacing

@@ -92,6 +92,10 @@ def test_fitting_bench_quick_reports_its_targets(tmp_path, monkeypatch):
     doc = json.loads(path.read_text())
     targets = {t["name"]: t for t in doc["targets"]}
     assert {"mpjpe", "mpjpe_p95", "joint_angle_err", "bdp_segment_err",
-            "mpjpe_true_points"} <= set(targets)
-    # The fit given the true points is at least as good as the fit of tracked points.
-    assert targets["mpjpe_true_points"]["value"] <= targets["mpjpe"]["value"] + 1
+            "mpjpe_true_keypoints", "mpjpe_all_true_points"} <= set(targets)
+    # The true key points fit at least as well as the tracked ones, and every studio point (a
+    # superset of the key points) at least as well as the key points.
+    mpjpe = {k: targets[k]["value"] for k in ("mpjpe", "mpjpe_true_keypoints",
+                                              "mpjpe_all_true_points")}
+    assert mpjpe["mpjpe_true_keypoints"] <= mpjpe["mpjpe"] + 1
+    assert mpjpe["mpjpe_all_true_points"] <= mpjpe["mpjpe_true_keypoints"] + 1
