@@ -691,10 +691,15 @@ def centre_observations(points: np.ndarray, point_parts, sigma: float) -> list:
     return out
 
 
+START_NFEV = 20
+"""Residual evaluations of each extra start's first solve (see ``estimate_body(starts=)``)."""
+
+
 def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: float = 0.002,
                   surface: float = 2.0, max_nfev: int = 80,
                   robust_scale: float | None = 0.02,
-                  centre_sigma: float | None = 0.002) -> tuple[Body, np.ndarray]:
+                  centre_sigma: float | None = 0.002,
+                  starts: tuple[float, ...] = (8.0, 128.0)) -> tuple[Body, np.ndarray]:
     """Estimate the body (scale, point offsets) and the poses of a window of frames.
 
     Parameters
@@ -720,6 +725,16 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
         covariance so that a centre known to one standard deviation counts like a point off by
         ``centre_sigma`` metres: they fix where the bones lie, which the points alone leave
         loosely determined over a short window. None leaves them out.
+    starts : tuple of float
+        The solve falls into local minima: from its neutral-pose start, offsets absorb a bent
+        knee or elbow (on the studio's gait, true key points: 30 mm MPJPE at a cost 90 times
+        the truth's, which a start at the truth keeps at 0.4 mm). With ``point_parts``, every
+        weight here gives one more start: a short solve (:data:`START_NFEV` evaluations) with
+        the surface prior that much stronger, which puts the points on their segments and so
+        the bones where the clouds say, then the full solve from there; the lowest cost wins.
+        On five studio sequences (true key points) the two defaults take the window's MPJPE
+        from 28.9 to 16.3 mm on average (the rest is segments with fewer than three points),
+        at about twice the time.
 
     Returns
     -------
@@ -734,11 +749,23 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
     obs = () if point_parts is None or centre_sigma is None else \
         centre_observations(points, point_parts, centre_sigma)
     prob = _body_problem(points, pj, point_parts, prior, surface, obs)
-    sol = least_squares(lambda x: prob.evaluate(x)[0], prob.x0,
-                        jac=lambda x: prob.evaluate(x)[1], bounds=(prob.lo, prob.hi),
-                        method="trf", x_scale="jac", max_nfev=max_nfev,
-                        loss="linear" if robust_scale is None else "soft_l1",
-                        f_scale=1.0 if robust_scale is None else robust_scale)
+
+    def solve(pr, x_start, nfev=max_nfev):
+        return least_squares(lambda x: pr.evaluate(x)[0], x_start,
+                             jac=lambda x: pr.evaluate(x)[1], bounds=(pr.lo, pr.hi),
+                             method="trf", x_scale="jac", max_nfev=nfev,
+                             loss="linear" if robust_scale is None else "soft_l1",
+                             f_scale=1.0 if robust_scale is None else robust_scale)
+
+    sol = solve(prob, prob.x0)
+    for w_surf in starts if point_parts is not None else ():
+        pre = solve(_body_problem(points, pj, point_parts, prior, w_surf, obs), prob.x0,
+                    START_NFEV)
+        alt = solve(prob, pre.x)
+        log.debug("body estimate: start with surface weight %g: cost %.3g (best %.3g)", w_surf,
+                  alt.cost, sol.cost)
+        if alt.cost < sol.cost:
+            sol = alt
     params, offsets, scale = prob.unpack(sol.x)
     n_pts = prob.n_point_residuals
     rms = np.sqrt(np.mean(sol.fun[:n_pts] ** 2)) if n_pts else np.nan
