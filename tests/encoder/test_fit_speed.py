@@ -369,21 +369,27 @@ def studio(pytestconfig):
     return load_or_render(StudioConfig(frames=16), pytestconfig.cache.mkdir("bapcast-studio"))
 
 
-def test_body_estimate_starts_escape_a_local_minimum(studio):
-    """On the studio's first ten frames of true key points the neutral-pose start alone ends
-    in a local minimum (a bent limb absorbed by the offsets, about 30 mm MPJPE); the extra
-    starts find a lower cost, and a body closer to the truth."""
+def test_body_estimate_starts_escape_a_local_minimum(studio, monkeypatch):
+    """On the studio's first ten frames of true key points the neutral-pose start alone, with
+    exact steps, ends in a local minimum (a bent limb absorbed by the offsets, about 30 mm
+    MPJPE); the extra starts, explored with truncated steps, find a body much closer to the
+    truth."""
+    import encoder.fit as fit
     from encoder.service import part_joints
 
     _kp, ids, parts = studio.keypoints()
     pts = studio.points[:10, ids]
-    err = {}
-    for starts in ((), (8.0, 128.0)):
-        body, params = estimate_body(pts, part_joints(parts), parts, starts=starts)
+
+    def error(**kw):
+        body, params = estimate_body(pts, part_joints(parts), parts, **kw)
         _, joints = model_points(params, body.centres, body.point_joint, body.offsets)
-        err[starts] = np.linalg.norm(joints - studio.joint_positions[:10], axis=-1).mean()
-    assert err[()] > 0.025
-    assert err[(8.0, 128.0)] < 0.7 * err[()]
+        return np.linalg.norm(joints - studio.joint_positions[:10], axis=-1).mean()
+
+    default = error()
+    monkeypatch.setattr(fit, "EXPLORE_LSMR_ITER", None)
+    single = error(starts=())
+    assert single > 0.025
+    assert default < 0.6 * single
 
 
 @pytest.mark.parametrize("noise", [0.0, 0.001])
