@@ -374,7 +374,7 @@ def test_body_estimate_starts_escape_a_local_minimum(studio, monkeypatch):
     exact steps, ends in a local minimum (a bent limb absorbed by the offsets, about 30 mm
     MPJPE); the extra starts, explored with truncated steps, find a body much closer to the
     truth."""
-    import encoder.fit as fit
+    from encoder import fit
     from encoder.service import part_joints
 
     _kp, ids, parts = studio.keypoints()
