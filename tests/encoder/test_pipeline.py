@@ -32,14 +32,15 @@ def test_studio_key_points_keep_off_the_image_edge():
     """The studio's picker clicks no point within 12 px of the centre view's edge, where the
     matching window and the side views' search leave the image: with the cameras at 2.6 m the
     body fills the frame, and points 6.6 and 10.7 px from the edge were picked before."""
-    from encoder.studio import StudioConfig, render_sequence
+    from encoder.studio import KEYPOINT_MARGIN_PX, StudioConfig, render_sequence
 
+    assert KEYPOINT_MARGIN_PX == 12
     seq = render_sequence(StudioConfig(frames=2, supersample=1, distance=2.6))
     kp, _ids, parts = seq.keypoints()
     H, W = seq.images.shape[-2:]
     edge = np.minimum.reduce([kp[:, 0], W - 1 - kp[:, 0], kp[:, 1], H - 1 - kp[:, 1]])
     assert len(kp) >= 40 and len(set(parts)) >= 10
-    assert edge.min() > 12 - 0.01  # key-point files keep two decimals
+    assert edge.min() > KEYPOINT_MARGIN_PX - 0.01  # key-point files keep two decimals
 
 
 def test_fit_on_true_points_recovers_joints(seq):
