@@ -856,12 +856,18 @@ class PoseFitter:
 
     def predicted_points(self) -> np.ndarray | None:
         """Key points (K, 3) of the predicted next pose (for re-acquiring lost points)."""
+        state = self.predicted_body()
+        return None if state is None else state[0]
+
+    def predicted_body(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """The predicted next pose's key points (K, 3; NaN where the offset is unknown),
+        world joint positions (J, 3) and rotations (J, 3, 3); None before the first fit."""
         pred = self.predict()
         if pred is None:
             return None
-        pts, _, _, _ = _kinematics(pred, self._centres, self._pj, self._off)
+        pts, pos, glob, _ = _kinematics(pred, self._centres, self._pj, self._off)
         pts[~self._known] = np.nan  # no offset known: no place to predict
-        return pts
+        return pts, pos, glob
 
     def prediction_reliable(self) -> np.ndarray:
         """Which key points' predictions (K,) bool rest on a seen skeleton: every degree of
@@ -871,6 +877,15 @@ class PoseFitter:
         if self._observed is None:
             return np.zeros(len(self._pj), bool)
         return ~(_ABOVE[self._pj] & ~self._observed).any(axis=1) & self._known
+
+    def joints_located(self) -> np.ndarray:
+        """Which joints' segments (J,) bool the last fit placed from seen points: every degree
+        of freedom that moves the segment, its own joint's included, was observed. False for
+        all before the first fit."""
+        if self._observed is None:
+            return np.zeros(len(JOINT_NAMES), bool)
+        cols, ncols = _TABLES[9], _TABLES[10]
+        return np.array([self._observed[cols[j, :ncols[j]]].all() for j in range(len(cols))])
 
     def fit(self, points: np.ndarray) -> np.ndarray:
         """Pose parameters (P,) for one frame of key points (K, 3), NaN = missing."""

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from encoder.fit import Body, PoseFitter, estimate_body, fit_mask, params_to_values
+from encoder.occlusion import BodySpheres, occluded_views, segment_index
 from encoder.tracker import Tracker, TrackFrame
 from protocol.bap_table import ROTATION_UNIT
 from protocol.bdp import Bdp
@@ -97,10 +98,22 @@ class MotionPipeline:
     ``process(index, images)`` returns a list of ``(index, values, mask)``: empty while the
     first ``window`` frames are gathered for the body estimate, then one per frame. Index 0
     (a loop restart) re-initialises tracking from the key points and keeps the body.
+
+    Once the body is estimated, the fitted skeleton's prediction of the next frame tells the
+    tracker which views the body hides (:mod:`encoder.occlusion`; ``occlusion=False`` turns
+    this off): those views are lost there, not followed onto the occluder. Only segments the
+    last fit placed from seen points hide anything, and only points tracked in the last frame
+    (or whose own segment is placed) are tested. On five studio sequences (07_01, 02_01, gait
+    seeds 0-2; 50 frames) the worst error fell 120 -> 93 mm on average (07_01: a thigh point
+    that followed the swinging hand, 230 -> 91 mm); the tracked share of visible pairs
+    (0.656 -> 0.660), the 3-D RMS (11.8 -> 11.9 mm) and the fit's MPJPE (67.8 -> 68.6 mm)
+    moved within the run-to-run scatter of this feedback loop. Of the views it marks, 80 %
+    are truly hidden on the procedural gait; on 07_01, whose fit places few segments, it
+    marks few (24 over 50 frames).
     """
 
     def __init__(self, rig: Rig, keypoints: np.ndarray, parts, *, fps: float = 25.0,
-                 window: int = 10) -> None:
+                 window: int = 10, occlusion: bool = True) -> None:
         if window < 3:
             raise ValueError(f"window must be at least 3 frames, got {window}")
         self.rig = rig
@@ -116,6 +129,10 @@ class MotionPipeline:
         self._first_pose: np.ndarray | None = None
         self.mask = fit_mask()
         self.last_track: TrackFrame | None = None
+        self.occlusion = occlusion
+        self.last_occluded: np.ndarray | None = None  # (C, N) views the body hid, last frame
+        self._segment = segment_index(self.parts)
+        self._spheres: BodySpheres | None = None
 
     def _values(self, params: np.ndarray) -> np.ndarray:
         return params_to_values(params) / ROTATION_UNIT  # SI -> BAP units (both 1e-5)
@@ -125,10 +142,28 @@ class MotionPipeline:
             self.tracker = Tracker(self.rig, self.keypoints, self.parts, fps=self.fps)
             track = self.tracker.start(images)
         else:
-            pred = rel = None
+            pred = rel = occluded = None
             if self.fitter is not None:
-                pred, rel = self.fitter.predicted_points(), self.fitter.prediction_reliable()
-            track = self.tracker.step(images, predicted_points=pred, predicted_reliable=rel)
+                state = self.fitter.predicted_body()
+                rel = self.fitter.prediction_reliable()
+                if state is not None:
+                    pred, pos, glob = state
+                    if self.occlusion:
+                        # Rays to where the tracked points are going (closer than the
+                        # skeleton's own prediction of them), else to the skeleton's where
+                        # the point's own segment was placed from seen points (a lost
+                        # thigh's prediction can be 20 cm off).
+                        located = self.fitter.joints_located()
+                        near = self.tracker.expected_points()
+                        use = ~np.isfinite(near[:, 0]) & located[self.body.point_joint]
+                        near[use] = pred[use]
+                        occluded = occluded_views(self.rig.cameras, near, self._segment,
+                                                  self._spheres,
+                                                  self._spheres.posed(pos, glob),
+                                                  located=located)
+            track = self.tracker.step(images, predicted_points=pred, predicted_reliable=rel,
+                                      occluded=occluded)
+            self.last_occluded = occluded
         self.last_track = track
         if self.body is None:
             self._buffer.append((index, track))
@@ -143,6 +178,7 @@ class MotionPipeline:
             pts = np.stack([t.points for _, t in self._buffer])
             self.body, params = estimate_body(pts, self.joints, self.parts)
             self.fitter = PoseFitter(self.body)
+            self._spheres = BodySpheres.build(self.body.centres, self.body.girths)
             self.fitter.reset(params[-1])
             self._first_pose = params[0]
             out = [(i, self._values(p), self.mask) for (i, _), p in zip(self._buffer, params)]

@@ -329,6 +329,7 @@ class Tracker:
         self._point_vel = np.full((N, 3), np.nan)
         self._point_age = np.zeros(N, int)  # frames since the 3-D position was last updated
         self._reanchor_next: dict[int, set] = {}  # view -> points to re-anchor after this frame
+        self._occluded = np.zeros((C, N), bool)  # views the body hides this frame
         self._history: list[np.ndarray] = []  # 3-D points of recent frames (cluster motion)
         self._shape = np.full((N, 3), np.nan)  # each point in its part's rigid shape
         self.history_frames = 50
@@ -393,7 +394,8 @@ class Tracker:
 
     # -- every later frame ---------------------------------------------------------------------
     def step(self, images: np.ndarray, predicted_points: np.ndarray | None = None,
-             predicted_reliable: np.ndarray | None = None) -> TrackFrame:
+             predicted_reliable: np.ndarray | None = None,
+             occluded: np.ndarray | None = None) -> TrackFrame:
         """Track from the previous frame into ``images`` (C, H, W); ``predicted_points`` (N, 3),
         e.g. from the fitted skeleton, helps find lost points again. ``predicted_reliable``
         (N,) bool marks the predictions to trust without an NCC peak (the skeleton above the
@@ -416,10 +418,19 @@ class Tracker:
                     raise ValueError(f"predicted_reliable must be a bool array of shape ({N},), "
                                      f"got {rel.dtype} {rel.shape}")
                 reliable = rel
+        if occluded is None:
+            occluded = np.zeros((C, N), bool)
+        else:
+            occluded = np.asarray(occluded)
+            if occluded.shape != (C, N) or occluded.dtype != bool:
+                raise ValueError(f"occluded must be a bool array of shape ({C}, {N}), got "
+                                 f"{occluded.dtype} {occluded.shape}")
+        self._occluded = occluded
         status = np.full((C, N), TrackStatus.LOST, dtype=int)
         temporal = np.full((C, N, 2), np.nan)
         for v in range(C):
             temporal[v] = self._temporal(images, v, pred3)
+        temporal[occluded] = np.nan  # hidden by the body: lost there, not followed
         pixels = temporal.copy()
         status[np.isfinite(temporal[..., 0])] = TrackStatus.OK
         # Spatial LSM in the new frame, centre as template, against the temporal results.
@@ -442,6 +453,17 @@ class Tracker:
                 status[v, retry[~agree2]] = TrackStatus.REJECTED
         self.index += 1
         return self._finish(images, pixels, status, pred3, reliable)
+
+    def expected_points(self) -> np.ndarray:
+        """Where the points tracked in the last frame should be in the next (N, 3): their last
+        3-D position moved on by their last velocity; NaN for the others."""
+        N = len(self.keypoints)
+        if self._points is None:
+            return np.full((N, 3), np.nan)
+        vel = np.where(np.isfinite(self._point_vel), self._point_vel, 0.0)
+        out = self._points + vel / self.fps
+        out[self._point_age > 0] = np.nan
+        return out
 
     def reject(self, idx, frame: TrackFrame | None = None) -> None:
         """Drop points ``idx`` found mistracked after the step (e.g. far from the fitted
@@ -617,7 +639,8 @@ class Tracker:
         target = np.where(np.isfinite(points[:, :1]), points, predicted)
         changed = set()
         for u in range(C):
-            want = np.flatnonzero(~seen[u] & np.isfinite(target[:, 0]) & seen.any(axis=0))
+            want = np.flatnonzero(~seen[u] & np.isfinite(target[:, 0]) & seen.any(axis=0)
+                                  & ~self._occluded[u])
             if not want.size:
                 continue
             proj = self.rig.cameras[u].project(target[want])
@@ -719,7 +742,7 @@ class Tracker:
         if not lost.size:
             return np.array([], int)
         for v in range(len(self.rig)):
-            idx = lost[np.isfinite(self._ref_at[v, lost, 0])]
+            idx = lost[np.isfinite(self._ref_at[v, lost, 0]) & ~self._occluded[v, lost]]
             if not idx.size:
                 continue
             proj = self.rig.cameras[v].project(target[idx])

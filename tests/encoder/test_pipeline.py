@@ -63,11 +63,21 @@ def test_pipeline_tracks_and_emits_baps(seq):
     pipe = MotionPipeline(seq.rig, kp, [p["part"] for p in kf["points"]], window=6)
     out = []
     errs = []
-    for i in range(12):
+    marked = hidden = 0
+    for i in range(16):
         out += pipe.process(i, seq.images[i])
         e = np.linalg.norm(pipe.last_track.points - seq.points[i, ids], axis=1)
         errs.append(np.nanmedian(e))
-    assert [o[0] for o in out] == list(range(12))
+        if i < 6:
+            assert pipe.last_occluded is None  # no skeleton yet to predict occlusion
+        elif i > 6:
+            occ = pipe.last_occluded
+            marked += occ.sum()
+            hidden += (occ & ~seq.visible[i][:, ids]).sum()
+    assert [o[0] for o in out] == list(range(16))
     assert np.all(np.isfinite(out[-1][1][out[-1][2]]))
     assert np.median(errs) < 0.02  # median 3-D key-point error below 2 cm
     assert pipe.bdp() is not None
+    # The views the fitted skeleton says the body hides are mostly truly hidden.
+    assert marked >= 10
+    assert hidden / marked > 0.7  # 75 of 83

@@ -93,6 +93,30 @@ def test_occluded_view_is_lost_then_reacquired(studio16):
     assert np.median(err) < 0.5
 
 
+def test_views_the_body_hides_are_lost_not_followed(studio16):
+    """Views marked occluded (by the skeleton's prediction) are lost in that frame, are not
+    re-acquired there, and come back once no longer marked."""
+    seq = studio16
+    tr, ids, before = _tracked_through(seq, 4)
+    alive = np.flatnonzero(np.isfinite(before.pixels[:, :, 0]).all(axis=0))
+    assert alive.size >= 5
+    hide = np.zeros((3, len(ids)), bool)
+    hide[0, alive[::2]] = True
+    f = tr.step(seq.images[5], predicted_points=seq.points[5, ids], occluded=hide)
+    assert np.all(f.status[0, alive[::2]] == TrackStatus.LOST)
+    assert np.all(np.isnan(f.pixels[0, alive[::2]]))
+    # The others views still see them: triangulated from those.
+    assert np.isfinite(f.points[alive[::2], 0]).mean() > 0.6
+    assert (f.status[0, alive[1::2]] == TrackStatus.OK).mean() > 0.6
+    back = tr.step(seq.images[6], predicted_points=seq.points[6, ids])
+    again = alive[::2][np.isfinite(back.pixels[0, alive[::2], 0])]
+    assert again.size >= 0.6 * alive[::2].size
+    err = np.linalg.norm(back.pixels[0, again] - seq.projections[6, 0, ids[again]], axis=1)
+    assert np.median(err) < 0.5
+    with pytest.raises(ValueError, match="occluded"):
+        tr.step(seq.images[7], occluded=np.zeros((3, 2), bool))
+
+
 def test_a_point_whose_coarse_flow_slides_off_is_found_from_its_prediction(studio16,
                                                                             monkeypatch):
     """The pyramid's flow lands 6 px off (beyond LSM's pull-in) for every point: the temporal
