@@ -21,9 +21,12 @@ Per frame i -> i+1, for every key point and view:
 Occlusion and re-acquisition: a view that fails is lost in that view only; the point lives on
 in the others. A point seen in two views predicts where it is in the third: there spatial LSM
 from a view that sees it re-acquires it (it must land within ``reacquire_px`` of the
-prediction). A point lost in all views but one, or in all, coasts on its last velocity for up
-to ``coast_frames`` frames and is searched for with its reference patches where the fitted
-skeleton (``predicted_points``) or the coasting predicts it.
+prediction), or, where the prediction is further off, NCC along the stretch of that pixel's
+epipolar line near the prediction finds it (``epipolar_depth_m``). A point lost in all views
+but one, or in all, coasts on its last velocity for up to ``coast_frames`` frames and is
+searched for with its reference patches where the fitted skeleton (``predicted_points``) or
+the coasting predicts it. Views the caller marks ``occluded`` (the body hides them, by the
+fitted skeleton: :mod:`encoder.occlusion`) are lost and not searched.
 """
 
 from __future__ import annotations
@@ -116,6 +119,52 @@ def ncc_search(template: np.ndarray, search: np.ndarray, template_pts: np.ndarra
         # Patch top-left at (ax0 + ix, ay0 + iy) matches the template's top-left (tx0, ty0).
         out[k] = (ax0 + ix + dx + (tx - tx0), ay0 + iy + dy + (ty - ty0))
     return out
+
+
+def ncc_along_segment(template: np.ndarray, search: np.ndarray, pt: np.ndarray,
+                      ends: np.ndarray, *, half_size: int = 7, band: float = 1.5,
+                      min_ncc: float = 0.8, ambiguity: float = 0.85) -> np.ndarray:
+    """The integer-pixel NCC peak (2,) of the template patch at ``pt`` among search pixels
+    within ``band`` px of the segment ``ends`` (2, 2) (a stretch of epipolar line); NaN where
+    no peak reaches ``min_ncc``, where another at least 3 px away scores more than
+    ``ambiguity`` times it, or where the windows leave the images. One
+    ``cv2.matchTemplate`` over the segment's bounding box."""
+    out = np.full(2, np.nan)
+    if not (np.all(np.isfinite(pt)) and np.all(np.isfinite(ends))):
+        return out
+    H, W = search.shape
+    th, tw = template.shape
+    size = 2 * half_size + 1
+    tx, ty = pt
+    tx0, ty0 = round(tx) - half_size, round(ty) - half_size
+    if tx0 < 0 or ty0 < 0 or tx0 + size > tw or ty0 + size > th:
+        return out
+    m = half_size + int(np.ceil(band)) + 1
+    ax0, ay0 = (max(int(np.floor(v)) - m, 0) for v in ends.min(axis=0))
+    ax1 = min(int(np.ceil(ends[:, 0].max())) + m + 1, W)
+    ay1 = min(int(np.ceil(ends[:, 1].max())) + m + 1, H)
+    if ax1 - ax0 < size or ay1 - ay0 < size:
+        return out
+    patch = np.asarray(template[ty0:ty0 + size, tx0:tx0 + size], np.float32)
+    area = np.asarray(search[ay0:ay1, ax0:ax1], np.float32)
+    score = cv2.matchTemplate(area, patch, cv2.TM_CCOEFF_NORMED)
+    # Window top-left (ax0 + i, ay0 + j) puts the template point at this search pixel.
+    cy, cx = np.mgrid[0:score.shape[0], 0:score.shape[1]].astype(float)
+    cx += ax0 + (tx - tx0)
+    cy += ay0 + (ty - ty0)
+    d = ends[1] - ends[0]
+    L2 = float(d @ d)
+    t = np.clip(((cx - ends[0, 0]) * d[0] + (cy - ends[0, 1]) * d[1]) / max(L2, 1e-12), 0, 1)
+    dist = np.hypot(cx - (ends[0, 0] + t * d[0]), cy - (ends[0, 1] + t * d[1]))
+    score = np.where(dist <= band, score, -np.inf)
+    iy, ix = np.unravel_index(np.argmax(score), score.shape)
+    top = score[iy, ix]
+    if not top >= min_ncc:
+        return out
+    away = np.hypot(cx - cx[iy, ix], cy - cy[iy, ix]) >= 3.0
+    if np.any(away) and score[away].max() > ambiguity * top:
+        return out
+    return np.array([cx[iy, ix], cy[iy, ix]])
 
 
 def _coarse_flow(prev: np.ndarray, cur: np.ndarray, pts: np.ndarray, pred: np.ndarray,
@@ -250,6 +299,15 @@ class Tracker:
         skeleton) may land from it.
     body_radius : float
         Metres a point may lie from the median of all tracked points (one person).
+    epipolar_depth_m : float
+        Where a view a point is seen in cannot lead LSM to it in a lost view from the
+        projected prediction (off by more than LSM's pull-in), NCC searches the lost view along
+        the epipolar line of the seen pixel, over the stretch of ray within this many metres of
+        the prediction (:func:`ncc_along_segment`; unambiguous peaks of NCC >= 0.8 only), and
+        LSM refines the peak. On five studio sequences (07_01, 02_01, gait seeds 0-2; 50
+        frames) 0.08 m raised the tracked share of visible pairs 0.660 -> 0.684, with 3-D RMS
+        11.9 -> 11.3 mm and fit MPJPE 68.6 -> 66.4 mm (0.15 m: 0.688, 11.4 mm, 66.3 mm);
+        about 9 ms a frame. 0 turns it off.
     rigid_tol : float
         Metres a point may be off its body part's rigid shape (fitted to the part's other
         tracked points) before it is rejected; parts need four tracked points to be judged.
@@ -269,6 +327,7 @@ class Tracker:
                  reanchor_sigma0: float = 12.0, initial_sigma0: float = 23.0,
                  rigid_tol: float = 0.012,
                  reacquire_m: float = 0.05, body_radius: float = 1.3,
+                 epipolar_depth_m: float = 0.08,
                  fallback: bool = False) -> None:
         keypoints = np.asarray(keypoints, dtype=float)
         if keypoints.ndim != 2 or keypoints.shape[1] != 2:
@@ -309,6 +368,7 @@ class Tracker:
         self.rigid_tol = rigid_tol
         self.reacquire_m = reacquire_m
         self.body_radius = body_radius
+        self.epipolar_depth_m = epipolar_depth_m
         c = rig.centre
         self._sides = [v for v in range(len(rig)) if v != c]
         self._F = {(a, b): fundamental_from_projections(rig.cameras[a].P, rig.cameras[b].P)
@@ -658,12 +718,47 @@ class Tracker:
                 ks = want[sel]
                 found = self._spatial(images, a, u, pixels[a, ks], proj[sel], self.half_size)
                 near = np.linalg.norm(found - proj[sel], axis=1) < self.reacquire_px
+                if self.epipolar_depth_m and not near.all():
+                    # Where LSM from the prediction fails (the prediction more than its
+                    # pull-in range off), NCC along the epipolar line of the seen pixel,
+                    # over the depths within epipolar_depth_m of the prediction, then LSM.
+                    far = np.flatnonzero(~near)
+                    found[far] = self._epipolar_search(images, a, u, pixels[a, ks[far]],
+                                                       target[ks[far]])
+                    near[far] = np.isfinite(found[far, 0])
                 for k, p in zip(ks[near], found[near]):
                     pixels[u, k] = p
                     status[u, k] = TrackStatus.REACQUIRED
                     changed.add(int(k))
                 want, proj = want[~sel], proj[~sel]
         return np.array(sorted(changed), int)
+
+    def _epipolar_search(self, images, a: int, u: int, a_px: np.ndarray,
+                         target: np.ndarray) -> np.ndarray:
+        """Pixels (n, 2) in view u of points seen at ``a_px`` in view a: NCC along the
+        epipolar line over the part of a's ray within ``epipolar_depth_m`` of ``target``
+        (n, 3), unambiguous peaks only, refined by spatial LSM; NaN where not found."""
+        out = np.full((len(a_px), 2), np.nan)
+        ca, cu = self.rig.cameras[a], self.rig.cameras[u]
+        ray = np.c_[a_px, np.ones(len(a_px))] @ np.linalg.inv(ca.K).T @ ca.R  # world dirs
+        ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+        o = ca.centre
+        lam = np.sum((target - o) * ray, axis=1)  # the ray's point closest to the target
+        ends = np.stack([cu.project(o + (lam + d)[:, None] * ray)
+                         for d in (-self.epipolar_depth_m, self.epipolar_depth_m)], axis=1)
+        ends[~(lam > self.epipolar_depth_m)] = np.nan
+        ok_range = np.all(np.isfinite(ends), axis=(1, 2))
+        if not ok_range.any():
+            return out
+        best = np.full((len(a_px), 2), np.nan)
+        for k in np.flatnonzero(ok_range):
+            best[k] = ncc_along_segment(images[a], images[u], a_px[k], ends[k],
+                                        half_size=self.half_size, band=self.epipolar_px,
+                                        min_ncc=0.8, ambiguity=0.85)
+        sel = np.flatnonzero(np.isfinite(best[:, 0]))
+        if sel.size:
+            out[sel] = self._spatial(images, a, u, a_px[sel], best[sel], self.half_size)
+        return out
 
     def _rigid_outliers(self, points: np.ndarray) -> np.ndarray:
         """Indices of points off their part's rigid shape by more than ``rigid_tol`` m.

@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -115,6 +116,57 @@ def test_views_the_body_hides_are_lost_not_followed(studio16):
     assert np.median(err) < 0.5
     with pytest.raises(ValueError, match="occluded"):
         tr.step(seq.images[7], occluded=np.zeros((3, 2), bool))
+
+
+def test_a_view_lost_is_found_along_its_epipolar_line(studio16):
+    """A point seen in the centre view only, predicted 4 cm off (7 px, beyond LSM's pull-in
+    from the projected prediction): NCC along the stretch of epipolar line within
+    ``epipolar_depth_m`` of the prediction finds the side views, and LSM refines them."""
+    seq = studio16
+    tr, ids, _ = _tracked_through(seq, 4)
+    i, c = 5, seq.rig.centre
+    N = len(ids)
+    k = np.flatnonzero(seq.visible[i][:, ids].all(axis=0))[:24]
+    assert k.size >= 15
+    off = np.random.default_rng(0).normal(size=(k.size, 3))
+    off *= 0.04 / np.linalg.norm(off, axis=1, keepdims=True)
+    found = {}
+    for depth in (0.08, 0.0):
+        tr.epipolar_depth_m = depth
+        pixels = np.full((3, N, 2), np.nan)
+        pixels[c, k] = seq.projections[i, c, ids[k]]
+        status = np.full((3, N), TrackStatus.LOST)
+        predicted = np.full((N, 3), np.nan)
+        predicted[k] = seq.points[i, ids[k]] + off
+        tr._reacquire(seq.images[i], pixels, status, np.full((N, 3), np.nan), predicted)
+        side = [v for v in range(3) if v != c]
+        ok = np.isfinite(pixels[side][:, k, 0])
+        found[depth] = ok.mean()
+        if depth:
+            err = np.linalg.norm(pixels[side][:, k][ok] - seq.projections[i][side][:, ids[k]][ok],
+                                 axis=-1)
+            assert np.median(err) < 0.3
+            assert np.all(status[side][:, k][ok] == TrackStatus.REACQUIRED)
+    assert found[0.08] > 0.6
+    assert found[0.08] > found[0.0] + 0.3
+
+
+def test_ncc_along_segment_finds_the_peak_and_refuses_bad_input():
+    from encoder.tracker import ncc_along_segment
+
+    rng = np.random.default_rng(3)
+    img = cv2.GaussianBlur(rng.uniform(0, 255, (120, 160)).astype(np.float32), (0, 0), 1.5)
+    shifted = np.roll(img, (4, 9), axis=(0, 1))  # the point at (60, 50) is at (69, 54)
+    ends = np.array([[40.0, 49.0], [100.0, 59.0]])  # a stretch of line through (69, 53.8)
+    best = ncc_along_segment(img, shifted, np.array([60.0, 50.0]), ends, band=1.5)
+    assert np.allclose(best, (69, 54))
+    far = np.array([[40.0, 80.0], [100.0, 90.0]])  # the line misses the point by 30 px
+    assert np.isnan(ncc_along_segment(img, shifted, np.array([60.0, 50.0]), far)).all()
+    assert np.isnan(ncc_along_segment(img, shifted, np.array([2.0, 2.0]), ends)).all()
+    assert np.isnan(ncc_along_segment(img, shifted, np.array([60.0, 50.0]),
+                                      np.full((2, 2), np.nan))).all()
+    flat = np.full_like(img, 100.0)
+    assert np.isnan(ncc_along_segment(img, flat, np.array([60.0, 50.0]), ends)).all()
 
 
 def test_a_point_whose_coarse_flow_slides_off_is_found_from_its_prediction(studio16,
