@@ -161,6 +161,9 @@ class MotionPipeline:
                                                   self._spheres,
                                                   self._spheres.posed(pos, glob),
                                                   located=located)
+            if self.body is not None:
+                self.tracker.part_shape = np.where(self._known_offsets[:, None],
+                                                   self.body.offsets, np.nan)
             track = self.tracker.step(images, predicted_points=pred, predicted_reliable=rel,
                                       occluded=occluded)
             self.last_occluded = occluded
@@ -179,6 +182,8 @@ class MotionPipeline:
             self.body, params = estimate_body(pts, self.joints, self.parts)
             self.fitter = PoseFitter(self.body)
             self._spheres = BodySpheres.build(self.body.centres, self.body.girths)
+            self._known_offsets = (np.ones(len(self.body.offsets), bool)
+                                   if self.body.known is None else self.body.known)
             self.fitter.reset(params[-1])
             self._first_pose = params[0]
             out = [(i, self._values(p), self.mask) for (i, _), p in zip(self._buffer, params)]

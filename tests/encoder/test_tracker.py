@@ -151,6 +151,67 @@ def test_a_view_lost_is_found_along_its_epipolar_line(studio16):
     assert found[0.08] > found[0.0] + 0.3
 
 
+@pytest.mark.parametrize("redetect_px", [40, 0])
+def test_a_part_lost_in_every_view_is_redetected_as_a_whole(studio16, redetect_px):
+    """Every point of one body part lost in all views, the skeleton's prediction 10 cm off
+    (20 px, beyond the reference search and the 5 cm re-acquisition gate): the wide search,
+    verified by three views and the part's rigid shape, finds the part again, close to the
+    truth; with the re-detection off it stays lost."""
+    seq = studio16
+    tr, ids, before = _tracked_through(seq, 4, redetect_px=redetect_px)
+    parts = np.asarray(seq.keypoints()[2])
+    tracked = np.isfinite(before.points[:, 0])
+    part = max(set(parts[tracked]) - {"torso", "pelvis"},
+               key=lambda p: (tracked & (parts == p)).sum())
+    members = np.flatnonzero(parts == part)
+    assert tracked[members].sum() >= 3
+    tr.reject(members)
+    tr.part_shape = seq.points[5, ids]  # the points' rigid places (only distances matter)
+    pred = seq.points[5, ids].copy()
+    pred[members] += (0.1, 0.0, 0.0)
+    f = tr.step(seq.images[5], predicted_points=pred)
+    back = members[np.isfinite(f.points[members, 0])]
+    if redetect_px:
+        assert back.size >= 3
+        assert np.all(f.status[:, back] == TrackStatus.REACQUIRED)
+        err = np.linalg.norm(f.points[back] - seq.points[5, ids[back]], axis=1)
+        assert err.max() < 0.015
+    else:
+        assert back.size == 0
+
+
+def test_rigid_subset_keeps_the_candidates_that_keep_the_shape():
+    from encoder.tracker import _rigid_subset
+
+    shape = np.array([[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0], [0, 0, 0.2]], float)
+    pix = np.zeros((3, 2))
+    moved = shape @ np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]]).T + (1.0, 2.0, 3.0)
+    options = {0: [(moved[0] + 0.3, pix), (moved[0], pix)],  # a wrong candidate first
+               1: [(moved[1], pix)],
+               2: [(moved[2] + (0.05, 0, 0), pix), (moved[2], pix)],
+               3: [(moved[3] + (0, 0.2, 0), pix)]}  # only a wrong one
+    chosen = _rigid_subset(options, shape, 0.01)
+    assert sorted(chosen) == [0, 1, 2]
+    for k in (0, 1, 2):
+        assert np.allclose(chosen[k][0], moved[k])
+    assert _rigid_subset({}, shape, 0.01) == {}
+
+
+def test_ncc_peaks_are_spread_best_first():
+    from encoder.tracker import ncc_peaks
+
+    rng = np.random.default_rng(5)
+    img = cv2.GaussianBlur(rng.uniform(0, 255, (120, 160)).astype(np.float32), (0, 0), 1.5)
+    shifted = np.roll(img, (6, -11), axis=(0, 1))  # (80, 60) -> (69, 66)
+    peaks = ncc_peaks(img, shifted, np.array([80.0, 60.0]), np.array([75.0, 60.0]),
+                      radius=20, min_ncc=0.2, n=3)
+    assert np.allclose(peaks[0], (69, 66))
+    assert all(np.abs(p - q).max() > 4 for i, p in enumerate(peaks) for q in peaks[:i])
+    assert ncc_peaks(img, shifted, np.array([80.0, 60.0]), np.array([75.0, 60.0]),
+                     radius=20, min_ncc=1.01) == []
+    assert ncc_peaks(img, shifted, np.array([1.0, 1.0]), np.array([75.0, 60.0])) == []
+
+
 def test_ncc_along_segment_finds_the_peak_and_refuses_bad_input():
     from encoder.tracker import ncc_along_segment
 
