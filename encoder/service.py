@@ -133,6 +133,7 @@ class MotionPipeline:
         self.last_occluded: np.ndarray | None = None  # (C, N) views the body hid, last frame
         self._segment = segment_index(self.parts)
         self._spheres: BodySpheres | None = None
+        self._part_shape: np.ndarray | None = None
 
     def _values(self, params: np.ndarray) -> np.ndarray:
         return params_to_values(params) / ROTATION_UNIT  # SI -> BAP units (both 1e-5)
@@ -161,9 +162,7 @@ class MotionPipeline:
                                                   self._spheres,
                                                   self._spheres.posed(pos, glob),
                                                   located=located)
-            if self.body is not None:
-                self.tracker.part_shape = np.where(self._known_offsets[:, None],
-                                                   self.body.offsets, np.nan)
+            self.tracker.part_shape = self._part_shape
             track = self.tracker.step(images, predicted_points=pred, predicted_reliable=rel,
                                       occluded=occluded)
             self.last_occluded = occluded
@@ -182,8 +181,11 @@ class MotionPipeline:
             self.body, params = estimate_body(pts, self.joints, self.parts)
             self.fitter = PoseFitter(self.body)
             self._spheres = BodySpheres.build(self.body.centres, self.body.girths)
-            self._known_offsets = (np.ones(len(self.body.offsets), bool)
-                                   if self.body.known is None else self.body.known)
+            # The points' places in their parts' rigid frames (their offsets; NaN unknown),
+            # for the tracker's whole-part re-detection.
+            known = np.ones(len(self.body.offsets), bool) if self.body.known is None \
+                else self.body.known
+            self._part_shape = np.where(known[:, None], self.body.offsets, np.nan)
             self.fitter.reset(params[-1])
             self._first_pose = params[0]
             out = [(i, self._values(p), self.mask) for (i, _), p in zip(self._buffer, params)]

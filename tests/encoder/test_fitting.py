@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -88,7 +90,10 @@ def test_fitting_bench_quick_reports_its_targets(tmp_path, monkeypatch):
 
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
     path = tmp_path / "bench.json"
-    assert main(["-q", "bench", "fitting", "--quick", "--json", str(path)]) == 0
+    # One clip keeps the smoke test short (the bench's default runs two).
+    walk = Path(__file__).resolve().parents[3] / "shared" / "data" / "mocap" / "02_01.bvh"
+    clip = ["--bvh", str(walk)] if walk.exists() else []
+    assert main(["-q", "bench", "fitting", "--quick", *clip, "--json", str(path)]) == 0
     doc = json.loads(path.read_text())
     targets = {t["name"]: t for t in doc["targets"]}
     assert {"mpjpe", "mpjpe_p95", "joint_angle_err", "bdp_segment_err",
