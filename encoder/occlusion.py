@@ -12,8 +12,8 @@ capsules with the estimated girths) on the estimated skeleton, each capsule appr
 chain of overlapping spheres (spacing a quarter of the smaller radius: the scallops between
 them are under 1 % of the radius deep). A point's view is occluded when the ray from the
 camera centre to the point enters a sphere of another segment at least ``margin`` in front of
-the point: points near a joint may sit slightly inside the neighbouring capsule, and the
-segment the point belongs to never hides it. ``pad`` widens (or, negative, narrows) every
+the point: points near a joint may sit slightly inside the neighbouring capsule; by default
+the segment the point belongs to does not hide it. ``pad`` widens (or, negative, narrows) every
 sphere: the tracker's patch covers a neighbourhood of the point, not only its ray.
 """
 
@@ -32,8 +32,6 @@ __all__ = ["BodySpheres", "occluded_views"]
 SPACING = 0.25
 #: Metres in front of a point the line of sight must enter another segment to hide it.
 MARGIN_M = 0.02
-#: Metres added to every sphere's radius by default (negative: the occluders shrink).
-PAD_M = 0.0
 
 
 @dataclass(frozen=True)
@@ -84,8 +82,8 @@ def segment_index(parts) -> np.ndarray:
 
 
 def occluded_views(cameras, points: np.ndarray, own_segment: np.ndarray,
-                   spheres: BodySpheres, centres: np.ndarray, *, margin: float | None = None,
-                   pad: float | None = None, located: np.ndarray | None = None,
+                   spheres: BodySpheres, centres: np.ndarray, *, margin: float = MARGIN_M,
+                   pad: float = 0.0, located: np.ndarray | None = None,
                    own_hides: bool = False) -> np.ndarray:
     """(C, N) bool: where the body hides point n from camera c.
 
@@ -98,10 +96,11 @@ def occluded_views(cameras, points: np.ndarray, own_segment: np.ndarray,
         Each point's segment index (:func:`segment_index`; -1 for none).
     spheres : BodySpheres
         The body, whose posed sphere centres are ``centres`` (M, 3) (:meth:`BodySpheres.posed`).
-    margin : float, optional
-        Metres (default :data:`MARGIN_M`) in front of the point the ray must enter another segment.
-    pad : float, optional
-        Metres added to every sphere's radius (default :data:`PAD_M`).
+    margin : float
+        Metres in front of the point the ray must enter another segment.
+    pad : float
+        Metres added to every sphere's radius (negative: the occluders shrink; +1 cm cost
+        tracked pairs on the studio, -1 cm missed hidden views).
     located : ndarray of shape (J,), optional
         Which joints' segments are where the skeleton puts them (seen); the others, placed by
         priors alone, hide nothing.
@@ -112,8 +111,6 @@ def occluded_views(cameras, points: np.ndarray, own_segment: np.ndarray,
         estimated offsets put points a centimetre or two off the capsules, it wrongly hid
         enough seen views to cost tracked pairs on four of five sequences, so it is off.
     """
-    margin = MARGIN_M if margin is None else margin
-    pad = PAD_M if pad is None else pad
     points = np.asarray(points, float)
     own_segment = np.asarray(own_segment)
     N = len(points)

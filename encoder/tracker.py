@@ -26,8 +26,9 @@ epipolar line near the prediction finds it (``epipolar_depth_m``). A point lost 
 but one, or in all, coasts on its last velocity for up to ``coast_frames`` frames and is
 searched for with its reference patches where the fitted skeleton (``predicted_points``) or
 the coasting predicts it; a body part lost in every view is searched for as a whole, wider,
-and accepted only where three views and the part's rigid shape agree (``redetect_px``). Views the caller marks ``occluded`` (the body hides them, by the
-fitted skeleton: :mod:`encoder.occlusion`) are lost and not searched.
+and accepted only where three views and the part's rigid shape agree (``redetect_px``).
+Views the caller marks ``occluded`` (the body hides them, by the fitted skeleton:
+:mod:`encoder.occlusion`) are lost and not searched.
 """
 
 from __future__ import annotations
@@ -88,25 +89,16 @@ def ncc_search(template: np.ndarray, search: np.ndarray, template_pts: np.ndarra
     prediction, refined to sub-pixel by a parabola; NaN where no peak reaches ``min_ncc`` or
     the windows leave the images."""
     out = np.full((len(predicted), 2), np.nan)
-    H, W = search.shape
-    th, tw = template.shape
     size = 2 * half_size + 1
     for k, ((tx, ty), (px, py)) in enumerate(zip(template_pts, predicted)):
         if not (np.isfinite(tx) and np.isfinite(ty) and np.isfinite(px) and np.isfinite(py)):
             continue
-        tx0, ty0 = round(tx) - half_size, round(ty) - half_size
         sx0, sy0 = round(px) - half_size - radius, round(py) - half_size - radius
-        if tx0 < 0 or ty0 < 0 or tx0 + size > tw or ty0 + size > th:
+        window = _ncc_window(template, search, tx, ty, half_size,
+                             (sx0, sy0, sx0 + size + 2 * radius, sy0 + size + 2 * radius))
+        if window is None:
             continue
-        # Clip the search window to the image (a point near the border keeps a smaller area).
-        ax0, ay0 = max(sx0, 0), max(sy0, 0)
-        ax1, ay1 = min(sx0 + size + 2 * radius, W), min(sy0 + size + 2 * radius, H)
-        if ax1 - ax0 < size or ay1 - ay0 < size:
-            continue
-        # Only the windows are converted (the images are whole frames).
-        patch = np.asarray(template[ty0:ty0 + size, tx0:tx0 + size], np.float32)
-        area = np.asarray(search[ay0:ay1, ax0:ax1], np.float32)
-        score = cv2.matchTemplate(area, patch, cv2.TM_CCOEFF_NORMED)
+        score, ax0, ay0, (fx, fy) = window
         iy, ix = np.unravel_index(np.argmax(score), score.shape)
         if not score[iy, ix] >= min_ncc:
             continue
@@ -117,9 +109,32 @@ def ncc_search(template: np.ndarray, search: np.ndarray, template_pts: np.ndarra
         if 0 < iy < score.shape[0] - 1:
             a, b, c = score[iy - 1, ix], score[iy, ix], score[iy + 1, ix]
             dy = 0.5 * (a - c) / (a - 2 * b + c) if (a - 2 * b + c) < 0 else 0.0
-        # Patch top-left at (ax0 + ix, ay0 + iy) matches the template's top-left (tx0, ty0).
-        out[k] = (ax0 + ix + dx + (tx - tx0), ay0 + iy + dy + (ty - ty0))
+        # Patch top-left at (ax0 + ix, ay0 + iy) matches the template's top-left.
+        out[k] = (ax0 + ix + dx + fx, ay0 + iy + dy + fy)
     return out
+
+
+def _ncc_window(template: np.ndarray, search: np.ndarray, tx: float, ty: float,
+                half_size: int, box: tuple[int, int, int, int]):
+    """NCC (``cv2.matchTemplate``) of the template patch around ``(tx, ty)`` over the search
+    window ``box`` = (x0, y0, x1, y1), clipped to the image (a point near the border keeps a
+    smaller area): ``(score, ax0, ay0, (fx, fy))``, where score[i, j] puts the template point
+    at search pixel ``(ax0 + j + fx, ay0 + i + fy)``; None where a window leaves an image.
+    Only the windows are converted (the images are whole frames)."""
+    size = 2 * half_size + 1
+    th, tw = template.shape
+    tx0, ty0 = round(tx) - half_size, round(ty) - half_size
+    if tx0 < 0 or ty0 < 0 or tx0 + size > tw or ty0 + size > th:
+        return None
+    H, W = search.shape
+    ax0, ay0 = max(box[0], 0), max(box[1], 0)
+    ax1, ay1 = min(box[2], W), min(box[3], H)
+    if ax1 - ax0 < size or ay1 - ay0 < size:
+        return None
+    patch = np.asarray(template[ty0:ty0 + size, tx0:tx0 + size], np.float32)
+    area = np.asarray(search[ay0:ay1, ax0:ax1], np.float32)
+    return (cv2.matchTemplate(area, patch, cv2.TM_CCOEFF_NORMED), ax0, ay0,
+            (tx - tx0, ty - ty0))
 
 
 def ncc_along_segment(template: np.ndarray, search: np.ndarray, pt: np.ndarray,
@@ -133,26 +148,17 @@ def ncc_along_segment(template: np.ndarray, search: np.ndarray, pt: np.ndarray,
     out = np.full(2, np.nan)
     if not (np.all(np.isfinite(pt)) and np.all(np.isfinite(ends))):
         return out
-    H, W = search.shape
-    th, tw = template.shape
-    size = 2 * half_size + 1
-    tx, ty = pt
-    tx0, ty0 = round(tx) - half_size, round(ty) - half_size
-    if tx0 < 0 or ty0 < 0 or tx0 + size > tw or ty0 + size > th:
-        return out
     m = half_size + int(np.ceil(band)) + 1
-    ax0, ay0 = (max(int(np.floor(v)) - m, 0) for v in ends.min(axis=0))
-    ax1 = min(int(np.ceil(ends[:, 0].max())) + m + 1, W)
-    ay1 = min(int(np.ceil(ends[:, 1].max())) + m + 1, H)
-    if ax1 - ax0 < size or ay1 - ay0 < size:
+    lo = np.floor(ends.min(axis=0)).astype(int) - m
+    hi = np.ceil(ends.max(axis=0)).astype(int) + m + 1
+    window = _ncc_window(template, search, pt[0], pt[1], half_size,
+                         (int(lo[0]), int(lo[1]), int(hi[0]), int(hi[1])))
+    if window is None:
         return out
-    patch = np.asarray(template[ty0:ty0 + size, tx0:tx0 + size], np.float32)
-    area = np.asarray(search[ay0:ay1, ax0:ax1], np.float32)
-    score = cv2.matchTemplate(area, patch, cv2.TM_CCOEFF_NORMED)
-    # Window top-left (ax0 + i, ay0 + j) puts the template point at this search pixel.
+    score, ax0, ay0, (fx, fy) = window
     cy, cx = np.mgrid[0:score.shape[0], 0:score.shape[1]].astype(float)
-    cx += ax0 + (tx - tx0)
-    cy += ay0 + (ty - ty0)
+    cx += ax0 + fx
+    cy += ay0 + fy
     d = ends[1] - ends[0]
     L2 = float(d @ d)
     t = np.clip(((cx - ends[0, 0]) * d[0] + (cy - ends[0, 1]) * d[1]) / max(L2, 1e-12), 0, 1)
@@ -176,27 +182,19 @@ def ncc_peaks(template: np.ndarray, search: np.ndarray, template_pt: np.ndarray,
     that reach ``min_ncc``."""
     if not (np.all(np.isfinite(template_pt)) and np.all(np.isfinite(predicted))):
         return []
-    H, W = search.shape
-    size = 2 * half_size + 1
-    tx, ty = template_pt
-    tx0, ty0 = round(tx) - half_size, round(ty) - half_size
-    if tx0 < 0 or ty0 < 0 or tx0 + size > template.shape[1] or ty0 + size > template.shape[0]:
+    px, py = round(predicted[0]), round(predicted[1])
+    r = half_size + radius
+    window = _ncc_window(template, search, template_pt[0], template_pt[1], half_size,
+                         (px - r, py - r, px + r + 1, py + r + 1))
+    if window is None:
         return []
-    ax0 = max(round(predicted[0]) - half_size - radius, 0)
-    ay0 = max(round(predicted[1]) - half_size - radius, 0)
-    ax1 = min(round(predicted[0]) + half_size + radius + 1, W)
-    ay1 = min(round(predicted[1]) + half_size + radius + 1, H)
-    if ax1 - ax0 < size or ay1 - ay0 < size:
-        return []
-    patch = np.asarray(template[ty0:ty0 + size, tx0:tx0 + size], np.float32)
-    score = cv2.matchTemplate(np.asarray(search[ay0:ay1, ax0:ax1], np.float32), patch,
-                              cv2.TM_CCOEFF_NORMED)
+    score, ax0, ay0, (fx, fy) = window
     out = []
     for _ in range(n):
         iy, ix = np.unravel_index(np.argmax(score), score.shape)
         if not score[iy, ix] >= min_ncc:
             break
-        out.append(np.array([ax0 + ix + (tx - tx0), ay0 + iy + (ty - ty0)]))
+        out.append(np.array([ax0 + ix + fx, ay0 + iy + fy]))
         score[max(iy - spacing, 0):iy + spacing + 1, max(ix - spacing, 0):ix + spacing + 1] = -1
     return out
 
@@ -248,13 +246,13 @@ def _coarse_flow(prev: np.ndarray, cur: np.ndarray, pts: np.ndarray, pred: np.nd
 
 
 _REFERENCE_SEARCH_PX = 8
-#: Part re-detection (``redetect_px``): NCC peaks kept per point, and the metres of ray
-#: around the prediction's depth searched in the side views.
+"""Half width (px) of the window a lost point's reference patch is searched in around its
+predicted projection."""
+#: Part re-detection (``redetect_px``): NCC peaks kept per point, the metres of ray around
+#: the prediction's depth searched in the side views, and the least NCC of a peak.
 REDETECT_PEAKS = 3
 REDETECT_DEPTH_M = 0.3
 REDETECT_NCC = 0.75
-"""Half width (px) of the window a lost point's reference patch is searched in around its
-predicted projection."""
 
 _IDENTITY = np.array([1.0, 0.0, 0.0, 1.0])  # (a1, a2, b1, b2)
 
@@ -810,8 +808,9 @@ class Tracker:
     def _epipolar_search(self, images, a: int, u: int, a_px: np.ndarray,
                          target: np.ndarray, depth: float | None = None) -> np.ndarray:
         """Pixels (n, 2) in view u of points seen at ``a_px`` in view a: NCC along the
-        epipolar line over the part of a's ray within ``epipolar_depth_m`` of ``target``
-        (n, 3), unambiguous peaks only, refined by spatial LSM; NaN where not found."""
+        epipolar line over the part of a's ray within ``depth`` metres (default
+        ``epipolar_depth_m``) of ``target`` (n, 3), unambiguous peaks only, refined by spatial
+        LSM; NaN where not found."""
         out = np.full((len(a_px), 2), np.nan)
         ca, cu = self.rig.cameras[a], self.rig.cameras[u]
         ray = np.c_[a_px, np.ones(len(a_px))] @ np.linalg.inv(ca.K).T @ ca.R  # world dirs
@@ -848,12 +847,12 @@ class Tracker:
         c = self.rig.centre
         cam_c = self.rig.cameras[c]
         seen = np.isfinite(pixels[..., 0]).any(axis=0)
+        shape = self._shape if self.part_shape is None else self.part_shape
         out: list[int] = []
         for part in self._rigid_parts:
             members = np.flatnonzero(self.parts == part)
             if seen[members].any():
                 continue
-            shape = self._shape if self.part_shape is None else self.part_shape
             cand = members[np.isfinite(self._ref_at[c, members, 0])
                            & np.isfinite(pred3[members, 0]) & np.isfinite(shape[members, 0])
                            & ~self._occluded[c, members]]
@@ -869,11 +868,11 @@ class Tracker:
                 if not peaks:
                     continue
                 # Each peak refined by LSM against the reference patch.
-                res = lsm_match(mosaic, images[c], np.repeat(at[j:j + 1], len(peaks), axis=0),
-                                np.array(peaks), half_size=self.half_size, max_shift=3.0,
-                                initial_affine=_affine6(self._lin[c, k][None])[0],
-                                weights=self._weights(self.half_size))
-                for peak in res.points[res.ok & (res.sigma0 < self.max_sigma0)]:
+                fine = lsm_match(mosaic, images[c], np.repeat(at[j:j + 1], len(peaks), axis=0),
+                                 np.array(peaks), half_size=self.half_size, max_shift=3.0,
+                                 initial_affine=_affine6(self._lin[c, k][None])[0],
+                                 weights=self._weights(self.half_size))
+                for peak in fine.points[fine.ok & (fine.sigma0 < self.max_sigma0)]:
                     pix = np.full((len(self.rig), 2), np.nan)
                     pix[c] = peak
                     for u in self._sides:
@@ -881,8 +880,8 @@ class Tracker:
                                                        REDETECT_DEPTH_M)[0]
                     if not np.isfinite(pix[:, 0]).all():
                         continue
-                    X, res = self.rig.triangulate(pix[:, None, :])
-                    if np.isfinite(X[0, 0]) and np.nanmax(res) <= self.max_residual_px:
+                    X, resid = self.rig.triangulate(pix[:, None, :])
+                    if np.isfinite(X[0, 0]) and np.nanmax(resid) <= self.max_residual_px:
                         options.setdefault(int(k), []).append((X[0], pix))
             chosen = _rigid_subset(options, shape, self.rigid_tol)
             if len(chosen) >= 3:
