@@ -76,8 +76,8 @@ def _clip(clip, frames: int, seed: int) -> dict:
     from shared.cli import default_cache_dir
 
     seq = load_or_render(StudioConfig(frames=frames, bvh=clip, seed=seed), default_cache_dir())
-    kp, ids, parts = seq.keypoints()
-    pipe = MotionPipeline(seq.rig, kp, parts, fps=seq.fps, window=10)
+    kp, ids, parts, start = seq.keypoints()
+    pipe = MotionPipeline(seq.rig, kp, parts, fps=seq.fps, window=10, start_frames=start)
     values = {}
     for i in range(len(seq.images)):
         for index, v, _mask in pipe.process(i, seq.images[i]):
@@ -86,7 +86,10 @@ def _clip(clip, frames: int, seed: int) -> dict:
     tracked = _errors(seq, idx, np.stack([values[i] for i in idx]) * 1e-5, pipe.body.centres)
     everything = np.arange(len(seq.images))
     out = {"tracked": tracked}
-    for source, pts, pts_parts in (("true_keypoints", seq.points[:, ids], parts),
+    # The true key points as the encoder knows them: each from the frame it was picked in.
+    true_kp = seq.points[:, ids].copy()
+    true_kp[np.arange(len(true_kp))[:, None] < start[None, :]] = np.nan
+    for source, pts, pts_parts in (("true_keypoints", true_kp, parts),
                                    ("all_true_points", seq.points, list(seq.point_parts))):
         truth_fit = fit_points(pts, pts_parts, seq.fps, window=10)
         out[source] = _errors(seq, everything, truth_fit.bap_values * 1e-5, truth_fit.centres)

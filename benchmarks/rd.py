@@ -317,8 +317,8 @@ def encoder_path(clip: str | None, frames: int, seed: int) -> EncoderRun:
     from shared.cli import default_cache_dir
 
     seq = load_or_render(StudioConfig(frames=frames, bvh=clip, seed=seed), default_cache_dir())
-    kp, _ids, parts = seq.keypoints()
-    pipe = MotionPipeline(seq.rig, kp, parts, fps=seq.fps, window=WINDOW)
+    kp, _ids, parts, start = seq.keypoints()
+    pipe = MotionPipeline(seq.rig, kp, parts, fps=seq.fps, window=WINDOW, start_frames=start)
     values = {}
     for i in range(len(seq.images)):
         for index, v, _mask in pipe.process(i, seq.images[i]):

@@ -63,10 +63,10 @@ def _studio(rep: BenchReport, args) -> None:
     frames = 24 if args.quick else 50  # 2 s: the walk stays in all three views
     cfg = StudioConfig(frames=frames, bvh=bvh, seed=args.seed)
     seq = load_or_render(cfg, default_cache_dir())
-    kp, ids, parts = seq.keypoints()
+    kp, ids, parts, start = seq.keypoints()
     T = len(seq.images)
     window = 10
-    pipe = MotionPipeline(seq.rig, kp, parts, fps=cfg.fps, window=window)
+    pipe = MotionPipeline(seq.rig, kp, parts, fps=cfg.fps, window=window, start_frames=start)
     coder = BapEncoder(quant=2)
     tracks, times = [], []
     for i in range(T):
@@ -77,11 +77,14 @@ def _studio(rep: BenchReport, args) -> None:
         tracks.append(pipe.last_track)
     P = np.stack([t.points for t in tracks])
     truth = seq.points[:, ids]
-    eligible = seq.visible[:, :, ids].sum(axis=1) >= 2
+    # A key point picked in a later frame (a part the first frame hides) counts from there.
+    eligible = ((seq.visible[:, :, ids].sum(axis=1) >= 2)
+                & (np.arange(T)[:, None] >= start[None, :]))
     tracked = np.isfinite(P[..., 0])
     err = np.linalg.norm(P - truth, axis=-1) * 1000
     e = err[tracked]
     rep.target("studio_keypoints", len(ids), "points", ">= 40")
+    rep.measure("studio_keypoints_picked_later", int((start > 0).sum()), "points")
     rep.target("studio_tracked_fraction", (tracked & eligible).sum() / max(eligible.sum(), 1),
                "", ">= 0.95")
     rep.target("studio_rms_3d_err", float(np.sqrt(np.mean(e ** 2))) if e.size else None, "mm",

@@ -84,14 +84,21 @@ def load_keypoint_document(path: str | Path) -> dict:
     return d
 
 
-def read_keypoints(path: str | Path, image_size: tuple[int, int]) -> tuple[np.ndarray, list[str]]:
-    """Centre-view key points (N, 2) and their body-part labels from a key-point JSON file."""
+def read_keypoints(path: str | Path, image_size: tuple[int, int]
+                   ) -> tuple[np.ndarray, list[str], np.ndarray]:
+    """Centre-view key points (N, 2), their body-part labels and the frame of each (N,) int,
+    counted from the file's ``frame`` (the tracker's ``start_frames``), from a key-point JSON
+    file. A point may carry its own ``frame``, at or after the file's: a body part the first
+    frame hides is picked where it shows."""
     path = Path(path)
     d = load_keypoint_document(path)
     pts = d.get("points")
     if not isinstance(pts, list) or len(pts) < 6:
         raise InputError(f"{path}: field 'points' must list at least 6 key points")
-    xy, parts = [], []
+    first = d.get("frame", 0)
+    if isinstance(first, bool) or not isinstance(first, int) or first < 0:
+        raise InputError(f"{path}: field 'frame' must be an integer 0 or more, got {first!r}")
+    xy, parts, frames = [], [], []
     w, h = image_size
     for i, p in enumerate(pts):
         try:
@@ -100,9 +107,14 @@ def read_keypoints(path: str | Path, image_size: tuple[int, int]) -> tuple[np.nd
             raise InputError(f"{path}: point {i} needs numeric 'x', 'y' and a 'part'") from None
         if not (0 <= x < w and 0 <= y < h):
             raise InputError(f"{path}: point {i} ({x:.1f}, {y:.1f}) lies outside the {w}x{h} image")
+        f = p.get("frame", first)
+        if isinstance(f, bool) or not isinstance(f, int) or f < first:
+            raise InputError(f"{path}: point {i}: 'frame' must be an integer at or after the "
+                             f"file's frame {first}, got {f!r}")
         xy.append((x, y))
         parts.append(part)
-    return np.array(xy), parts
+        frames.append(f - first)
+    return np.array(xy), parts, np.array(frames, int)
 
 
 def iterate(frames: np.ndarray, *, loop: bool) -> Iterator[tuple[int, np.ndarray]]:

@@ -172,8 +172,13 @@ def read_existing(path: str | Path, size: tuple[int, int], parts) -> dict:
     frame = d.get("frame", 0)
     if isinstance(frame, bool) or not isinstance(frame, int) or frame < 0:
         raise InputError(f"{path}: field 'frame' must be an integer 0 or more, got {frame!r}")
+    raw = d.get("points")
+    for i, p in enumerate(raw if isinstance(raw, list) else []):
+        if isinstance(p, dict) and p.get("frame", frame) != frame:
+            raise InputError(f"{path}: point {i} was picked in frame {p.get('frame')!r}, not the "
+                             f"file's frame {frame}; bapcast pick edits the points of one frame")
     try:
-        points = check_points(d.get("points"), size, parts)
+        points = check_points(raw, size, parts)
     except PointsError as exc:
         raise InputError(f"{path}: {exc}") from None
     return {"view": d.get("view"), "frame": frame, "points": points}

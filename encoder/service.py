@@ -26,6 +26,10 @@ from shared.transport import CAPTURE_TIME
 
 log = logging.getLogger(__name__)
 
+LATE_POINT_FRAMES = 3
+"""Frames a key point picked after the first frame is tracked before the body estimate (which
+then covers every frame since the window's start) places it."""
+
 
 
 @dataclass
@@ -96,7 +100,9 @@ class MotionPipeline:
     """Frames of three views in, fitted BAP values out (the encoder without its transport).
 
     ``process(index, images)`` returns a list of ``(index, values, mask)``: empty while the
-    first ``window`` frames are gathered for the body estimate, then one per frame. Index 0
+    first ``window`` frames are gathered for the body estimate (longer where a key point's
+    ``start_frames`` entry is later: until it has been tracked for :data:`LATE_POINT_FRAMES`
+    frames), then one per frame. Index 0
     (a loop restart) re-initialises tracking from the key points and keeps the body.
 
     Once the body is estimated, the fitted skeleton's prediction of the next frame tells the
@@ -113,12 +119,19 @@ class MotionPipeline:
     """
 
     def __init__(self, rig: Rig, keypoints: np.ndarray, parts, *, fps: float = 25.0,
-                 window: int = 10, occlusion: bool = True) -> None:
+                 window: int = 10, occlusion: bool = True, start_frames=None) -> None:
         if window < 3:
             raise ValueError(f"window must be at least 3 frames, got {window}")
         self.rig = rig
         self.keypoints = np.asarray(keypoints, dtype=float)
         self.parts = list(parts)
+        # Each key point's frame (from the tracking start); the body estimate waits until the
+        # latest has been tracked for LATE_POINT_FRAMES frames, so that it places them all.
+        self.start_frames = (np.zeros(len(self.keypoints), int) if start_frames is None
+                             else np.asarray(start_frames, dtype=int))
+        if self.start_frames.shape != (len(self.keypoints),) or (
+                self.start_frames.size and self.start_frames.min() < 0):
+            raise ValueError("start_frames must give one frame number >= 0 per key point")
         self.joints = part_joints(self.parts)
         self.fps = fps
         self.window = window
@@ -140,7 +153,8 @@ class MotionPipeline:
 
     def process(self, index: int, images: np.ndarray) -> list[tuple[int, np.ndarray, np.ndarray]]:
         if index == 0 or self.tracker is None:
-            self.tracker = Tracker(self.rig, self.keypoints, self.parts, fps=self.fps)
+            self.tracker = Tracker(self.rig, self.keypoints, self.parts, fps=self.fps,
+                                   start_frames=self.start_frames)
             track = self.tracker.start(images)
         else:
             pred = rel = occluded = None
@@ -175,7 +189,8 @@ class MotionPipeline:
                 dropped, _ = self._buffer.pop(0)
                 log.warning("frame %d: too few key points tracked for the body estimate; "
                             "skipped", dropped)
-            if len(self._buffer) < self.window:
+            last = int(self.start_frames.max(initial=0)) + LATE_POINT_FRAMES - 1
+            if len(self._buffer) < self.window or self.tracker.index < last:
                 return []
             pts = np.stack([t.points for _, t in self._buffer])
             self.body, params = estimate_body(pts, self.joints, self.parts)
@@ -240,7 +255,8 @@ class MocapPipeline:
 
 
 def prepare_source(s: EncoderSettings, progress=None):
-    """Frames (T, C, H, W), the rig, key points (N, 2) and parts of the configured source."""
+    """Frames (T, C, H, W), the rig, key points (N, 2), their parts and their frames (N,) of
+    the configured source."""
     from encoder.capture import load_views, read_keypoints
 
     if s.views:
@@ -249,8 +265,7 @@ def prepare_source(s: EncoderSettings, progress=None):
         rig = load_rig(s.rig)
         frames = load_views(s.views, rig)
         if s.keypoints is not None and not s.auto_keypoints:
-            kp, parts = read_keypoints(s.keypoints, rig.cameras[rig.centre].size)
-            return frames, rig, kp, parts
+            return frames, rig, *read_keypoints(s.keypoints, rig.cameras[rig.centre].size)
         return frames, rig, *_auto(frames, rig, s.fps)
     from encoder.studio import StudioConfig, load_or_render
 
@@ -258,8 +273,8 @@ def prepare_source(s: EncoderSettings, progress=None):
     seq = load_or_render(cfg, s.cache_dir, progress)
     if s.auto_keypoints:
         return seq.images, seq.rig, *_auto(seq.images, seq.rig, s.fps)
-    kp, _ids, parts = seq.keypoints()
-    return seq.images, seq.rig, kp, parts
+    kp, _ids, parts, start_frames = seq.keypoints()
+    return seq.images, seq.rig, kp, parts, start_frames
 
 
 def _auto(frames: np.ndarray, rig: Rig, fps: float):
@@ -272,7 +287,7 @@ def _auto(frames: np.ndarray, rig: Rig, fps: float):
         raise InputError(f"automatic key points failed ({exc}); give a key-point file "
                          "(`bapcast pick` writes one)") from None
     log.info("automatic initialisation: %d key points on %d parts", len(kp), len(set(parts)))
-    return kp, list(parts)
+    return kp, list(parts), np.zeros(len(kp), int)
 
 
 def run_encoder(s: EncoderSettings, stop: threading.Event, progress=None) -> dict:
@@ -298,8 +313,9 @@ def _run_encoder(s: EncoderSettings, stop: threading.Event, session, progress) -
         frames = np.zeros((len(pipeline), 1, 1, 1), np.uint8)  # no images: the clip's frames
         log.info("sending %s: %d frames of motion capture as BAPs", s.mocap, len(pipeline))
     else:
-        frames, rig, kp, parts = prepare_source(s, progress)
-        pipeline = MotionPipeline(rig, kp, parts, fps=s.fps, window=s.window)
+        frames, rig, kp, parts, start_frames = prepare_source(s, progress)
+        pipeline = MotionPipeline(rig, kp, parts, fps=s.fps, window=s.window,
+                                  start_frames=start_frames)
     coder = BapEncoder(quant=s.quant, intra_period=s.intra_period, fps=s.fps, mode=s.mode,
                        frames_per_packet=s.frames_per_packet, rate_kbps=s.rate_kbps,
                        target_error_mm=s.target_error_mm)

@@ -43,6 +43,9 @@ STUDIO_VERSION = 10
 VIEW_NAMES = ("left", "centre", "right")
 KEYPOINT_MARGIN_PX = 12
 """Nearest a key point of the studio's key-point file lies to the centre view's edge (px)."""
+LATE_KEYPOINT_FRAMES = 7
+"""Frames after the first in which the studio's key-point file picks the points of body parts the
+first frame hides (a person would pick them where they show)."""
 
 
 @dataclass(frozen=True)
@@ -112,30 +115,54 @@ class StudioSequence:
         return self.config.fps
 
     def keypoint_file(self) -> dict:
-        """The key-point file of frame 0 (centre view), as a person clicking them would write:
-        the points visible there, but none within :data:`KEYPOINT_MARGIN_PX` of the image's
-        edge, where the matching window and the side views' search leave the image (on 07_01
-        the walker starts there, and the three such points were never matched)."""
+        """The key-point file (centre view), as a person clicking them would write: the points
+        visible in frame 0, and for each body part frame 0 shows none of, its points visible
+        in the first of frames 1..:data:`LATE_KEYPOINT_FRAMES` where at least three show
+        and keep showing for two more frames (each such point carries its ``frame``; on 07_01
+        the first frame hides the left shank and foot and the right arm, which show by frame
+        4). No point lies within
+        :data:`KEYPOINT_MARGIN_PX` of the image's edge, where the matching window and the
+        side views' search leave the image (on 07_01 the walker starts there, and the three
+        such points were never matched)."""
         c = self.rig.centre
         W, H = self.rig.cameras[c].size
-        uv = self.projections[0, c]
         m = KEYPOINT_MARGIN_PX
-        inside = ((uv[:, 0] > m) & (uv[:, 0] < W - 1 - m) & (uv[:, 1] > m)
-                  & (uv[:, 1] < H - 1 - m))
-        pts = []
-        for k in np.flatnonzero(self.visible[0, c] & inside):
-            x, y = self.projections[0, c, k]
-            pts.append({"id": int(k), "part": self.point_parts[k], "x": round(float(x), 2),
-                        "y": round(float(y), 2)})
+
+        def shown(f: int) -> np.ndarray:
+            uv = self.projections[f, c]
+            inside = ((uv[:, 0] > m) & (uv[:, 0] < W - 1 - m) & (uv[:, 1] > m)
+                      & (uv[:, 1] < H - 1 - m))
+            return self.visible[f, c] & inside
+
+        def entry(f: int, k: int) -> dict:
+            x, y = self.projections[f, c, k]
+            e = {"id": int(k), "part": self.point_parts[k], "x": round(float(x), 2),
+                 "y": round(float(y), 2)}
+            return e if f == 0 else {**e, "frame": f}
+
+        first = shown(0)
+        pts = [entry(0, k) for k in np.flatnonzero(first)]
+        parts = np.asarray(self.point_parts)
+        T = len(self.projections)
+        for part in sorted(set(self.point_parts) - set(parts[first])):
+            own = parts == part
+            for f in range(1, min(LATE_KEYPOINT_FRAMES + 1, T)):
+                # A part coming out from behind another: picked where three of its points
+                # show, and keep showing for the next two frames (not on the occluder's rim).
+                steady = own & shown(f) & shown(min(f + 1, T - 1)) & shown(min(f + 2, T - 1))
+                if steady.sum() >= 3:
+                    pts += [entry(f, k) for k in np.flatnonzero(own & shown(f))]
+                    break
         return {"format": "bapcast-keypoints", "version": 1, "view": self.rig.names[c],
                 "frame": 0, "points": pts}
 
-    def keypoints(self) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    def keypoints(self) -> tuple[np.ndarray, np.ndarray, list[str], np.ndarray]:
         """The key-point file's points as the encoder reads them: centre-view pixels (N, 2),
-        their indices into the truth arrays (N,) and their body parts."""
+        their indices into the truth arrays (N,), their body parts and the frame each pixel
+        belongs to (N,) (the tracker's ``start_frames``)."""
         pts = self.keypoint_file()["points"]
         return (np.array([[p["x"], p["y"]] for p in pts]), np.array([p["id"] for p in pts]),
-                [p["part"] for p in pts])
+                [p["part"] for p in pts], np.array([p.get("frame", 0) for p in pts], int))
 
 
 def make_rig(cfg: StudioConfig) -> Rig:

@@ -80,8 +80,10 @@ class Trajectories:
 
 def track_sequence(frames: np.ndarray, rig: Rig, keypoints: np.ndarray, parts, *,
                    fps: float = 25.0, fit: bool = True, window: int = 10,
+                   start_frames=None,
                    progress: Callable[[int, int], None] | None = None) -> Trajectories:
-    """Track ``frames`` (T, C, H, W); with ``fit`` the skeleton predicts lost points."""
+    """Track ``frames`` (T, C, H, W); with ``fit`` the skeleton predicts lost points;
+    ``start_frames`` (N,) the frame each key point's pixel belongs to (default 0)."""
     from encoder.service import MotionPipeline
 
     T = len(frames)
@@ -89,14 +91,15 @@ def track_sequence(frames: np.ndarray, rig: Rig, keypoints: np.ndarray, parts, *
         raise InputError(f"tracking needs at least two frames, got {T}")
     out: list[TrackFrame] = []
     if fit:
-        pipe = MotionPipeline(rig, keypoints, parts, fps=fps, window=min(window, T))
+        pipe = MotionPipeline(rig, keypoints, parts, fps=fps, window=min(window, T),
+                              start_frames=start_frames)
         for i in range(T):
             pipe.process(i, frames[i])
             out.append(pipe.last_track)
             if progress:
                 progress(i + 1, T)
     else:
-        tracker = Tracker(rig, keypoints, parts, fps=fps)
+        tracker = Tracker(rig, keypoints, parts, fps=fps, start_frames=start_frames)
         out.append(tracker.start(frames[0]))
         if progress:
             progress(1, T)
@@ -126,8 +129,8 @@ def run(args, progress_factory, encoder_settings) -> int:
     from encoder.service import prepare_source
 
     s = encoder_settings
-    frames, rig, kp, parts = prepare_source(s, progress_factory("rendering studio"))
-    traj = track_sequence(frames, rig, kp, parts, fps=s.fps, fit=args.fit, window=args.window,
+    frames, rig, kp, parts, start_frames = prepare_source(s, progress_factory("rendering studio"))
+    traj = track_sequence(frames, rig, kp, parts, start_frames=start_frames, fps=s.fps, fit=args.fit, window=args.window,
                           progress=progress_factory("tracking"))
     csv_path, npz = traj.save(args.out)
     tracked = np.isfinite(traj.points[..., 0])

@@ -305,7 +305,7 @@ class Tracker:
     rig : Rig
         The calibrated cameras; ``rig.centre`` is the template view.
     keypoints : ndarray of shape (N, 2)
-        Centre-view pixel positions of the key points in the first frame.
+        Centre-view pixel positions of the key points, each in its start frame (the first).
     parts : sequence of N str
         Body-part label of each point (its cluster for the velocity-field filter).
     fps : float
@@ -379,6 +379,13 @@ class Tracker:
     rigid_tol : float
         Metres a point may be off its body part's rigid shape (fitted to the part's other
         tracked points) before it is rejected; parts need four tracked points to be judged.
+    start_frames : array_like of N int, optional
+        The frame (0 = the one :meth:`start` is given, 1 the next ``step``'s, ...) each key
+        point's centre-view pixel belongs to; default all 0. A point with a later frame is
+        a key point picked where its body part first shows (07_01's first frame hides the
+        left shank and foot and the right arm): it is not tracked, predicted or searched for
+        before that frame, and is matched into the side views there as :meth:`start` matches
+        the first frame's points.
     fallback : bool
         Where the reference match fails, accept a frame-to-frame match and re-anchor there.
         Off by default: measured on the studio (07_01.bvh, 50 frames) it mostly followed
@@ -396,12 +403,19 @@ class Tracker:
                  rigid_tol: float = 0.012,
                  reacquire_m: float = 0.05, body_radius: float = 1.3,
                  epipolar_depth_m: float = 0.08, redetect_px: int = 40,
-                 fallback: bool = False) -> None:
+                 start_frames=None, fallback: bool = False) -> None:
         keypoints = np.asarray(keypoints, dtype=float)
         if keypoints.ndim != 2 or keypoints.shape[1] != 2:
             raise ValueError(f"keypoints must have shape (N, 2), got {keypoints.shape}")
         if len(parts) != len(keypoints):
             raise ValueError("parts must give one body part per key point")
+        if start_frames is None:
+            start_frames = np.zeros(len(keypoints), int)
+        start_frames = np.asarray(start_frames)
+        if start_frames.shape != (len(keypoints),) or start_frames.dtype.kind not in "iu" \
+                or (start_frames.size and start_frames.min() < 0):
+            raise ValueError("start_frames must give one frame number >= 0 per key point")
+        self.start_frames = start_frames.astype(int)
         if len(rig) != 3:
             raise ValueError(f"rig: the tracker needs three cameras, got {len(rig)}")
         if fps <= 0:
@@ -473,15 +487,34 @@ class Tracker:
         the third view, refined by LSM; points the third view cannot confirm (occluded there)
         are matched in the one side view where NCC is unambiguous."""
         images = self._check(images)
+        C, N = len(self.rig), len(self.keypoints)
+        pixels = np.full((C, N, 2), np.nan)
+        first = np.flatnonzero(self.start_frames == 0)
+        pixels[:, first] = self._initial_pixels(images, first)
+        n2 = int((np.isfinite(pixels[:, :, 0]).sum(axis=0) >= 2).sum())
+        log.info("initial correspondences: %d of %d points in three views, %d in two or more",
+                 int(np.all(np.isfinite(pixels[:, :, 0]), axis=0).sum()), N, n2)
+        status = np.where(np.all(np.isfinite(pixels), axis=-1), TrackStatus.OK, TrackStatus.LOST)
+        self.index = 0
+        self._images = images
+        for v in range(C):
+            self._anchor(images, v, np.flatnonzero(np.isfinite(pixels[v, :, 0])), pixels[v])
+        return self._finish(images, pixels, status, None)
+
+    def _initial_pixels(self, images: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        """Pixels (C, len(idx), 2) of key points ``idx`` in every view of their start frame
+        (NaN where unmatched): their centre-view pixels, and the side views' matches."""
         c = self.rig.centre
         left, right = self._sides
         cams = self.rig.cameras
-        kp = self.keypoints
+        kp = self.keypoints[idx]
+        C, N = len(self.rig), len(kp)
+        pixels = np.full((C, N, 2), np.nan)
+        if not N:
+            return pixels
         m = match_three_views(images[c], images[left], images[right], kp,
                               cams[c].P, cams[left].P, cams[right].P, half_size=self.half_size,
                               weights=self._weights(self.half_size))
-        C, N = len(self.rig), len(kp)
-        pixels = np.full((C, N, 2), np.nan)
         ok3 = (np.asarray(m.ok) & (m.lsm_left.sigma0 < self.initial_sigma0)
                & (m.lsm_right.sigma0 < self.initial_sigma0))
         pixels[c] = kp
@@ -514,15 +547,7 @@ class Tracker:
                 off = both[~(worst <= self.max_residual_px)]
                 pixels[left, off] = np.nan
                 pixels[right, off] = np.nan
-        n2 = int((np.isfinite(pixels[:, :, 0]).sum(axis=0) >= 2).sum())
-        log.info("initial correspondences: %d of %d points in three views, %d in two or more",
-                 int(ok3.sum()), N, n2)
-        status = np.where(np.all(np.isfinite(pixels), axis=-1), TrackStatus.OK, TrackStatus.LOST)
-        self.index = 0
-        self._images = images
-        for v in range(C):
-            self._anchor(images, v, np.flatnonzero(np.isfinite(pixels[v, :, 0])), pixels[v])
-        return self._finish(images, pixels, status, None)
+        return pixels
 
     # -- every later frame ---------------------------------------------------------------------
     def step(self, images: np.ndarray, predicted_points: np.ndarray | None = None,
@@ -550,6 +575,12 @@ class Tracker:
                     raise ValueError(f"predicted_reliable must be a bool array of shape ({N},), "
                                      f"got {rel.dtype} {rel.shape}")
                 reliable = rel
+            # Points picked in a later frame are not predicted (nor searched for) before it.
+            waiting = self.start_frames > self.index
+            if waiting.any():
+                pred3 = pred3.copy()
+                pred3[waiting] = np.nan
+                reliable = reliable & ~waiting
         if occluded is None:
             occluded = np.zeros((C, N), bool)
         else:
@@ -584,7 +615,13 @@ class Tracker:
                 pixels[v, retry[~agree2]] = np.nan
                 status[v, retry[~agree2]] = TrackStatus.REJECTED
         self.index += 1
-        return self._finish(images, pixels, status, pred3, reliable)
+        started = np.flatnonzero(self.start_frames == self.index)
+        if started.size:
+            first = self._initial_pixels(images, started)
+            pixels[:, started] = first
+            status[:, started] = np.where(np.isfinite(first[..., 0]), TrackStatus.OK,
+                                          TrackStatus.LOST)
+        return self._finish(images, pixels, status, pred3, reliable, started)
 
     def expected_points(self) -> np.ndarray:
         """Where the points tracked in the last frame should be in the next (N, 3): their last
@@ -1013,7 +1050,8 @@ class Tracker:
             points[behind] = np.nan
         return points, residuals
 
-    def _finish(self, images, pixels, status, pred3, reliable=None) -> TrackFrame:
+    def _finish(self, images, pixels, status, pred3, reliable=None,
+                started=None) -> TrackFrame:
         C, N = status.shape
         points, residuals = self._triangulate(pixels, status)
         # Re-acquire lost views where the others (or the skeleton) place the point.
@@ -1078,6 +1116,10 @@ class Tracker:
         fresh = ((status == TrackStatus.REACQUIRED) & seen) | (seen & ~np.isfinite(prev[..., 0]))
         if self.index > 0:
             status[fresh] = TrackStatus.REACQUIRED  # a lost view found again (also by coasting)
+            if started is not None and started.size:  # points picked in this frame: new
+                st = status[:, started]
+                st[seen[:, started]] = TrackStatus.OK
+                status[:, started] = st
         reanchor = self._reanchor_next
         for v in range(C):
             idx = set(np.flatnonzero(fresh[v]).tolist()) | {k for k in reanchor.get(v, ())

@@ -377,7 +377,7 @@ def test_body_estimate_starts_escape_a_local_minimum(studio, monkeypatch):
     from encoder import fit
     from encoder.service import part_joints
 
-    _kp, ids, parts = studio.keypoints()
+    _kp, ids, parts, _start = studio.keypoints()
     pts = studio.points[:10, ids]
 
     def error(**kw):

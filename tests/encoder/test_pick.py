@@ -148,7 +148,8 @@ def test_saved_points_read_back_with_read_keypoints(folder, tmp_path):
     assert r.status_code == 200, r.text
     d = r.json()
     assert d["count"] == 7 and Path(d["path"]) == out.resolve() and "warning" not in d
-    xy, parts = read_keypoints(out, (W, H))
+    xy, parts, frames = read_keypoints(out, (W, H))
+    assert not frames.any()  # all picked in the file's frame
     np.testing.assert_allclose(xy, [(p["x"], p["y"]) for p in pts], atol=0.005)
     assert parts == [p["part"] for p in pts]
     doc = json.loads(out.read_text())
@@ -247,6 +248,30 @@ def test_existing_file_round_trip(folder, tmp_path):
     (tmp_path / "studio.json").write_text(json.dumps(studio))
     client, _, _ = client_for(folder, tmp_path / "third.json", existing=tmp_path / "studio.json")
     assert [p["id"] for p in client.get("/api/info").json()["points"]] == list(range(6))
+    # A file with points picked in another frame (the studio's, for parts frame 0 hides) is
+    # not edited as if they were this frame's.
+    studio["points"][5]["frame"] = 4
+    (tmp_path / "late.json").write_text(json.dumps(studio))
+    with pytest.raises(InputError, match="point 5 was picked in frame 4"):
+        client_for(folder, tmp_path / "fourth.json", existing=tmp_path / "late.json")
+
+
+def test_read_keypoints_gives_each_point_its_frame(tmp_path):
+    """A point's own ``frame`` counts from the file's (the tracker's start frames); one before
+    the file's frame, or not an integer, is refused with the point named."""
+    doc = {"format": "bapcast-keypoints", "version": 1, "view": "centre", "frame": 2,
+           "points": [{"part": "torso", "x": 10.0 + i, "y": 20.0} for i in range(7)]}
+    doc["points"][5]["frame"] = 6
+    doc["points"][6]["frame"] = 2
+    path = tmp_path / "kp.json"
+    path.write_text(json.dumps(doc))
+    xy, parts, frames = read_keypoints(path, (W, H))
+    assert list(frames) == [0, 0, 0, 0, 0, 4, 0] and len(xy) == 7 and parts == ["torso"] * 7
+    for bad in (1, 2.5, "3", True):
+        doc["points"][6]["frame"] = bad
+        path.write_text(json.dumps(doc))
+        with pytest.raises(InputError, match="point 6: 'frame'"):
+            read_keypoints(path, (W, H))
 
 
 def test_refine_snaps_to_the_nearest_corner(tmp_path):
@@ -383,7 +408,8 @@ def test_real_server_serves_saves_and_stops_on_done(folder, tmp_path, capsys):
     assert _post(url + "api/quit", {})["saved"] == 6
     thread.join(TIMEOUT)
     assert not thread.is_alive() and result == [0]
-    xy, parts = read_keypoints(out, (W, H))
+    xy, parts, picked_in = read_keypoints(out, (W, H))
+    assert not picked_in.any()  # all picked in the file's frame
     assert len(xy) == 6 and parts == [p["part"] for p in some_points(6)]
     text = capsys.readouterr().out
     assert url in text and f"6 key points saved to {out}" in text

@@ -36,7 +36,7 @@ def test_studio_key_points_keep_off_the_image_edge():
 
     assert KEYPOINT_MARGIN_PX == 12
     seq = render_sequence(StudioConfig(frames=2, supersample=1, distance=2.6))
-    kp, _ids, parts = seq.keypoints()
+    kp, _ids, parts, _start = seq.keypoints()
     H, W = seq.images.shape[-2:]
     edge = np.minimum.reduce([kp[:, 0], W - 1 - kp[:, 0], kp[:, 1], H - 1 - kp[:, 1]])
     assert len(kp) >= 40 and len(set(parts)) >= 10
@@ -57,10 +57,8 @@ def test_fit_on_true_points_recovers_joints(seq):
 
 
 def test_pipeline_tracks_and_emits_baps(seq):
-    kf = seq.keypoint_file()
-    kp = np.array([[p["x"], p["y"]] for p in kf["points"]])
-    ids = np.array([p["id"] for p in kf["points"]])
-    pipe = MotionPipeline(seq.rig, kp, [p["part"] for p in kf["points"]], window=6)
+    kp, ids, parts, start = seq.keypoints()
+    pipe = MotionPipeline(seq.rig, kp, parts, window=6, start_frames=start)
     out = []
     errs = []
     marked = hidden = 0
@@ -81,3 +79,60 @@ def test_pipeline_tracks_and_emits_baps(seq):
     # The views the fitted skeleton says the body hides are mostly truly hidden.
     assert marked >= 10
     assert hidden / marked > 0.7  # 75 of 83
+
+
+def test_studio_picks_a_part_the_first_frame_hides_where_it_shows(seq):
+    """A part frame 0 shows no point of is picked in the first frame where three of its points
+    show in the centre view and keep showing for two more frames; those points carry that
+    frame, the others none."""
+    import dataclasses
+
+    from encoder.studio import LATE_KEYPOINT_FRAMES
+
+    c = seq.rig.centre
+    shank = np.array([p == "r_shank" for p in seq.point_parts])
+    vis = seq.visible.copy()
+    vis[:3, c, shank] = False  # hidden in frames 0-2
+    vis[4, c, shank] = False  # and out again in frame 4: frame 3 shows them for one frame only
+    hidden = dataclasses.replace(seq, visible=vis)
+    doc = hidden.keypoint_file()
+    late = [p for p in doc["points"] if "frame" in p]
+    assert late and {p["part"] for p in late} == {"r_shank"}
+    assert {p["frame"] for p in late} == {5}
+    assert {p["id"] for p in late} == set(np.flatnonzero(shank & vis[5, c]).tolist())
+    assert len(late) >= 3
+    for p in late:
+        np.testing.assert_allclose([p["x"], p["y"]], seq.projections[5, c, p["id"]], atol=0.006)
+    _kp, ids, _parts, start = hidden.keypoints()
+    assert list(start[[i for i, k in enumerate(ids) if shank[k]]]) == [5] * len(late)
+    assert not start[[i for i, k in enumerate(ids) if not shank[k]]].any()
+    # Not shown within LATE_KEYPOINT_FRAMES: not picked at all.
+    vis[: LATE_KEYPOINT_FRAMES + 3, c, shank] = False
+    never = dataclasses.replace(seq, visible=vis).keypoint_file()
+    assert not any(p["part"] == "r_shank" for p in never["points"])
+
+
+def test_body_estimate_waits_for_a_point_picked_after_the_window(seq):
+    """With a key point picked in frame 8 and a 4-frame window, the body estimate waits until
+    it has been tracked for LATE_POINT_FRAMES frames (frames 8-10), then gives the BAPs of
+    every frame since the start at once, and the body places that point from what it saw."""
+    from encoder.service import LATE_POINT_FRAMES
+
+    kp, ids, parts, start = seq.keypoints()
+    c = seq.rig.centre
+    k = next(i for i, (p, pid) in enumerate(zip(parts, ids))
+             if p == "r_shank" and seq.visible[8:12, :, pid].all())
+    kp = kp.copy()
+    kp[k] = seq.projections[8, c, ids[k]]
+    start = start.copy()
+    start[k] = 8
+    pipe = MotionPipeline(seq.rig, kp, parts, window=4, start_frames=start)
+    got = [pipe.process(i, seq.images[i]) for i in range(13)]
+    ready = 8 + LATE_POINT_FRAMES - 1
+    assert all(not g for g in got[:ready])
+    assert [o[0] for o in got[ready]] == list(range(ready + 1))
+    assert [o[0] for o in got[ready + 1]] == [ready + 1]
+    assert np.isfinite(pipe.last_track.points[k]).all()
+    assert pipe.body.known is None or pipe.body.known[k]
+    with pytest.raises(ValueError, match="start_frames"):
+        MotionPipeline(seq.rig, kp, parts, start_frames=start[:-1])

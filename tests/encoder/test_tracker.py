@@ -17,7 +17,11 @@ WALK_02_01 = Path(__file__).resolve().parents[3] / "shared" / "data" / "mocap" /
 
 
 def _keypoints(seq):
-    return seq.keypoints()
+    """The key points of the first frame (kp, ids, parts); the tests of points picked later
+    take them from ``seq.keypoints()`` themselves."""
+    kp, ids, parts, start = seq.keypoints()
+    first = start == 0
+    return kp[first], ids[first], [p for p, f in zip(parts, first) if f]
 
 
 def _tracked_through(seq, last: int, **kwargs):
@@ -159,7 +163,7 @@ def test_a_part_lost_in_every_view_is_redetected_as_a_whole(studio16, redetect_p
     truth; with the re-detection off it stays lost."""
     seq = studio16
     tr, ids, before = _tracked_through(seq, 4, redetect_px=redetect_px)
-    parts = np.asarray(seq.keypoints()[2])
+    parts = np.asarray(_keypoints(seq)[2])
     tracked = np.isfinite(before.points[:, 0])
     part = max(set(parts[tracked]) - {"torso", "pelvis"},
                key=lambda p: (tracked & (parts == p)).sum())
@@ -296,6 +300,51 @@ def test_rejected_points_are_dropped_and_searched_for_again(studio16, reliable):
     assert np.median(err) < 0.005 and err.max() < 0.03
 
 
+def _picked_later(seq, frame: int, part: str = "r_shank"):
+    """The first frame's key points, but those of ``part`` picked in ``frame`` instead (as for
+    a part the first frame hides): (kp, ids, parts, start_frames), the late ones last."""
+    kp, ids, parts = _keypoints(seq)
+    c = seq.rig.centre
+    mine = np.array([p == part for p in parts])
+    late = ids[mine]
+    late = late[seq.visible[frame, c, late]]
+    assert len(late) >= 4
+    keep = ~mine
+    kp = np.vstack([kp[keep], seq.projections[frame, c, late]])
+    parts = [p for p, k in zip(parts, keep) if k] + [part] * len(late)
+    start = np.r_[np.zeros(keep.sum(), int), np.full(len(late), frame)]
+    return kp, np.r_[ids[keep], late], parts, start
+
+
+def test_points_picked_later_are_tracked_from_their_frame(studio16):
+    """A key point picked in frame 5 (a part the first frame hides) is neither tracked nor
+    predicted before it; there it is matched into the side views as the first frame's points
+    are, counts as a new point (not re-acquired), and is tracked on."""
+    seq = studio16
+    kp, ids, parts, start = _picked_later(seq, 5)
+    late = np.flatnonzero(start)
+    tr = Tracker(seq.rig, kp, parts, start_frames=start)
+    frames = [tr.start(seq.images[0])]
+    for i in range(1, 12):
+        # The truth as the prediction: nothing may be searched for before its frame.
+        frames.append(tr.step(seq.images[i], predicted_points=seq.points[i, ids]))
+        if i < 5:
+            assert np.all(np.isnan(tr.expected_points()[late]))
+    for f in frames[:5]:
+        assert np.all(np.isnan(f.pixels[:, late]))
+        assert np.all(f.status[:, late] == TrackStatus.LOST)
+    at = frames[5]
+    px_err = np.linalg.norm(at.pixels[:, late] - seq.projections[5][:, ids[late]], axis=-1)
+    assert (np.isfinite(px_err).sum(axis=0) >= 2).mean() >= 0.75
+    assert np.nanmedian(px_err) < 0.3
+    seen = np.isfinite(at.pixels[:, late, 0])
+    assert seen.any() and np.all(at.status[:, late][seen] == TrackStatus.OK)
+    P = np.stack([f.points for f in frames[5:]])[:, late]
+    err = np.linalg.norm(P - seq.points[5:12, ids[late]], axis=-1)
+    assert np.isfinite(err).mean() > 0.7
+    assert np.nanmedian(err) < 0.01 and np.nanmax(err) < 0.03
+
+
 def test_trajectories_written_as_csv_and_npz(studio16, tmp_path):
     seq = studio16
     kp, _ids, parts = _keypoints(seq)
@@ -322,6 +371,9 @@ def test_bad_input(studio16):
         Tracker(seq.rig, kp, parts[:-1])
     with pytest.raises(ValueError, match="lsm_sigma"):
         Tracker(seq.rig, kp, parts, lsm_sigma=0.0)
+    for bad in (np.full(len(kp) - 1, 0), np.full(len(kp), -1), np.full(len(kp), 0.5)):
+        with pytest.raises(ValueError, match="start_frames"):
+            Tracker(seq.rig, kp, parts, start_frames=bad)
     tr = Tracker(seq.rig, kp, parts)
     with pytest.raises(RuntimeError, match="before"):
         tr.step(seq.images[1])
