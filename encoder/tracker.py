@@ -180,22 +180,57 @@ def ncc_peaks(template: np.ndarray, search: np.ndarray, template_pt: np.ndarray,
     """Up to ``n`` integer-pixel NCC peaks (each (2,), best first, at least ``spacing`` px
     apart) of the template patch at ``template_pt`` within ``radius`` px of ``predicted``
     that reach ``min_ncc``."""
+    return [pt for pt, _ncc, _lin in rotated_ncc_peaks(
+        template, search, template_pt, predicted, rotations=(0.0,), half_size=half_size,
+        radius=radius, min_ncc=min_ncc, n=n, spacing=spacing)]
+
+
+def rotated_ncc_peaks(template: np.ndarray, search: np.ndarray, template_pt: np.ndarray,
+                      predicted: np.ndarray, *, rotations=(0.0,), half_size: int = 7,
+                      radius: int = 40, min_ncc: float = 0.75, n: int = 3,
+                      spacing: int = 4) -> list[tuple[np.ndarray, float, np.ndarray]]:
+    """As :func:`ncc_peaks`, for the template patch turned by each of ``rotations``
+    (degrees, counter-clockwise on screen) about ``template_pt``: up to ``n`` peaks per turn,
+    each ``(pixel (2,), ncc, lin (4,))``, ``lin`` the row-major 2x2 linear part of the map
+    from template to search pixels (an LSM start), all turns' peaks together, best first. A
+    limb that swung while lost turns in the image by tens of degrees (07_01's lost left
+    shank: NCC 0.3 at the truth with its reference patch, 0.8-0.9 turned by 40-60 degrees)."""
     if not (np.all(np.isfinite(template_pt)) and np.all(np.isfinite(predicted))):
         return []
     px, py = round(predicted[0]), round(predicted[1])
     r = half_size + radius
-    window = _ncc_window(template, search, template_pt[0], template_pt[1], half_size,
-                         (px - r, py - r, px + r + 1, py + r + 1))
-    if window is None:
+    box = (px - r, py - r, px + r + 1, py + r + 1)
+    # A crop around the template point, large enough for the patch at any turn (zero where
+    # it passes the template's edge: a turned patch keeps within its own circle).
+    c = int(np.ceil(half_size * np.sqrt(2))) + 2
+    tx0, ty0 = round(template_pt[0]) - c, round(template_pt[1]) - c
+    th, tw = template.shape
+    h0, w0 = round(template_pt[1]) - half_size, round(template_pt[0]) - half_size
+    if h0 < 0 or w0 < 0 or h0 + 2 * half_size + 1 > th or w0 + 2 * half_size + 1 > tw:
         return []
-    score, ax0, ay0, (fx, fy) = window
+    crop = np.zeros((2 * c + 1, 2 * c + 1), np.float32)
+    ya, xa = max(ty0, 0), max(tx0, 0)
+    yb, xb = min(ty0 + 2 * c + 1, th), min(tx0 + 2 * c + 1, tw)
+    crop[ya - ty0:yb - ty0, xa - tx0:xb - tx0] = template[ya:yb, xa:xb]
+    at = (float(template_pt[0] - tx0), float(template_pt[1] - ty0))
     out = []
-    for _ in range(n):
-        iy, ix = np.unravel_index(np.argmax(score), score.shape)
-        if not score[iy, ix] >= min_ncc:
-            break
-        out.append(np.array([ax0 + ix + fx, ay0 + iy + fy]))
-        score[max(iy - spacing, 0):iy + spacing + 1, max(ix - spacing, 0):ix + spacing + 1] = -1
+    for angle in rotations:
+        M = cv2.getRotationMatrix2D(at, float(angle), 1.0)
+        turned = crop if angle == 0 else cv2.warpAffine(crop, M, crop.shape[::-1],
+                                                        flags=cv2.INTER_LINEAR)
+        window = _ncc_window(turned, search, at[0], at[1], half_size, box)
+        if window is None:
+            return []
+        score, ax0, ay0, (fx, fy) = window
+        lin = M[:, :2].ravel()
+        for _ in range(n):
+            iy, ix = np.unravel_index(np.argmax(score), score.shape)
+            if not score[iy, ix] >= min_ncc:
+                break
+            out.append((np.array([ax0 + ix + fx, ay0 + iy + fy]), float(score[iy, ix]), lin))
+            score[max(iy - spacing, 0):iy + spacing + 1,
+                  max(ix - spacing, 0):ix + spacing + 1] = -1
+    out.sort(key=lambda p: -p[1])
     return out
 
 
@@ -253,6 +288,7 @@ predicted projection."""
 REDETECT_PEAKS = 3
 REDETECT_DEPTH_M = 0.3
 REDETECT_NCC = 0.75
+REDETECT_ROTATIONS = (-60.0, -45.0, -30.0, -15.0, 15.0, 30.0, 45.0, 60.0)
 
 _IDENTITY = np.array([1.0, 0.0, 0.0, 1.0])  # (a1, a2, b1, b2)
 
@@ -883,7 +919,8 @@ class Tracker:
         is what makes the wide search safe. Returns the indices found."""
         c = self.rig.centre
         cam_c = self.rig.cameras[c]
-        seen = np.isfinite(pixels[..., 0]).any(axis=0)
+        # Placed in 3-D (two views or more); a part seen only in single views is lost too.
+        seen = np.isfinite(pixels[..., 0]).sum(axis=0) >= 2
         shape = self._shape if self.part_shape is None else self.part_shape
         out: list[int] = []
         for part in self._rigid_parts:
@@ -899,15 +936,23 @@ class Tracker:
             mosaic, at = self._mosaic(c, cand)
             options: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
             for j, k in enumerate(cand):
-                peaks = ncc_peaks(mosaic, images[c], at[j], proj[j], half_size=self.half_size,
-                                  radius=self.redetect_px, min_ncc=REDETECT_NCC,
-                                  n=REDETECT_PEAKS)
+                # The reference patch as it is (its last seen shape) and, for a limb that
+                # swung, turned: its best peaks, and the turned patches' best few.
+                peaks = [(p, v, self._lin[c, k]) for p, v, _ in rotated_ncc_peaks(
+                    mosaic, images[c], at[j], proj[j], half_size=self.half_size,
+                    radius=self.redetect_px, min_ncc=REDETECT_NCC, n=REDETECT_PEAKS)]
+                if REDETECT_ROTATIONS:
+                    peaks += rotated_ncc_peaks(
+                        mosaic, images[c], at[j], proj[j], rotations=REDETECT_ROTATIONS,
+                        half_size=self.half_size, radius=self.redetect_px,
+                        min_ncc=REDETECT_NCC, n=1)[:REDETECT_PEAKS]
                 if not peaks:
                     continue
-                # Each peak refined by LSM against the reference patch.
+                # Each peak refined by LSM against the reference patch, from its turn.
                 fine = lsm_match(mosaic, images[c], np.repeat(at[j:j + 1], len(peaks), axis=0),
-                                 np.array(peaks), half_size=self.half_size, max_shift=3.0,
-                                 initial_affine=_affine6(self._lin[c, k][None])[0],
+                                 np.array([p for p, _, _ in peaks]), half_size=self.half_size,
+                                 max_shift=3.0,
+                                 initial_affine=_affine6(np.array([lin for _, _, lin in peaks])),
                                  weights=self._weights(self.half_size))
                 for peak in fine.points[fine.ok & (fine.sigma0 < self.max_sigma0)]:
                     pix = np.full((len(self.rig), 2), np.nan)
