@@ -907,8 +907,8 @@ class Tracker:
             out[sel] = self._spatial(images, a, u, a_px[sel], best[sel], self.half_size)
         return out
 
-    def _redetect_parts(self, images, pixels, status, pred3) -> np.ndarray:
-        """Body parts lost in every view, searched for as a whole: each member's centre-view
+    def _redetect_parts(self, images, pixels, status, pred3, placed) -> np.ndarray:
+        """Body parts none of whose points is placed in 3-D, searched for as a whole: each member's centre-view
         reference patch by NCC within ``redetect_px`` of where the skeleton predicts it (its
         best few peaks), each peak matched into both side views along its epipolar line over
         :data:`REDETECT_DEPTH_M` around the prediction's depth and triangulated; then the
@@ -919,8 +919,9 @@ class Tracker:
         is what makes the wide search safe. Returns the indices found."""
         c = self.rig.centre
         cam_c = self.rig.cameras[c]
-        # Placed in 3-D (two views or more); a part seen only in single views is lost too.
-        seen = np.isfinite(pixels[..., 0]).sum(axis=0) >= 2
+        # A part none of whose points this frame's tracking placed in 3-D (``placed``, before
+        # the re-acquisitions) is lost, even where single views see some of them.
+        seen = placed
         shape = self._shape if self.part_shape is None else self.part_shape
         out: list[int] = []
         for part in self._rigid_parts:
@@ -1113,7 +1114,7 @@ class Tracker:
             had3d = np.isfinite(points[:, 0])
             found = self._search_references(images, pixels, status, target, trusted)
             changed = self._reacquire(images, pixels, status, points, target)
-            parts_found = (self._redetect_parts(images, pixels, status, pred3)
+            parts_found = (self._redetect_parts(images, pixels, status, pred3, had3d)
                            if pred3 is not None and self.redetect_px else np.zeros(0, int))
             if changed.size or found.size or parts_found.size:
                 points, residuals = self._triangulate(pixels, status)

@@ -184,6 +184,38 @@ def test_a_part_lost_in_every_view_is_redetected_as_a_whole(studio16, redetect_p
         assert back.size == 0
 
 
+def test_a_part_seen_in_single_views_only_is_redetected(studio16, monkeypatch):
+    """A part whose points the temporal step keeps in one view each (so none is placed in
+    3-D) is lost as a whole: the re-detection searches it (it used to skip any part seen in
+    some view) and places it in all three views again."""
+    seq = studio16
+    tr, ids, before = _tracked_through(seq, 4)
+    parts = np.asarray(_keypoints(seq)[2])
+    tracked = np.isfinite(before.points[:, 0])
+    part = max(set(parts[tracked]) - {"torso", "pelvis"},
+               key=lambda p: (tracked & (parts == p)).sum())
+    members = np.flatnonzero(parts == part)
+    tr.reject(members)
+    tr.part_shape = seq.points[5, ids]
+    left = seq.rig.names.index("left")
+    temporal = Tracker._temporal
+
+    def one_view(self, images, v, pred3):
+        out = temporal(self, images, v, pred3)
+        out[members] = seq.projections[5, v, ids[members]] if v == left else np.nan
+        return out
+
+    monkeypatch.setattr(Tracker, "_temporal", one_view)
+    pred = seq.points[5, ids].copy()
+    pred[members] += (0.1, 0.0, 0.0)
+    f = tr.step(seq.images[5], predicted_points=pred)
+    back = members[np.isfinite(f.points[members, 0])]
+    assert back.size >= 3
+    assert np.isfinite(f.pixels[:, back, 0]).all()
+    err = np.linalg.norm(f.points[back] - seq.points[5, ids[back]], axis=1)
+    assert err.max() < 0.015
+
+
 def test_rigid_subset_keeps_the_candidates_that_keep_the_shape():
     from encoder.tracker import _rigid_subset
 
@@ -214,6 +246,32 @@ def test_ncc_peaks_are_spread_best_first():
     assert ncc_peaks(img, shifted, np.array([80.0, 60.0]), np.array([75.0, 60.0]),
                      radius=20, min_ncc=1.01) == []
     assert ncc_peaks(img, shifted, np.array([1.0, 1.0]), np.array([75.0, 60.0])) == []
+
+
+def test_turned_ncc_peaks_find_a_patch_that_turned():
+    """A texture turned by 40 degrees about a point: the reference patch as it is scores low
+    there, the turned search finds it with the turn's linear map (an LSM start), and a patch
+    on the template's edge is still searched (its crop padded, not refused)."""
+    from encoder.tracker import ncc_peaks, rotated_ncc_peaks
+
+    rng = np.random.default_rng(7)
+    img = cv2.GaussianBlur(rng.uniform(0, 255, (120, 160)).astype(np.float32), (0, 0), 2.0)
+    M = cv2.getRotationMatrix2D((80.0, 60.0), 40.0, 1.0)
+    M[:, 2] += (9.0, -5.0)  # the point (80, 60) lands at (89, 55)
+    turned = cv2.warpAffine(img, M, (160, 120), flags=cv2.INTER_LINEAR)
+    at, near = np.array([80.0, 60.0]), np.array([84.0, 58.0])
+    assert not ncc_peaks(img, turned, at, near, radius=20, min_ncc=0.8)
+    peaks = rotated_ncc_peaks(img, turned, at, near, rotations=(-40.0, 0.0, 40.0),
+                              radius=20, min_ncc=0.8, n=1)
+    assert peaks and np.allclose(peaks[0][0], (89, 55)) and peaks[0][1] > 0.9
+    np.testing.assert_allclose(peaks[0][2], M[:, :2].ravel())
+    assert [p[1] for p in peaks] == sorted((p[1] for p in peaks), reverse=True)
+    # A reference crop of the tracker's (21x21, the point in the middle): the turned search's
+    # crop reaches past its edge.
+    tile = img[50:71, 70:91].copy()
+    edge = rotated_ncc_peaks(tile, turned, np.array([10.0, 10.0]), near,
+                             rotations=(40.0,), radius=20, min_ncc=0.8, n=1)
+    assert edge and np.allclose(edge[0][0], (89, 55))
 
 
 def test_ncc_along_segment_finds_the_peak_and_refuses_bad_input():
