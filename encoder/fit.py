@@ -82,6 +82,16 @@ _LOWER = np.array([lo if t else lo * _DEG for (_, lo, _), t in zip(_FIT, _IS_TRA
 _UPPER = np.array([hi if t else hi * _DEG for (_, _, hi), t in zip(_FIT, _IS_TRANSLATION)])
 _TURN = FIT_BAPS.index(BAP_BY_NAME["HumanoidRoot_rt_body_turn"].id)
 P = len(FIT_BAPS)
+_SPINE = np.array([n.startswith(("vl5", "vt1")) for n, _, _ in _FIT])
+SPINE_PRIOR = 0.06
+"""Weight (metres per radian) of the neutral-pose prior on the lumbar and thoracic joints
+(vl5, vt1), for the body estimate and the per-frame fit alike: thirty times the other joints'.
+With a weak one the spine and the root trade tilts (the root turns the pelvis; vl5 turns it
+back for the torso), which the few pelvis points a walking body keeps in view leave loose: on
+the procedural gait seed 2 the window's fit put the root 80-100 mm off with the torso right.
+On five studio sequences (07_01, 02_01, gait seeds 0-2; 50 frames, through tracking) the fit's
+MPJPE went 51.0 -> 35.7 mm (gait seed 2: 102 -> 37 mm); 20, 50 and 100 times gave 39.4, 36.4
+and 38.2 mm, 10 times 56.5 mm (the tracker-fit loop is chaotic)."""
 
 
 def fit_mask() -> np.ndarray:
@@ -511,7 +521,8 @@ class _BodyProblem:
 
 
 def _body_problem(points: np.ndarray, pj: np.ndarray, point_parts, prior: float,
-                  surface: float, centre_obs=()) -> _BodyProblem:
+                  surface: float, centre_obs=(), spine_prior: float = SPINE_PRIOR
+                  ) -> _BodyProblem:
     """``centre_obs``: (joint index, positions (W, 3), whitening (W, 3, 3)) of functional joint
     centres; each adds the residual ``whitening @ (joint position - centre)`` per frame."""
     W, K, _ = points.shape
@@ -542,6 +553,7 @@ def _body_problem(points: np.ndarray, pj: np.ndarray, point_parts, prior: float,
     # show at the start has next to nothing to go on, and must not swing freely).
     below = np.sum([observed_dofs([j]) for j in pj[seen.any(axis=0)]], axis=0)
     prior_w = np.where(_IS_TRANSLATION, 0.0, np.where(below >= 3, prior, 10 * prior))
+    prior_w = np.where(_SPINE, np.maximum(prior_w, spine_prior), prior_w)
     if point_parts is not None:
         from shared.body import body_segments
 
@@ -702,7 +714,7 @@ START_NFEV = 20
 
 
 def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: float = 0.002,
-                  surface: float = 2.0, max_nfev: int = 80,
+                  spine_prior: float = SPINE_PRIOR, surface: float = 2.0, max_nfev: int = 80,
                   robust_scale: float | None = 0.02,
                   centre_sigma: float | None = 0.002,
                   starts: tuple[float, ...] = (8.0, 128.0)) -> tuple[Body, np.ndarray]:
@@ -719,6 +731,8 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
         the point clouds.
     prior : float
         Weight (metres per radian) of the neutral-pose prior fixing end segments' gauge.
+    spine_prior : float
+        The same prior's weight on the spine (:data:`SPINE_PRIOR`).
     max_nfev : int
         Most residual evaluations of the solve (SciPy's trust-region reflective method, with
         the analytic sparse Jacobian).
@@ -755,7 +769,7 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
         raise ValueError(f"points: too few key points seen in the first frame ({seen[0].sum()})")
     obs = () if point_parts is None or centre_sigma is None else \
         centre_observations(points, point_parts, centre_sigma)
-    prob = _body_problem(points, pj, point_parts, prior, surface, obs)
+    prob = _body_problem(points, pj, point_parts, prior, surface, obs, spine_prior)
 
     def solve(pr, x_start, nfev=max_nfev, inner=EXPLORE_LSMR_ITER):
         return least_squares(lambda x: pr.evaluate(x)[0], x_start,
@@ -767,8 +781,8 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
 
     sol = solve(prob, prob.x0)
     for w_surf in starts if point_parts is not None else ():
-        pre = solve(_body_problem(points, pj, point_parts, prior, w_surf, obs), prob.x0,
-                    START_NFEV)
+        pre = solve(_body_problem(points, pj, point_parts, prior, w_surf, obs, spine_prior),
+                    prob.x0, START_NFEV)
         alt = solve(prob, pre.x)
         log.debug("body estimate: start with surface weight %g: cost %.3g (best %.3g)", w_surf,
                   alt.cost, sol.cost)
@@ -821,12 +835,13 @@ class PoseFitter:
     """
 
     def __init__(self, body: Body, *, smooth: float = 0.01, smooth_translation: float = 0.3,
-                 prior: float = 0.002, max_nfev: int = 12, xtol: float = 1e-7,
-                 ftol: float = 1e-10, outlier_m: float | None = 0.03) -> None:
+                 prior: float = 0.002, spine_prior: float = SPINE_PRIOR, max_nfev: int = 12,
+                 xtol: float = 1e-7, ftol: float = 1e-10,
+                 outlier_m: float | None = 0.03) -> None:
         self.body = body
         self.outlier_m = outlier_m  # refit without points the body misses by more (m)
         self._w_smooth = np.where(_IS_TRANSLATION, smooth_translation, smooth)
-        self._w_prior = np.where(_IS_TRANSLATION, 0.0, prior)
+        self._w_prior = np.where(_IS_TRANSLATION, 0.0, np.where(_SPINE, spine_prior, prior))
         self._max_nfev = int(max_nfev)
         self._xtol = float(xtol)
         self._ftol = float(ftol)

@@ -9,9 +9,11 @@ from scipy.optimize import least_squares
 from encoder.fit import (
     _IS_TRANSLATION,
     _LOWER,
+    _SPINE,
     _UPPER,
     FIT_BAPS,
     HELD_DECAY,
+    SPINE_PRIOR,
     Body,
     P,
     PoseFitter,
@@ -138,13 +140,14 @@ def test_fit_recovers_exact_poses():
     points, _ = model_points(poses, body.centres, body.point_joint, body.offsets)
     # Without the priors the solve is exact.
     fitted = fit_sequence(body, points[1:], poses[0], smooth=0.0, smooth_translation=0.0,
-                          prior=0.0)
+                          prior=0.0, spine_prior=0.0)
     assert_allclose(fitted, poses[1:], atol=1e-7)
     assert joint_errors(fitted, poses[1:], body).max() < 1e-7
-    # With them (the defaults), the smoothness towards the last frame lags a little: measured
-    # 0.18 mm mean, 0.22 mm worst.
+    # With them (the defaults), the smoothness towards the last frame lags a little, and the
+    # spine's stiffer rest-pose prior holds back its bend: measured 0.42 mm mean, 0.51 mm
+    # worst (0.18 and 0.22 mm with the spine's prior as weak as the others').
     err = joint_errors(fit_sequence(body, points[1:], poses[0]), poses[1:], body)
-    assert err.mean() < 4e-4 and err.max() < 6e-4
+    assert err.mean() < 5e-4 and err.max() < 6e-4
 
 
 def test_fit_with_noise_and_missing_points():
@@ -191,7 +194,7 @@ def test_fit_matches_scipy_reference_cost():
     fitter = PoseFitter(body)
     fitter.reset(poses[0])
     w_s = np.where(_IS_TRANSLATION, 0.3, 0.01)
-    w_p = np.where(_IS_TRANSLATION, 0.0, 0.002)
+    w_p = np.where(_IS_TRANSLATION, 0.0, np.where(_SPINE, SPINE_PRIOR, 0.002))
     for p in points[1:]:
         anchor, x0 = fitter._prev.copy(), np.clip(fitter.predict(), _LOWER, _UPPER)
         seen = np.all(np.isfinite(p), axis=1)
