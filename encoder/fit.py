@@ -83,15 +83,23 @@ _UPPER = np.array([hi if t else hi * _DEG for (_, _, hi), t in zip(_FIT, _IS_TRA
 _TURN = FIT_BAPS.index(BAP_BY_NAME["HumanoidRoot_rt_body_turn"].id)
 P = len(FIT_BAPS)
 _SPINE = np.array([n.startswith(("vl5", "vt1")) for n, _, _ in _FIT])
+_PELVIS_JOINTS = np.array([JOINT_INDEX["HumanoidRoot"], JOINT_INDEX["sacroiliac"]])
 SPINE_PRIOR = 0.06
 """Weight (metres per radian) of the neutral-pose prior on the lumbar and thoracic joints
-(vl5, vt1), for the body estimate and the per-frame fit alike: thirty times the other joints'.
-With a weak one the spine and the root trade tilts (the root turns the pelvis; vl5 turns it
-back for the torso), which the few pelvis points a walking body keeps in view leave loose: on
-the procedural gait seed 2 the window's fit put the root 80-100 mm off with the torso right.
-On five studio sequences (07_01, 02_01, gait seeds 0-2; 50 frames, through tracking) the fit's
-MPJPE went 51.0 -> 35.7 mm (gait seed 2: 102 -> 37 mm); 20, 50 and 100 times gave 39.4, 36.4
-and 38.2 mm, 10 times 56.5 mm (the tracker-fit loop is chaotic)."""
+(vl5, vt1) in a frame that sees fewer than :data:`PELVIS_POINTS` points on the pelvis, for the
+body estimate and the per-frame fit alike: thirty times the other joints'. Without the pelvis's
+points the spine and the root trade tilts (the root turns the pelvis, vl5 turns the torso
+back), and only the legs' hip centres tell them apart: on the procedural gait seed 2, whose
+pelvis the tracker keeps 0-2 of 7 points of, the window's fit put the root 80-100 mm off with
+the torso right. On five studio sequences (07_01, 02_01, gait seeds 0-2; 50 frames, through
+tracking) the fit's MPJPE went 51.0 -> 35.7 mm with it in every frame (gait seed 2: 102 -> 37
+mm; 20, 50 and 100 times gave 39.4, 36.4 and 38.2 mm, 10 times 56.5: the tracker-fit loop is
+chaotic); in every frame it also bent the fit on all true points (a spine that does bend),
+1.5 -> 2.9 mm, hence only where the pelvis is not seen."""
+PELVIS_POINTS = 5
+"""Seen points on the pelvis (the root's rigid body) below which a frame's spine gets
+:data:`SPINE_PRIOR`."""
+
 
 
 def fit_mask() -> np.ndarray:
@@ -553,7 +561,10 @@ def _body_problem(points: np.ndarray, pj: np.ndarray, point_parts, prior: float,
     # show at the start has next to nothing to go on, and must not swing freely).
     below = np.sum([observed_dofs([j]) for j in pj[seen.any(axis=0)]], axis=0)
     prior_w = np.where(_IS_TRANSLATION, 0.0, np.where(below >= 3, prior, 10 * prior))
-    prior_w = np.where(_SPINE, np.maximum(prior_w, spine_prior), prior_w)
+    # Per frame: the spine stiffer where the pelvis is not seen (SPINE_PRIOR).
+    loose = (seen & np.isin(pj, _PELVIS_JOINTS)[None, :]).sum(axis=1) < PELVIS_POINTS
+    prior_w = np.where(loose[:, None] & _SPINE[None, :], np.maximum(prior_w, spine_prior),
+                       prior_w[None, :])
     if point_parts is not None:
         from shared.body import body_segments
 
@@ -607,7 +618,7 @@ def _body_problem(points: np.ndarray, pj: np.ndarray, point_parts, prior: float,
     indptr = np.concatenate([[0], np.cumsum([len(c) for c in row_cols])]).astype(np.int64)
     indices = np.concatenate(row_cols).astype(np.int64)
     gather = np.concatenate(gather) if gather else np.zeros(0, np.int64)
-    prior_jac = np.tile(prior_w, W)
+    prior_jac = prior_w.ravel()
     last: list = [None, None, None]  # x, residuals, Jacobian of the latest evaluation
 
     def evaluate(x: np.ndarray) -> tuple[np.ndarray, csr_matrix]:
@@ -841,7 +852,9 @@ class PoseFitter:
         self.body = body
         self.outlier_m = outlier_m  # refit without points the body misses by more (m)
         self._w_smooth = np.where(_IS_TRANSLATION, smooth_translation, smooth)
-        self._w_prior = np.where(_IS_TRANSLATION, 0.0, np.where(_SPINE, spine_prior, prior))
+        self._w_prior = np.where(_IS_TRANSLATION, 0.0, prior)
+        # Where the pelvis is not seen, the spine stiffer (SPINE_PRIOR).
+        self._w_prior_loose = np.where(_SPINE, max(spine_prior, prior), self._w_prior)
         self._max_nfev = int(max_nfev)
         self._xtol = float(xtol)
         self._ftol = float(ftol)
@@ -928,10 +941,12 @@ class PoseFitter:
             self.last_nfev = 0
         else:
             anchor = np.ascontiguousarray(np.where(held, x_pred, self._prev), dtype=float)
+            pelvis = np.isin(self._pj[seen], _PELVIS_JOINTS).sum()
+            w_prior = self._w_prior if pelvis >= PELVIS_POINTS else self._w_prior_loose
 
             def solve(use):
                 return _solve_pose(
-                    x0, anchor, self._w_smooth ** 2, self._w_prior ** 2, _LOWER, _UPPER,
+                    x0, anchor, self._w_smooth ** 2, w_prior ** 2, _LOWER, _UPPER,
                     np.ascontiguousarray(points[use]), self._centres, self._pj[use],
                     self._off[use], *_TABLES, self._max_nfev, self._xtol, self._ftol)
 

@@ -13,6 +13,7 @@ from encoder.fit import (
     _UPPER,
     FIT_BAPS,
     HELD_DECAY,
+    PELVIS_POINTS,
     SPINE_PRIOR,
     Body,
     P,
@@ -25,7 +26,7 @@ from encoder.fit import (
 )
 from protocol import codec
 from protocol.bap_table import BAP_BY_NAME
-from shared.skeleton import DEFAULT_CENTRES, JOINT_NAMES
+from shared.skeleton import DEFAULT_CENTRES, JOINT_INDEX, JOINT_NAMES
 
 SCALE = 1.03
 PER_JOINT = 3
@@ -128,6 +129,18 @@ def test_body_problem_jacobian_matches_finite_differences():
         e[i] = h
         fd[:, i] = (prob.evaluate(x + e)[0] - prob.evaluate(x - e)[0]) / (2 * h)
     assert_allclose(J.toarray(), fd, atol=1e-6)
+    # The neutral-pose prior's rows: the spine's weight is SPINE_PRIOR in the frame that sees
+    # too few pelvis points (frame 2: none), the plain prior elsewhere.
+    pelvis = np.isin(body.point_joint, [JOINT_INDEX["HumanoidRoot"], JOINT_INDEX["sacroiliac"]])
+    points[2, pelvis] = np.nan
+    prob = _body_problem(points, body.point_joint, point_parts, 0.002, 0.5)
+    params = np.ones(points.shape[0] * P)
+    x = np.concatenate([params, np.zeros(prob.x0.size - params.size - 1), [1.0]])
+    r, _ = prob.evaluate(x)
+    n = prob.n_point_residuals
+    prior = r[n:n + params.size].reshape(-1, P)
+    assert_allclose(prior[:, _SPINE], [[0.002] * 6, [0.002] * 6, [SPINE_PRIOR] * 6])
+    assert_allclose(prior[:, _IS_TRANSLATION], 0.0)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -143,11 +156,10 @@ def test_fit_recovers_exact_poses():
                           prior=0.0, spine_prior=0.0)
     assert_allclose(fitted, poses[1:], atol=1e-7)
     assert joint_errors(fitted, poses[1:], body).max() < 1e-7
-    # With them (the defaults), the smoothness towards the last frame lags a little, and the
-    # spine's stiffer rest-pose prior holds back its bend: measured 0.42 mm mean, 0.51 mm
-    # worst (0.18 and 0.22 mm with the spine's prior as weak as the others').
+    # With them (the defaults), the smoothness towards the last frame lags a little: measured
+    # 0.18 mm mean, 0.22 mm worst.
     err = joint_errors(fit_sequence(body, points[1:], poses[0]), poses[1:], body)
-    assert err.mean() < 5e-4 and err.max() < 6e-4
+    assert err.mean() < 4e-4 and err.max() < 6e-4
 
 
 def test_fit_with_noise_and_missing_points():
@@ -194,12 +206,15 @@ def test_fit_matches_scipy_reference_cost():
     fitter = PoseFitter(body)
     fitter.reset(poses[0])
     w_s = np.where(_IS_TRANSLATION, 0.3, 0.01)
-    w_p = np.where(_IS_TRANSLATION, 0.0, np.where(_SPINE, SPINE_PRIOR, 0.002))
+    pelvis = np.isin(body.point_joint, [JOINT_INDEX["HumanoidRoot"], JOINT_INDEX["sacroiliac"]])
+    points[2, pelvis] = np.nan  # a frame without the pelvis: the spine's prior is SPINE_PRIOR
     for p in points[1:]:
         anchor, x0 = fitter._prev.copy(), np.clip(fitter.predict(), _LOWER, _UPPER)
         seen = np.all(np.isfinite(p), axis=1)
+        loose = (seen & pelvis).sum() < PELVIS_POINTS
+        w_p = np.where(_IS_TRANSLATION, 0.0, np.where(_SPINE & loose, SPINE_PRIOR, 0.002))
 
-        def residuals(x, seen=seen, p=p, anchor=anchor):
+        def residuals(x, seen=seen, p=p, anchor=anchor, w_p=w_p):
             pts, _ = model_points(x, body.centres, body.point_joint[seen], body.offsets[seen])
             return np.concatenate([(pts - p[seen]).ravel(), (x - anchor) * w_s, x * w_p])
 
