@@ -94,11 +94,12 @@ pelvis the tracker keeps 0-2 of 7 points of, the window's fit put the root 80-10
 the torso right. On five studio sequences (07_01, 02_01, gait seeds 0-2; 50 frames, through
 tracking) the fit's MPJPE went 51.0 -> 35.7 mm with it in every frame (gait seed 2: 102 -> 37
 mm; 20, 50 and 100 times gave 39.4, 36.4 and 38.2 mm, 10 times 56.5: the tracker-fit loop is
-chaotic); in every frame it also bent the fit on all true points (a spine that does bend),
-1.5 -> 2.9 mm, hence only where the pelvis is not seen."""
+chaotic); in every frame it also held back the fit on all true points (a spine that does
+bend: 1.46 -> 2.85 mm MPJPE, 1.42 -> 2.32 degrees on 02_01 and 07_01), hence only where the
+pelvis is not seen (38.8 mm on the five; the all-true-points fit as without it)."""
 PELVIS_POINTS = 5
 """Seen points on the pelvis (the root's rigid body) below which a frame's spine gets
-:data:`SPINE_PRIOR`."""
+:data:`SPINE_PRIOR` (3 and 4 gave 39.9 and 40.7 mm on the five sequences)."""
 
 
 
