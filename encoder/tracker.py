@@ -288,7 +288,13 @@ predicted projection."""
 REDETECT_PEAKS = 3
 REDETECT_DEPTH_M = 0.3
 REDETECT_NCC = 0.75
-REDETECT_ROTATIONS = (-60.0, -45.0, -30.0, -15.0, 15.0, 30.0, 45.0, 60.0)
+REDETECT_ROTATIONS = (-60.0, -40.0, -20.0, 20.0, 40.0, 60.0)
+"""Turns (degrees) of the reference patches the whole-part re-detection also tries (every
+:data:`REDETECT_TURN_EVERY` frames). On five studio sequences (07_01, 02_01, gait seeds 0-2)
+the turns took the fit's MPJPE 60.1 -> 51.0 mm (07_01: 80 -> 49; its lost left shank and foot
+are found again); eight turns (+-15..60) every frame gave 51.0 mm at 36 ms a frame on 07_01,
+six every second frame 39.3 against 38.8 mm (with the spine prior) at about a third of that."""
+REDETECT_TURN_EVERY = 2
 
 _IDENTITY = np.array([1.0, 0.0, 0.0, 1.0])  # (a1, a2, b1, b2)
 
@@ -942,7 +948,7 @@ class Tracker:
                 peaks = [(p, v, self._lin[c, k]) for p, v, _ in rotated_ncc_peaks(
                     mosaic, images[c], at[j], proj[j], half_size=self.half_size,
                     radius=self.redetect_px, min_ncc=REDETECT_NCC, n=REDETECT_PEAKS)]
-                if REDETECT_ROTATIONS:
+                if REDETECT_ROTATIONS and self.index % REDETECT_TURN_EVERY == 0:
                     peaks += rotated_ncc_peaks(
                         mosaic, images[c], at[j], proj[j], rotations=REDETECT_ROTATIONS,
                         half_size=self.half_size, radius=self.redetect_px,
