@@ -102,7 +102,6 @@ PELVIS_POINTS = 5
 :data:`SPINE_PRIOR` (3 and 4 gave 39.9 and 40.7 mm on the five sequences)."""
 
 
-
 def fit_mask() -> np.ndarray:
     """The BAP mask (296,) bool of the fitted degrees of freedom."""
     mask = np.zeros(NUM_BAPS, bool)

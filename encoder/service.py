@@ -31,7 +31,6 @@ LATE_POINT_FRAMES = 3
 then covers every frame since the window's start) places it."""
 
 
-
 @dataclass
 class EncoderSettings:
     """Options of ``bapcast encode`` (every field is also a TOML key in ``[encoder]``)."""

@@ -120,10 +120,9 @@ class StudioSequence:
         in the first of frames 1..:data:`LATE_KEYPOINT_FRAMES` where at least three show
         and keep showing for two more frames (each such point carries its ``frame``; on 07_01
         the first frame hides the left shank and foot and the right arm, which show by frame
-        4). No point lies within
-        :data:`KEYPOINT_MARGIN_PX` of the image's edge, where the matching window and the
-        side views' search leave the image (on 07_01 the walker starts there, and the three
-        such points were never matched)."""
+        4). No point lies within :data:`KEYPOINT_MARGIN_PX` of the image's edge, where the
+        matching window and the side views' search leave the image (on 07_01 the walker starts
+        there, and the three such points were never matched)."""
         c = self.rig.centre
         W, H = self.rig.cameras[c].size
         m = KEYPOINT_MARGIN_PX

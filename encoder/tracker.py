@@ -914,9 +914,12 @@ class Tracker:
         return out
 
     def _redetect_parts(self, images, pixels, status, pred3, placed) -> np.ndarray:
-        """Body parts none of whose points is placed in 3-D, searched for as a whole: each member's centre-view
-        reference patch by NCC within ``redetect_px`` of where the skeleton predicts it (its
-        best few peaks), each peak matched into both side views along its epipolar line over
+        """Body parts none of whose points this frame's tracking placed in 3-D (``placed``,
+        before the re-acquisitions: single views may still see some), searched for as a whole:
+        each member's centre-view reference patch by NCC within ``redetect_px`` of where the
+        skeleton predicts it, as it is and (every :data:`REDETECT_TURN_EVERY` frames) turned
+        by :data:`REDETECT_ROTATIONS` (its best few peaks), each peak refined by LSM from its
+        turn and matched into both side views along its epipolar line over
         :data:`REDETECT_DEPTH_M` around the prediction's depth and triangulated; then the
         largest set of at least three members whose candidates keep the part's rigid shape
         (every pairwise distance within ``rigid_tol`` of the shape's) is taken. The skeleton's
@@ -925,14 +928,11 @@ class Tracker:
         is what makes the wide search safe. Returns the indices found."""
         c = self.rig.centre
         cam_c = self.rig.cameras[c]
-        # A part none of whose points this frame's tracking placed in 3-D (``placed``, before
-        # the re-acquisitions) is lost, even where single views see some of them.
-        seen = placed
         shape = self._shape if self.part_shape is None else self.part_shape
         out: list[int] = []
         for part in self._rigid_parts:
             members = np.flatnonzero(self.parts == part)
-            if seen[members].any():
+            if placed[members].any():
                 continue
             cand = members[np.isfinite(self._ref_at[c, members, 0])
                            & np.isfinite(pred3[members, 0]) & np.isfinite(shape[members, 0])
