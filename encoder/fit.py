@@ -855,6 +855,7 @@ class PoseFitter:
         self._w_prior = np.where(_IS_TRANSLATION, 0.0, prior)
         # Where the pelvis is not seen, the spine stiffer (SPINE_PRIOR).
         self._w_prior_loose = np.where(_SPINE, max(spine_prior, prior), self._w_prior)
+        self._on_pelvis = np.isin(body.point_joint, _PELVIS_JOINTS)
         self._max_nfev = int(max_nfev)
         self._xtol = float(xtol)
         self._ftol = float(ftol)
@@ -941,7 +942,7 @@ class PoseFitter:
             self.last_nfev = 0
         else:
             anchor = np.ascontiguousarray(np.where(held, x_pred, self._prev), dtype=float)
-            pelvis = np.isin(self._pj[seen], _PELVIS_JOINTS).sum()
+            pelvis = int((seen & self._on_pelvis).sum())
             w_prior = self._w_prior if pelvis >= PELVIS_POINTS else self._w_prior_loose
 
             def solve(use):

@@ -12,7 +12,7 @@ import numpy as np
 
 from encoder.fit import Body, PoseFitter, estimate_body, fit_mask, params_to_values
 from encoder.occlusion import BodySpheres, occluded_views, segment_index
-from encoder.tracker import Tracker, TrackFrame
+from encoder.tracker import Tracker, TrackFrame, check_start_frames
 from protocol.bap_table import ROTATION_UNIT
 from protocol.bdp import Bdp
 from protocol.codec import BapEncoder
@@ -126,11 +126,7 @@ class MotionPipeline:
         self.parts = list(parts)
         # Each key point's frame (from the tracking start); the body estimate waits until the
         # latest has been tracked for LATE_POINT_FRAMES frames, so that it places them all.
-        self.start_frames = (np.zeros(len(self.keypoints), int) if start_frames is None
-                             else np.asarray(start_frames, dtype=int))
-        if self.start_frames.shape != (len(self.keypoints),) or (
-                self.start_frames.size and self.start_frames.min() < 0):
-            raise ValueError("start_frames must give one frame number >= 0 per key point")
+        self.start_frames = check_start_frames(start_frames, len(self.keypoints))
         self.joints = part_joints(self.parts)
         self.fps = fps
         self.window = window

@@ -127,11 +127,11 @@ class StudioSequence:
         W, H = self.rig.cameras[c].size
         m = KEYPOINT_MARGIN_PX
 
-        def shown(f: int) -> np.ndarray:
-            uv = self.projections[f, c]
-            inside = ((uv[:, 0] > m) & (uv[:, 0] < W - 1 - m) & (uv[:, 1] > m)
-                      & (uv[:, 1] < H - 1 - m))
-            return self.visible[f, c] & inside
+        T = len(self.projections)
+        last = min(LATE_KEYPOINT_FRAMES + 2, T - 1)
+        uv = self.projections[:last + 1, c]
+        shown = self.visible[:last + 1, c] & ((uv[..., 0] > m) & (uv[..., 0] < W - 1 - m)
+                                              & (uv[..., 1] > m) & (uv[..., 1] < H - 1 - m))
 
         def entry(f: int, k: int) -> dict:
             x, y = self.projections[f, c, k]
@@ -139,18 +139,17 @@ class StudioSequence:
                  "y": round(float(y), 2)}
             return e if f == 0 else {**e, "frame": f}
 
-        first = shown(0)
+        first = shown[0]
         pts = [entry(0, k) for k in np.flatnonzero(first)]
         parts = np.asarray(self.point_parts)
-        T = len(self.projections)
         for part in sorted(set(self.point_parts) - set(parts[first])):
             own = parts == part
             for f in range(1, min(LATE_KEYPOINT_FRAMES + 1, T)):
                 # A part coming out from behind another: picked where three of its points
                 # show, and keep showing for the next two frames (not on the occluder's rim).
-                steady = own & shown(f) & shown(min(f + 1, T - 1)) & shown(min(f + 2, T - 1))
+                steady = own & shown[f] & shown[min(f + 1, last)] & shown[min(f + 2, last)]
                 if steady.sum() >= 3:
-                    pts += [entry(f, k) for k in np.flatnonzero(own & shown(f))]
+                    pts += [entry(f, k) for k in np.flatnonzero(own & shown[f])]
                     break
         return {"format": "bapcast-keypoints", "version": 1, "view": self.rig.names[c],
                 "frame": 0, "points": pts}

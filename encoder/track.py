@@ -130,8 +130,8 @@ def run(args, progress_factory, encoder_settings) -> int:
 
     s = encoder_settings
     frames, rig, kp, parts, start_frames = prepare_source(s, progress_factory("rendering studio"))
-    traj = track_sequence(frames, rig, kp, parts, start_frames=start_frames, fps=s.fps, fit=args.fit, window=args.window,
-                          progress=progress_factory("tracking"))
+    traj = track_sequence(frames, rig, kp, parts, start_frames=start_frames, fps=s.fps,
+                          fit=args.fit, window=args.window, progress=progress_factory("tracking"))
     csv_path, npz = traj.save(args.out)
     tracked = np.isfinite(traj.points[..., 0])
     print(f"tracked {int(tracked.sum())} of {tracked.size} (point, frame) pairs "

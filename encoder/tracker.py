@@ -234,6 +234,18 @@ def rotated_ncc_peaks(template: np.ndarray, search: np.ndarray, template_pt: np.
     return out
 
 
+def check_start_frames(start_frames, n: int) -> np.ndarray:
+    """Each of ``n`` key points' start frame as an int array (N,): zeros for None; ValueError
+    unless one integer >= 0 per point."""
+    if start_frames is None:
+        return np.zeros(n, int)
+    start_frames = np.asarray(start_frames)
+    if start_frames.shape != (n,) or start_frames.dtype.kind not in "iu" \
+            or (start_frames.size and start_frames.min() < 0):
+        raise ValueError("start_frames must give one frame number >= 0 per key point")
+    return start_frames.astype(int)
+
+
 def _rigid_subset(options: dict, shape: np.ndarray, tol: float) -> dict:
     """The largest choice of one candidate per point (``options``: point -> list of (X, pixels))
     whose pairwise 3-D distances all match those of the points' rigid ``shape`` (N, 3) within
@@ -451,13 +463,7 @@ class Tracker:
             raise ValueError(f"keypoints must have shape (N, 2), got {keypoints.shape}")
         if len(parts) != len(keypoints):
             raise ValueError("parts must give one body part per key point")
-        if start_frames is None:
-            start_frames = np.zeros(len(keypoints), int)
-        start_frames = np.asarray(start_frames)
-        if start_frames.shape != (len(keypoints),) or start_frames.dtype.kind not in "iu" \
-                or (start_frames.size and start_frames.min() < 0):
-            raise ValueError("start_frames must give one frame number >= 0 per key point")
-        self.start_frames = start_frames.astype(int)
+        self.start_frames = check_start_frames(start_frames, len(keypoints))
         if len(rig) != 3:
             raise ValueError(f"rig: the tracker needs three cameras, got {len(rig)}")
         if fps <= 0:
@@ -1168,10 +1174,9 @@ class Tracker:
         fresh = ((status == TrackStatus.REACQUIRED) & seen) | (seen & ~np.isfinite(prev[..., 0]))
         if self.index > 0:
             status[fresh] = TrackStatus.REACQUIRED  # a lost view found again (also by coasting)
-            if started is not None and started.size:  # points picked in this frame: new
-                st = status[:, started]
-                st[seen[:, started]] = TrackStatus.OK
-                status[:, started] = st
+            if started is not None:  # points picked in this frame: new, not found again
+                status[:, started] = np.where(seen[:, started], TrackStatus.OK,
+                                              status[:, started])
         reanchor = self._reanchor_next
         for v in range(C):
             idx = set(np.flatnonzero(fresh[v]).tolist()) | {k for k in reanchor.get(v, ())
