@@ -21,7 +21,7 @@ trust-region reflective method on the sparse Jacobian.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numba
 import numpy as np
@@ -826,6 +826,16 @@ def observed_dofs(point_joint: np.ndarray) -> np.ndarray:
     return observed
 
 
+LEARN_FRAMES = 3
+LEARN_SPREAD_M = 0.01
+LEARN_REACH_M = 0.15
+"""A key point the body estimate never saw (``Body.known`` False) gets its offset once
+:class:`PoseFitter` has seen it in :data:`LEARN_FRAMES` frames whose fits placed its segment
+from other points, with the offsets of those frames within :data:`LEARN_SPREAD_M` of their
+median and the median within :data:`LEARN_REACH_M` of the offset the body estimate's surface
+prior made up (the tracker's ``GUESS_DEPTH_M``); the median is taken, and from then on the fit
+uses and predicts the point."""
+
 HELD_DECAY = 0.9
 """Per-frame factor by which :class:`PoseFitter` relaxes a rotation no seen point moves
 towards the rest pose; with the rest-pose prior against the smoothness (defaults) it is
@@ -861,11 +871,13 @@ class PoseFitter:
         self._ftol = float(ftol)
         self._centres = np.ascontiguousarray(body.centres, dtype=float)
         self._pj = np.ascontiguousarray(body.point_joint, dtype=np.int64)
-        self._off = np.ascontiguousarray(body.offsets, dtype=float)
+        self._off = np.array(body.offsets, dtype=float)  # own copies: learned points change them
         self._known = (np.ones(len(self._pj), bool) if body.known is None
-                       else np.asarray(body.known, bool))
+                       else np.array(body.known, bool))
         self._prev: np.ndarray | None = None
         self._prev2: np.ndarray | None = None
+        self._learning: dict[int, list[np.ndarray]] = {}  # unknown point -> offsets seen
+        self.last_learned = np.zeros(0, dtype=np.int64)  # points the last fit learned
         self.last_rms = np.nan
         self.last_nfev = 0
         self.last_outliers = np.zeros(0, dtype=np.int64)  # points the last fit left out
@@ -897,6 +909,18 @@ class PoseFitter:
         pts, pos, glob, _ = _kinematics(pred, self._centres, self._pj, self._off)
         pts[~self._known] = np.nan  # no offset known: no place to predict
         return pts, pos, glob
+
+    def guessed_points(self) -> np.ndarray | None:
+        """Rough places (K, 3) in the predicted next pose of the points whose offsets are not
+        known (where the body estimate's surface prior put them on their segment; NaN for the
+        others), for the tracker to search for them (``Tracker.step(guessed_points=)``); None
+        before the first fit."""
+        pred = self.predict()
+        if pred is None:
+            return None
+        pts = _kinematics(pred, self._centres, self._pj, self._off)[0]
+        pts[self._known] = np.nan
+        return pts
 
     def prediction_reliable(self) -> np.ndarray:
         """Which key points' predictions (K,) bool rest on a seen skeleton: every degree of
@@ -971,4 +995,38 @@ class PoseFitter:
                 self.last_outliers = np.flatnonzero(seen & ~keep)
             self.last_rms = float(np.sqrt(ssq / (3 * n_seen)))
         self._prev2, self._prev = self._prev, result.copy()
+        self._learn(points, result)
         return result
+
+    def _learn(self, points: np.ndarray, params: np.ndarray) -> None:
+        """Offsets of unknown points seen in this frame, where the fit placed their segment
+        from other points; adopted per :data:`LEARN_FRAMES` and :data:`LEARN_SPREAD_M`."""
+        self.last_learned = np.zeros(0, dtype=np.int64)
+        new = np.flatnonzero(np.all(np.isfinite(points), axis=1) & ~self._known)
+        if not new.size or self._observed is None:
+            return
+        new = new[self.joints_located()[self._pj[new]]]
+        if not new.size:
+            return
+        _, pos, glob, _ = _kinematics(params, self._centres, self._pj, self._off)
+        j = self._pj[new]
+        offs = np.einsum("kba,kb->ka", glob[j], points[new] - pos[j])  # G_j^T (X - p_j)
+        learned = []
+        for k, off in zip(new.tolist(), offs):
+            seen = self._learning.setdefault(k, [])
+            seen.append(off)
+            del seen[:-LEARN_FRAMES]
+            if len(seen) < LEARN_FRAMES:
+                continue
+            med = np.median(seen, axis=0)
+            if (np.linalg.norm(np.asarray(seen) - med, axis=1).max() <= LEARN_SPREAD_M
+                    and np.linalg.norm(med - self._off[k]) <= LEARN_REACH_M):
+                self._off[k] = med
+                self._known[k] = True
+                learned.append(k)
+                del self._learning[k]
+        if learned:
+            self.last_learned = np.array(learned, dtype=np.int64)
+            self.body = replace(self.body, offsets=self._off.copy(), known=self._known.copy())
+            log.info("learned the offsets of %d key point(s) the body estimate had not seen",
+                     len(learned))

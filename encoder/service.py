@@ -152,10 +152,11 @@ class MotionPipeline:
                                    start_frames=self.start_frames)
             track = self.tracker.start(images)
         else:
-            pred = rel = occluded = None
+            pred = rel = occluded = guess = None
             if self.fitter is not None:
                 state = self.fitter.predicted_body()
                 rel = self.fitter.prediction_reliable()
+                guess = self.fitter.guessed_points()
                 if state is not None:
                     pred, pos, glob = state
                     if self.occlusion:
@@ -173,7 +174,7 @@ class MotionPipeline:
                                                   located=located)
             self.tracker.part_shape = self._part_shape
             track = self.tracker.step(images, predicted_points=pred, predicted_reliable=rel,
-                                      occluded=occluded)
+                                      occluded=occluded, guessed_points=guess)
             self.last_occluded = occluded
         self.last_track = track
         if self.body is None:
@@ -204,6 +205,10 @@ class MotionPipeline:
         if index == 0:
             self.fitter.reset(self._first_pose)
         params = self.fitter.fit(track.points)
+        if self.fitter.last_learned.size:  # points the body estimate missed, placed now
+            self.body = self.fitter.body
+            learned = self.fitter.last_learned
+            self._part_shape[learned] = self.body.offsets[learned]
         # Points the fitted body misses by far are mistracked (on the CMU walks 13 of the 15
         # the fit left out were > 50 mm off the truth, none < 20 mm): the tracker drops them
         # from this frame's output and its state, so they are searched for again where the

@@ -295,6 +295,12 @@ def _coarse_flow(prev: np.ndarray, cur: np.ndarray, pts: np.ndarray, pred: np.nd
 _REFERENCE_SEARCH_PX = 8
 """Half width (px) of the window a lost point's reference patch is searched in around its
 predicted projection."""
+PART_REACH_M = 0.25
+"""How far (m) from the median of its part's tracked points a point matched again without any
+guess of its place may be (a segment's reach)."""
+GUESS_DEPTH_M = 0.15
+"""How far (m) a guessed place (``Tracker.step(guessed_points=)``) may be from the point: the
+stretch of the epipolar line searched either side of it, and the 3-D check of what is found."""
 #: Part re-detection (``redetect_px``): NCC peaks kept per point, the metres of ray around
 #: the prediction's depth searched in the side views, and the least NCC of a peak.
 REDETECT_PEAKS = 3
@@ -523,6 +529,7 @@ class Tracker:
         self._occluded = np.zeros((C, N), bool)  # views the body hides this frame
         self._history: list[np.ndarray] = []  # 3-D points of recent frames (cluster motion)
         self._shape = np.full((N, 3), np.nan)  # each point in its part's rigid shape
+        self._ever3d = np.zeros(N, bool)
         # Each point's place in its part's rigid frame as the caller knows it (the body
         # estimate's offsets); where set, the part re-detection checks shapes against it.
         self.part_shape: np.ndarray | None = None
@@ -549,13 +556,15 @@ class Tracker:
             self._anchor(images, v, np.flatnonzero(np.isfinite(pixels[v, :, 0])), pixels[v])
         return self._finish(images, pixels, status, None)
 
-    def _initial_pixels(self, images: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    def _initial_pixels(self, images: np.ndarray, idx: np.ndarray,
+                        centre_px: np.ndarray | None = None) -> np.ndarray:
         """Pixels (C, len(idx), 2) of key points ``idx`` in every view of their start frame
-        (NaN where unmatched): their centre-view pixels, and the side views' matches."""
+        (NaN where unmatched): their centre-view pixels (``centre_px``, default the key
+        points), and the side views' matches."""
         c = self.rig.centre
         left, right = self._sides
         cams = self.rig.cameras
-        kp = self.keypoints[idx]
+        kp = self.keypoints[idx] if centre_px is None else np.asarray(centre_px, float)
         C, N = len(self.rig), len(kp)
         pixels = np.full((C, N, 2), np.nan)
         if not N:
@@ -600,12 +609,17 @@ class Tracker:
     # -- every later frame ---------------------------------------------------------------------
     def step(self, images: np.ndarray, predicted_points: np.ndarray | None = None,
              predicted_reliable: np.ndarray | None = None,
-             occluded: np.ndarray | None = None) -> TrackFrame:
+             occluded: np.ndarray | None = None,
+             guessed_points: np.ndarray | None = None) -> TrackFrame:
         """Track from the previous frame into ``images`` (C, H, W); ``predicted_points`` (N, 3),
         e.g. from the fitted skeleton, helps find lost points again. ``predicted_reliable``
         (N,) bool marks the predictions to trust without an NCC peak (the skeleton above the
         point's own joint seen, e.g. a lost foot on a tracked shank): there the reference
-        match is also tried from the prediction itself."""
+        match is also tried from the prediction itself. ``guessed_points`` (N, 3) are rough
+        places (within :data:`GUESS_DEPTH_M`) of points with neither a 3-D track nor a
+        prediction, e.g. on their segment's surface for points whose offset the body estimate
+        could not learn: a point seen in one view is searched for along that pixel's epipolar
+        line over that depth."""
         if self._images is None:
             raise RuntimeError("Tracker.step called before Tracker.start")
         images = self._check(images)
@@ -623,12 +637,21 @@ class Tracker:
                     raise ValueError(f"predicted_reliable must be a bool array of shape ({N},), "
                                      f"got {rel.dtype} {rel.shape}")
                 reliable = rel
-            # Points picked in a later frame are not predicted (nor searched for) before it.
-            waiting = self.start_frames > self.index
-            if waiting.any():
+        guess = None
+        if guessed_points is not None:
+            guess = np.asarray(guessed_points, float)
+            if guess.shape != (N, 3):
+                raise ValueError(f"guessed_points must have shape ({N}, 3), got {guess.shape}")
+        # Points picked in a later frame are not predicted (nor searched for) before it.
+        waiting = self.start_frames > self.index
+        if waiting.any():
+            if pred3 is not None:
                 pred3 = pred3.copy()
                 pred3[waiting] = np.nan
                 reliable = reliable & ~waiting
+            if guess is not None:
+                guess = guess.copy()
+                guess[waiting] = np.nan
         if occluded is None:
             occluded = np.zeros((C, N), bool)
         else:
@@ -669,7 +692,7 @@ class Tracker:
             pixels[:, started] = first
             status[:, started] = np.where(np.isfinite(first[..., 0]), TrackStatus.OK,
                                           TrackStatus.LOST)
-        return self._finish(images, pixels, status, pred3, reliable, started)
+        return self._finish(images, pixels, status, pred3, reliable, started, guess)
 
     def expected_points(self) -> np.ndarray:
         """Where the points tracked in the last frame should be in the next (N, 3): their last
@@ -846,10 +869,12 @@ class Tracker:
             self._lin[v, k] = _IDENTITY
             self._sigma[v, k] = np.nan
 
-    def _reacquire(self, images, pixels, status, points, predicted) -> np.ndarray:
+    def _reacquire(self, images, pixels, status, points, predicted,
+                   rough=None) -> np.ndarray:
         """Views lost by points that the other views (or, without a 3-D position, ``predicted``)
-        place: spatial LSM from a view that sees the point, started at the prediction. Returns
-        the indices changed."""
+        place: spatial LSM from a view that sees the point, started at the prediction. Points
+        whose prediction is ``rough`` (N,) bool are searched for along the epipolar line only,
+        over :data:`GUESS_DEPTH_M`. Returns the indices changed."""
         c = self.rig.centre
         C = len(self.rig)
         seen = np.isfinite(pixels[..., 0])
@@ -875,11 +900,18 @@ class Tracker:
                 ks = want[sel]
                 found = self._spatial(images, a, u, pixels[a, ks], proj[sel], self.half_size)
                 near = np.linalg.norm(found - proj[sel], axis=1) < self.reacquire_px
-                if self.epipolar_depth_m and not near.all():
+                loose = np.zeros(len(ks), bool) if rough is None else rough[ks]
+                near &= ~loose
+                if loose.any():
+                    far = np.flatnonzero(loose)
+                    found[far] = self._epipolar_search(images, a, u, pixels[a, ks[far]],
+                                                       target[ks[far]], GUESS_DEPTH_M)
+                    near[far] = np.isfinite(found[far, 0])
+                if self.epipolar_depth_m and not (near | loose).all():
                     # Where LSM from the prediction fails (the prediction more than its
                     # pull-in range off), NCC along the epipolar line of the seen pixel,
                     # over the depths within epipolar_depth_m of the prediction, then LSM.
-                    far = np.flatnonzero(~near)
+                    far = np.flatnonzero(~near & ~loose)
                     found[far] = self._epipolar_search(images, a, u, pixels[a, ks[far]],
                                                        target[ks[far]])
                     near[far] = np.isfinite(found[far, 0])
@@ -889,6 +921,33 @@ class Tracker:
                     changed.add(int(k))
                 want, proj = want[~sel], proj[~sel]
         return np.array(sorted(changed), int)
+
+    def _match_again(self, images, pixels, status, candidates) -> np.ndarray:
+        """``candidates`` (N,) bool tracked in the centre view alone — points the first
+        frame's trinocular matching turned down (NCC 0.5-0.7 on a foreshortened side view, or
+        LSM's refined triple off by 0.8-1.9 px) and nothing has placed in 3-D since — matched
+        into both side views again, as in the first frame, from their centre pixel: as the
+        body turns, a side view sees the patch better (on five studio sequences most such
+        points match within a few frames, from the true centre pixel none wrongly). Only
+        trinocular matches count: the two-view fallback, tried here, put a third of them
+        30-300 mm off. Returns the indices matched."""
+        c = self.rig.centre
+        left, right = self._sides
+        idx = np.flatnonzero(candidates & np.isfinite(pixels[c, :, 0])
+                             & ~np.isfinite(pixels[[left, right], :, 0]).any(axis=0)
+                             & ~self._occluded[[left, right]].any(axis=0))
+        if not idx.size:
+            return idx
+        cams = self.rig.cameras
+        m = match_three_views(images[c], images[left], images[right], pixels[c, idx],
+                              cams[c].P, cams[left].P, cams[right].P, half_size=self.half_size,
+                              weights=self._weights(self.half_size))
+        ok = (np.asarray(m.ok) & (m.lsm_left.sigma0 < self.initial_sigma0)
+              & (m.lsm_right.sigma0 < self.initial_sigma0))
+        for v, px in ((left, m.left), (right, m.right)):
+            pixels[v, idx[ok]] = px[ok]
+            status[v, idx[ok]] = TrackStatus.REACQUIRED
+        return idx[ok]
 
     def _epipolar_search(self, images, a: int, u: int, a_px: np.ndarray,
                          target: np.ndarray, depth: float | None = None) -> np.ndarray:
@@ -1109,7 +1168,7 @@ class Tracker:
         return points, residuals
 
     def _finish(self, images, pixels, status, pred3, reliable=None,
-                started=None) -> TrackFrame:
+                started=None, guess=None) -> TrackFrame:
         C, N = status.shape
         points, residuals = self._triangulate(pixels, status)
         # Re-acquire lost views where the others (or the skeleton) place the point.
@@ -1124,18 +1183,37 @@ class Tracker:
                 if reliable is not None:
                     trusted |= use & reliable
             had3d = np.isfinite(points[:, 0])
-            found = self._search_references(images, pixels, status, target, trusted)
-            changed = self._reacquire(images, pixels, status, points, target)
+            # Rough guesses where nothing better places a point: searched for over a longer
+            # stretch of the epipolar line, and judged against that distance.
+            rough = np.zeros(N, bool)
+            tol = np.full(N, self.reacquire_m)
+            if guess is not None:
+                rough = ~np.isfinite(target[:, 0]) & np.isfinite(guess[:, 0])
+                target[rough] = guess[rough]
+                tol[rough] = GUESS_DEPTH_M
+            # Points never placed in 3-D and placed by nothing else (before the body estimate,
+            # or only guessed after it): matched into the side views again.
+            matched = self._match_again(images, pixels, status,
+                                        rough | (~np.isfinite(target[:, 0]) & ~self._ever3d))
+            found = self._search_references(images, pixels, status,
+                                            np.where(rough[:, None], np.nan, target), trusted)
+            changed = self._reacquire(images, pixels, status, points, target, rough)
             parts_found = (self._redetect_parts(images, pixels, status, pred3, had3d)
                            if pred3 is not None and self.redetect_px else np.zeros(0, int))
-            if changed.size or found.size or parts_found.size:
+            if changed.size or found.size or parts_found.size or matched.size:
                 points, residuals = self._triangulate(pixels, status)
                 # A point found again from a prediction must land near it (but for those a
                 # whole part's rigid shape vouches for).
                 back = np.flatnonzero(~had3d & np.isfinite(points[:, 0]))
+                # Trinocular matches nothing places: near their part's other points.
+                for k in matched[~np.isfinite(target[matched, 0])]:
+                    mates = np.flatnonzero((self.parts == self.parts[k]) & had3d)
+                    if mates.size >= 2:
+                        target[k] = np.median(points[mates], axis=0)
+                        tol[k] = PART_REACH_M
                 back = back[~np.isin(back, parts_found)]
                 far = back[~(np.linalg.norm(points[back] - target[back], axis=1)
-                             < self.reacquire_m)]
+                             < tol[back])]
                 _reject(far, pixels, status, points)
         # One body: a point far from the others' median is a mismatch (a person fits in a
         # sphere of ``body_radius`` around it).
@@ -1186,6 +1264,7 @@ class Tracker:
             self._anchor(images, v, sorted(idx), pixels[v])
         self._reanchor_next = {}
         good = np.isfinite(points[:, 0])
+        self._ever3d |= good
         if self._points is None:
             self._points = points.copy()
         else:

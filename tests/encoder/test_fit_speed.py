@@ -470,3 +470,41 @@ def test_codec_fast_path_round_trips():
         (packet,) = enc.encode_values(v, mask, i * 40000)
         (frame,) = dec.decode(packet)
         assert_array_equal(frame.values[mask], np.rint(v[mask]).astype(np.int64))
+
+
+def test_points_the_body_estimate_missed_are_learned_once_seen_consistently():
+    """An unknown point tracked later on a segment the fit places from other points gets its
+    offset after LEARN_FRAMES frames that agree (the true one, within what the priors bend), and from
+    then on it is fitted and predicted; one tracked 0.3 m off its segment never is."""
+    from dataclasses import replace
+
+    from encoder.fit import LEARN_FRAMES
+
+    body = synthetic_body()
+    poses = walk(LEARN_FRAMES + 3)
+    points, _ = model_points(poses, body.centres, body.point_joint, body.offsets)
+    ankle = JOINT_NAMES.index("l_ankle")
+    odd, other = np.flatnonzero(body.point_joint == ankle)[:2]
+    known = np.ones(len(body.point_joint), bool)
+    known[[odd, other]] = False
+    made_up = body.offsets.copy()
+    made_up[[odd, other]] += 0.05  # the surface prior's place, 5 cm off
+    fitter = PoseFitter(replace(body, offsets=made_up, known=known))
+    fitter.reset(poses[0])
+    learned_at = None
+    for t in range(1, len(poses)):
+        p = points[t].copy()
+        p[other] += 0.3  # a mismatch on something else
+        fitter.fit(p)
+        if fitter.last_learned.size:
+            assert learned_at is None
+            learned_at = t
+            assert_array_equal(fitter.last_learned, [odd])
+    assert learned_at == LEARN_FRAMES
+    assert fitter.body.known[odd] and not fitter.body.known[other]
+    # within 1 mm: the smoothness and rest-pose priors bend the exact poses a little
+    assert_allclose(fitter.body.offsets[odd], body.offsets[odd], atol=1e-3)
+    pred = fitter.predicted_points()
+    assert np.isfinite(pred[odd]).all() and np.isnan(pred[other]).all()
+    guess = fitter.guessed_points()
+    assert np.isfinite(guess[other]).all() and np.isnan(np.delete(guess, other, axis=0)).all()

@@ -155,6 +155,56 @@ def test_a_view_lost_is_found_along_its_epipolar_line(studio16):
     assert found[0.08] > found[0.0] + 0.3
 
 
+def test_a_point_only_guessed_is_matched_again_or_found_along_its_epipolar_line(studio16):
+    """Points seen in the centre view alone that only a rough guess places (their offsets
+    unknown to the body estimate): matched into both side views again by trinocular matching
+    (``_match_again``), or found along the epipolar line over GUESS_DEPTH_M around the guess
+    (12 cm off in depth: found; 30 cm: out of reach). Others are not touched."""
+    from encoder.tracker import GUESS_DEPTH_M
+
+    seq = studio16
+    tr, ids, _ = _tracked_through(seq, 4)
+    i, c = 5, seq.rig.centre
+    N = len(ids)
+    side = [v for v in range(3) if v != c]
+    k = np.flatnonzero(seq.visible[i][:, ids].all(axis=0))[:24]
+    assert k.size >= 15
+    rough = np.zeros(N, bool)
+    rough[k[::2]] = True
+    pixels = np.full((3, N, 2), np.nan)
+    pixels[c, k] = seq.projections[i, c, ids[k]]
+    status = np.full((3, N), TrackStatus.LOST)
+    tr._occluded = np.zeros((3, N), bool)
+    got = tr._match_again(seq.images[i], pixels, status, rough)
+    assert set(got) <= set(k[::2]) and got.size >= 0.6 * k[::2].size
+    err = np.linalg.norm(pixels[side][:, got] - seq.projections[i][side][:, ids[got]], axis=-1)
+    assert np.median(err) < 0.3
+    assert np.all(status[side][:, got] == TrackStatus.REACQUIRED)
+    assert np.isnan(pixels[side][:, k[1::2]]).all()  # not rough: left alone
+
+    # Guesses deeper along the centre camera's ray: 12 cm (within GUESS_DEPTH_M) and 30 cm
+    ray = seq.points[i, ids[k]] - seq.rig.cameras[c].centre
+    ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+    assert 0.12 < GUESS_DEPTH_M < 0.3 - 0.05
+    rough = np.zeros(N, bool)
+    rough[k] = True
+    found = {}
+    for depth in (0.12, 0.3):
+        pixels = np.full((3, N, 2), np.nan)
+        pixels[c, k] = seq.projections[i, c, ids[k]]
+        status = np.full((3, N), TrackStatus.LOST)
+        guess = np.full((N, 3), np.nan)
+        guess[k] = seq.points[i, ids[k]] + depth * ray
+        tr._reacquire(seq.images[i], pixels, status, np.full((N, 3), np.nan), guess, rough)
+        ok = np.isfinite(pixels[side][:, k, 0])
+        found[depth] = ok.mean()
+        err = np.linalg.norm(pixels[side][:, k][ok] - seq.projections[i][side][:, ids[k]][ok],
+                             axis=-1)
+        assert not ok.any() or np.median(err) < 0.3
+    assert found[0.12] > 0.6
+    assert found[0.3] < found[0.12] - 0.4
+
+
 @pytest.mark.parametrize("redetect_px", [40, 0])
 def test_a_part_lost_in_every_view_is_redetected_as_a_whole(studio16, redetect_px):
     """Every point of one body part lost in all views, the skeleton's prediction 10 cm off
