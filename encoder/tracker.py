@@ -295,6 +295,9 @@ def _coarse_flow(prev: np.ndarray, cur: np.ndarray, pts: np.ndarray, pred: np.nd
 _REFERENCE_SEARCH_PX = 8
 """Half width (px) of the window a lost point's reference patch is searched in around its
 predicted projection."""
+MATCH_AGAIN_EVERY = 3
+"""Frames between two trinocular matchings of points never placed in 3-D (``_match_again``:
+along the whole epipolar lines, 36 ms a frame on 07_01 when run every frame)."""
 PART_REACH_M = 0.25
 """How far (m) from the median of its part's tracked points a point matched again without any
 guess of its place may be (a segment's reach)."""
@@ -1192,9 +1195,11 @@ class Tracker:
                 target[rough] = guess[rough]
                 tol[rough] = GUESS_DEPTH_M
             # Points never placed in 3-D and placed by nothing else (before the body estimate,
-            # or only guessed after it): matched into the side views again.
-            matched = self._match_again(images, pixels, status,
-                                        rough | (~np.isfinite(target[:, 0]) & ~self._ever3d))
+            # or only guessed after it): matched into the side views again, every few frames.
+            matched = np.zeros(0, int)
+            if self.index % MATCH_AGAIN_EVERY == 0:
+                matched = self._match_again(images, pixels, status,
+                                            rough | (~np.isfinite(target[:, 0]) & ~self._ever3d))
             found = self._search_references(images, pixels, status,
                                             np.where(rough[:, None], np.nan, target), trusted)
             changed = self._reacquire(images, pixels, status, points, target, rough)
