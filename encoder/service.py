@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from encoder.fit import Body, PoseFitter, estimate_body, fit_mask, params_to_values
+from encoder.fit import LEARN_FRAMES, Body, PoseFitter, estimate_body, fit_mask, params_to_values
 from encoder.occlusion import BodySpheres, occluded_views, segment_index
 from encoder.tracker import Tracker, TrackFrame, check_start_frames
 from protocol.bap_table import ROTATION_UNIT
@@ -189,6 +189,9 @@ class MotionPipeline:
             if len(self._buffer) < self.window or self.tracker.index < last:
                 return []
             pts = np.stack([t.points for _, t in self._buffer])
+            # A point the window saw in fewer than LEARN_FRAMES frames (matched late in it)
+            # is left to the fit to learn, as the points the window never saw are.
+            pts[:, np.isfinite(pts[..., 0]).sum(axis=0) < LEARN_FRAMES] = np.nan
             self.body, params = estimate_body(pts, self.joints, self.parts)
             self.fitter = PoseFitter(self.body)
             self._spheres = BodySpheres.build(self.body.centres, self.body.girths)
