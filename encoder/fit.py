@@ -1000,7 +1000,8 @@ class PoseFitter:
 
     def _learn(self, points: np.ndarray, params: np.ndarray) -> None:
         """Offsets of unknown points seen in this frame, where the fit placed their segment
-        from other points; adopted per :data:`LEARN_FRAMES` and :data:`LEARN_SPREAD_M`."""
+        from other points; adopted per :data:`LEARN_FRAMES`, :data:`LEARN_SPREAD_M` and
+        :data:`LEARN_REACH_M`."""
         self.last_learned = np.zeros(0, dtype=np.int64)
         new = np.flatnonzero(np.all(np.isfinite(points), axis=1) & ~self._known)
         if not new.size or self._observed is None:

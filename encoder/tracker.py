@@ -532,7 +532,7 @@ class Tracker:
         self._occluded = np.zeros((C, N), bool)  # views the body hides this frame
         self._history: list[np.ndarray] = []  # 3-D points of recent frames (cluster motion)
         self._shape = np.full((N, 3), np.nan)  # each point in its part's rigid shape
-        self._ever3d = np.zeros(N, bool)
+        self._ever3d = np.zeros(N, bool)  # placed in 3-D in some frame
         # Each point's place in its part's rigid frame as the caller knows it (the body
         # estimate's offsets); where set, the part re-detection checks shapes against it.
         self.part_shape: np.ndarray | None = None
@@ -559,27 +559,33 @@ class Tracker:
             self._anchor(images, v, np.flatnonzero(np.isfinite(pixels[v, :, 0])), pixels[v])
         return self._finish(images, pixels, status, None)
 
-    def _initial_pixels(self, images: np.ndarray, idx: np.ndarray,
-                        centre_px: np.ndarray | None = None) -> np.ndarray:
-        """Pixels (C, len(idx), 2) of key points ``idx`` in every view of their start frame
-        (NaN where unmatched): their centre-view pixels (``centre_px``, default the key
-        points), and the side views' matches."""
+    def _trinocular(self, images: np.ndarray, centre_px: np.ndarray):
+        """Trinocular matches (left (n, 2), right (n, 2), ok (n,)) of centre-view pixels,
+        refined by LSM within ``initial_sigma0``."""
         c = self.rig.centre
         left, right = self._sides
         cams = self.rig.cameras
-        kp = self.keypoints[idx] if centre_px is None else np.asarray(centre_px, float)
+        m = match_three_views(images[c], images[left], images[right], centre_px,
+                              cams[c].P, cams[left].P, cams[right].P, half_size=self.half_size,
+                              weights=self._weights(self.half_size))
+        ok = (np.asarray(m.ok) & (m.lsm_left.sigma0 < self.initial_sigma0)
+              & (m.lsm_right.sigma0 < self.initial_sigma0))
+        return m.left, m.right, ok
+
+    def _initial_pixels(self, images: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        """Pixels (C, len(idx), 2) of key points ``idx`` in every view of their start frame
+        (NaN where unmatched): their centre-view pixels, and the side views' matches."""
+        c = self.rig.centre
+        left, right = self._sides
+        kp = self.keypoints[idx]
         C, N = len(self.rig), len(kp)
         pixels = np.full((C, N, 2), np.nan)
         if not N:
             return pixels
-        m = match_three_views(images[c], images[left], images[right], kp,
-                              cams[c].P, cams[left].P, cams[right].P, half_size=self.half_size,
-                              weights=self._weights(self.half_size))
-        ok3 = (np.asarray(m.ok) & (m.lsm_left.sigma0 < self.initial_sigma0)
-               & (m.lsm_right.sigma0 < self.initial_sigma0))
+        m_left, m_right, ok3 = self._trinocular(images, kp)
         pixels[c] = kp
-        pixels[left, ok3] = m.left[ok3]
-        pixels[right, ok3] = m.right[ok3]
+        pixels[left, ok3] = m_left[ok3]
+        pixels[right, ok3] = m_right[ok3]
         # Two-view fallback for the rest, one side at a time.
         rest = np.flatnonzero(~ok3 & np.all(np.isfinite(kp), axis=1))
         if rest.size:
@@ -941,13 +947,8 @@ class Tracker:
                              & ~self._occluded[[left, right]].any(axis=0))
         if not idx.size:
             return idx
-        cams = self.rig.cameras
-        m = match_three_views(images[c], images[left], images[right], pixels[c, idx],
-                              cams[c].P, cams[left].P, cams[right].P, half_size=self.half_size,
-                              weights=self._weights(self.half_size))
-        ok = (np.asarray(m.ok) & (m.lsm_left.sigma0 < self.initial_sigma0)
-              & (m.lsm_right.sigma0 < self.initial_sigma0))
-        for v, px in ((left, m.left), (right, m.right)):
+        m_left, m_right, ok = self._trinocular(images, pixels[c, idx])
+        for v, px in ((left, m_left), (right, m_right)):
             pixels[v, idx[ok]] = px[ok]
             status[v, idx[ok]] = TrackStatus.REACQUIRED
         return idx[ok]
@@ -1210,7 +1211,8 @@ class Tracker:
                 # A point found again from a prediction must land near it (but for those a
                 # whole part's rigid shape vouches for).
                 back = np.flatnonzero(~had3d & np.isfinite(points[:, 0]))
-                # Trinocular matches nothing places: near their part's other points.
+                # Trinocular matches nothing places: near their part's other points (with
+                # fewer than two of those there is nothing to judge by: rejected).
                 for k in matched[~np.isfinite(target[matched, 0])]:
                     mates = np.flatnonzero((self.parts == self.parts[k]) & had3d)
                     if mates.size >= 2:
