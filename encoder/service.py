@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from encoder.fit import LEARN_FRAMES, Body, PoseFitter, estimate_body, fit_mask, params_to_values
+from encoder.fit import Body, PoseFitter, estimate_body, fit_mask, params_to_values
 from encoder.occlusion import BodySpheres, occluded_views, segment_index
 from encoder.tracker import Tracker, TrackFrame, check_start_frames
 from protocol.bap_table import ROTATION_UNIT
@@ -93,6 +93,13 @@ def part_joints(parts) -> list[str]:
     if unknown:
         raise InputError(f"unknown body part(s) {unknown}; known: {sorted(owner)}")
     return [owner[p] for p in parts]
+
+
+def _min_window_frames(window: int) -> int:
+    """Frames of the body estimate's window a key point must be placed in to take part: 30 %
+    of them, at least two (three of the default ten: on 07_01 the BDP error 1.34 -> 0.58 %;
+    two of a six-frame window, where three left out points the studio's gait tracks well)."""
+    return max(2, int(np.ceil(0.3 * window)))
 
 
 class MotionPipeline:
@@ -189,9 +196,10 @@ class MotionPipeline:
             if len(self._buffer) < self.window or self.tracker.index < last:
                 return []
             pts = np.stack([t.points for _, t in self._buffer])
-            # A point the window saw in fewer than LEARN_FRAMES frames (matched late in it)
-            # is left to the fit to learn, as the points the window never saw are.
-            pts[:, np.isfinite(pts[..., 0]).sum(axis=0) < LEARN_FRAMES] = np.nan
+            # A point the window placed in too few of its frames (four of 07_01's 68 in one or
+            # two of ten, one of them 26 mm off: the BDP went from 0.6 to 1.3 %) is left to
+            # the fit to learn, as the points it never saw are.
+            pts[:, np.isfinite(pts[..., 0]).sum(axis=0) < _min_window_frames(len(pts))] = np.nan
             self.body, params = estimate_body(pts, self.joints, self.parts)
             self.fitter = PoseFitter(self.body)
             self._spheres = BodySpheres.build(self.body.centres, self.body.girths)
