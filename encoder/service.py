@@ -97,9 +97,11 @@ def part_joints(parts) -> list[str]:
 
 def _min_window_frames(window: int) -> int:
     """Frames of the body estimate's window a key point must be placed in to take part: 30 %
-    of them, at least two (three of the default ten: on 07_01 the BDP error 1.34 -> 0.58 %;
-    two of a six-frame window, where three left out points the studio's gait tracks well)."""
-    return max(2, int(np.ceil(0.3 * window)))
+    of the configured ``window``, at least two and at most :data:`LATE_POINT_FRAMES` (what a
+    point picked late is given). Three of the default ten: on 07_01 the BDP error 1.34 ->
+    0.58 %; two of a six-frame window, where three left out points the studio's gait tracks
+    well and the occlusion marks lost precision (0.92 -> 0.68)."""
+    return min(LATE_POINT_FRAMES, max(2, int(np.ceil(0.3 * window))))
 
 
 class MotionPipeline:
@@ -199,7 +201,8 @@ class MotionPipeline:
             # A point the window placed in too few of its frames (four of 07_01's 68 in one or
             # two of ten, one of them 26 mm off: the BDP went from 0.6 to 1.3 %) is left to
             # the fit to learn, as the points it never saw are.
-            pts[:, np.isfinite(pts[..., 0]).sum(axis=0) < _min_window_frames(len(pts))] = np.nan
+            least = _min_window_frames(self.window)
+            pts[:, np.isfinite(pts[..., 0]).sum(axis=0) < least] = np.nan
             self.body, params = estimate_body(pts, self.joints, self.parts)
             self.fitter = PoseFitter(self.body)
             self._spheres = BodySpheres.build(self.body.centres, self.body.girths)
