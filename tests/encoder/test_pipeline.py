@@ -136,3 +136,12 @@ def test_body_estimate_waits_for_a_point_picked_after_the_window(seq):
     assert pipe.body.known is None or pipe.body.known[k]
     with pytest.raises(ValueError, match="start_frames"):
         MotionPipeline(seq.rig, kp, parts, start_frames=start[:-1])
+
+
+def test_body_estimate_needs_a_share_of_the_window_per_point():
+    """A point takes part in the body estimate when the window placed it in 30 % of its
+    frames, at least two, never more than a late-picked point is given (LATE_POINT_FRAMES)."""
+    from encoder.service import LATE_POINT_FRAMES, _min_window_frames
+
+    assert [_min_window_frames(w) for w in (3, 4, 6, 7, 10)] == [2, 2, 2, 3, 3]
+    assert all(_min_window_frames(w) <= LATE_POINT_FRAMES for w in range(3, 200))
