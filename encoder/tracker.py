@@ -906,23 +906,25 @@ class Tracker:
                 sel = seen[a, want]
                 if not sel.any():
                     continue
-                ks = want[sel]
-                found = self._spatial(images, a, u, pixels[a, ks], proj[sel], self.half_size)
-                near = np.linalg.norm(found - proj[sel], axis=1) < self.reacquire_px
+                ks, pk = want[sel], proj[sel]
                 loose = np.zeros(len(ks), bool) if rough is None else rough[ks]
-                near &= ~loose
-                if loose.any():
-                    far = np.flatnonzero(loose)
+                found = np.full((len(ks), 2), np.nan)
+                near = np.zeros(len(ks), bool)
+                tight = np.flatnonzero(~loose)
+                if tight.size:
+                    found[tight] = self._spatial(images, a, u, pixels[a, ks[tight]], pk[tight],
+                                                 self.half_size)
+                    near[tight] = (np.linalg.norm(found[tight] - pk[tight], axis=1)
+                                   < self.reacquire_px)
+                # Where LSM from the prediction fails (the prediction more than its pull-in
+                # range off), or the place is only a rough guess: NCC along the epipolar line
+                # of the seen pixel, over the depths within epipolar_depth_m of the prediction
+                # (GUESS_DEPTH_M of a guess), then LSM.
+                far = np.flatnonzero(~near & (loose | bool(self.epipolar_depth_m)))
+                if far.size:
+                    depth = np.where(loose[far], GUESS_DEPTH_M, self.epipolar_depth_m)
                     found[far] = self._epipolar_search(images, a, u, pixels[a, ks[far]],
-                                                       target[ks[far]], GUESS_DEPTH_M)
-                    near[far] = np.isfinite(found[far, 0])
-                if self.epipolar_depth_m and not (near | loose).all():
-                    # Where LSM from the prediction fails (the prediction more than its
-                    # pull-in range off), NCC along the epipolar line of the seen pixel,
-                    # over the depths within epipolar_depth_m of the prediction, then LSM.
-                    far = np.flatnonzero(~near & ~loose)
-                    found[far] = self._epipolar_search(images, a, u, pixels[a, ks[far]],
-                                                       target[ks[far]])
+                                                       target[ks[far]], depth)
                     near[far] = np.isfinite(found[far, 0])
                 for k, p in zip(ks[near], found[near]):
                     pixels[u, k] = p
@@ -954,11 +956,11 @@ class Tracker:
         return idx[ok]
 
     def _epipolar_search(self, images, a: int, u: int, a_px: np.ndarray,
-                         target: np.ndarray, depth: float | None = None) -> np.ndarray:
+                         target: np.ndarray, depth=None) -> np.ndarray:
         """Pixels (n, 2) in view u of points seen at ``a_px`` in view a: NCC along the
-        epipolar line over the part of a's ray within ``depth`` metres (default
-        ``epipolar_depth_m``) of ``target`` (n, 3), unambiguous peaks only, refined by spatial
-        LSM; NaN where not found."""
+        epipolar line over the part of a's ray within ``depth`` metres (a number or one per
+        point; default ``epipolar_depth_m``) of ``target`` (n, 3), unambiguous peaks only,
+        refined by spatial LSM; NaN where not found."""
         out = np.full((len(a_px), 2), np.nan)
         ca, cu = self.rig.cameras[a], self.rig.cameras[u]
         ray = np.c_[a_px, np.ones(len(a_px))] @ np.linalg.inv(ca.K).T @ ca.R  # world dirs
