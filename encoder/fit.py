@@ -67,7 +67,7 @@ _FIT = [
 for _s in ("l_", "r_"):
     _FIT += [
         (_s + "hip_flexion", -40, 130), (_s + "hip_abduct", -30, 60), (_s + "hip_twisting", -45, 45),
-        (_s + "knee_flexion", -5, 150), (_s + "ankle_flexion", -50, 40),
+        (_s + "knee_flexion", -20, 150), (_s + "ankle_flexion", -50, 40),
         (_s + "ankle_twisting", -45, 45),
         (_s + "shoulder_flexion", -70, 180), (_s + "shoulder_abduct", -30, 180),
         (_s + "shoulder_twisting", -90, 90), (_s + "elbow_flexion", -5, 150),
@@ -80,6 +80,15 @@ FIT_BAPS: tuple[int, ...] = tuple(BAP_BY_NAME[n].id for n, _, _ in _FIT)
 _IS_TRANSLATION = np.array([BAP_BY_NAME[n].kind == "translation" for n, _, _ in _FIT])
 _LOWER = np.array([lo if t else lo * _DEG for (_, lo, _), t in zip(_FIT, _IS_TRANSLATION)])
 _UPPER = np.array([hi if t else hi * _DEG for (_, _, hi), t in zip(_FIT, _IS_TRANSLATION)])
+_KNEES = np.array([n.endswith("knee_flexion") for n, _, _ in _FIT])
+WINDOW_KNEE_MIN_DEG = -5.0
+"""Lower bound of the knee flexion in the body estimate's window solve (the per-frame fit's is
+-20 degrees: the CMU walks, retargeted, straighten the knee to -18, and a fit held at -5 bent
+the hip and ankle twists to make up for it, up to 25 degrees on every studio point of 07_01).
+In the window a shank whose foot carries few points is an end segment, and its offsets and the
+knee angle trade: with -20 there, 07_01's late-picked left shank settled hyperextended and the
+fit through tracking went 43 -> 61 mm (left ankle 57 -> 225 mm)."""
+_WINDOW_LOWER = np.where(_KNEES, WINDOW_KNEE_MIN_DEG * _DEG, _LOWER)
 _TURN = FIT_BAPS.index(BAP_BY_NAME["HumanoidRoot_rt_body_turn"].id)
 P = len(FIT_BAPS)
 _SPINE = np.array([n.startswith(("vl5", "vt1")) for n, _, _ in _FIT])
@@ -552,7 +561,7 @@ def _body_problem(points: np.ndarray, pj: np.ndarray, point_parts, prior: float,
     offsets0[~np.isfinite(offsets0)] = 0.0
     x0 = np.concatenate([params0.ravel(), offsets0.ravel(), [1.0]])
     n = x0.size
-    lo = np.concatenate([np.tile(_LOWER, W), np.full(3 * K, -0.5), [0.5]])
+    lo = np.concatenate([np.tile(_WINDOW_LOWER, W), np.full(3 * K, -0.5), [0.5]])
     hi = np.concatenate([np.tile(_UPPER, W), np.full(3 * K, 0.5), [1.5]])
     x0 = np.clip(x0, lo + 1e-9, hi - 1e-9)
     obs = np.flatnonzero(seen.ravel())  # observed (w, k) pairs

@@ -11,10 +11,12 @@ from encoder.fit import (
     _LOWER,
     _SPINE,
     _UPPER,
+    _WINDOW_LOWER,
     FIT_BAPS,
     HELD_DECAY,
     PELVIS_POINTS,
     SPINE_PRIOR,
+    WINDOW_KNEE_MIN_DEG,
     Body,
     P,
     PoseFitter,
@@ -31,6 +33,7 @@ from shared.skeleton import DEFAULT_CENTRES, JOINT_INDEX, JOINT_NAMES
 SCALE = 1.03
 PER_JOINT = 3
 KNEE = FIT_BAPS.index(BAP_BY_NAME["l_knee_flexion"].id)
+KNEES = [FIT_BAPS.index(BAP_BY_NAME[f"{s}_knee_flexion"].id) for s in "lr"]
 TURN = FIT_BAPS.index(BAP_BY_NAME["HumanoidRoot_rt_body_turn"].id)
 
 
@@ -229,11 +232,28 @@ def test_fit_matches_scipy_reference_cost():
         assert 1 <= fitter.last_nfev <= 12
 
 
+def test_fit_follows_a_knee_straightened_as_far_as_the_cmu_walks_do():
+    # The CMU walks, retargeted, straighten the knee to -18 degrees: the per-frame fit follows
+    # (a -5 degree bound made the hip and ankle twists make up for it, up to 25 degrees; the
+    # smoothness prior lags it by 0.06).
+    body = synthetic_body()
+    poses = walk(10)
+    poses[:, KNEE] = np.deg2rad(np.linspace(10, -18, 10))
+    points, _ = model_points(poses, body.centres, body.point_joint, body.offsets)
+    fitted = fit_sequence(body, points[1:], poses[0])
+    assert_allclose(np.rad2deg(fitted[:, KNEE]), np.rad2deg(poses[1:, KNEE]), atol=0.2)
+    # The window's solve keeps the knee at -5 degrees or more (WINDOW_KNEE_MIN_DEG): there a
+    # shank whose foot carries few points trades its offsets against the knee angle.
+    assert _WINDOW_LOWER[KNEE] == pytest.approx(np.deg2rad(WINDOW_KNEE_MIN_DEG))
+    assert WINDOW_KNEE_MIN_DEG > np.rad2deg(_LOWER[KNEE])
+    assert np.array_equal(np.delete(_WINDOW_LOWER, KNEES), np.delete(_LOWER, KNEES))
+
+
 def test_fit_respects_joint_limits():
     body = synthetic_body()
     poses = walk(10)
     beyond = poses.copy()
-    beyond[:, KNEE] = np.deg2rad(-20)  # a hyperextended knee, beyond the -5 degree limit
+    beyond[:, KNEE] = np.deg2rad(-30)  # a hyperextended knee, beyond the -20 degree limit
     points, _ = model_points(beyond, body.centres, body.point_joint, body.offsets)
     start = poses[0].copy()
     start[KNEE] = _LOWER[KNEE]
