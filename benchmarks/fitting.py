@@ -84,13 +84,15 @@ def _clip(clip, frames: int, seed: int) -> dict:
             values[index] = v
     idx = np.array(sorted(values))
     tracked = _errors(seq, idx, np.stack([values[i] for i in idx]) * 1e-5, pipe.body.centres)
-    everything = np.arange(len(seq.images))
+    # From the key-point file's frame (the walker whole in view) on, as the encoder.
+    everything = np.arange(pipe.first_frame, len(seq.images))
     out = {"tracked": tracked}
     # The true key points as the encoder knows them: each from the frame it was picked in.
     true_kp = seq.points[:, ids].copy()
     true_kp[np.arange(len(true_kp))[:, None] < start[None, :]] = np.nan
-    for source, pts, pts_parts in (("true_keypoints", true_kp, parts),
-                                   ("all_true_points", seq.points, list(seq.point_parts))):
+    for source, pts, pts_parts in (("true_keypoints", true_kp[everything], parts),
+                                   ("all_true_points", seq.points[everything],
+                                    list(seq.point_parts))):
         truth_fit = fit_points(pts, pts_parts, seq.fps, window=10)
         out[source] = _errors(seq, everything, truth_fit.bap_values * 1e-5, truth_fit.centres)
     return out

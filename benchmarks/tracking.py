@@ -84,7 +84,9 @@ def _studio(rep: BenchReport, args) -> None:
     err = np.linalg.norm(P - truth, axis=-1) * 1000
     e = err[tracked]
     rep.target("studio_keypoints", len(ids), "points", ">= 40")
-    rep.measure("studio_keypoints_picked_later", int((start > 0).sum()), "points")
+    first = pipe.first_frame  # the key-point file's frame: the walker whole in view
+    rep.measure("studio_keypoints_picked_later", int((start > first).sum()), "points")
+    rep.measure("studio_keypoint_frame", first, "")
     rep.target("studio_tracked_fraction", (tracked & eligible).sum() / max(eligible.sum(), 1),
                "", ">= 0.95")
     rep.target("studio_rms_3d_err", float(np.sqrt(np.mean(e ** 2))) if e.size else None, "mm",
@@ -93,10 +95,10 @@ def _studio(rep: BenchReport, args) -> None:
     rep.measure("studio_median_3d_err", float(np.median(e)) if e.size else None, "mm")
     rep.measure("studio_frames", T, "frames")
     # Steady state: after the body estimate of the first `window` frames (a one-off).
-    steady = np.array(times[window + 1:])
+    steady = np.array(times[first + window + 1:])
     rep.target("pipeline_throughput", 1.0 / steady.mean() if steady.size else None,
                "triplets/s", ">= 100")
-    rep.measure("pipeline_body_estimate", times[window - 1], "s")
+    rep.measure("pipeline_body_estimate", times[first + window - 1], "s")
     # Baseline: pyramidal Lucas-Kanade doing the temporal step alone, three views.
     pts = [seq.projections[0, c, ids].astype(np.float32).reshape(-1, 1, 2) for c in range(3)]
     t0 = time.perf_counter()

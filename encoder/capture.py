@@ -86,10 +86,11 @@ def load_keypoint_document(path: str | Path) -> dict:
 
 def read_keypoints(path: str | Path, image_size: tuple[int, int]
                    ) -> tuple[np.ndarray, list[str], np.ndarray]:
-    """Centre-view key points (N, 2), their body-part labels and the frame of each (N,) int,
-    counted from the file's ``frame`` (the tracker's ``start_frames``), from a key-point JSON
-    file. A point may carry its own ``frame``, at or after the file's: a body part the first
-    frame hides is picked where it shows."""
+    """Centre-view key points (N, 2), their body-part labels and the frame of each (N,) int
+    (a frame of the video, the ``start_frames`` of :class:`encoder.service.MotionPipeline`,
+    which starts tracking at the earliest), from a key-point JSON file. Its points were
+    picked in its ``frame``; a point may carry its own ``frame``, at or after the file's: a
+    body part that frame hides is picked where it shows."""
     path = Path(path)
     d = load_keypoint_document(path)
     pts = d.get("points")
@@ -113,7 +114,7 @@ def read_keypoints(path: str | Path, image_size: tuple[int, int]
                              f"file's frame {first}, got {f!r}")
         xy.append((x, y))
         parts.append(part)
-        frames.append(f - first)
+        frames.append(f)
     return np.array(xy), parts, np.array(frames, int)
 
 

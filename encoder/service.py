@@ -107,10 +107,12 @@ def _min_window_frames(window: int) -> int:
 class MotionPipeline:
     """Frames of three views in, fitted BAP values out (the encoder without its transport).
 
-    ``process(index, images)`` returns a list of ``(index, values, mask)``: empty while the
-    first ``window`` frames are gathered for the body estimate (longer where a key point's
-    ``start_frames`` entry is later: until it has been tracked for :data:`LATE_POINT_FRAMES`
-    frames), then one per frame. Index 0
+    ``start_frames`` (N,) is the frame (``index``) each key point was picked in. Tracking
+    starts at the earliest (:attr:`first_frame`, the key-point file's frame): earlier frames
+    give nothing (``last_track`` all lost). ``process(index, images)`` returns a list of
+    ``(index, values, mask)``: empty while the first ``window`` frames are gathered for the
+    body estimate (longer where a key point's frame is later: until it has been tracked for
+    :data:`LATE_POINT_FRAMES` frames), then one per frame. Index :attr:`first_frame` again
     (a loop restart) re-initialises tracking from the key points and keeps the body.
 
     Once the body is estimated, the fitted skeleton's prediction of the next frame tells the
@@ -133,9 +135,10 @@ class MotionPipeline:
         self.rig = rig
         self.keypoints = np.asarray(keypoints, dtype=float)
         self.parts = list(parts)
-        # Each key point's frame (from the tracking start); the body estimate waits until the
-        # latest has been tracked for LATE_POINT_FRAMES frames, so that it places them all.
+        # Each key point's frame; tracking starts at the earliest, and the body estimate waits
+        # until the latest has been tracked for LATE_POINT_FRAMES frames (it places them all).
         self.start_frames = check_start_frames(start_frames, len(self.keypoints))
+        self.first_frame = int(self.start_frames.min()) if self.start_frames.size else 0
         self.joints = part_joints(self.parts)
         self.fps = fps
         self.window = window
@@ -156,9 +159,13 @@ class MotionPipeline:
         return params_to_values(params) / ROTATION_UNIT  # SI -> BAP units (both 1e-5)
 
     def process(self, index: int, images: np.ndarray) -> list[tuple[int, np.ndarray, np.ndarray]]:
-        if index == 0 or self.tracker is None:
+        if index < self.first_frame:  # before the key points' frame: nobody to track yet
+            self.last_track = TrackFrame.lost(len(self.rig), len(self.keypoints))
+            self.last_occluded = None
+            return []
+        if index == self.first_frame or self.tracker is None:
             self.tracker = Tracker(self.rig, self.keypoints, self.parts, fps=self.fps,
-                                   start_frames=self.start_frames)
+                                   start_frames=self.start_frames - self.first_frame)
             track = self.tracker.start(images)
         else:
             pred = rel = occluded = guess = None
@@ -194,7 +201,8 @@ class MotionPipeline:
                 dropped, _ = self._buffer.pop(0)
                 log.warning("frame %d: too few key points tracked for the body estimate; "
                             "skipped", dropped)
-            last = int(self.start_frames.max(initial=0)) + LATE_POINT_FRAMES - 1
+            last = int(self.start_frames.max(initial=0)) - self.first_frame + \
+                LATE_POINT_FRAMES - 1
             if len(self._buffer) < self.window or self.tracker.index < last:
                 return []
             pts = np.stack([t.points for _, t in self._buffer])
@@ -216,7 +224,7 @@ class MotionPipeline:
             out = [(i, self._values(p), self.mask) for (i, _), p in zip(self._buffer, params)]
             self._buffer = []
             return out
-        if index == 0:
+        if index == self.first_frame:
             self.fitter.reset(self._first_pose)
         params = self.fitter.fit(track.points)
         if self.fitter.last_learned.size:  # points the body estimate missed, placed now
@@ -257,6 +265,7 @@ class MocapPipeline:
         self._bdp = Bdp(tuple(JOINT_NAMES), DEFAULT_CENTRES, height=DEFAULT_HEIGHT,
                         name=f"H-Anim default ({path})")
         self.last_track = None
+        self.first_frame = 0
 
     def __len__(self) -> int:
         return len(self.values)
@@ -391,7 +400,7 @@ def _run_encoder(s: EncoderSettings, stop: threading.Event, session, progress) -
                     keyframe_asked.clear()
                     coder.request_keyframe()
                 for packet in coder.encode_values(values, mask, pts,
-                                                  keyframe=(index == 0)):
+                                                  keyframe=(index == pipeline.first_frame)):
                     if packet.is_keyframe:
                         last_intra = sent
                         keyframes_forced += int(forced)

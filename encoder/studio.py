@@ -115,52 +115,66 @@ class StudioSequence:
         return self.config.fps
 
     def keypoint_file(self) -> dict:
-        """The key-point file (centre view), as a person clicking them would write: the points
-        visible in frame 0, and for each body part frame 0 shows none of, its points visible
-        in the first of frames 1..:data:`LATE_KEYPOINT_FRAMES` where at least three show
-        and keep showing for two more frames (each such point carries its ``frame``; on 07_01
-        the first frame hides the left shank and foot and the right arm, which show by frame
-        4). No point lies within :data:`KEYPOINT_MARGIN_PX` of the image's edge, where the
-        matching window and the side views' search leave the image (on 07_01 the walker starts
-        there, and the three such points were never matched)."""
+        """The key-point file (centre view), as a person clicking them would write. It is
+        picked in the first frame that shows the whole body (every joint at least
+        :data:`KEYPOINT_MARGIN_PX` inside the centre view; 08_01's walker, half out of view
+        in frame 0, is whole from frame 8, 07_01's from frame 4; where no frame does, the one
+        that shows most joints): the points visible there, and for each body part showing
+        fewer than three of its points there, its other points visible in the first of the
+        next :data:`LATE_KEYPOINT_FRAMES` frames where at least three show and keep showing
+        for two more frames (each such point carries its ``frame``). No point lies within
+        :data:`KEYPOINT_MARGIN_PX` of the image's edge, where the matching window and the
+        side views' search leave the image."""
         c = self.rig.centre
         W, H = self.rig.cameras[c].size
         m = KEYPOINT_MARGIN_PX
 
+        def inside(uv):
+            return (uv[..., 0] > m) & (uv[..., 0] < W - 1 - m) & (uv[..., 1] > m) \
+                & (uv[..., 1] < H - 1 - m)
+
         T = len(self.projections)
-        last = min(LATE_KEYPOINT_FRAMES + 2, T - 1)
-        uv = self.projections[:last + 1, c]
-        shown = self.visible[:last + 1, c] & ((uv[..., 0] > m) & (uv[..., 0] < W - 1 - m)
-                                              & (uv[..., 1] > m) & (uv[..., 1] < H - 1 - m))
+        cam = self.rig.cameras[c]
+        joints_in = inside(np.stack([cam.project(p) for p in self.joint_positions])).sum(axis=1)
+        whole = np.flatnonzero(joints_in == self.joint_positions.shape[1])
+        f0 = int(whole[0]) if whole.size else int(np.argmax(joints_in))
+        f0 = min(f0, max(T - 2, 0))
+        last = min(f0 + LATE_KEYPOINT_FRAMES + 2, T - 1)
+        shown = np.zeros((T,) + self.visible.shape[2:], bool)
+        shown[f0:last + 1] = self.visible[f0:last + 1, c] & inside(self.projections[f0:last + 1, c])
 
         def entry(f: int, k: int) -> dict:
             x, y = self.projections[f, c, k]
             e = {"id": int(k), "part": self.point_parts[k], "x": round(float(x), 2),
                  "y": round(float(y), 2)}
-            return e if f == 0 else {**e, "frame": f}
+            return e if f == f0 else {**e, "frame": f}
 
-        first = shown[0]
-        pts = [entry(0, k) for k in np.flatnonzero(first)]
+        first = shown[f0]
+        pts = [entry(f0, k) for k in np.flatnonzero(first)]
         parts = np.asarray(self.point_parts)
-        for part in sorted(set(self.point_parts) - set(parts[first])):
+        for part in sorted(set(self.point_parts)):
             own = parts == part
-            for f in range(1, min(LATE_KEYPOINT_FRAMES + 1, T)):
+            if (own & first).any():
+                continue
+            for f in range(f0 + 1, min(f0 + LATE_KEYPOINT_FRAMES + 1, T)):
                 # A part coming out from behind another: picked where three of its points
                 # show, and keep showing for the next two frames (not on the occluder's rim).
                 steady = own & shown[f] & shown[min(f + 1, last)] & shown[min(f + 2, last)]
                 if steady.sum() >= 3:
-                    pts += [entry(f, k) for k in np.flatnonzero(own & shown[f])]
+                    pts += [entry(f, k) for k in np.flatnonzero(own & shown[f] & ~first)]
                     break
         return {"format": "bapcast-keypoints", "version": 1, "view": self.rig.names[c],
-                "frame": 0, "points": pts}
+                "frame": f0, "points": pts}
 
     def keypoints(self) -> tuple[np.ndarray, np.ndarray, list[str], np.ndarray]:
         """The key-point file's points as the encoder reads them: centre-view pixels (N, 2),
         their indices into the truth arrays (N,), their body parts and the frame each pixel
         belongs to (N,) (the tracker's ``start_frames``)."""
-        pts = self.keypoint_file()["points"]
+        doc = self.keypoint_file()
+        pts = doc["points"]
         return (np.array([[p["x"], p["y"]] for p in pts]), np.array([p["id"] for p in pts]),
-                [p["part"] for p in pts], np.array([p.get("frame", 0) for p in pts], int))
+                [p["part"] for p in pts],
+                np.array([p.get("frame", doc["frame"]) for p in pts], int))
 
 
 def make_rig(cfg: StudioConfig) -> Rig:

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from encoder.tracker import Tracker, TrackFrame
+from encoder.tracker import Tracker, TrackFrame, check_start_frames
 from shared.camera import Rig
 from shared.errors import InputError
 
@@ -83,15 +83,21 @@ def track_sequence(frames: np.ndarray, rig: Rig, keypoints: np.ndarray, parts, *
                    start_frames=None,
                    progress: Callable[[int, int], None] | None = None) -> Trajectories:
     """Track ``frames`` (T, C, H, W); with ``fit`` the skeleton predicts lost points;
-    ``start_frames`` (N,) the frame each key point's pixel belongs to (default 0)."""
+    ``start_frames`` (N,) the frame each key point's pixel belongs to (default 0): tracking
+    starts at the earliest, and the frames before it are all lost."""
     from encoder.service import MotionPipeline
 
     T = len(frames)
     if T < 2:
         raise InputError(f"tracking needs at least two frames, got {T}")
+    start = check_start_frames(start_frames, len(keypoints))
+    first = int(start.min()) if start.size else 0
+    if first > T - 2:
+        raise InputError(f"the key points' frame {first} leaves fewer than two of the {T} "
+                         "frames to track")
     out: list[TrackFrame] = []
     if fit:
-        pipe = MotionPipeline(rig, keypoints, parts, fps=fps, window=min(window, T),
+        pipe = MotionPipeline(rig, keypoints, parts, fps=fps, window=min(window, T - first),
                               start_frames=start_frames)
         for i in range(T):
             pipe.process(i, frames[i])
@@ -99,11 +105,12 @@ def track_sequence(frames: np.ndarray, rig: Rig, keypoints: np.ndarray, parts, *
             if progress:
                 progress(i + 1, T)
     else:
-        tracker = Tracker(rig, keypoints, parts, fps=fps, start_frames=start_frames)
-        out.append(tracker.start(frames[0]))
+        out += [TrackFrame.lost(len(rig), len(keypoints))] * first  # before the key points
+        tracker = Tracker(rig, keypoints, parts, fps=fps, start_frames=start - first)
+        out.append(tracker.start(frames[first]))
         if progress:
-            progress(1, T)
-        for i in range(1, T):
+            progress(first + 1, T)
+        for i in range(first + 1, T):
             out.append(tracker.step(frames[i]))
             if progress:
                 progress(i + 1, T)

@@ -73,6 +73,13 @@ class TrackFrame:
         """(N,) bool: the point has a 3-D position in this frame."""
         return np.all(np.isfinite(self.points), axis=1)
 
+    @classmethod
+    def lost(cls, views: int, points: int) -> TrackFrame:
+        """A frame with nothing tracked (index -1): before the key points' frame."""
+        return cls(-1, np.full((views, points, 2), np.nan), np.full((points, 3), np.nan),
+                   np.full((views, points), np.nan),
+                   np.full((views, points), TrackStatus.LOST, dtype=int))
+
 
 def _epipolar_distance(F: np.ndarray, xa: np.ndarray, xb: np.ndarray) -> np.ndarray:
     """Distance (N,) of xb from the epipolar lines of xa (x_b^T F x_a = 0)."""

@@ -149,7 +149,7 @@ def test_saved_points_read_back_with_read_keypoints(folder, tmp_path):
     d = r.json()
     assert d["count"] == 7 and Path(d["path"]) == out.resolve() and "warning" not in d
     xy, parts, frames = read_keypoints(out, (W, H))
-    assert not frames.any()  # all picked in the file's frame
+    assert (frames == 2).all()  # all picked in the file's frame, frame 2 of the video
     np.testing.assert_allclose(xy, [(p["x"], p["y"]) for p in pts], atol=0.005)
     assert parts == [p["part"] for p in pts]
     doc = json.loads(out.read_text())
@@ -257,8 +257,9 @@ def test_existing_file_round_trip(folder, tmp_path):
 
 
 def test_read_keypoints_gives_each_point_its_frame(tmp_path):
-    """A point's own ``frame`` counts from the file's (the tracker's start frames); one before
-    the file's frame, or not an integer, is refused with the point named."""
+    """Each point's frame is the file's or its own ``frame`` (a frame of the video, where the
+    encoder starts tracking it); one before the file's frame, or not an integer, is refused
+    with the point named."""
     doc = {"format": "bapcast-keypoints", "version": 1, "view": "centre", "frame": 2,
            "points": [{"part": "torso", "x": 10.0 + i, "y": 20.0} for i in range(7)]}
     doc["points"][5]["frame"] = 6
@@ -266,7 +267,7 @@ def test_read_keypoints_gives_each_point_its_frame(tmp_path):
     path = tmp_path / "kp.json"
     path.write_text(json.dumps(doc))
     xy, parts, frames = read_keypoints(path, (W, H))
-    assert list(frames) == [0, 0, 0, 0, 0, 4, 0] and len(xy) == 7 and parts == ["torso"] * 7
+    assert list(frames) == [2, 2, 2, 2, 2, 6, 2] and len(xy) == 7 and parts == ["torso"] * 7
     for bad in (1, 2.5, "3", True):
         doc["points"][6]["frame"] = bad
         path.write_text(json.dumps(doc))

@@ -112,6 +112,47 @@ def test_studio_picks_a_part_the_first_frame_hides_where_it_shows(seq):
     assert not any(p["part"] == "r_shank" for p in never["points"])
 
 
+def test_studio_picks_where_the_whole_body_is_in_view(seq):
+    """A walker not yet whole in the centre view (08_01's is half out of it in frame 0) is
+    picked in the first frame every joint lies 12 px inside it: the file's frame, and the
+    frame of every point the encoder reads."""
+    import dataclasses
+
+    c = seq.rig.centre
+    assert seq.keypoint_file()["frame"] == 0  # the procedural walker starts in view
+    pos = seq.joint_positions.copy()
+    # One joint outside the view in frames 0-2: 5 m to the side.
+    pos[:3, 10] += seq.rig.cameras[c].R[0] * 5.0
+    late = dataclasses.replace(seq, joint_positions=pos)
+    doc = late.keypoint_file()
+    assert doc["frame"] == 3
+    kp, ids, _parts, start = late.keypoints()
+    assert set(start) == {3}
+    np.testing.assert_allclose(kp, seq.projections[3, c, ids], atol=0.006)
+    assert set(ids) == set(np.flatnonzero(seq.visible[3, c]).tolist()) & set(ids)
+
+
+def test_pipeline_starts_at_the_key_points_frame(seq):
+    """Key points picked in frame 3 (a key-point file's ``frame``): frames 0-2 give nothing
+    (all lost), tracking starts in frame 3 and the BAPs from the window's end on."""
+    kp, ids, parts, _start = seq.keypoints()
+    c = seq.rig.centre
+    keep = seq.visible[3, c, ids]
+    kp, ids = seq.projections[3, c, ids[keep]], ids[keep]
+    parts = [p for p, k in zip(parts, keep) if k]
+    pipe = MotionPipeline(seq.rig, kp, parts, window=4, start_frames=np.full(len(kp), 3))
+    assert pipe.first_frame == 3
+    got = []
+    for i in range(12):
+        got.append(pipe.process(i, seq.images[i]))
+        if i < 3:
+            assert not got[-1] and not pipe.last_track.tracked.any()
+            assert (pipe.last_track.status == 1).all()  # LOST
+    assert [o[0] for o in got[6]] == [3, 4, 5, 6] and [o[0] for o in got[7]] == [7]
+    e = np.linalg.norm(pipe.last_track.points - seq.points[11, ids], axis=1)
+    assert np.nanmedian(e) < 0.02 and pipe.last_track.tracked.mean() > 0.5
+
+
 def test_body_estimate_waits_for_a_point_picked_after_the_window(seq):
     """With a key point picked in frame 8 and a 4-frame window, the body estimate waits until
     it has been tracked for LATE_POINT_FRAMES frames (frames 8-10), then gives the BAPs of

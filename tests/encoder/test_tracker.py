@@ -470,6 +470,30 @@ def test_trajectories_written_as_csv_and_npz(studio16, tmp_path):
     assert isinstance(traj, Trajectories)
 
 
+@pytest.mark.parametrize("fit", [False, True])
+def test_trajectories_start_at_the_key_points_frame(studio16, fit):
+    """Key points picked in frame 2: the trajectories keep the video's frame numbers, frames
+    0-1 all lost, the points tracked from frame 2 on where the truth is."""
+    from shared.errors import InputError
+
+    seq = studio16
+    kp, ids, parts = _keypoints(seq)
+    c = seq.rig.centre
+    keep = seq.visible[2, c, ids]
+    kp, ids = seq.projections[2, c, ids[keep]], ids[keep]
+    parts = [p for p, k in zip(parts, keep) if k]
+    start = np.full(len(kp), 2)
+    traj = track_sequence(seq.images[:8], seq.rig, kp, parts, fit=fit, window=4,
+                          start_frames=start)
+    assert traj.points.shape[0] == 8
+    assert np.isnan(traj.points[:2]).all() and (traj.status[:2] == TrackStatus.LOST).all()
+    err = np.linalg.norm(traj.points[2:] - seq.points[2:8, ids], axis=-1)
+    seen2 = seq.visible[2:8][:, :, ids].sum(axis=1) >= 2
+    assert np.isfinite(err[seen2]).mean() > 0.6 and np.nanmedian(err) < 0.01
+    with pytest.raises(InputError, match="frame 7"):
+        track_sequence(seq.images[:8], seq.rig, kp, parts, fit=fit, start_frames=start + 5)
+
+
 def test_bad_input(studio16):
     seq = studio16
     kp, _ids, parts = _keypoints(seq)
