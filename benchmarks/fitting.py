@@ -84,7 +84,7 @@ def _clip(clip, frames: int, seed: int) -> dict:
             values[index] = v
     idx = np.array(sorted(values))
     tracked = _errors(seq, idx, np.stack([values[i] for i in idx]) * 1e-5, pipe.body.centres)
-    # From the key-point file's frame (the walker whole in view) on, as the encoder.
+    # From the key-point file's frame (most of the walker in view) on, as the encoder.
     everything = np.arange(pipe.first_frame, len(seq.images))
     out = {"tracked": tracked}
     # The true key points as the encoder knows them: each from the frame it was picked in.

@@ -84,7 +84,7 @@ def _studio(rep: BenchReport, args) -> None:
     err = np.linalg.norm(P - truth, axis=-1) * 1000
     e = err[tracked]
     rep.target("studio_keypoints", len(ids), "points", ">= 40")
-    first = pipe.first_frame  # the key-point file's frame: the walker whole in view
+    first = pipe.first_frame  # the key-point file's frame (most of the walker in view)
     rep.measure("studio_keypoints_picked_later", int((start > first).sum()), "points")
     rep.measure("studio_keypoint_frame", first, "")
     rep.target("studio_tracked_fraction", (tracked & eligible).sum() / max(eligible.sum(), 1),

@@ -43,6 +43,13 @@ STUDIO_VERSION = 10
 VIEW_NAMES = ("left", "centre", "right")
 KEYPOINT_MARGIN_PX = 12
 """Nearest a key point of the studio's key-point file lies to the centre view's edge (px)."""
+KEYPOINT_VIEW_SHARE = 0.5
+"""Share of the body's joints the frame the studio's key points are picked in shows at least
+(inside the centre view by :data:`KEYPOINT_MARGIN_PX`). On 08_01, whose walker enters the view,
+picking in frame 0 (3 of 17 joints) gave a fit through tracking of 135 and 199 mm MPJPE on two
+texture seeds, this share (frame 2) 103 and 108 mm, the whole body (frame 8) 90 and 97 mm; but
+the whole body starts 07_01 at frame 4, where its left arm, seen in frames 0-3, is hidden: 43
+-> 51 mm through tracking and 2.6 -> 17 mm on the true key points."""
 LATE_KEYPOINT_FRAMES = 7
 """Frames after the first in which the studio's key-point file picks the points of body parts the
 first frame hides (a person would pick them where they show)."""
@@ -116,15 +123,16 @@ class StudioSequence:
 
     def keypoint_file(self) -> dict:
         """The key-point file (centre view), as a person clicking them would write. It is
-        picked in the first frame that shows the whole body (every joint at least
-        :data:`KEYPOINT_MARGIN_PX` inside the centre view; 08_01's walker, half out of view
-        in frame 0, is whole from frame 8, 07_01's from frame 4; where no frame does, the one
-        that shows most joints): the points visible there, and for each body part showing
-        fewer than three of its points there, its other points visible in the first of the
-        next :data:`LATE_KEYPOINT_FRAMES` frames where at least three show and keep showing
-        for two more frames (each such point carries its ``frame``). No point lies within
-        :data:`KEYPOINT_MARGIN_PX` of the image's edge, where the matching window and the
-        side views' search leave the image."""
+        picked in the first frame that shows most of the body: at least
+        :data:`KEYPOINT_VIEW_SHARE` of its joints :data:`KEYPOINT_MARGIN_PX` inside the
+        centre view (frame 0 but for a walker entering the view: 08_01's shows 3 of 17 joints
+        in frame 0, 10 in frame 2). There: the points visible, and for each body part that
+        frame shows none of, its points visible in the first of the next
+        :data:`LATE_KEYPOINT_FRAMES` frames where at least three show and keep showing for
+        two more frames (each such point carries its ``frame``; on 07_01 the first frame
+        hides the left shank and foot and the right arm, which show by frame 4). No point
+        lies within :data:`KEYPOINT_MARGIN_PX` of the image's edge, where the matching window
+        and the side views' search leave the image."""
         c = self.rig.centre
         W, H = self.rig.cameras[c].size
         m = KEYPOINT_MARGIN_PX
@@ -136,8 +144,8 @@ class StudioSequence:
         T = len(self.projections)
         cam = self.rig.cameras[c]
         joints_in = inside(np.stack([cam.project(p) for p in self.joint_positions])).sum(axis=1)
-        whole = np.flatnonzero(joints_in == self.joint_positions.shape[1])
-        f0 = int(whole[0]) if whole.size else int(np.argmax(joints_in))
+        # The first frame that shows at least half of the body (KEYPOINT_VIEW_SHARE).
+        f0 = int(np.argmax(joints_in >= KEYPOINT_VIEW_SHARE * self.joint_positions.shape[1]))
         f0 = min(f0, max(T - 2, 0))
         last = min(f0 + LATE_KEYPOINT_FRAMES + 2, T - 1)
         shown = np.zeros((T,) + self.visible.shape[2:], bool)

@@ -112,17 +112,24 @@ def test_studio_picks_a_part_the_first_frame_hides_where_it_shows(seq):
     assert not any(p["part"] == "r_shank" for p in never["points"])
 
 
-def test_studio_picks_where_the_whole_body_is_in_view(seq):
-    """A walker not yet whole in the centre view (08_01's is half out of it in frame 0) is
-    picked in the first frame every joint lies 12 px inside it: the file's frame, and the
-    frame of every point the encoder reads."""
+def test_studio_picks_where_most_of_the_body_is_in_view(seq):
+    """A walker entering the centre view (08_01's shows 3 of 17 joints in frame 0) is picked
+    in the first frame that shows at least half of its joints 12 px inside it: the file's
+    frame, and the frame of every point the encoder reads."""
     import dataclasses
+
+    from encoder.studio import KEYPOINT_VIEW_SHARE
 
     c = seq.rig.centre
     assert seq.keypoint_file()["frame"] == 0  # the procedural walker starts in view
     pos = seq.joint_positions.copy()
-    # One joint outside the view in frames 0-2: 5 m to the side.
-    pos[:3, 10] += seq.rig.cameras[c].R[0] * 5.0
+    J = pos.shape[1]
+    out = int(np.floor((1 - KEYPOINT_VIEW_SHARE) * J)) + 1  # one more than may be out
+    # One joint out of view in frames 0-4 (it is still picked in frame 0) ...
+    pos[:5, 10] += seq.rig.cameras[c].R[0] * 5.0
+    assert dataclasses.replace(seq, joint_positions=pos).keypoint_file()["frame"] == 0
+    # ... and more than half of them in frames 0-2: 5 m to the side.
+    pos[:3, :out] += seq.rig.cameras[c].R[0] * 5.0
     late = dataclasses.replace(seq, joint_positions=pos)
     doc = late.keypoint_file()
     assert doc["frame"] == 3
