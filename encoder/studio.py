@@ -148,8 +148,7 @@ class StudioSequence:
         f0 = int(np.argmax(joints_in >= KEYPOINT_VIEW_SHARE * self.joint_positions.shape[1]))
         f0 = min(f0, max(T - 2, 0))
         last = min(f0 + LATE_KEYPOINT_FRAMES + 2, T - 1)
-        shown = np.zeros((T,) + self.visible.shape[2:], bool)
-        shown[f0:last + 1] = self.visible[f0:last + 1, c] & inside(self.projections[f0:last + 1, c])
+        shown = self.visible[:, c] & inside(self.projections[:, c])
 
         def entry(f: int, k: int) -> dict:
             x, y = self.projections[f, c, k]
@@ -160,16 +159,14 @@ class StudioSequence:
         first = shown[f0]
         pts = [entry(f0, k) for k in np.flatnonzero(first)]
         parts = np.asarray(self.point_parts)
-        for part in sorted(set(self.point_parts)):
+        for part in sorted(set(self.point_parts) - set(parts[first])):
             own = parts == part
-            if (own & first).any():
-                continue
             for f in range(f0 + 1, min(f0 + LATE_KEYPOINT_FRAMES + 1, T)):
                 # A part coming out from behind another: picked where three of its points
                 # show, and keep showing for the next two frames (not on the occluder's rim).
                 steady = own & shown[f] & shown[min(f + 1, last)] & shown[min(f + 2, last)]
                 if steady.sum() >= 3:
-                    pts += [entry(f, k) for k in np.flatnonzero(own & shown[f] & ~first)]
+                    pts += [entry(f, k) for k in np.flatnonzero(own & shown[f])]
                     break
         return {"format": "bapcast-keypoints", "version": 1, "view": self.rig.names[c],
                 "frame": f0, "points": pts}
