@@ -12,7 +12,7 @@ import numpy as np
 
 from encoder.fit import Body, PoseFitter, estimate_body, fit_mask, params_to_values
 from encoder.occlusion import BodySpheres, occluded_views, segment_index
-from encoder.tracker import Tracker, TrackFrame, check_start_frames
+from encoder.tracker import Tracker, TrackFrame, check_start_frames, first_start_frame
 from protocol.bap_table import ROTATION_UNIT
 from protocol.bdp import Bdp
 from protocol.codec import BapEncoder
@@ -138,7 +138,7 @@ class MotionPipeline:
         # Each key point's frame; tracking starts at the earliest, and the body estimate waits
         # until the latest has been tracked for LATE_POINT_FRAMES frames (it places them all).
         self.start_frames = check_start_frames(start_frames, len(self.keypoints))
-        self.first_frame = int(self.start_frames.min()) if self.start_frames.size else 0
+        self.first_frame = first_start_frame(self.start_frames)
         self.joints = part_joints(self.parts)
         self.fps = fps
         self.window = window

@@ -143,7 +143,7 @@ class StudioSequence:
 
         T = len(self.projections)
         cam = self.rig.cameras[c]
-        joints_in = inside(np.stack([cam.project(p) for p in self.joint_positions])).sum(axis=1)
+        joints_in = inside(cam.project(self.joint_positions)).sum(axis=1)
         # The first frame that shows at least half of the body (KEYPOINT_VIEW_SHARE).
         f0 = int(np.argmax(joints_in >= KEYPOINT_VIEW_SHARE * self.joint_positions.shape[1]))
         f0 = min(f0, max(T - 2, 0))

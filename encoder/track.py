@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from encoder.tracker import Tracker, TrackFrame, check_start_frames
+from encoder.tracker import Tracker, TrackFrame, check_start_frames, first_start_frame
 from shared.camera import Rig
 from shared.errors import InputError
 
@@ -91,14 +91,14 @@ def track_sequence(frames: np.ndarray, rig: Rig, keypoints: np.ndarray, parts, *
     if T < 2:
         raise InputError(f"tracking needs at least two frames, got {T}")
     start = check_start_frames(start_frames, len(keypoints))
-    first = int(start.min()) if start.size else 0
+    first = first_start_frame(start)
     if first > T - 2:
         raise InputError(f"the key points' frame {first} leaves fewer than two of the {T} "
                          "frames to track")
     out: list[TrackFrame] = []
     if fit:
         pipe = MotionPipeline(rig, keypoints, parts, fps=fps, window=min(window, T - first),
-                              start_frames=start_frames)
+                              start_frames=start)
         for i in range(T):
             pipe.process(i, frames[i])
             out.append(pipe.last_track)

@@ -253,6 +253,11 @@ def check_start_frames(start_frames, n: int) -> np.ndarray:
     return start_frames.astype(int)
 
 
+def first_start_frame(start_frames: np.ndarray) -> int:
+    """The frame tracking starts at: the earliest of the key points' (0 for none)."""
+    return int(start_frames.min()) if len(start_frames) else 0
+
+
 def _rigid_subset(options: dict, shape: np.ndarray, tol: float) -> dict:
     """The largest choice of one candidate per point (``options``: point -> list of (X, pixels))
     whose pairwise 3-D distances all match those of the points' rigid ``shape`` (N, 3) within
