@@ -82,6 +82,8 @@ def _clip(clip, frames: int, seed: int) -> dict:
     for i in range(len(seq.images)):
         for index, v, _mask in pipe.process(i, seq.images[i]):
             values[index] = v
+    for index, v, _mask in pipe.flush():  # the frames the smoother still held
+        values[index] = v
     idx = np.array(sorted(values))
     tracked = _errors(seq, idx, np.stack([values[i] for i in idx]) * 1e-5, pipe.body.centres)
     # From the key-point file's frame (most of the walker in view) on, as the encoder.

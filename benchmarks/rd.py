@@ -323,6 +323,8 @@ def encoder_path(clip: str | None, frames: int, seed: int) -> EncoderRun:
     for i in range(len(seq.images)):
         for index, v, _mask in pipe.process(i, seq.images[i]):
             values[index] = v
+    for index, v, _mask in pipe.flush():  # the frames the smoother still held
+        values[index] = v
     if not values:
         raise RuntimeError("the encoder path gave no BAP frames (no body estimate)")
     idx = np.array(sorted(values))

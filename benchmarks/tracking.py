@@ -75,6 +75,8 @@ def _studio(rep: BenchReport, args) -> None:
             coder.encode_values(values, mask, int(index * 1e6 / cfg.fps))
         times.append(time.perf_counter() - t0)
         tracks.append(pipe.last_track)
+    for index, values, mask in pipe.flush():
+        coder.encode_values(values, mask, int(index * 1e6 / cfg.fps))
     P = np.stack([t.points for t in tracks])
     truth = seq.points[:, ids]
     # A key point picked in a later frame (a part the first frame hides) counts from there.

@@ -12,6 +12,7 @@ import numpy as np
 
 from encoder.fit import Body, PoseFitter, estimate_body, fit_mask, params_to_values
 from encoder.occlusion import BodySpheres, occluded_views, segment_index
+from encoder.smoothing import SMOOTH_LAG, FixedLagSmoother
 from encoder.tracker import Tracker, TrackFrame, check_start_frames, first_start_frame
 from protocol.bap_table import ROTATION_UNIT
 from protocol.bdp import Bdp
@@ -60,6 +61,7 @@ class EncoderSettings:
     frames_per_packet: int = 1  # frames coded into one packet (less overhead, more latency)
     rate_kbps: float | None = None  # rate control: hold this bitrate over a 1 s window
     target_error_mm: float | None = None  # rate control: coarsest quantiser within this error
+    smooth_lag: int = SMOOTH_LAG  # frames the fitted BAPs are smoothed over either side (0: off)
 
     def __post_init__(self) -> None:
         # Checked before anything starts (a bad value must not surface after the studio
@@ -75,6 +77,7 @@ class EncoderSettings:
                   ("stream_id", self.stream_id is None or 0 <= self.stream_id <= 255, "0..255"),
                   ("mode", self.mode in ("bapcast", "mpeg4"), "'bapcast' or 'mpeg4'"),
                   ("frames_per_packet", 1 <= self.frames_per_packet <= 64, "1..64"),
+                  ("smooth_lag", 0 <= self.smooth_lag <= 25, "0..25"),
                   ("rate_kbps", self.rate_kbps is None or self.rate_kbps > 0, "positive"),
                   ("target_error_mm", self.target_error_mm is None or self.target_error_mm > 0,
                    "positive")]
@@ -115,6 +118,11 @@ class MotionPipeline:
     :data:`LATE_POINT_FRAMES` frames), then one per frame. Index :attr:`first_frame` again
     (a loop restart) re-initialises tracking from the key points and keeps the body.
 
+    The fitted values pass through a :class:`encoder.smoothing.FixedLagSmoother`
+    (``smooth_lag`` frames, 0 turns it off): each frame comes out ``smooth_lag`` frames later
+    (``process`` returns the frames now due, with their own indices), and :meth:`flush` gives
+    the frames still held at the end of the stream.
+
     Once the body is estimated, the fitted skeleton's prediction of the next frame tells the
     tracker which views the body hides (:mod:`encoder.occlusion`; ``occlusion=False`` turns
     this off): those views are lost there, not followed onto the occluder. Only segments the
@@ -129,7 +137,8 @@ class MotionPipeline:
     """
 
     def __init__(self, rig: Rig, keypoints: np.ndarray, parts, *, fps: float = 25.0,
-                 window: int = 10, occlusion: bool = True, start_frames=None) -> None:
+                 window: int = 10, occlusion: bool = True, start_frames=None,
+                 smooth_lag: int = SMOOTH_LAG) -> None:
         if window < 3:
             raise ValueError(f"window must be at least 3 frames, got {window}")
         self.rig = rig
@@ -154,11 +163,22 @@ class MotionPipeline:
         self._segment = segment_index(self.parts)
         self._spheres: BodySpheres | None = None
         self._part_shape: np.ndarray | None = None
+        self.smoother = FixedLagSmoother(smooth_lag)
 
     def _values(self, params: np.ndarray) -> np.ndarray:
         return params_to_values(params) / ROTATION_UNIT  # SI -> BAP units (both 1e-5)
 
     def process(self, index: int, images: np.ndarray) -> list[tuple[int, np.ndarray, np.ndarray]]:
+        out = []
+        for frame in self._process(index, images):
+            out += self.smoother.push(*frame)
+        return out
+
+    def flush(self) -> list[tuple[int, np.ndarray, np.ndarray]]:
+        """The frames the smoother still holds (call at the end of the stream)."""
+        return self.smoother.flush()
+
+    def _process(self, index: int, images: np.ndarray) -> list[tuple[int, np.ndarray, np.ndarray]]:
         if index < self.first_frame:  # before the key points' frame: nobody to track yet
             self.last_track = TrackFrame.lost(len(self.rig), len(self.keypoints))
             self.last_occluded = None
@@ -273,6 +293,9 @@ class MocapPipeline:
     def process(self, index: int, images) -> list[tuple[int, np.ndarray, np.ndarray]]:
         return [(index, self.values[index], self.mask)]
 
+    def flush(self) -> list[tuple[int, np.ndarray, np.ndarray]]:
+        return []  # motion capture is sent as it is: nothing held
+
     def bdp(self) -> Bdp:
         return self._bdp
 
@@ -338,7 +361,7 @@ def _run_encoder(s: EncoderSettings, stop: threading.Event, session, progress) -
     else:
         frames, rig, kp, parts, start_frames = prepare_source(s, progress)
         pipeline = MotionPipeline(rig, kp, parts, fps=s.fps, window=s.window,
-                                  start_frames=start_frames)
+                                  start_frames=start_frames, smooth_lag=s.smooth_lag)
     coder = BapEncoder(quant=s.quant, intra_period=s.intra_period, fps=s.fps, mode=s.mode,
                        frames_per_packet=s.frames_per_packet, rate_kbps=s.rate_kbps,
                        target_error_mm=s.target_error_mm)
@@ -368,6 +391,31 @@ def _run_encoder(s: EncoderSettings, stop: threading.Event, session, progress) -
         keyframe_requests += 1
         keyframe_asked.set()
 
+    captured: dict[int, float] = {}  # capture time of each frame not yet sent
+
+    def send(results) -> None:
+        nonlocal keyframes_forced, last_intra, sent_bytes, bytes_report, pts, sent
+        for frame_index, values, mask in results:
+            capture_time = captured.pop(frame_index, time.time())
+            if s.max_frames is not None and sent >= s.max_frames:
+                continue
+            forced = (keyframe_asked.is_set()
+                      and sent - last_intra >= s.keyframe_min_interval)
+            if forced:
+                keyframe_asked.clear()
+                coder.request_keyframe()
+            # A loop restart's first frame (the smoother emits it late, by its own index).
+            for packet in coder.encode_values(values, mask, pts,
+                                              keyframe=(frame_index == pipeline.first_frame)):
+                if packet.is_keyframe:
+                    last_intra = sent
+                    keyframes_forced += int(forced)
+                pub.put(packet.data, attachment=CAPTURE_TIME.pack(capture_time))
+                sent_bytes += len(packet.data)
+                bytes_report += len(packet.data)
+            pts += round(1e6 / s.fps)
+            sent += 1
+
     pub = session.declare_publisher(bap_key(s.stream))
     queryable = session.declare_queryable(bdp_key(s.stream), on_query)
     keyframe_sub = (session.declare_subscriber(keyframe_key(s.stream), on_keyframe_request)
@@ -381,7 +429,7 @@ def _run_encoder(s: EncoderSettings, stop: threading.Event, session, progress) -
         for index, images in iterate(frames, loop=s.loop):
             if stop.is_set() or (s.max_frames is not None and sent >= s.max_frames):
                 break
-            capture_time = time.time()
+            captured[index] = time.time()
             results = pipeline.process(index, images)
             bdp = None if bdp_bytes else pipeline.bdp()
             if bdp is not None:
@@ -393,22 +441,11 @@ def _run_encoder(s: EncoderSettings, stop: threading.Event, session, progress) -
                 log.info("body estimated (height %.3f m); BDP %d bytes published",
                          bdp.height, len(data))
                 next_t = time.monotonic()
-            for _, values, mask in results:
-                forced = (keyframe_asked.is_set()
-                          and sent - last_intra >= s.keyframe_min_interval)
-                if forced:
-                    keyframe_asked.clear()
-                    coder.request_keyframe()
-                for packet in coder.encode_values(values, mask, pts,
-                                                  keyframe=(index == pipeline.first_frame)):
-                    if packet.is_keyframe:
-                        last_intra = sent
-                        keyframes_forced += int(forced)
-                    pub.put(packet.data, attachment=CAPTURE_TIME.pack(capture_time))
-                    sent_bytes += len(packet.data)
-                    bytes_report += len(packet.data)
-                pts += round(1e6 / s.fps)
-                sent += 1
+            send(results)
+            # Frames that gave no BAPs (before the body estimate, or a previous loop's) are not
+            # waited for.
+            for old in [k for k in captured if k < index - 64 or k > index]:
+                del captured[old]
             now = time.monotonic()
             if now - t_report >= 5.0:
                 log.info("encoder: %d frames sent, %.2f kbit/s over the last %.0f s", sent,
@@ -422,6 +459,7 @@ def _run_encoder(s: EncoderSettings, stop: threading.Event, session, progress) -
                 next_t = time.monotonic()  # behind: do not try to catch up
     finally:
         try:
+            send(pipeline.flush())  # the frames the smoother still holds
             for packet in coder.flush():  # the frames of a part-filled packet (N > 1)
                 pub.put(packet.data, attachment=CAPTURE_TIME.pack(time.time()))
                 sent_bytes += len(packet.data)

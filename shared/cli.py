@@ -119,6 +119,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--target-error-mm", type=float, metavar="MM",
                    help="rate control: the coarsest quantiser whose modelled error stays "
                         "within this (mm)")
+    p.add_argument("--smooth-lag", type=int, metavar="FRAMES",
+                   help="smooth the fitted BAPs over this many frames either side, at as many "
+                        "frames of latency (default 2; 0 sends the per-frame fit)")
     p.add_argument("--stream-id", type=int, metavar="ID",
                    help="stream id 0..255 in every packet (default: random per start, so "
                         "decoders recognise a restart)")
@@ -267,7 +270,7 @@ def _encoder_settings(args, table):
                                                "seed", "bvh", "cache_dir", "max_frames",
                                                "auto_keypoints", "mocap")}
     over["intra_period"] = getattr(args, "intra_period", None)
-    for k in ("mode", "frames_per_packet", "rate_kbps", "target_error_mm"):
+    for k in ("mode", "frames_per_packet", "rate_kbps", "target_error_mm", "smooth_lag"):
         over[k] = getattr(args, k, None)
     over["stream_id"] = getattr(args, "stream_id", None)
     over["connect_retries"] = getattr(args, "connect_retries", None)

@@ -5,6 +5,7 @@ import pytest
 
 from encoder.fit import PoseFitter, estimate_body, model_points
 from encoder.service import MotionPipeline
+from encoder.smoothing import SMOOTH_LAG
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +73,10 @@ def test_pipeline_tracks_and_emits_baps(seq):
             occ = pipe.last_occluded
             marked += occ.sum()
             hidden += (occ & ~seq.visible[i][:, ids]).sum()
-    assert [o[0] for o in out] == list(range(16))
+    # The smoother holds the last SMOOTH_LAG frames until the stream ends.
+    assert [o[0] for o in out] == list(range(16 - SMOOTH_LAG))
+    out += pipe.flush()
+    assert [o[0] for o in out] == list(range(16)) and not pipe.flush()
     assert np.all(np.isfinite(out[-1][1][out[-1][2]]))
     assert np.median(errs) < 0.02  # median 3-D key-point error below 2 cm
     assert pipe.bdp() is not None
@@ -147,7 +151,8 @@ def test_pipeline_starts_at_the_key_points_frame(seq):
     keep = seq.visible[3, c, ids]
     kp, ids = seq.projections[3, c, ids[keep]], ids[keep]
     parts = [p for p, k in zip(parts, keep) if k]
-    pipe = MotionPipeline(seq.rig, kp, parts, window=4, start_frames=np.full(len(kp), 3))
+    pipe = MotionPipeline(seq.rig, kp, parts, window=4, start_frames=np.full(len(kp), 3),
+                          smooth_lag=0)
     assert pipe.first_frame == 3
     got = []
     for i in range(12):
@@ -174,7 +179,7 @@ def test_body_estimate_waits_for_a_point_picked_after_the_window(seq):
     kp[k] = seq.projections[8, c, ids[k]]
     start = start.copy()
     start[k] = 8
-    pipe = MotionPipeline(seq.rig, kp, parts, window=4, start_frames=start)
+    pipe = MotionPipeline(seq.rig, kp, parts, window=4, start_frames=start, smooth_lag=0)
     got = [pipe.process(i, seq.images[i]) for i in range(13)]
     ready = 8 + LATE_POINT_FRAMES - 1
     assert all(not g for g in got[:ready])

@@ -1,0 +1,72 @@
+"""The encoder process on the studio: every fitted frame is sent, the smoother's last ones too."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+
+import numpy as np
+
+from encoder.service import EncoderSettings, MotionPipeline, prepare_source, run_encoder
+from protocol.codec import BapDecoder, parse_header
+from protocol.keys import bap_key
+from shared.cli import default_cache_dir
+from shared.transport import open_session
+
+
+def _endpoint() -> str:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def _receive(settings: EncoderSettings, n: int) -> list[bytes]:
+    got: list[bytes] = []
+    with open_session(listen=settings.connect) as session:
+        sub = session.declare_subscriber(bap_key(settings.stream),
+                                         lambda sample: got.append(bytes(sample.payload)))
+        worker = threading.Thread(target=run_encoder, args=(settings, threading.Event()),
+                                  daemon=True)
+        worker.start()
+        worker.join(timeout=120)
+        deadline = time.monotonic() + 5.0
+        while len(got) < n and time.monotonic() < deadline:  # the last packets in flight
+            time.sleep(0.02)
+        sub.undeclare()
+    assert not worker.is_alive()
+    return got
+
+
+def _settings(**kw) -> EncoderSettings:
+    return EncoderSettings(connect=[_endpoint()], frames=16, window=6, quant=0, fps=100.0,
+                           cache_dir=default_cache_dir(), **kw)
+
+
+def test_the_encoder_sends_every_frame_the_smoother_held_at_the_end():
+    """A 16-frame studio clip played once: all 16 frames arrive, the two the smoother still
+    held when the clip ended included, with the values the pipeline gives (smoothed)."""
+    settings = _settings(loop=False, stream="smooth-once")
+    got = _receive(settings, 16)
+    dec = BapDecoder()
+    frames = [f for p in got for f in dec.decode(p)]
+    assert [f.pts for f in frames] == [round(k * 1e4) for k in range(16)]
+    images, rig, kp, parts, start = prepare_source(settings)
+    pipe = MotionPipeline(rig, kp, parts, fps=settings.fps, window=6, start_frames=start)
+    want = []
+    for i in range(len(images)):
+        want += pipe.process(i, images[i])
+    assert [i for i, _v, _m in want] == list(range(14))
+    want += pipe.flush()
+    for f, (_i, v, m) in zip(frames, want, strict=True):
+        assert np.array_equal(f.mask, m)
+        np.testing.assert_array_equal(f.values[m], np.rint(v[m]).astype(np.int32))
+
+
+def test_a_loop_restart_is_intra_and_max_frames_is_exact():
+    """Played twice, 20 frames: the restart's first frame (seq 16, emitted late by the
+    smoother) is intra, and no frame beyond the 20th is sent."""
+    got = _receive(_settings(loop=True, max_frames=20, stream="smooth-loop"), 20)
+    headers = [parse_header(p) for p in got]
+    assert [h.seq for h in headers] == list(range(20))
+    assert [h.seq for h in headers if h.is_intra] == [0, 16]

@@ -1,0 +1,144 @@
+"""The fixed-lag smoother of the fitted BAP values (encoder.smoothing)."""
+
+import numpy as np
+import pytest
+
+from encoder.smoothing import FixedLagSmoother
+from protocol.bap_table import BAPS, NUM_BAPS
+
+TURN = next(b.id - 1 for b in BAPS if b.name == "HumanoidRoot_rt_body_turn")
+KNEE = next(b.id - 1 for b in BAPS if b.name == "l_knee_flexion")
+LATERAL = next(b.id - 1 for b in BAPS if b.name == "HumanoidRoot_tr_lateral")
+HALF_TURN = np.pi * 1e5  # pi in BAP units
+
+
+def _mask(*ids):
+    m = np.zeros(NUM_BAPS, bool)
+    m[list(ids)] = True
+    return m
+
+
+def _run(sm, frames):
+    """Push (index, values, mask) frames, then flush; every output frame in order."""
+    out = []
+    for f in frames:
+        out += sm.push(*f)
+    return out + sm.flush()
+
+
+def test_every_frame_comes_out_once_lag_frames_late_in_order():
+    sm = FixedLagSmoother(lag=2)
+    mask = _mask(KNEE)
+    emitted = [[i for i, _v, _m in sm.push(k, np.zeros(NUM_BAPS), mask)] for k in range(6)]
+    assert emitted == [[], [], [0], [1], [2], [3]]
+    assert [i for i, _v, _m in sm.flush()] == [4, 5]
+    assert sm.flush() == []
+    # A frame that does not follow the last (a loop restart) first gives the held ones.
+    sm.push(0, np.zeros(NUM_BAPS), mask)
+    sm.push(1, np.zeros(NUM_BAPS), mask)
+    assert [i for i, _v, _m in sm.push(0, np.zeros(NUM_BAPS), mask)] == [0, 1]
+    assert [i for i, _v, _m in sm.flush()] == [0]
+
+
+def test_lag_zero_passes_frames_through():
+    sm = FixedLagSmoother(lag=0)
+    v = np.random.default_rng(0).normal(size=NUM_BAPS)
+    (i, got, m), = sm.push(3, v, _mask(KNEE))
+    assert i == 3 and np.array_equal(got, v) and m[KNEE] and m.sum() == 1
+    assert sm.flush() == []
+
+
+def test_steady_motion_is_kept_exactly_also_at_the_ends_of_a_run():
+    """A joint turning at a steady rate comes out unchanged in every frame, the first and
+    last two (one-sided windows) included; a constant stays constant."""
+    sm = FixedLagSmoother(lag=2, sigma=0.8)
+    mask = _mask(KNEE, LATERAL)
+    frames = []
+    for k in range(9):
+        v = np.zeros(NUM_BAPS)
+        v[KNEE] = 2000.0 + 350.0 * k
+        v[LATERAL] = -1234.0
+        frames.append((k, v, mask))
+    out = _run(sm, frames)
+    assert [i for i, _v, _m in out] == list(range(9))
+    for (_, v, _), (_, w, m) in zip(frames, out):
+        np.testing.assert_allclose(w, v, atol=1e-6)
+        assert np.array_equal(m, mask)
+
+
+def test_jitter_is_reduced_and_a_walking_swing_kept():
+    """White noise on a 1 Hz swing of 0.4 rad (a hip in a walk, 25 fps): the noise's RMS
+    falls to the kernel's share (sqrt(sum w^2) / sum w = 0.56 for sigma 0.8), the swing
+    loses under 3 % of its amplitude."""
+    rng = np.random.default_rng(1)
+    T = 200
+    t = np.arange(T) / 25.0
+    swing = 0.4e5 * np.sin(2 * np.pi * t)
+    noise = rng.normal(0, 1000.0, T)
+    mask = _mask(KNEE)
+
+    def smooth(signal):
+        frames = []
+        for k in range(T):
+            v = np.zeros(NUM_BAPS)
+            v[KNEE] = signal[k]
+            frames.append((k, v, mask))
+        return np.array([v[KNEE] for _, v, _ in _run(FixedLagSmoother(2, 0.8), frames)])
+
+    inner = slice(2, T - 2)
+    w = np.exp(-0.5 * (np.arange(-2, 3) / 0.8) ** 2)
+    share = np.sqrt((w ** 2).sum()) / w.sum()
+    residual = smooth(noise)[inner]
+    assert abs(residual.std() / noise[inner].std() - share) < 0.08
+    kept = smooth(swing)[inner]
+    gain = np.abs(kept).max() / np.abs(swing[inner]).max()
+    assert 0.97 < gain <= 1.0
+
+
+def test_a_root_turn_crossing_a_half_turn_is_not_averaged_through_zero():
+    sm = FixedLagSmoother(lag=2)
+    mask = _mask(TURN)
+    angles = [HALF_TURN - 2000.0, HALF_TURN - 1000.0, -HALF_TURN, -HALF_TURN + 1000.0,
+              -HALF_TURN + 2000.0]  # a steady turn through +-pi
+    frames = []
+    for k, a in enumerate(angles):
+        v = np.zeros(NUM_BAPS)
+        v[TURN] = a
+        frames.append((k, v, mask))
+    out = _run(sm, frames)
+    for (_, v, _), (_, w, _) in zip(frames, out):
+        d = (w[TURN] - v[TURN] + HALF_TURN) % (2 * HALF_TURN) - HALF_TURN
+        assert abs(d) < 1e-6
+
+
+def test_a_bap_is_smoothed_only_over_the_frames_that_carry_it():
+    """A BAP absent from a neighbour's mask takes no value from it; BAPs outside the frame's
+    own mask pass unchanged; the frame keeps its own mask."""
+    sm = FixedLagSmoother(lag=1, sigma=1.0)
+    full, only_lat = _mask(KNEE, LATERAL), _mask(LATERAL)
+    v0, v1, v2 = np.zeros(NUM_BAPS), np.zeros(NUM_BAPS), np.zeros(NUM_BAPS)
+    v0[KNEE], v1[KNEE], v2[KNEE] = 100.0, 50_000.0, 300.0  # frame 1 does not carry the knee
+    v0[LATERAL], v1[LATERAL], v2[LATERAL] = 0.0, 30.0, 0.0
+    v1[TURN] = 777.0  # in no mask
+    out = _run(sm, [(0, v0, full), (1, v1, only_lat), (2, v2, full)])
+    (_, w0, m0), (_, w1, m1), (_, w2, _) = out
+    assert np.array_equal(m0, full) and np.array_equal(m1, only_lat)
+    # Frame 0's knee: frames 0 and 2 (a line through both), never frame 1's 50000.
+    assert w0[KNEE] == pytest.approx(100.0)
+    assert w1[KNEE] == 50_000.0 and w1[TURN] == 777.0  # not in frame 1's mask: as it was
+    assert w2[KNEE] == pytest.approx(300.0)
+    w = np.exp(-0.5)
+    assert w1[LATERAL] == pytest.approx(30.0 / (1 + 2 * w))
+
+
+@pytest.mark.parametrize("kwargs", [{"lag": -1}, {"lag": 1.5}, {"lag": True},
+                                    {"sigma": 0}, {"sigma": float("nan")}])
+def test_bad_settings_are_refused(kwargs):
+    with pytest.raises(ValueError):
+        FixedLagSmoother(**kwargs)
+
+
+def test_frames_of_the_wrong_shape_are_refused():
+    sm = FixedLagSmoother()
+    with pytest.raises(ValueError, match="shape"):
+        sm.push(0, np.zeros(10), np.zeros(10, bool))
