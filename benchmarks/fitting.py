@@ -7,6 +7,10 @@ shoulders and elbows; BDP segment lengths within 1 % of the truth. The same figu
 for the fit given the true 3-D key points (the key-point file's points, every frame: tracking
 error apart from fitting error), and given every point the studio placed (also those no
 key-point file holds: the fit's own accuracy where every segment carries points).
+
+The tracked line is what the encoder sends: the per-frame fit through its fixed-lag smoother
+(:mod:`encoder.smoothing`). The two true-point lines are the per-frame fit of ``bapcast fit``
+(its default): smoothing clean points only blurs them (all points 0.90 -> 1.85 mm).
 """
 
 from __future__ import annotations

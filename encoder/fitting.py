@@ -1,7 +1,9 @@
 """``bapcast fit`` (3-D points -> BAPs and BDP) and ``bapcast export`` (-> BVH, .bap, CSV, TRC).
 
 ``fit`` reads the trajectories ``bapcast track`` writes (NPZ: ``points`` (T, N, 3), ``parts``,
-``fps``), estimates the body on the first ``window`` frames and fits every frame; it writes an
+``fps``), estimates the body on the first ``window`` frames and fits every frame (with
+``--smooth-lag N``, smoothed over N frames either side as the encoder smooths what it sends);
+it writes an
 NPZ (format ``bapcast-fit`` v1): ``bap_values`` (T, 296) in BAP units (1e-5 rad / 1e-5 m),
 ``mask`` (296,) the BAPs the data determine, ``joint_positions`` (T, J, 3) metres, ``centres``
 (J, 3) the subject's rest joint centres, ``bdp`` (the BDP message bytes), ``fps``, ``points``
@@ -20,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from encoder.smoothing import SMOOTH_LAG
 from shared.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -77,12 +80,21 @@ def _load_npz(path) -> dict:
 
 
 def fit_points(points: np.ndarray, parts, fps: float, *, window: int = 10,
-               progress: Callable[[int, int], None] | None = None) -> FitResult:
-    """Fit the H-Anim skeleton to 3-D key points (T, N, 3) of body parts ``parts``."""
-    from encoder.fit import PoseFitter, estimate_body, fit_mask, model_points, params_to_values
+               progress: Callable[[int, int], None] | None = None,
+               smooth_lag: int = 0) -> FitResult:
+    """Fit the H-Anim skeleton to 3-D key points (T, N, 3) of body parts ``parts``. With
+    ``smooth_lag`` > 0 the per-frame fits are smoothed over that many frames either side, as
+    the encoder smooths what it sends (:mod:`encoder.smoothing`, ``SMOOTH_LAG``); 0 (the
+    default) keeps the per-frame fit, whose points smoothing would only blur when they are
+    clean (the studio's true points: 0.90 -> 1.85 mm MPJPE)."""
+    from encoder.fit import PoseFitter, estimate_body, fit_mask, params_to_values
     from encoder.service import part_joints
+    from encoder.smoothing import smooth_values
     from protocol.bap_table import ROTATION_UNIT
+    from shared.skeleton import bap_units_to_si, baps_to_pose_batch, forward_kinematics
 
+    if isinstance(smooth_lag, bool) or not isinstance(smooth_lag, int) or smooth_lag < 0:
+        raise InputError(f"smooth_lag must be a whole number of frames >= 0, got {smooth_lag!r}")
     points = np.asarray(points, float)
     if points.ndim != 3 or points.shape[2] != 3:
         raise InputError(f"points must have shape (T, N, 3), got {points.shape}")
@@ -113,10 +125,11 @@ def fit_points(points: np.ndarray, parts, fps: float, *, window: int = 10,
     # Frames before the first usable one take its pose (nothing better is known).
     all_params[:first] = all_params[first]
     values = np.stack([params_to_values(p) / ROTATION_UNIT for p in all_params])
-    joint_pos = np.stack([model_points(p, body.centres, body.point_joint, body.offsets)[1]
-                          for p in all_params])
+    values = np.round(smooth_values(values, fit_mask(), smooth_lag)).astype(np.int64)
+    rots, trans = baps_to_pose_batch(bap_units_to_si(values))
+    joint_pos = forward_kinematics(rots, trans, body.centres)[0]
     bdp = body.bdp().to_bytes()
-    return FitResult(np.round(values).astype(np.int64), fit_mask(), joint_pos, body.centres,
+    return FitResult(values, fit_mask(), joint_pos, body.centres,
                      bdp, float(fps), points, tuple(parts))
 
 
@@ -124,6 +137,10 @@ def add_fit_arguments(p) -> None:
     p.add_argument("input", help="trajectories NPZ from `bapcast track`")
     p.add_argument("--out", "-o", required=True, help="fit NPZ to write")
     p.add_argument("--window", type=int, default=10, help="frames of the body estimate")
+    p.add_argument("--smooth-lag", type=int, default=0, metavar="FRAMES",
+                   help="smooth the fitted BAPs over this many frames either side, as the "
+                        f"encoder does with {SMOOTH_LAG} (default 0: the per-frame fit, best "
+                        "for clean points)")
 
 
 def run_fit(args, progress_factory) -> int:
@@ -132,7 +149,8 @@ def run_fit(args, progress_factory) -> int:
         if key not in z:
             raise InputError(f"{args.input}: lacks {key!r}; give the NPZ `bapcast track` wrote")
     res = fit_points(z["points"], [str(p) for p in z["parts"]], float(z["fps"]),
-                     window=args.window, progress=progress_factory("fitting"))
+                     window=args.window, progress=progress_factory("fitting"),
+                     smooth_lag=args.smooth_lag)
     out = res.save(args.out)
     print(f"fitted {len(res.bap_values)} frames ({int(res.mask.sum())} BAPs determined); "
           f"wrote {out}")

@@ -4,19 +4,26 @@ The per-frame fit is causal: it sees frame i and the frames before it. Its BAPs 
 tracker's frame-to-frame jitter (on the studio's walks the second difference of most fitted
 BAPs is as large as their first difference: noise, not motion), which costs the coder bits and
 carries no information. :class:`FixedLagSmoother` holds each frame back ``lag`` frames and
-emits it as a weighted mean over the frames up to ``lag`` either side of it (a Gaussian of
-``sigma`` frames, truncated there): a zero-phase low-pass filter of the motion at ``lag``
-frames of latency. Where the window is cut short (the first and last frames of a run) the
-value is that of a line fitted to the frames there by the same weights, so a steady motion
-is kept exactly (a one-sided mean would lead or lag it).
+emits, for each BAP, the value at that frame of a parabola fitted by weighted least squares
+to the frames up to ``lag`` either side (Gaussian weights of ``sigma`` frames): local
+polynomial regression, a Savitzky-Golay filter with Gaussian weights. It is zero-phase, keeps
+a steady acceleration exactly (a plain weighted mean flattens the peaks of a swing and the
+turns of a foot), and at the ends of a run, where the window is one-sided, it neither leads
+nor lags.
 
 Measured on ten studio sequences (07_01, 02_01, 08_01 with two texture seeds, gait seeds 0-3;
-50 frames through the whole encoder path), ``lag=2, sigma=0.8`` lowered the fit's MPJPE
-against the truth on all ten, by 0.1-0.9 mm (mean 52.1 -> 51.8 mm), and the own mode's bitrate
-at 5 mm codec MPJPE on 07_01 by about a sixth (1 s packets: 3.18 -> 2.6 kbit/s). Wider
-kernels (sigma 1.3) smooth real motion away: 02_01 went 26.7 -> 27.5 mm.
+50 frames through the whole encoder path), the defaults (``lag=3``, ``sigma=1.5``, degree 2)
+lowered the fit's MPJPE against the truth on all ten (mean 52.1 -> 51.6 mm; 07_01 42.6 ->
+42.0, 02_01 26.7 -> 26.5, 08_01 103.0 -> 101.8). In ``bapcast bench rd`` (07_01) the own
+mode's bitrate at 5 mm codec MPJPE fell 3.20 -> 2.60 kbit/s with a packet a second (4.82 ->
+4.23 with one a frame), the system MPJPE 43.0 -> 42.3 mm. A Gaussian mean (degree 0) of
+``sigma=0.8`` over 2 frames did as well on tracked points and in bits, but blurs real motion
+more: on clean points (the fitting bench's fit of every studio point) it took the MPJPE 0.90
+-> 2.69 mm, the parabola 0.90 -> 1.85. Trained initial probabilities for the coder's contexts
+(H.264's init tables) were the other way to save bits tried: even trained on the clip itself
+they saved only 2-3 % of its bits.
 
-Rotations are averaged as differences from the emitted frame's value wrapped into
+Rotations are fitted as differences from the emitted frame's value wrapped into
 (-pi, pi], so a root turn crossing +-pi is not averaged through zero. A BAP is smoothed over
 the frames whose mask carries it; the emitted mask is the frame's own. Frames are runs of
 consecutive indices: an index that does not follow the last (a loop restart, a dropped frame)
@@ -31,12 +38,14 @@ import numpy as np
 
 from protocol.bap_table import BAPS, NUM_BAPS, ROTATION_UNIT
 
-__all__ = ["SMOOTH_LAG", "SMOOTH_SIGMA", "FixedLagSmoother"]
+__all__ = ["SMOOTH_LAG", "SMOOTH_ORDER", "SMOOTH_SIGMA", "FixedLagSmoother", "smooth_values"]
 
-SMOOTH_LAG = 2
-"""Frames each frame is held back (and the reach of the kernel either side): 80 ms at 25 fps."""
-SMOOTH_SIGMA = 0.8
-"""Standard deviation (frames) of the Gaussian kernel (0.6-1.0 measured alike; see the module)."""
+SMOOTH_LAG = 3
+"""Frames each frame is held back (and the reach of the kernel either side): 120 ms at 25 fps."""
+SMOOTH_SIGMA = 1.5
+"""Standard deviation (frames) of the Gaussian weights of the local fit."""
+SMOOTH_ORDER = 2
+"""Degree of the local polynomial: 2 keeps accelerations (0 would be the kernel's mean)."""
 
 _HALF_TURN = np.pi / ROTATION_UNIT  # pi in BAP units
 _ROTATION = np.array([b.kind == "rotation" for b in BAPS])
@@ -46,16 +55,21 @@ Frame = tuple[int, np.ndarray, np.ndarray]
 
 class FixedLagSmoother:
     """Frames ``(index, values (296,), mask (296,) bool)`` in, the same frames out ``lag``
-    frames later, smoothed over up to ``lag`` frames either side. ``lag=0`` passes frames
-    through unchanged."""
+    frames later, each the value at its own frame of a polynomial of degree ``order`` fitted
+    to the frames up to ``lag`` either side by weighted least squares (Gaussian weights of
+    ``sigma`` frames). ``lag=0`` passes frames through unchanged."""
 
-    def __init__(self, lag: int = SMOOTH_LAG, sigma: float = SMOOTH_SIGMA) -> None:
+    def __init__(self, lag: int = SMOOTH_LAG, sigma: float = SMOOTH_SIGMA,
+                 order: int = SMOOTH_ORDER) -> None:
         if isinstance(lag, bool) or not isinstance(lag, (int, np.integer)) or lag < 0:
             raise ValueError(f"lag must be an int >= 0, got {lag!r}")
         if not (np.isfinite(sigma) and sigma > 0):
             raise ValueError(f"sigma must be a positive number, got {sigma!r}")
+        if order not in (0, 1, 2):
+            raise ValueError(f"order must be 0, 1 or 2, got {order!r}")
         self.lag = int(lag)
         self.sigma = float(sigma)
+        self.order = order
         d = np.arange(-self.lag, self.lag + 1)
         self._kernel = np.exp(-0.5 * (d / self.sigma) ** 2)
         # The run's recent frames: up to `lag` already emitted (their values still count for
@@ -101,20 +115,40 @@ class FixedLagSmoother:
         carried = np.stack([m for _, _, m in window]) & mask
         diff = vals - centre
         diff[:, _ROTATION] = (diff[:, _ROTATION] + _HALF_TURN) % (2 * _HALF_TURN) - _HALF_TURN
-        # A line fitted by weighted least squares to the run's frames around it, read at the
-        # frame: the kernel's mean where the window is whole (its odd moment vanishes), and
-        # no lead or lag from a one-sided window at the ends of a run.
-        d = np.arange(lo - at, hi - at, dtype=float)[:, None]
-        w = self._kernel[lo - at + self.lag:hi - at + self.lag, None] * carried
-        s0, s1, s2 = w.sum(axis=0), (w * d).sum(axis=0), (w * d * d).sum(axis=0)
-        t0, t1 = (w * diff).sum(axis=0), (w * d * diff).sum(axis=0)
-        det = s0 * s2 - s1 * s1
-        line = det > 1e-9 * np.maximum(s0 * s2, 1e-300)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            shift = np.where(line, (s2 * t0 - s1 * t1) / det, t0 / s0)
-        smoothed = centre + np.where(s0 > 0, shift, 0.0)
+        # A parabola fitted by weighted least squares to the frames around it that carry the
+        # BAP, read at the frame (a line or a mean where fewer frames carry it): a steady
+        # acceleration is kept, and a one-sided window at the ends of a run neither leads nor
+        # lags.
+        d = np.arange(lo - at, hi - at, dtype=float)
+        kern = self._kernel[lo - at + self.lag:hi - at + self.lag]
+        shift = np.zeros(NUM_BAPS)
+        code = (carried * (1 << np.arange(len(window)))[:, None]).sum(axis=0)
+        for pattern in np.unique(code[mask]):
+            cols = np.flatnonzero(mask & (code == pattern))
+            rows = np.flatnonzero(carried[:, cols[0]])
+            if not rows.size:
+                continue
+            root = np.sqrt(kern[rows])[:, None]
+            A = np.vander(d[rows], min(self.order, rows.size - 1) + 1, increasing=True)
+            coef = np.linalg.lstsq(A * root, diff[np.ix_(rows, cols)] * root, rcond=None)[0]
+            shift[cols] = coef[0]
+        smoothed = centre + shift
         smoothed = np.where(mask, smoothed, centre)
         # Frames further back than `lag` before the next one to emit are no longer needed.
         while len(self._frames) - self._pending > self.lag:
             self._frames.popleft()
         return index, smoothed, mask
+
+
+def smooth_values(values: np.ndarray, mask: np.ndarray, lag: int = SMOOTH_LAG,
+                  sigma: float = SMOOTH_SIGMA, order: int = SMOOTH_ORDER) -> np.ndarray:
+    """A whole run of frames (T, 296) at once, as :class:`FixedLagSmoother` emits them;
+    ``mask`` (296,) or (T, 296) the BAPs each frame carries."""
+    values = np.asarray(values, dtype=float)
+    masks = np.broadcast_to(np.asarray(mask, dtype=bool), values.shape)
+    sm = FixedLagSmoother(lag, sigma, order)
+    out = []
+    for k in range(len(values)):
+        out += sm.push(k, values[k], masks[k])
+    out += sm.flush()
+    return np.stack([v for _, v, _ in out]) if out else values.copy()

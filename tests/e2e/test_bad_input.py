@@ -100,6 +100,8 @@ def test_invalid_config_value(views, tmp_path, capsys):
     cfg.write_text("[encoder]\nquant = 99\n")
     _fails(["-q", "encode", "--config", str(cfg), "--max-frames", "1"], capsys,
            r"quant must be 0..31, got 99", tmp_path)
+    _fails(["-q", "encode", "--smooth-lag", "-1", "--max-frames", "1"], capsys,
+           r"smooth_lag must be 0..25, got -1", tmp_path)
 
 
 def test_unknown_config_option(tmp_path, capsys):

@@ -9,6 +9,7 @@ import time
 import numpy as np
 
 from encoder.service import EncoderSettings, MotionPipeline, prepare_source, run_encoder
+from encoder.smoothing import SMOOTH_LAG
 from protocol.codec import BapDecoder, parse_header
 from protocol.keys import bap_key
 from shared.cli import default_cache_dir
@@ -44,8 +45,8 @@ def _settings(**kw) -> EncoderSettings:
 
 
 def test_the_encoder_sends_every_frame_the_smoother_held_at_the_end():
-    """A 16-frame studio clip played once: all 16 frames arrive, the two the smoother still
-    held when the clip ended included, with the values the pipeline gives (smoothed)."""
+    """A 16-frame studio clip played once: all 16 frames arrive, the SMOOTH_LAG the smoother
+    still held when the clip ended included, with the values the pipeline gives (smoothed)."""
     settings = _settings(loop=False, stream="smooth-once")
     got = _receive(settings, 16)
     dec = BapDecoder()
@@ -56,7 +57,7 @@ def test_the_encoder_sends_every_frame_the_smoother_held_at_the_end():
     want = []
     for i in range(len(images)):
         want += pipe.process(i, images[i])
-    assert [i for i, _v, _m in want] == list(range(14))
+    assert [i for i, _v, _m in want] == list(range(16 - SMOOTH_LAG))
     want += pipe.flush()
     for f, (_i, v, m) in zip(frames, want, strict=True):
         assert np.array_equal(f.mask, m)

@@ -104,3 +104,23 @@ def test_fitting_bench_quick_reports_its_targets(tmp_path, monkeypatch):
                                               "mpjpe_all_true_points")}
     assert mpjpe["mpjpe_true_keypoints"] <= mpjpe["mpjpe"] + 1
     assert mpjpe["mpjpe_all_true_points"] <= mpjpe["mpjpe_true_keypoints"] + 1
+
+
+def test_fit_smooths_as_the_encoder_does_when_asked(studio16, fitted):
+    """`bapcast fit` gives the per-frame fit by default; with the encoder's lag, the per-frame
+    fits smoothed by the encoder's smoother (the same values as smoothing the unsmoothed
+    fit), joint positions from those values."""
+    from encoder.smoothing import SMOOTH_LAG, smooth_values
+
+    seq = studio16
+    raw = fit_points(seq.points, list(seq.point_parts), seq.fps, window=8, smooth_lag=0)
+    assert np.array_equal(raw.bap_values, fitted.bap_values)  # the default: unsmoothed
+    smooth = fit_points(seq.points, list(seq.point_parts), seq.fps, window=8,
+                        smooth_lag=SMOOTH_LAG)
+    want = np.round(smooth_values(raw.bap_values, raw.mask)).astype(np.int64)
+    assert np.abs(smooth.bap_values - want).max() <= 1  # raw was rounded before smoothing
+    assert not np.array_equal(smooth.bap_values, raw.bap_values)
+    err = np.linalg.norm(smooth.joint_positions - raw.joint_positions, axis=-1)
+    assert 0 < err.mean() < 0.005
+    with pytest.raises(InputError, match="smooth_lag"):
+        fit_points(seq.points, list(seq.point_parts), seq.fps, smooth_lag=-1)

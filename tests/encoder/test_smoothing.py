@@ -27,7 +27,7 @@ def _run(sm, frames):
 
 
 def test_every_frame_comes_out_once_lag_frames_late_in_order():
-    sm = FixedLagSmoother(lag=2)
+    sm = FixedLagSmoother(lag=2, sigma=1.0)
     mask = _mask(KNEE)
     emitted = [[i for i, _v, _m in sm.push(k, np.zeros(NUM_BAPS), mask)] for k in range(6)]
     assert emitted == [[], [], [0], [1], [2], [3]]
@@ -48,30 +48,34 @@ def test_lag_zero_passes_frames_through():
     assert sm.flush() == []
 
 
-def test_steady_motion_is_kept_exactly_also_at_the_ends_of_a_run():
-    """A joint turning at a steady rate comes out unchanged in every frame, the first and
-    last two (one-sided windows) included; a constant stays constant."""
-    sm = FixedLagSmoother(lag=2, sigma=0.8)
+@pytest.mark.parametrize("order", [1, 2])
+def test_steady_motion_is_kept_exactly_also_at_the_ends_of_a_run(order):
+    """A joint at a steady rate (order 1) or a steady acceleration (order 2) comes out
+    unchanged in every frame, the first and last (one-sided windows) included; a constant
+    stays constant."""
+    sm = FixedLagSmoother(lag=3, sigma=1.5, order=order)
     mask = _mask(KNEE, LATERAL)
     frames = []
-    for k in range(9):
+    for k in range(11):
         v = np.zeros(NUM_BAPS)
-        v[KNEE] = 2000.0 + 350.0 * k
+        v[KNEE] = 2000.0 + 350.0 * k + (-40.0 * k * k if order == 2 else 0.0)
         v[LATERAL] = -1234.0
         frames.append((k, v, mask))
     out = _run(sm, frames)
-    assert [i for i, _v, _m in out] == list(range(9))
+    assert [i for i, _v, _m in out] == list(range(11))
     for (_, v, _), (_, w, m) in zip(frames, out):
         np.testing.assert_allclose(w, v, atol=1e-6)
         assert np.array_equal(m, mask)
 
 
 def test_jitter_is_reduced_and_a_walking_swing_kept():
-    """White noise on a 1 Hz swing of 0.4 rad (a hip in a walk, 25 fps): the noise's RMS
-    falls to the kernel's share (sqrt(sum w^2) / sum w = 0.56 for sigma 0.8), the swing
-    loses under 3 % of its amplitude."""
+    """White noise on a 1 Hz swing of 0.4 rad (a hip in a walk, 25 fps), the default
+    smoother: the noise's RMS falls to the norm of the local fit's equivalent kernel, the
+    swing keeps 99 % of its amplitude."""
+    from encoder.smoothing import SMOOTH_LAG, SMOOTH_ORDER, SMOOTH_SIGMA
+
     rng = np.random.default_rng(1)
-    T = 200
+    T = 2000
     t = np.arange(T) / 25.0
     swing = 0.4e5 * np.sin(2 * np.pi * t)
     noise = rng.normal(0, 1000.0, T)
@@ -83,16 +87,21 @@ def test_jitter_is_reduced_and_a_walking_swing_kept():
             v = np.zeros(NUM_BAPS)
             v[KNEE] = signal[k]
             frames.append((k, v, mask))
-        return np.array([v[KNEE] for _, v, _ in _run(FixedLagSmoother(2, 0.8), frames)])
+        return np.array([v[KNEE] for _, v, _ in _run(FixedLagSmoother(), frames)])
 
-    inner = slice(2, T - 2)
-    w = np.exp(-0.5 * (np.arange(-2, 3) / 0.8) ** 2)
-    share = np.sqrt((w ** 2).sum()) / w.sum()
+    inner = slice(SMOOTH_LAG, T - SMOOTH_LAG)
+    # The estimate at the centre is h . y, h the first row of the weighted pseudo-inverse.
+    d = np.arange(-SMOOTH_LAG, SMOOTH_LAG + 1, dtype=float)
+    root = np.sqrt(np.exp(-0.5 * (d / SMOOTH_SIGMA) ** 2))
+    A = np.vander(d, SMOOTH_ORDER + 1, increasing=True)
+    h = (np.linalg.pinv(A * root[:, None]) * root)[0]
+    assert h.sum() == pytest.approx(1.0)
     residual = smooth(noise)[inner]
-    assert abs(residual.std() / noise[inner].std() - share) < 0.08
+    assert abs(residual.std() / noise[inner].std() - np.linalg.norm(h)) < 0.03
+    assert np.linalg.norm(h) < 0.75
     kept = smooth(swing)[inner]
     gain = np.abs(kept).max() / np.abs(swing[inner]).max()
-    assert 0.97 < gain <= 1.0
+    assert 0.99 < gain <= 1.0
 
 
 def test_a_root_turn_crossing_a_half_turn_is_not_averaged_through_zero():
@@ -114,7 +123,7 @@ def test_a_root_turn_crossing_a_half_turn_is_not_averaged_through_zero():
 def test_a_bap_is_smoothed_only_over_the_frames_that_carry_it():
     """A BAP absent from a neighbour's mask takes no value from it; BAPs outside the frame's
     own mask pass unchanged; the frame keeps its own mask."""
-    sm = FixedLagSmoother(lag=1, sigma=1.0)
+    sm = FixedLagSmoother(lag=1, sigma=1.0, order=1)
     full, only_lat = _mask(KNEE, LATERAL), _mask(LATERAL)
     v0, v1, v2 = np.zeros(NUM_BAPS), np.zeros(NUM_BAPS), np.zeros(NUM_BAPS)
     v0[KNEE], v1[KNEE], v2[KNEE] = 100.0, 50_000.0, 300.0  # frame 1 does not carry the knee
@@ -132,7 +141,7 @@ def test_a_bap_is_smoothed_only_over_the_frames_that_carry_it():
 
 
 @pytest.mark.parametrize("kwargs", [{"lag": -1}, {"lag": 1.5}, {"lag": True},
-                                    {"sigma": 0}, {"sigma": float("nan")}])
+                                    {"sigma": 0}, {"sigma": float("nan")}, {"order": 3}])
 def test_bad_settings_are_refused(kwargs):
     with pytest.raises(ValueError):
         FixedLagSmoother(**kwargs)
