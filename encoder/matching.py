@@ -11,7 +11,6 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from encoder.lsm import LsmResult, LsmStatus, _check_points, lsm_match, sample_bilinear
@@ -192,17 +191,14 @@ class _Correlator:
         image = np.ascontiguousarray(search, dtype=np.float32)
         self.windows = np.lib.stride_tricks.sliding_window_view(image, (side, side))
         self.height, self.width = image.shape
-        # Per-centre window norms about the window mean, from box sums (float64 for accuracy).
-        wide = image.astype(np.float64)
-        box = {
-            "ddepth": -1,
-            "ksize": (side, side),
-            "normalize": False,
-            "borderType": cv2.BORDER_CONSTANT,
-        }
-        sums = cv2.boxFilter(wide, **box)
-        squares = cv2.boxFilter(wide * wide, **box)
-        self.norms = np.sqrt(np.maximum(squares - sums * sums / (side * side), 0.0))
+
+    def _norms(self, windows: np.ndarray) -> np.ndarray:
+        """Window norms about the window mean (K,), from the windows' sums in float64 (exact
+        for integer grey levels): only where a search looks, not over the whole image."""
+        wide = windows.astype(np.float64)
+        sums = wide.sum(axis=1)
+        squares = np.einsum("ij,ij->i", wide, wide)
+        return np.sqrt(np.maximum(squares - sums * sums / windows.shape[1], 0.0))
 
     def valid(self, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
         h = self.half
@@ -216,7 +212,7 @@ class _Correlator:
         h = self.half
         windows = self.windows[ys - h, xs - h].reshape(len(xs), -1)
         dots = windows @ patch.astype(np.float32)
-        norm = self.norms[ys, xs]
+        norm = self._norms(windows)
         with np.errstate(invalid="ignore", divide="ignore"):
             score = dots / norm
         return np.where(norm > 1e-6, score, 0.0)
