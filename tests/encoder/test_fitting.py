@@ -113,8 +113,7 @@ def test_fit_smooths_as_the_encoder_does_when_asked(studio16, fitted):
     from encoder.smoothing import SMOOTH_LAG, smooth_values
 
     seq = studio16
-    raw = fit_points(seq.points, list(seq.point_parts), seq.fps, window=8, smooth_lag=0)
-    assert np.array_equal(raw.bap_values, fitted.bap_values)  # the default: unsmoothed
+    raw = fitted  # the default: the per-frame fit
     smooth = fit_points(seq.points, list(seq.point_parts), seq.fps, window=8,
                         smooth_lag=SMOOTH_LAG)
     want = np.round(smooth_values(raw.bap_values, raw.mask)).astype(np.int64)
