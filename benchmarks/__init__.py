@@ -10,6 +10,7 @@ BENCHES = {
     "calibration": "benchmarks.calibration",
     "tracking": "benchmarks.tracking",
     "fitting": "benchmarks.fitting",
+    "sequences": "benchmarks.sequences",
     "loss": "benchmarks.soak",
     "rd": "benchmarks.rd",
     "fuzz": "benchmarks.fuzz",

@@ -1,0 +1,128 @@
+"""Sequences: the whole encoder path on ten studio sequences, the figures changes are judged by.
+
+One clip is not enough to judge a change of the tracker or the fit: the tracker-fit loop is
+chaotic (a small change moves a single run by several millimetres), and the same clip with
+another texture seed moves by about 10 mm (07_01: 42.6 and 50.2 mm). This bench runs
+``MotionPipeline`` (the encoder without its transport: tracking, the body estimate, the fit,
+the fixed-lag smoother) on ten studio sequences of 50 frames at 25 fps and reports, for each
+and on average:
+
+- ``mpjpe``: the fitted skeleton (the BAPs the encoder would code, on the body it estimated)
+  against the studio's joints, mean over joints and frames (mm);
+- ``angle``: the mean joint-angle error over hips, knees, ankles, shoulders and elbows (deg);
+- ``tracked``: the share of (point, frame) pairs visible in two or more views (from the
+  point's key-point frame on) that the tracker placed in 3-D;
+- ``rms`` and ``worst``: the 3-D error of the tracked points (mm).
+
+The sequences: the CMU walks 07_01, 02_01 and 08_01 (``../shared/data/mocap``) with texture
+seeds 0 and 1, and the procedural gait with seeds 0-3 (without the data: the gait alone).
+``--bvh FILE`` runs that clip with seeds 0 and 1 instead; ``--seed N`` adds N to every seed;
+``--quick`` runs two sequences (07_01 and the gait, seed 0) of 16 frames. There are no targets:
+the issues' targets are on single clips (``bapcast bench tracking``, ``fitting``); these are
+the measures behind their notes.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.common import BenchReport, data_dir
+from benchmarks.fitting import _errors
+
+DESCRIPTION = "the encoder path on ten studio sequences (fit MPJPE, tracked share, 3-D error)"
+
+log = logging.getLogger(__name__)
+
+#: (clip, texture seed): None is the procedural gait.
+SEQUENCES = (("07_01", 0), ("02_01", 0), (None, 0), (None, 1), (None, 2),
+             ("07_01", 1), ("02_01", 1), ("08_01", 0), ("08_01", 1), (None, 3))
+QUICK = (("07_01", 0), (None, 0))
+FRAMES, FRAMES_QUICK = 50, 16
+WINDOW = 10
+
+
+def evaluate(seq, *, window: int = WINDOW) -> dict:
+    """The encoder path on one studio sequence against its truth (see the module)."""
+    from encoder.service import MotionPipeline
+
+    kp, ids, parts, start = seq.keypoints()
+    T = len(seq.images)
+    pipe = MotionPipeline(seq.rig, kp, parts, fps=seq.fps, window=min(window, T - 2),
+                          start_frames=start)
+    values, points = {}, []
+    for i in range(T):
+        for index, v, _mask in pipe.process(i, seq.images[i]):
+            values[index] = v
+        points.append(pipe.last_track.points)
+    for index, v, _mask in pipe.flush():
+        values[index] = v
+    if not values:
+        raise RuntimeError("the encoder path gave no BAP frames (no body estimate)")
+    idx = np.array(sorted(values))
+    err = _errors(seq, idx, np.stack([values[i] for i in idx]) * 1e-5, pipe.body.centres)
+    P = np.stack(points)
+    eligible = ((seq.visible[:, :, ids].sum(axis=1) >= 2)
+                & (np.arange(T)[:, None] >= start[None, :]))
+    tracked = np.isfinite(P[..., 0])
+    e3 = np.linalg.norm(P - seq.points[:, ids], axis=-1)[tracked] * 1000
+    return {"mpjpe_mm": 1000 * float(np.mean(err["joint_err"])),
+            "angle_deg": float(np.mean(err["angle_err"])),
+            "tracked": float((tracked & eligible).sum() / max(eligible.sum(), 1)),
+            "rms_mm": float(np.sqrt(np.mean(e3 ** 2))) if e3.size else None,
+            "worst_mm": float(e3.max()) if e3.size else None,
+            "frames": T, "keypoints": len(ids)}
+
+
+def _sequences(args) -> tuple[list[tuple[str | None, int]], list[str]]:
+    notes = []
+    if args.bvh:
+        return [(args.bvh, 0), (args.bvh, 1)], notes
+    data = data_dir()
+    chosen = []
+    for clip, seed in (QUICK if args.quick else SEQUENCES):
+        if clip is None:
+            chosen.append((None, seed))
+        elif data is not None and (data / "mocap" / f"{clip}.bvh").exists():
+            chosen.append((str(data / "mocap" / f"{clip}.bvh"), seed))
+        else:
+            notes.append(f"../shared/data/mocap/{clip}.bvh missing: {clip} seed {seed} not run")
+    return chosen, notes
+
+
+def run(args) -> BenchReport:
+    from encoder.studio import StudioConfig, load_or_render
+    from shared.cli import Progress, default_cache_dir
+
+    rep = BenchReport("sequences")
+    chosen, notes = _sequences(args)
+    rep.notes += notes
+    frames = FRAMES_QUICK if args.quick else FRAMES
+    rows = {}
+    progress = Progress("sequences")
+    for n, (clip, seed) in enumerate(chosen):
+        name = f"{Path(clip).stem if clip else 'gait'}_s{seed + args.seed}"
+        t0 = time.perf_counter()
+        seq = load_or_render(StudioConfig(frames=frames, bvh=clip, seed=seed + args.seed),
+                             default_cache_dir())
+        rows[name] = evaluate(seq)
+        log.info("%s: %s (%.0f s)", name, rows[name], time.perf_counter() - t0)
+        progress(n + 1, len(chosen))
+    for key, unit in (("mpjpe_mm", "mm"), ("angle_deg", "deg"), ("tracked", ""),
+                      ("rms_mm", "mm"), ("worst_mm", "mm")):
+        vals = [r[key] for r in rows.values() if r[key] is not None]
+        short = key.rsplit("_", 1)[0] if unit else key
+        rep.measure(f"mean_{short}", float(np.mean(vals)) if vals else None, unit)
+    for name, r in rows.items():
+        rep.measure(f"mpjpe_{name}", r["mpjpe_mm"], "mm")
+        rep.measure(f"tracked_{name}", r["tracked"], "")
+    rep.extra["sequences"] = rows
+    rep.notes.append(f"{len(rows)} sequences of {frames} frames at 25 fps, window {WINDOW}; "
+                     "the mean is over sequences")
+    if args.quick:
+        rep.notes.append(f"--quick: {len(rows)} sequences of {frames} frames; the figures of "
+                         "the notes are for the full run")
+    return rep
