@@ -2,9 +2,8 @@
 
 ``fit`` reads the trajectories ``bapcast track`` writes (NPZ: ``points`` (T, N, 3), ``parts``,
 ``fps``), estimates the body on the first ``window`` frames and fits every frame (with
-``--smooth-lag N``, smoothed over N frames either side as the encoder smooths what it sends);
-it writes an
-NPZ (format ``bapcast-fit`` v1): ``bap_values`` (T, 296) in BAP units (1e-5 rad / 1e-5 m),
+``--smooth-lag N`` smoothed over N frames either side, as the encoder smooths what it sends);
+it writes an NPZ (format ``bapcast-fit`` v1): ``bap_values`` (T, 296) in BAP units (1e-5 rad / 1e-5 m),
 ``mask`` (296,) the BAPs the data determine, ``joint_positions`` (T, J, 3) metres, ``centres``
 (J, 3) the subject's rest joint centres, ``bdp`` (the BDP message bytes), ``fps``, ``points``
 and ``parts`` (the input, for exporting them).
@@ -22,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from encoder.smoothing import SMOOTH_LAG
+from encoder.smoothing import SMOOTH_LAG, smooth_values
 from shared.errors import InputError
 
 log = logging.getLogger(__name__)
@@ -84,12 +83,11 @@ def fit_points(points: np.ndarray, parts, fps: float, *, window: int = 10,
                smooth_lag: int = 0) -> FitResult:
     """Fit the H-Anim skeleton to 3-D key points (T, N, 3) of body parts ``parts``. With
     ``smooth_lag`` > 0 the per-frame fits are smoothed over that many frames either side, as
-    the encoder smooths what it sends (:mod:`encoder.smoothing`, ``SMOOTH_LAG``); 0 (the
-    default) keeps the per-frame fit, whose points smoothing would only blur when they are
-    clean (the studio's true points: 0.90 -> 1.85 mm MPJPE)."""
+    the encoder smooths what it sends (:mod:`encoder.smoothing`, ``SMOOTH_LAG``). 0 (the
+    default) keeps the per-frame fit: on clean points smoothing only blurs (every studio
+    point: 0.90 -> 1.85 mm MPJPE)."""
     from encoder.fit import PoseFitter, estimate_body, fit_mask, params_to_values
     from encoder.service import part_joints
-    from encoder.smoothing import smooth_values
     from protocol.bap_table import ROTATION_UNIT
     from shared.skeleton import bap_units_to_si, baps_to_pose_batch, forward_kinematics
 
