@@ -379,6 +379,8 @@ def _run_encoder(s: EncoderSettings, stop: threading.Event, session, progress) -
     sent = 0
     t_report = time.monotonic()
     bytes_report = 0
+    sent_report = 0  # frames sent by the last report
+    slow_warned = False
 
     def on_query(query) -> None:
         with bdp_lock:
@@ -448,9 +450,16 @@ def _run_encoder(s: EncoderSettings, stop: threading.Event, session, progress) -
                 del captured[old]
             now = time.monotonic()
             if now - t_report >= 5.0:
-                log.info("encoder: %d frames sent, %.2f kbit/s over the last %.0f s", sent,
-                         bytes_report * 8 / (now - t_report) / 1e3, now - t_report)
-                t_report, bytes_report = now, 0
+                rate = (sent - sent_report) / (now - t_report)
+                log.info("encoder: %d frames sent, %.2f kbit/s, %.1f frames/s over the last "
+                         "%.0f s", sent, bytes_report * 8 / (now - t_report) / 1e3, rate,
+                         now - t_report)
+                if not slow_warned and sent_report and rate < 0.8 * s.fps:
+                    slow_warned = True
+                    log.warning("encoder: %.1f frames/s, under the source's %g: the decoded "
+                                "motion plays slower than life (tracking is the slow part)",
+                                rate, s.fps)
+                t_report, bytes_report, sent_report = now, 0, sent
             next_t += period
             delay = next_t - time.monotonic()
             if delay > 0:
