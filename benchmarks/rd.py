@@ -1,6 +1,7 @@
 """Rate-distortion: the BAP stream at a sweep of quantisers, both modes, against video codecs.
 
-The encoder path runs once (studio -> tracker -> fit, as :mod:`benchmarks.fitting`) on the
+The encoder path runs once (studio -> tracker -> fit -> fixed-lag smoother, as the encoder
+sends it and as :mod:`benchmarks.fitting` measures it) on the
 studio driven by ``07_01.bvh`` (25 fps, the whole clip up to 250 frames; ``--bvh`` any motion).
 Its fitted BAP frames are then coded at each quantiser by ``protocol.codec.BapEncoder`` in the
 own mode (``bapcast``) and the standard's (``mpeg4``, reported missing while the codec lacks
