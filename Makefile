@@ -8,7 +8,7 @@ demo: setup
 	PYOPENGL_PLATFORM=osmesa .venv/bin/bapcast demo
 
 test: setup
-	PYOPENGL_PLATFORM=osmesa .venv/bin/python -m pytest -q tests
+	PYOPENGL_PLATFORM=osmesa .venv/bin/python -m pytest -q --durations=15 tests
 
 lint: setup
 	.venv/bin/ruff check .
