@@ -125,15 +125,12 @@ class FixedLagSmoother:
         code = (carried * (1 << np.arange(len(window)))[:, None]).sum(axis=0)
         for pattern in np.unique(code[mask]):
             cols = np.flatnonzero(mask & (code == pattern))
-            rows = np.flatnonzero(carried[:, cols[0]])
-            if not rows.size:
-                continue
+            rows = np.flatnonzero(carried[:, cols[0]])  # the frame itself always among them
             root = np.sqrt(kern[rows])[:, None]
             A = np.vander(d[rows], min(self.order, rows.size - 1) + 1, increasing=True)
             coef = np.linalg.lstsq(A * root, diff[np.ix_(rows, cols)] * root, rcond=None)[0]
             shift[cols] = coef[0]
-        smoothed = centre + shift
-        smoothed = np.where(mask, smoothed, centre)
+        smoothed = centre + shift  # BAPs outside the mask keep their value (shift 0)
         # Frames further back than `lag` before the next one to emit are no longer needed.
         while len(self._frames) - self._pending > self.lag:
             self._frames.popleft()
