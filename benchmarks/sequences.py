@@ -12,6 +12,9 @@ and on average:
 - ``angle``: the mean joint-angle error over hips, knees, ankles, shoulders and elbows (deg);
 - ``tracked``: the share of (point, frame) pairs visible in two or more views (from the
   point's key-point frame on) that the tracker placed in 3-D;
+- ``reachable``: the share of those pairs frame-to-frame LSM could follow from an exact
+  prediction (:mod:`benchmarks.reachable`: a ceiling on ``tracked`` for a patch tracker with the
+  tracker's settings), and ``tracked_of_reachable``: the share of those the tracker kept;
 - ``rms`` and ``worst``: the 3-D error of the tracked points (mm).
 
 The sequences: the CMU walks 07_01, 02_01 and 08_01 (``../shared/data/mocap``) with texture
@@ -32,6 +35,7 @@ import numpy as np
 
 from benchmarks.common import BenchReport, data_dir
 from benchmarks.fitting import _errors
+from benchmarks.reachable import lsm_reachable, tracker_settings
 
 DESCRIPTION = "the encoder path on ten studio sequences (fit MPJPE, tracked share, 3-D error)"
 
@@ -69,9 +73,12 @@ def evaluate(seq, *, window: int = WINDOW) -> dict:
                 & (np.arange(T)[:, None] >= start[None, :]))
     tracked = np.isfinite(P[..., 0])
     e3 = np.linalg.norm(P - seq.points[:, ids], axis=-1)[tracked] * 1000
+    reach = lsm_reachable(seq, ids, start, **tracker_settings(pipe.tracker))
     return {"mpjpe_mm": 1000 * float(np.mean(err["joint_err"])),
             "angle_deg": float(np.mean(err["angle_err"])),
             "tracked": float((tracked & eligible).sum() / max(eligible.sum(), 1)),
+            "reachable": float(reach.sum() / max(eligible.sum(), 1)),
+            "tracked_of_reachable": float((tracked & reach).sum() / max(reach.sum(), 1)),
             "rms_mm": float(np.sqrt(np.mean(e3 ** 2))) if e3.size else None,
             "worst_mm": float(e3.max()) if e3.size else None,
             "frames": T, "keypoints": len(ids)}
@@ -112,7 +119,8 @@ def run(args) -> BenchReport:
         log.info("%s: %s (%.0f s)", name, rows[name], time.perf_counter() - t0)
         progress(n + 1, len(chosen))
     for key, unit in (("mpjpe_mm", "mm"), ("angle_deg", "deg"), ("tracked", ""),
-                      ("rms_mm", "mm"), ("worst_mm", "mm")):
+                      ("reachable", ""), ("tracked_of_reachable", ""), ("rms_mm", "mm"),
+                      ("worst_mm", "mm")):
         vals = [r[key] for r in rows.values() if r[key] is not None]
         short = key.rsplit("_", 1)[0] if unit else key
         rep.measure(f"mean_{short}", float(np.mean(vals)) if vals else None, unit)

@@ -7,7 +7,9 @@ Targets (issue 4):
   (:mod:`benchmarks.tracking_lsm`);
 - the tracker on the studio driven by 07_01.bvh (25 fps, 640x480, three views, >= 40 key
   points): >= 95 % of (point, frame) pairs visible in two or more views tracked, 3-D RMS error
-  of tracked points <= 3 mm, none further than 20 mm from the truth;
+  of tracked points <= 3 mm, none further than 20 mm from the truth; beside them the share of
+  those pairs frame-to-frame LSM could follow from an exact prediction
+  (:mod:`benchmarks.reachable`), a ceiling on the tracked share of a patch tracker;
 - throughput of the whole encoder path after capture (tracking, triangulation, filtering, fit,
   coding) >= 100 frame triplets/s, printed beside cv2.calcOpticalFlowPyrLK doing the temporal
   step alone on the same frames;
@@ -23,6 +25,7 @@ import time
 import numpy as np
 
 from benchmarks.common import BenchReport, data_dir
+from benchmarks.reachable import REACH_PX, lsm_reachable, tracker_settings
 
 DESCRIPTION = "LSM vs ECC, the tracker vs the studio truth, throughput vs pyramidal LK, real video"
 
@@ -95,6 +98,18 @@ def _studio(rep: BenchReport, args) -> None:
                "<= 3")
     rep.target("studio_max_3d_err", float(e.max()) if e.size else None, "mm", "<= 20")
     rep.measure("studio_median_3d_err", float(np.median(e)) if e.size else None, "mm")
+    # What frame-to-frame LSM could follow with an exact prediction: a ceiling on the tracked
+    # share of a patch tracker with these settings (benchmarks.reachable).
+    reach = lsm_reachable(seq, ids, start, **tracker_settings(pipe.tracker))
+    rep.measure("studio_lsm_reachable_fraction", reach.sum() / max(eligible.sum(), 1), "")
+    rep.measure("studio_tracked_of_reachable",
+                (tracked & reach).sum() / max(reach.sum(), 1), "")
+    rep.notes.append(
+        "studio reachable: the share of the visible pairs that the tracker's own LSM (15x15, "
+        "its weights and sigma0 limit) carries from the truth in the last frame that saw the "
+        f"point into the truth's neighbourhood ({REACH_PX:g} px) in two or more views, i.e. "
+        "what frame-to-frame matching could track with an exact prediction; "
+        "studio_tracked_of_reachable is the share of those the tracker kept")
     rep.measure("studio_frames", T, "frames")
     # Steady state: after the body estimate of the first `window` frames (a one-off).
     steady = np.array(times[first + window + 1:])

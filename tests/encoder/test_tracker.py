@@ -533,5 +533,11 @@ def test_tracking_bench_quick_reports_every_target(tmp_path, monkeypatch):
             "studio_max_3d_err", "pipeline_throughput", "real_temporal_kept"} <= names
     for t in doc["targets"]:
         assert set(t) == {"name", "value", "unit", "target", "holds"}
-    measures = {m["name"] for m in doc["measures"]}
+    measures = {m["name"]: m["value"] for m in doc["measures"]}
     assert "pyrlk_temporal_only_throughput" in measures
+    # The ceiling beside the tracked share: a share, and the tracked share of it.
+    tracked = next(t["value"] for t in doc["targets"] if t["name"] == "studio_tracked_fraction")
+    reach = measures["studio_lsm_reachable_fraction"]
+    kept = measures["studio_tracked_of_reachable"]
+    assert 0.5 < reach <= 1.0 and 0.0 < kept <= 1.0
+    assert kept * reach <= tracked + 1e-9  # the kept reachable pairs are tracked pairs
