@@ -10,7 +10,8 @@ vertebrae are masked out, not invented.
    H-Anim default skeleton scaled), with a weak neutral-pose prior fixing the gauge of end segments.
 2. :class:`PoseFitter`: per frame, nonlinear least squares over the pose with the body fixed,
    joint limits as bounds, a temporal smoothness prior, warm-started from the previous frame,
-   tolerant of missing points (NaN).
+   tolerant of missing points (NaN); a limb no seen point moves takes its counterpart's pose of
+   half a stride before (the gait prior, :data:`GAIT_HALF_PERIOD_S`) or relaxes to rest.
 
 Both use the analytic Jacobian of the key points (:func:`model_jacobian`), computed with the
 forward kinematics by a numba-compiled kernel; the per-frame solve is a compiled bounded
@@ -76,6 +77,22 @@ for _s in ("l_", "r_"):
     ]
 
 FIT_BAPS: tuple[int, ...] = tuple(BAP_BY_NAME[n].id for n, _, _ in _FIT)
+# Each limb parameter's counterpart on the other side (-1: root, spine, head); BAPs mean the
+# same anatomical motion on both sides, so a mirrored pose has the same values swapped.
+_NAMES = [n for n, _, _ in _FIT]
+_MIRROR = np.array([_NAMES.index(("r_" + n[2:]) if n.startswith("l_") else "l_" + n[2:])
+                    if n.startswith(("l_", "r_")) else -1 for n in _NAMES])
+GAIT_HALF_PERIOD_S = 0.52
+"""The gait prior's delay: half a stride of a walk (a step, about 115 steps a minute). A limb
+no seen point moves takes, in :class:`PoseFitter`, the pose its counterpart on the other side
+had this long before (where the counterpart was seen then), as a walk's limbs repeat each
+other half a stride apart; without it the limb relaxes towards the rest pose. On the ten
+studio sequences of ``bapcast bench sequences`` (three CMU walks and the procedural gait,
+through tracking) the fit's MPJPE went 51.6 -> 46.5 mm, every sequence lower or the same
+(02_01 26.5 -> 21.5, 07_01 42.0 -> 39.2, the gait seeds 5-7 mm lower); 0.48 and 0.56 s gave
+46.7 and 47.2 mm, the best delay per sequence 46.3 on average. Offline, on 07_01's fit, its
+left arm (tracked in 7 % of the pairs it shows) mirrored from the right arm 13 frames earlier
+put the left wrist 109 mm off the truth on average instead of 186."""
 """BAP ids the fit determines, in parameter order."""
 _IS_TRANSLATION = np.array([BAP_BY_NAME[n].kind == "translation" for n, _, _ in _FIT])
 _LOWER = np.array([lo if t else lo * _DEG for (_, lo, _), t in zip(_FIT, _IS_TRANSLATION)])
@@ -847,7 +864,8 @@ uses and predicts the point."""
 
 HELD_DECAY = 0.9
 """Per-frame factor by which :class:`PoseFitter` relaxes a rotation no seen point moves
-towards the rest pose; with the rest-pose prior against the smoothness (defaults) it is
+towards the rest pose (where the gait prior, :data:`GAIT_HALF_PERIOD_S`, has nothing seen to
+mirror); with the rest-pose prior against the smoothness (defaults) it is
 0.865 a frame, a half-life of about 5 frames (0.19 s at 25 fps; the prior alone, as before,
 gave 0.96). On five studio sequences: fit MPJPE 46.7 -> 43.6 mm on 02_01, 62.0 -> 60.8 on a
 gait, the others within 0.1 mm."""
@@ -861,14 +879,27 @@ class PoseFitter:
     Levenberg-Marquardt with the analytic Jacobian, started from the constant-velocity
     prediction. ``max_nfev`` caps the evaluations (of residuals with the Jacobian) per frame;
     the solve stops earlier once a step moves no parameter by more than ``xtol`` (rad or m)
-    or lowers the cost by less than ``ftol`` relative.
+    or lowers the cost by less than ``ftol`` relative. Parameters no seen point moves are
+    held: a limb's take its counterpart's fitted value of ``gait_half_period`` seconds before
+    (``fps`` frames a second) where the counterpart was seen then, else they relax towards the
+    rest pose (:data:`HELD_DECAY`); ``gait_half_period=None`` turns the gait prior off.
     """
 
     def __init__(self, body: Body, *, smooth: float = 0.01, smooth_translation: float = 0.3,
                  prior: float = 0.002, spine_prior: float = SPINE_PRIOR, max_nfev: int = 12,
                  xtol: float = 1e-7, ftol: float = 1e-10,
-                 outlier_m: float | None = 0.03) -> None:
+                 outlier_m: float | None = 0.03, fps: float = 25.0,
+                 gait_half_period: float | None = GAIT_HALF_PERIOD_S) -> None:
+        if not fps > 0:
+            raise ValueError(f"fps must be positive, got {fps!r}")
+        if gait_half_period is not None and not gait_half_period > 0:
+            raise ValueError(f"gait_half_period must be positive or None, got "
+                             f"{gait_half_period!r}")
         self.body = body
+        # Frames of the gait prior's delay (0: off; see GAIT_HALF_PERIOD_S).
+        self._half = (0 if gait_half_period is None
+                      else max(1, round(gait_half_period * fps)))
+        self._hist: list[tuple[np.ndarray, np.ndarray]] = []  # (params, observed), oldest first
         self.outlier_m = outlier_m  # refit without points the body misses by more (m)
         self._w_smooth = np.where(_IS_TRANSLATION, smooth_translation, smooth)
         self._w_prior = np.where(_IS_TRANSLATION, 0.0, prior)
@@ -892,9 +923,22 @@ class PoseFitter:
         self.last_outliers = np.zeros(0, dtype=np.int64)  # points the last fit left out
         self._observed: np.ndarray | None = None  # DOFs the last fit's seen points moved
 
-    def reset(self, params: np.ndarray | None = None) -> None:
+    def reset(self, params: np.ndarray | None = None, *,
+              history: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        """Start again from pose ``params`` (P,), e.g. the body estimate's last frame; with
+        ``history`` = (poses (W, P), key points (W, K, 3)) of the frames that led to it (the
+        body estimate's window, oldest first), the gait prior can draw on them at once."""
         self._prev = None if params is None else np.asarray(params, float).copy()
         self._prev2 = None
+        self._hist = []
+        if history is not None and self._half:
+            poses, points = (np.asarray(h, float) for h in history)
+            if poses.ndim != 2 or poses.shape[1] != P or points.shape[:1] != poses.shape[:1]:
+                raise ValueError(f"history must be poses (W, {P}) and points (W, K, 3) of "
+                                 f"the same W frames, got {poses.shape} and {points.shape}")
+            for x, pts in zip(poses[-self._half:], points[-self._half:]):
+                seen = np.all(np.isfinite(pts), axis=-1) & self._known
+                self._hist.append((x.copy(), observed_dofs(self._pj[seen])))
 
     def predict(self) -> np.ndarray | None:
         """Constant-velocity prediction of the next pose (P,) or None before the first fit."""
@@ -966,6 +1010,13 @@ class PoseFitter:
         held = unseen & ~_IS_TRANSLATION
         x_pred = np.where(held, HELD_DECAY * self._prev,
                           np.where(unseen, self._prev, x_pred))  # an unseen root stays
+        # The gait prior: a held limb parameter takes its counterpart's value of half a stride
+        # before, where that was seen (GAIT_HALF_PERIOD_S).
+        if self._half and len(self._hist) >= self._half:
+            past, past_seen = self._hist[-self._half]
+            limb = held & (_MIRROR >= 0)
+            m = np.where(limb, _MIRROR, 0)
+            x_pred = np.where(limb & past_seen[m], past[m], x_pred)
         x0 = np.clip(x_pred, _LOWER, _UPPER)
         n_seen = int(seen.sum())
         self.last_outliers = np.zeros(0, dtype=np.int64)
@@ -1004,6 +1055,9 @@ class PoseFitter:
                 self.last_outliers = np.flatnonzero(seen & ~keep)
             self.last_rms = float(np.sqrt(ssq / (3 * n_seen)))
         self._prev2, self._prev = self._prev, result.copy()
+        if self._half:
+            self._hist.append((result.copy(), self._observed.copy()))
+            del self._hist[:-self._half]
         self._learn(points, result)
         return result
 

@@ -80,19 +80,30 @@ def _load_npz(path) -> dict:
 
 def fit_points(points: np.ndarray, parts, fps: float, *, window: int = 10,
                progress: Callable[[int, int], None] | None = None,
-               smooth_lag: int = 0) -> FitResult:
+               smooth_lag: int = 0, gait_prior_s: float | None = None) -> FitResult:
     """Fit the H-Anim skeleton to 3-D key points (T, N, 3) of body parts ``parts``. With
     ``smooth_lag`` > 0 the per-frame fits are smoothed over that many frames either side, as
     the encoder smooths what it sends (:mod:`encoder.smoothing`, ``SMOOTH_LAG``). 0 (the
     default) keeps the per-frame fit: on clean points smoothing only blurs (every studio
-    point: 0.90 -> 1.85 mm MPJPE)."""
-    from encoder.fit import PoseFitter, estimate_body, fit_mask, params_to_values
+    point: 0.90 -> 1.85 mm MPJPE). ``gait_prior_s``: the fit's gait prior, half a stride in
+    seconds (None: :data:`encoder.fit.GAIT_HALF_PERIOD_S`; 0 turns it off)."""
+    from encoder.fit import (
+        GAIT_HALF_PERIOD_S,
+        PoseFitter,
+        estimate_body,
+        fit_mask,
+        params_to_values,
+    )
     from encoder.service import part_joints
     from protocol.bap_table import ROTATION_UNIT
     from shared.skeleton import bap_units_to_si, baps_to_pose_batch, forward_kinematics
 
     if isinstance(smooth_lag, bool) or not isinstance(smooth_lag, int) or smooth_lag < 0:
         raise InputError(f"smooth_lag must be a whole number of frames >= 0, got {smooth_lag!r}")
+    if gait_prior_s is None:
+        gait_prior_s = GAIT_HALF_PERIOD_S
+    if not 0 <= gait_prior_s <= 2:
+        raise InputError(f"gait_prior_s must be 0..2 seconds (0: off), got {gait_prior_s!r}")
     points = np.asarray(points, float)
     if points.ndim != 3 or points.shape[2] != 3:
         raise InputError(f"points must have shape (T, N, 3), got {points.shape}")
@@ -109,8 +120,8 @@ def fit_points(points: np.ndarray, parts, fps: float, *, window: int = 10,
         body, params = estimate_body(points[first:first + window], joints, list(parts))
     except ValueError as exc:
         raise InputError(f"the body estimate failed: {exc}") from None
-    fitter = PoseFitter(body)
-    fitter.reset(params[-1])
+    fitter = PoseFitter(body, fps=fps, gait_half_period=gait_prior_s or None)
+    fitter.reset(params[-1], history=(params, points[first:first + window]))
     all_params = np.full((T, params.shape[1]), np.nan)
     all_params[first:first + window] = params
     done = first + window
@@ -139,6 +150,10 @@ def add_fit_arguments(p) -> None:
                    help="smooth the fitted BAPs over this many frames either side, as the "
                         f"encoder does with {SMOOTH_LAG} (default 0: the per-frame fit, best "
                         "for clean points)")
+    p.add_argument("--gait-prior", type=float, metavar="SECONDS",
+                   help="a limb no point moves takes the other side's pose of this long before "
+                        "(default 0.52: half a stride of a walk; 0 lets it relax to the rest "
+                        "pose)")
 
 
 def run_fit(args, progress_factory) -> int:
@@ -148,7 +163,7 @@ def run_fit(args, progress_factory) -> int:
             raise InputError(f"{args.input}: lacks {key!r}; give the NPZ `bapcast track` wrote")
     res = fit_points(z["points"], [str(p) for p in z["parts"]], float(z["fps"]),
                      window=args.window, progress=progress_factory("fitting"),
-                     smooth_lag=args.smooth_lag)
+                     smooth_lag=args.smooth_lag, gait_prior_s=args.gait_prior)
     out = res.save(args.out)
     print(f"fitted {len(res.bap_values)} frames ({int(res.mask.sum())} BAPs determined); "
           f"wrote {out}")

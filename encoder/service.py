@@ -10,7 +10,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from encoder.fit import Body, PoseFitter, estimate_body, fit_mask, params_to_values
+from encoder.fit import (
+    GAIT_HALF_PERIOD_S,
+    Body,
+    PoseFitter,
+    estimate_body,
+    fit_mask,
+    params_to_values,
+)
 from encoder.occlusion import BodySpheres, occluded_views, segment_index
 from encoder.smoothing import SMOOTH_LAG, FixedLagSmoother
 from encoder.tracker import Tracker, TrackFrame, check_start_frames, first_start_frame
@@ -62,6 +69,7 @@ class EncoderSettings:
     rate_kbps: float | None = None  # rate control: hold this bitrate over a 1 s window
     target_error_mm: float | None = None  # rate control: coarsest quantiser within this error
     smooth_lag: int = SMOOTH_LAG  # frames the fitted BAPs are smoothed over either side (0: off)
+    gait_prior_s: float = GAIT_HALF_PERIOD_S  # the fit's gait prior: half a stride (s); 0: off
 
     def __post_init__(self) -> None:
         # Checked before anything starts (a bad value must not surface after the studio
@@ -78,6 +86,7 @@ class EncoderSettings:
                   ("mode", self.mode in ("bapcast", "mpeg4"), "'bapcast' or 'mpeg4'"),
                   ("frames_per_packet", 1 <= self.frames_per_packet <= 64, "1..64"),
                   ("smooth_lag", 0 <= self.smooth_lag <= 25, "0..25"),
+                  ("gait_prior_s", 0 <= self.gait_prior_s <= 2, "0..2 (0: off)"),
                   ("rate_kbps", self.rate_kbps is None or self.rate_kbps > 0, "positive"),
                   ("target_error_mm", self.target_error_mm is None or self.target_error_mm > 0,
                    "positive")]
@@ -118,6 +127,10 @@ class MotionPipeline:
     :data:`LATE_POINT_FRAMES` frames), then one per frame. Index :attr:`first_frame` again
     (a loop restart) re-initialises tracking from the key points and keeps the body.
 
+    The fit holds a limb no seen point moves at its counterpart's pose of ``gait_prior_s``
+    seconds before (half a stride; :data:`encoder.fit.GAIT_HALF_PERIOD_S`; 0 or None: it
+    relaxes to rest instead).
+
     The fitted values pass through a :class:`encoder.smoothing.FixedLagSmoother`
     (``smooth_lag`` frames, 0 turns it off): each frame comes out ``smooth_lag`` frames later
     (``process`` returns the frames now due, with their own indices), and :meth:`flush` gives
@@ -138,7 +151,8 @@ class MotionPipeline:
 
     def __init__(self, rig: Rig, keypoints: np.ndarray, parts, *, fps: float = 25.0,
                  window: int = 10, occlusion: bool = True, start_frames=None,
-                 smooth_lag: int = SMOOTH_LAG) -> None:
+                 smooth_lag: int = SMOOTH_LAG,
+                 gait_prior_s: float | None = GAIT_HALF_PERIOD_S) -> None:
         if window < 3:
             raise ValueError(f"window must be at least 3 frames, got {window}")
         self.rig = rig
@@ -164,6 +178,7 @@ class MotionPipeline:
         self._spheres: BodySpheres | None = None
         self._part_shape: np.ndarray | None = None
         self.smoother = FixedLagSmoother(smooth_lag)
+        self.gait_prior_s = gait_prior_s or None  # PoseFitter's gait_half_period (0: off)
 
     def _values(self, params: np.ndarray) -> np.ndarray:
         return params_to_values(params) / ROTATION_UNIT  # SI -> BAP units (both 1e-5)
@@ -232,14 +247,15 @@ class MotionPipeline:
             least = _min_window_frames(self.window)
             pts[:, np.isfinite(pts[..., 0]).sum(axis=0) < least] = np.nan
             self.body, params = estimate_body(pts, self.joints, self.parts)
-            self.fitter = PoseFitter(self.body)
+            self.fitter = PoseFitter(self.body, fps=self.fps,
+                                     gait_half_period=self.gait_prior_s)
             self._spheres = BodySpheres.build(self.body.centres, self.body.girths)
             # The points' places in their parts' rigid frames (their offsets; NaN unknown),
             # for the tracker's whole-part re-detection.
             known = np.ones(len(self.body.offsets), bool) if self.body.known is None \
                 else self.body.known
             self._part_shape = np.where(known[:, None], self.body.offsets, np.nan)
-            self.fitter.reset(params[-1])
+            self.fitter.reset(params[-1], history=(params, pts))
             self._first_pose = params[0]
             out = [(i, self._values(p), self.mask) for (i, _), p in zip(self._buffer, params)]
             self._buffer = []
@@ -361,7 +377,8 @@ def _run_encoder(s: EncoderSettings, stop: threading.Event, session, progress) -
     else:
         frames, rig, kp, parts, start_frames = prepare_source(s, progress)
         pipeline = MotionPipeline(rig, kp, parts, fps=s.fps, window=s.window,
-                                  start_frames=start_frames, smooth_lag=s.smooth_lag)
+                                  start_frames=start_frames, smooth_lag=s.smooth_lag,
+                                  gait_prior_s=s.gait_prior_s)
     coder = BapEncoder(quant=s.quant, intra_period=s.intra_period, fps=s.fps, mode=s.mode,
                        frames_per_packet=s.frames_per_packet, rate_kbps=s.rate_kbps,
                        target_error_mm=s.target_error_mm)

@@ -121,7 +121,11 @@ def _parser() -> argparse.ArgumentParser:
                         "within this (mm)")
     p.add_argument("--smooth-lag", type=int, metavar="FRAMES",
                    help="smooth the fitted BAPs over this many frames either side, at as many "
-                        "frames of latency (default 2; 0 sends the per-frame fit)")
+                        "frames of latency (default 3; 0 sends the per-frame fit)")
+    p.add_argument("--gait-prior", type=float, metavar="SECONDS", dest="gait_prior_s",
+                   help="a limb no tracked point moves takes the other side's pose of this "
+                        "long before: half a stride of a walk (default 0.52; 0 lets it relax "
+                        "to the rest pose instead)")
     p.add_argument("--stream-id", type=int, metavar="ID",
                    help="stream id 0..255 in every packet (default: random per start, so "
                         "decoders recognise a restart)")
@@ -270,7 +274,8 @@ def _encoder_settings(args, table):
                                                "seed", "bvh", "cache_dir", "max_frames",
                                                "auto_keypoints", "mocap")}
     over["intra_period"] = getattr(args, "intra_period", None)
-    for k in ("mode", "frames_per_packet", "rate_kbps", "target_error_mm", "smooth_lag"):
+    for k in ("mode", "frames_per_packet", "rate_kbps", "target_error_mm", "smooth_lag",
+              "gait_prior_s"):
         over[k] = getattr(args, k, None)
     over["stream_id"] = getattr(args, "stream_id", None)
     over["connect_retries"] = getattr(args, "connect_retries", None)

@@ -102,6 +102,8 @@ def test_invalid_config_value(views, tmp_path, capsys):
            r"quant must be 0..31, got 99", tmp_path)
     _fails(["-q", "encode", "--smooth-lag", "-1", "--max-frames", "1"], capsys,
            r"smooth_lag must be 0..25, got -1", tmp_path)
+    _fails(["-q", "encode", "--gait-prior", "-1", "--max-frames", "1"], capsys,
+           r"gait_prior_s must be 0..2 \(0: off\), got -1.0", tmp_path)
 
 
 def test_unknown_config_option(tmp_path, capsys):

@@ -13,6 +13,7 @@ from encoder.fit import (
     _UPPER,
     _WINDOW_LOWER,
     FIT_BAPS,
+    GAIT_HALF_PERIOD_S,
     HELD_DECAY,
     PELVIS_POINTS,
     SPINE_PRIOR,
@@ -27,7 +28,7 @@ from encoder.fit import (
     observed_dofs,
 )
 from protocol import codec
-from protocol.bap_table import BAP_BY_NAME
+from protocol.bap_table import BAP_BY_NAME, BAPS
 from shared.skeleton import DEFAULT_CENTRES, JOINT_INDEX, JOINT_NAMES
 
 SCALE = 1.03
@@ -291,9 +292,9 @@ def test_fit_holds_prediction_with_too_few_points():
 
 
 def test_unseen_limb_relaxes_towards_rest():
-    """A knee whose shank and foot points are all lost relaxes from its last flexion towards
-    the rest pose (by HELD_DECAY a frame, and the rest-pose prior), while the seen rest of
-    the body follows its points."""
+    """Without the gait prior, a knee whose shank and foot points are all lost relaxes from
+    its last flexion towards the rest pose (by HELD_DECAY a frame, and the rest-pose prior),
+    while the seen rest of the body follows its points."""
     body = synthetic_body()
     poses = walk(25)
     poses[:, KNEE] = 0.6
@@ -301,7 +302,7 @@ def test_unseen_limb_relaxes_towards_rest():
     below = observed_dofs(np.array([JOINT_NAMES.index("l_knee")]))
     assert below[KNEE]
     hidden = np.flatnonzero([observed_dofs(np.array([j]))[KNEE] for j in body.point_joint])
-    fitter = PoseFitter(body)
+    fitter = PoseFitter(body, gait_half_period=None)
     fitter.reset(poses[0])
     fitter.fit(points[1])
     for t in range(2, 22):
@@ -313,6 +314,106 @@ def test_unseen_limb_relaxes_towards_rest():
     rate = HELD_DECAY * 0.01 ** 2 / (0.01 ** 2 + 0.002 ** 2)
     assert x[KNEE] == pytest.approx(0.6 * rate ** 20, rel=0.02)
     assert joint_errors(x[None], poses[21][None], body)[0] < 0.2  # the knee alone is off
+
+
+def _symmetric_walk(n: int, half: int) -> np.ndarray:
+    """A walk (n, P) whose left limbs repeat the right ones ``half`` frames later (a stride
+    of 2 * half frames), as a walk's limbs do half a stride apart."""
+    x = walk(n + half)
+    names = [BAPS[b - 1].name for b in FIT_BAPS]
+    t = np.arange(n + half) / half
+    for i, name in enumerate(names):  # a periodic swing on every right limb parameter
+        if not name.startswith("r_"):
+            continue
+        mid, amp = (_LOWER[i] + _UPPER[i]) / 2, 0.25 * (_UPPER[i] - _LOWER[i])
+        x[:, i] = mid + amp * np.sin(np.pi * t + i)
+        x[half:, names.index("l_" + name[2:])] = x[:-half, i]
+    return x[half:]
+
+
+def test_unseen_limb_follows_its_counterpart_half_a_stride_before():
+    """The gait prior: with its shank and foot lost, the left knee (and ankle) take the right
+    ones' values of half a stride before (the fitter's own fits of them), so the limb keeps
+    walking; a gap shorter than the history is bridged from the first frame."""
+    half = 13  # GAIT_HALF_PERIOD_S at 25 fps
+    assert round(GAIT_HALF_PERIOD_S * 25) == half
+    body = synthetic_body()
+    poses = _symmetric_walk(60, half)
+    points, _ = model_points(poses, body.centres, body.point_joint, body.offsets)
+    hidden = np.flatnonzero(np.isin(body.point_joint, [JOINT_NAMES.index("l_knee"),
+                                                       JOINT_NAMES.index("l_ankle")]))
+    fitter = PoseFitter(body)
+    fitter.reset(poses[0])
+    fitted = [poses[0]]
+    for t in range(1, 60):
+        p = points[t].copy()
+        if t >= 30:
+            p[hidden] = np.nan
+        fitted.append(fitter.fit(p))
+    fitted = np.array(fitted)
+    ankle = FIT_BAPS.index(BAP_BY_NAME["l_ankle_flexion"].id)
+    r_knee = FIT_BAPS.index(BAP_BY_NAME["r_knee_flexion"].id)
+    # The right knee's own fit of half a stride before, drawn towards the rest pose by the
+    # prior against the smoothness (defaults 0.002 and 0.01 m/rad), as a held limb is.
+    gain = 0.01 ** 2 / (0.01 ** 2 + 0.002 ** 2)
+    assert_allclose(fitted[30:, KNEE], gain * fitted[30 - half:60 - half, r_knee], rtol=1e-3)
+    for i in (KNEE, ankle):
+        assert_allclose(fitted[30:, i], poses[30:, i], atol=0.08)  # it keeps walking
+    assert joint_errors(fitted[30:], poses[30:], body).max() < 0.01
+    # Without the prior the same gap relaxes towards the rest pose: metres of knee error.
+    plain = [poses[0]]
+    fitter = PoseFitter(body, gait_half_period=None)
+    fitter.reset(poses[0])
+    for t in range(1, 60):
+        p = points[t].copy()
+        if t >= 30:
+            p[hidden] = np.nan
+        plain.append(fitter.fit(p))
+    assert np.abs(np.array(plain)[30:, KNEE] - poses[30:, KNEE]).max() > 0.3
+
+
+def test_gait_prior_needs_the_counterpart_seen_and_can_start_from_a_window():
+    """With both shanks lost for more than half a stride the prior has nothing seen to
+    mirror: the knees then relax towards the rest pose as without it; a history given to
+    reset() is drawn on from the first fitted frame; bad settings and a history of the wrong
+    shape are refused."""
+    half = 13
+    body = synthetic_body()
+    poses = _symmetric_walk(45, half)
+    points, _ = model_points(poses, body.centres, body.point_joint, body.offsets)
+    legs = np.flatnonzero(np.isin(body.point_joint, [JOINT_NAMES.index(n) for n in (
+        "l_knee", "l_ankle", "r_knee", "r_ankle")]))
+    fitter = PoseFitter(body)
+    fitter.reset(poses[0])
+    knees = []
+    for t in range(1, 45):
+        p = points[t].copy()
+        if t >= 20:
+            p[legs] = np.nan
+        knees.append(fitter.fit(p)[KNEES])
+    knees = np.array(knees)  # knees[k] is frame k + 1
+    rate = HELD_DECAY * 0.01 ** 2 / (0.01 ** 2 + 0.002 ** 2)
+    later = np.arange(20 + half, 44) - 1  # frames whose half-stride source was lost too
+    assert_allclose(knees[later], rate * knees[later - 1], rtol=1e-3)
+    # A window's history: the left knee lost from the first frame after it still follows.
+    hidden = np.flatnonzero(np.isin(body.point_joint, [JOINT_NAMES.index("l_knee"),
+                                                       JOINT_NAMES.index("l_ankle")]))
+    fitter = PoseFitter(body)
+    fitter.reset(poses[half - 1], history=(poses[:half], points[:half]))
+    p = points[half].copy()
+    p[hidden] = np.nan
+    x = fitter.fit(p)
+    gain = 0.01 ** 2 / (0.01 ** 2 + 0.002 ** 2)
+    assert x[KNEE] == pytest.approx(gain * poses[0, KNEES[1]], rel=1e-3)  # right, 13 before
+    fitter.reset(poses[half - 1])  # no history: the knee relaxes from its last value
+    assert fitter.fit(p)[KNEE] == pytest.approx(rate * poses[half - 1, KNEE], rel=1e-3)
+    with pytest.raises(ValueError, match="history"):
+        fitter.reset(poses[0], history=(poses[:3, :5], points[:3]))
+    for bad in (0.0, -1.0):
+        with pytest.raises(ValueError, match="gait_half_period"):
+            PoseFitter(body, gait_half_period=bad)
+    with pytest.raises(ValueError, match="fps"):
+        PoseFitter(body, fps=0)
 
 
 def test_prediction_reliable_where_the_skeleton_above_is_seen():

@@ -123,3 +123,40 @@ def test_fit_smooths_as_the_encoder_does_when_asked(studio16, fitted):
     assert 0 < err.mean() < 0.005
     with pytest.raises(InputError, match="smooth_lag"):
         fit_points(seq.points, list(seq.point_parts), seq.fps, smooth_lag=-1)
+
+
+def test_fit_gait_prior_fills_a_hidden_limb_and_can_be_turned_off(studio16, fitted):
+    """The gait prior acts only on limbs no point moves: with every studio point seen it
+    changes nothing; with the left arm's points hidden after the window it takes the right
+    arm's fitted pose of half a stride before (and 0 turns it off, back to the rest pose).
+    The option's default is the fit's constant, and bad values are refused."""
+    from encoder.fit import FIT_BAPS, GAIT_HALF_PERIOD_S
+    from protocol.bap_table import BAP_BY_NAME
+    from shared.cli import _parser
+
+    seq = studio16
+    parts = list(seq.point_parts)
+    off = fit_points(seq.points, parts, seq.fps, window=8, gait_prior_s=0)
+    assert np.array_equal(off.bap_values, fitted.bap_values)  # nothing unseen: no change
+    hidden = seq.points.copy()
+    arm = np.isin(parts, ["l_upper_arm", "l_forearm", "l_hand"])
+    hidden[8:, arm] = np.nan
+    on = fit_points(hidden, parts, seq.fps, window=8)
+    plain = fit_points(hidden, parts, seq.fps, window=8, gait_prior_s=0)
+    elbow = BAP_BY_NAME["l_elbow_flexion"].id - 1
+    r_elbow = BAP_BY_NAME["r_elbow_flexion"].id - 1
+    assert elbow + 1 in FIT_BAPS
+    half = round(GAIT_HALF_PERIOD_S * seq.fps)
+    t = np.arange(half, len(seq.points))  # hidden, and half a stride of history behind
+    assert t.size >= 3
+    # The right elbow's value of half a stride before, drawn slightly towards rest (< 5 %).
+    assert np.allclose(on.bap_values[t, elbow], on.bap_values[t - half, r_elbow], rtol=0.05,
+                       atol=200)
+    assert not np.allclose(plain.bap_values[t, elbow], on.bap_values[t, elbow], atol=200)
+    with pytest.raises(InputError, match="gait_prior_s"):
+        fit_points(seq.points, parts, seq.fps, gait_prior_s=5)
+    for cmd in ("fit", "encode"):
+        sub = _parser()._subparsers._group_actions[0].choices[cmd]
+        helps = {a.dest: a.help for a in sub._actions}
+        key = "gait_prior" if cmd == "fit" else "gait_prior_s"
+        assert f"default {GAIT_HALF_PERIOD_S}" in helps[key]
