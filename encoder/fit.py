@@ -77,6 +77,7 @@ for _s in ("l_", "r_"):
     ]
 
 FIT_BAPS: tuple[int, ...] = tuple(BAP_BY_NAME[n].id for n, _, _ in _FIT)
+"""BAP ids the fit determines, in parameter order."""
 # Each limb parameter's counterpart on the other side (-1: root, spine, head); BAPs mean the
 # same anatomical motion on both sides, so a mirrored pose has the same values swapped.
 _NAMES = [n for n, _, _ in _FIT]
@@ -86,14 +87,13 @@ GAIT_HALF_PERIOD_S = 0.52
 """The gait prior's delay: half a stride of a walk (a step, about 115 steps a minute). A limb
 no seen point moves takes, in :class:`PoseFitter`, the pose its counterpart on the other side
 had this long before (where the counterpart was seen then), as a walk's limbs repeat each
-other half a stride apart; without it the limb relaxes towards the rest pose. On the ten
-studio sequences of ``bapcast bench sequences`` (three CMU walks and the procedural gait,
-through tracking) the fit's MPJPE went 51.6 -> 46.5 mm, every sequence lower or the same
-(02_01 26.5 -> 21.5, 07_01 42.0 -> 39.2, the gait seeds 5-7 mm lower); 0.48 and 0.56 s gave
-46.7 and 47.2 mm, the best delay per sequence 46.3 on average. Offline, on 07_01's fit, its
-left arm (tracked in 7 % of the pairs it shows) mirrored from the right arm 13 frames earlier
-put the left wrist 109 mm off the truth on average instead of 186."""
-"""BAP ids the fit determines, in parameter order."""
+other half a stride apart; without it the limb relaxes towards the rest pose. On the CMU walks
+02_01, 07_01 and 08_01 (truth, 25 fps) a left limb angle differs from its right counterpart's
+of 13 frames before by 3-9 degrees on average (hip and shoulder flexion; 17-36 without the
+delay), and 12-14 frames fit best. On the ten studio sequences of ``bapcast bench sequences``
+(through tracking) the fit's MPJPE went 51.6 -> 43.7 mm, every sequence lower (02_01 26.5 ->
+20.8, 07_01 42.0 -> 36.6, 08_01 101.8 -> 85.1, the gait seeds 8-10 mm lower); 0.48 and 0.56 s
+gave 44.5 and 43.6 mm."""
 _IS_TRANSLATION = np.array([BAP_BY_NAME[n].kind == "translation" for n, _, _ in _FIT])
 _LOWER = np.array([lo if t else lo * _DEG for (_, lo, _), t in zip(_FIT, _IS_TRANSLATION)])
 _UPPER = np.array([hi if t else hi * _DEG for (_, _, hi), t in zip(_FIT, _IS_TRANSLATION)])
