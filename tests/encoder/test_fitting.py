@@ -125,7 +125,7 @@ def test_fit_smooths_as_the_encoder_does_when_asked(studio16, fitted):
         fit_points(seq.points, list(seq.point_parts), seq.fps, smooth_lag=-1)
 
 
-def test_fit_gait_prior_fills_a_hidden_limb_and_can_be_turned_off(studio16, fitted):
+def test_fit_gait_prior_fills_a_hidden_limb_and_can_be_turned_off(studio16):
     """The gait prior acts only on limbs no point moves: with every studio point seen it
     changes nothing; with the left arm's points hidden after the window it takes the right
     arm's fitted pose of half a stride before (and 0 turns it off, back to the rest pose).
@@ -136,13 +136,15 @@ def test_fit_gait_prior_fills_a_hidden_limb_and_can_be_turned_off(studio16, fitt
 
     seq = studio16
     parts = list(seq.point_parts)
-    off = fit_points(seq.points, parts, seq.fps, window=8, gait_prior_s=0)
-    assert np.array_equal(off.bap_values, fitted.bap_values)  # nothing unseen: no change
+    # A short window keeps this quick (the body estimate is most of a fit's time).
+    off = fit_points(seq.points, parts, seq.fps, window=5, gait_prior_s=0)
+    default = fit_points(seq.points, parts, seq.fps, window=5)
+    assert np.array_equal(off.bap_values, default.bap_values)  # nothing unseen: no change
     hidden = seq.points.copy()
     arm = np.isin(parts, ["l_upper_arm", "l_forearm", "l_hand"])
     hidden[8:, arm] = np.nan
-    on = fit_points(hidden, parts, seq.fps, window=8)
-    plain = fit_points(hidden, parts, seq.fps, window=8, gait_prior_s=0)
+    on = fit_points(hidden, parts, seq.fps, window=5)
+    plain = fit_points(hidden, parts, seq.fps, window=5, gait_prior_s=0)
     elbow = BAP_BY_NAME["l_elbow_flexion"].id - 1
     r_elbow = BAP_BY_NAME["r_elbow_flexion"].id - 1
     assert elbow + 1 in FIT_BAPS
@@ -153,6 +155,8 @@ def test_fit_gait_prior_fills_a_hidden_limb_and_can_be_turned_off(studio16, fitt
     assert np.allclose(on.bap_values[t, elbow], on.bap_values[t - half, r_elbow], rtol=0.05,
                        atol=200)
     assert not np.allclose(plain.bap_values[t, elbow], on.bap_values[t, elbow], atol=200)
+    # Before half a stride of history (window included) has gathered, nothing to draw on.
+    assert np.array_equal(plain.bap_values[:half], on.bap_values[:half])
     with pytest.raises(InputError, match="gait_prior_s"):
         fit_points(seq.points, parts, seq.fps, gait_prior_s=5)
     for cmd in ("fit", "encode"):
