@@ -316,11 +316,23 @@ guess of its place may be (a segment's reach)."""
 GUESS_DEPTH_M = 0.15
 """How far (m) a guessed place (``Tracker.step(guessed_points=)``) may be from the point: the
 stretch of the epipolar line searched either side of it, and the 3-D check of what is found."""
-#: Part re-detection (``redetect_px``): NCC peaks kept per point, the metres of ray around
-#: the prediction's depth searched in the side views, and the least NCC of a peak.
+#: Part re-detection (``redetect_px``): NCC peaks kept per point, and the metres of ray
+#: around the prediction's depth searched in the side views.
 REDETECT_PEAKS = 3
 REDETECT_DEPTH_M = 0.3
-REDETECT_NCC = 0.75
+REDETECT_NCC = 0.6
+"""Least NCC of a re-detection peak (each is then refined by LSM, matched in three views and
+checked against the part's shape). With :data:`REDETECT_MEMBERS`, 0.6 instead of 0.75 took the
+ten studio sequences' fit MPJPE 43.7 -> 41.7 mm (08_01 85.1 -> 69.2, no sequence more than
+0.2 mm worse; tracked share 0.640 -> 0.647); alone, 43.4. A lost limb's references were taken
+in another phase of its swing: at the truth they score 0.4-0.8 (07_01's left foot in stance)."""
+REDETECT_MEMBERS = 2
+"""Fewest members with a known place (``part_shape``) a part needs to be re-detected: parts
+with three or more need three found that keep the shape, parts with two need both (one
+distance to keep, besides the three views and the prediction's neighbourhood). The body
+estimate often knows only two of a far foot's points (the rest were seen in too few frames of
+its window): with three required such a foot was never searched for (07_01's left foot, lost
+while it stood still in all three views for ten frames). With 0.75 alone: 43.7 -> 43.0 mm."""
 REDETECT_ROTATIONS = (-60.0, -40.0, -20.0, 20.0, 40.0, 60.0)
 """Turns (degrees) of the reference patches the whole-part re-detection also tries (every
 :data:`REDETECT_TURN_EVERY` frames). On five studio sequences (07_01, 02_01, gait seeds 0-2)
@@ -1004,8 +1016,9 @@ class Tracker:
         by :data:`REDETECT_ROTATIONS` (its best few peaks), each peak refined by LSM from its
         turn and matched into both side views along its epipolar line over
         :data:`REDETECT_DEPTH_M` around the prediction's depth and triangulated; then the
-        largest set of at least three members whose candidates keep the part's rigid shape
-        (every pairwise distance within ``rigid_tol`` of the shape's) is taken. The skeleton's
+        largest set of at least three members (both, for a part with two known places:
+        :data:`REDETECT_MEMBERS`) whose candidates keep the part's rigid shape (every pairwise
+        distance within ``rigid_tol`` of the shape's) is taken. The skeleton's
         prediction of a limb lost for a while is far off (it is held, or relaxes to the rest
         pose, while the limb swings on), beyond what the other searches cover; the shape check
         is what makes the wide search safe. Returns the indices found."""
@@ -1020,8 +1033,9 @@ class Tracker:
             cand = members[np.isfinite(self._ref_at[c, members, 0])
                            & np.isfinite(pred3[members, 0]) & np.isfinite(shape[members, 0])
                            & ~self._occluded[c, members]]
-            if cand.size < 3:
+            if cand.size < REDETECT_MEMBERS:
                 continue
+            need = min(3, cand.size)
             proj = cam_c.project(pred3[cand])
             mosaic, at = self._mosaic(c, cand)
             options: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
@@ -1056,7 +1070,7 @@ class Tracker:
                     if np.isfinite(X[0, 0]) and np.nanmax(resid) <= self.max_residual_px:
                         options.setdefault(int(k), []).append((X[0], pix))
             chosen = _rigid_subset(options, shape, self.rigid_tol)
-            if len(chosen) >= 3:
+            if len(chosen) >= need:
                 for k, (_X, pix) in chosen.items():
                     pixels[:, k] = pix
                     status[:, k] = TrackStatus.REACQUIRED

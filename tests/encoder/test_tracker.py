@@ -234,6 +234,41 @@ def test_a_part_lost_in_every_view_is_redetected_as_a_whole(studio16, redetect_p
         assert back.size == 0
 
 
+def test_a_part_with_two_known_places_is_redetected_and_one_is_not(studio16):
+    """A lost part of which the body estimate placed only two members (a far foot seen in too
+    few frames of its window) is still searched for: both members are found again, in three
+    views, close to the truth (REDETECT_MEMBERS); with one known place the part stays lost."""
+    from encoder.tracker import REDETECT_MEMBERS
+
+    assert REDETECT_MEMBERS == 2
+    seq = studio16
+    found = {}
+    for known in (2, 1):
+        tr, ids, before = _tracked_through(seq, 4)
+        parts = np.asarray(_keypoints(seq)[2])
+        tracked = np.isfinite(before.points[:, 0])
+        part = max(set(parts[tracked]) - {"torso", "pelvis"},
+                   key=lambda p: (tracked & (parts == p)).sum())
+        members = np.flatnonzero(parts == part)
+        assert tracked[members].sum() >= 3
+        tr.reject(members)
+        shape = seq.points[5, ids].copy()
+        chosen = members[tracked[members]][:known]
+        shape[np.setdiff1d(members, chosen)] = np.nan  # the others' places unknown
+        tr.part_shape = shape
+        pred = seq.points[5, ids].copy()
+        pred[members] += (0.1, 0.0, 0.0)
+        f = tr.step(seq.images[5], predicted_points=pred)
+        found[known] = members[np.isfinite(f.points[members, 0])]
+        if known == 2:
+            back = found[2]
+            assert set(back) == set(chosen)
+            assert np.all(f.status[:, back] == TrackStatus.REACQUIRED)
+            err = np.linalg.norm(f.points[back] - seq.points[5, ids[back]], axis=1)
+            assert err.max() < 0.015
+    assert found[1].size == 0
+
+
 def test_a_part_seen_in_single_views_only_is_redetected(studio16, monkeypatch):
     """A part whose points the temporal step keeps in one view each (so none is placed in
     3-D) is lost as a whole: the re-detection searches it (it used to skip any part seen in
