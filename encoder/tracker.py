@@ -325,7 +325,9 @@ REDETECT_NCC = 0.6
 checked against the part's shape). With :data:`REDETECT_MEMBERS`, 0.6 instead of 0.75 took the
 ten studio sequences' fit MPJPE 43.7 -> 41.7 mm (08_01 85.1 -> 69.2, no sequence more than
 0.2 mm worse; tracked share 0.640 -> 0.647); alone, 43.4. A lost limb's references were taken
-in another phase of its swing: at the truth they score 0.4-0.8 (07_01's left foot in stance)."""
+in another phase of its swing: at the truth they score 0.4-0.8 (07_01's left foot in stance).
+The more peaks cost time: the re-detection went from about 7 to 15 ms a frame on 07_01 (19
+before its peaks were matched once each and the second side view only after the first)."""
 REDETECT_MEMBERS = 2
 """Fewest members with a known place (``part_shape``) a part needs to be re-detected: parts
 with three or more need three found that keep the shape, parts with two need both (one
@@ -1058,12 +1060,19 @@ class Tracker:
                                  max_shift=3.0,
                                  initial_affine=_affine6(np.array([lin for _, _, lin in peaks])),
                                  weights=self._weights(self.half_size))
+                tried: list[np.ndarray] = []
                 for peak in fine.points[fine.ok & (fine.sigma0 < self.max_sigma0)]:
+                    # Peaks of several turns often refine to the same place: matched once.
+                    if any(np.abs(peak - t).max() < 0.5 for t in tried):
+                        continue
+                    tried.append(peak)
                     pix = np.full((len(self.rig), 2), np.nan)
                     pix[c] = peak
-                    for u in self._sides:
+                    for u in self._sides:  # the second side view only if the first matched
                         pix[u] = self._epipolar_search(images, c, u, peak[None], pred3[k][None],
                                                        REDETECT_DEPTH_M)[0]
+                        if not np.isfinite(pix[u, 0]):
+                            break
                     if not np.isfinite(pix[:, 0]).all():
                         continue
                     X, resid = self.rig.triangulate(pix[:, None, :])
