@@ -205,14 +205,11 @@ def test_a_point_only_guessed_is_matched_again_or_found_along_its_epipolar_line(
     assert found[0.3] < found[0.12] - 0.4
 
 
-@pytest.mark.parametrize("redetect_px", [40, 0])
-def test_a_part_lost_in_every_view_is_redetected_as_a_whole(studio16, redetect_px):
-    """Every point of one body part lost in all views, the skeleton's prediction 10 cm off
-    (20 px, beyond the reference search and the 5 cm re-acquisition gate): the wide search,
-    verified by three views and the part's rigid shape, finds the part again, close to the
-    truth; with the re-detection off it stays lost."""
-    seq = studio16
-    tr, ids, before = _tracked_through(seq, 4, redetect_px=redetect_px)
+def _lose_a_part(seq, **kwargs):
+    """Track four frames, then drop every point of the best-tracked limb (not the torso or
+    pelvis): the tracker, the key points' ids, the limb's members and which points the fourth
+    frame had tracked; the skeleton's prediction for frame 5 puts the limb 10 cm off."""
+    tr, ids, before = _tracked_through(seq, 4, **kwargs)
     parts = np.asarray(_keypoints(seq)[2])
     tracked = np.isfinite(before.points[:, 0])
     part = max(set(parts[tracked]) - {"torso", "pelvis"},
@@ -220,9 +217,20 @@ def test_a_part_lost_in_every_view_is_redetected_as_a_whole(studio16, redetect_p
     members = np.flatnonzero(parts == part)
     assert tracked[members].sum() >= 3
     tr.reject(members)
-    tr.part_shape = seq.points[5, ids]  # the points' rigid places (only distances matter)
     pred = seq.points[5, ids].copy()
     pred[members] += (0.1, 0.0, 0.0)
+    return tr, ids, members, tracked, pred
+
+
+@pytest.mark.parametrize("redetect_px", [40, 0])
+def test_a_part_lost_in_every_view_is_redetected_as_a_whole(studio16, redetect_px):
+    """Every point of one body part lost in all views, the skeleton's prediction 10 cm off
+    (20 px, beyond the reference search and the 5 cm re-acquisition gate): the wide search,
+    verified by three views and the part's rigid shape, finds the part again, close to the
+    truth; with the re-detection off it stays lost."""
+    seq = studio16
+    tr, ids, members, _tracked, pred = _lose_a_part(seq, redetect_px=redetect_px)
+    tr.part_shape = seq.points[5, ids]  # the points' rigid places (only distances matter)
     f = tr.step(seq.images[5], predicted_points=pred)
     back = members[np.isfinite(f.points[members, 0])]
     if redetect_px:
@@ -244,20 +252,11 @@ def test_a_part_with_two_known_places_is_redetected_and_one_is_not(studio16):
     seq = studio16
     found = {}
     for known in (2, 1):
-        tr, ids, before = _tracked_through(seq, 4)
-        parts = np.asarray(_keypoints(seq)[2])
-        tracked = np.isfinite(before.points[:, 0])
-        part = max(set(parts[tracked]) - {"torso", "pelvis"},
-                   key=lambda p: (tracked & (parts == p)).sum())
-        members = np.flatnonzero(parts == part)
-        assert tracked[members].sum() >= 3
-        tr.reject(members)
+        tr, ids, members, tracked, pred = _lose_a_part(seq)
         shape = seq.points[5, ids].copy()
         chosen = members[tracked[members]][:known]
         shape[np.setdiff1d(members, chosen)] = np.nan  # the others' places unknown
         tr.part_shape = shape
-        pred = seq.points[5, ids].copy()
-        pred[members] += (0.1, 0.0, 0.0)
         f = tr.step(seq.images[5], predicted_points=pred)
         found[known] = members[np.isfinite(f.points[members, 0])]
         if known == 2:
@@ -274,13 +273,7 @@ def test_a_part_seen_in_single_views_only_is_redetected(studio16, monkeypatch):
     3-D) is lost as a whole: the re-detection searches it (it used to skip any part seen in
     some view) and places it in all three views again."""
     seq = studio16
-    tr, ids, before = _tracked_through(seq, 4)
-    parts = np.asarray(_keypoints(seq)[2])
-    tracked = np.isfinite(before.points[:, 0])
-    part = max(set(parts[tracked]) - {"torso", "pelvis"},
-               key=lambda p: (tracked & (parts == p)).sum())
-    members = np.flatnonzero(parts == part)
-    tr.reject(members)
+    tr, ids, members, _tracked, pred = _lose_a_part(seq)
     tr.part_shape = seq.points[5, ids]
     left = seq.rig.names.index("left")
     temporal = Tracker._temporal
@@ -291,8 +284,6 @@ def test_a_part_seen_in_single_views_only_is_redetected(studio16, monkeypatch):
         return out
 
     monkeypatch.setattr(Tracker, "_temporal", one_view)
-    pred = seq.points[5, ids].copy()
-    pred[members] += (0.1, 0.0, 0.0)
     f = tr.step(seq.images[5], predicted_points=pred)
     back = members[np.isfinite(f.points[members, 0])]
     assert back.size >= 3
