@@ -82,7 +82,7 @@ def test_pipeline_tracks_and_emits_baps(seq):
     assert pipe.bdp() is not None
     # The views the fitted skeleton says the body hides are mostly truly hidden.
     assert marked >= 10
-    assert hidden / marked > 0.7  # 75 of 83
+    assert hidden / marked > 0.7  # 81 of 90
 
 
 def test_studio_picks_a_part_the_first_frame_hides_where_it_shows(seq):
