@@ -922,6 +922,7 @@ class PoseFitter:
         self.last_nfev = 0
         self.last_outliers = np.zeros(0, dtype=np.int64)  # points the last fit left out
         self._observed: np.ndarray | None = None  # DOFs the last fit's seen points moved
+        self._joint_points = np.zeros(len(JOINT_NAMES), dtype=np.int64)  # per joint, last fit
 
     def reset(self, params: np.ndarray | None = None, *,
               history: tuple[np.ndarray, np.ndarray] | None = None) -> None:
@@ -984,14 +985,17 @@ class PoseFitter:
             return np.zeros(len(self._pj), bool)
         return ~(_ABOVE[self._pj] & ~self._observed).any(axis=1) & self._known
 
-    def joints_located(self) -> np.ndarray:
+    def joints_located(self, min_points: int = 0) -> np.ndarray:
         """Which joints' segments (J,) bool the last fit placed from seen points: every degree
-        of freedom that moves the segment, its own joint's included, was observed. False for
+        of freedom that moves the segment, its own joint's included, was observed (by points
+        on it or below it), and at least ``min_points`` of the segment's own points with a
+        known offset were seen and kept (one leaves a foot's turn about it open). False for
         all before the first fit."""
         if self._observed is None:
             return np.zeros(len(JOINT_NAMES), bool)
         cols, ncols = _TABLES[9], _TABLES[10]
-        return np.array([self._observed[cols[j, :ncols[j]]].all() for j in range(len(cols))])
+        located = np.array([self._observed[cols[j, :ncols[j]]].all() for j in range(len(cols))])
+        return located & (self._joint_points >= min_points)
 
     def fit(self, points: np.ndarray) -> np.ndarray:
         """Pose parameters (P,) for one frame of key points (K, 3), NaN = missing."""
@@ -1059,6 +1063,11 @@ class PoseFitter:
             self._hist.append((result.copy(), self._observed.copy()))
             del self._hist[:-self._half]
         self._learn(points, result)
+        # Each segment's seen points with a known offset (learned ones included), outliers
+        # left out: for joints_located(min_points).
+        kept = np.all(np.isfinite(points), axis=-1) & self._known
+        kept[self.last_outliers] = False
+        self._joint_points = np.bincount(self._pj[kept], minlength=len(JOINT_NAMES))
         return result
 
     def _learn(self, points: np.ndarray, params: np.ndarray) -> None:

@@ -215,19 +215,12 @@ class MotionPipeline:
                         # skeleton's own prediction of them), else to the skeleton's where
                         # the point's own segment was placed from seen points (a lost
                         # thigh's prediction can be 20 cm off).
-                        # Placed: every degree of freedom observed, and by at least two of
-                        # the segment's own points (with one, a foot's turn about it is open:
-                        # 16-frame gait, a re-detected foot "hid" its own other points in all
-                        # three views, and 81 of 120 marked views were truly hidden, against
-                        # 81 of 90 so; the ten sequences 41.7 -> 42.9 mm, within the loop's
-                        # scatter).
-                        body = self.fitter.body
-                        seen = np.isfinite(self.last_track.points[:, 0])
-                        if body.known is not None:
-                            seen &= body.known
-                        located = self.fitter.joints_located()
-                        count = np.bincount(body.point_joint[seen], minlength=len(located))
-                        located &= count >= 2
+                        # Placed by at least two of the segment's own points (with one, a
+                        # foot's turn about it is open: on the 16-frame gait a re-detected
+                        # foot "hid" its own other points in all three views, 81 of 120
+                        # marked views truly hidden against 81 of 90 so; the ten sequences
+                        # 41.7 -> 42.9 mm, within the loop's scatter).
+                        located = self.fitter.joints_located(min_points=2)
                         near = self.tracker.expected_points()
                         use = ~np.isfinite(near[:, 0]) & located[self.body.point_joint]
                         near[use] = pred[use]

@@ -316,6 +316,31 @@ def test_unseen_limb_relaxes_towards_rest():
     assert joint_errors(x[None], poses[21][None], body)[0] < 0.2  # the knee alone is off
 
 
+GAIN = 0.01 ** 2 / (0.01 ** 2 + 0.002 ** 2)
+"""What the rest-pose prior against the smoothness (defaults 0.002 and 0.01 m/rad) leaves of
+a held parameter's value each frame."""
+
+
+def _points_of(body: Body, *joints: str) -> np.ndarray:
+    """Indices of the points on the segments of ``joints``."""
+    return np.flatnonzero(np.isin(body.point_joint, [JOINT_NAMES.index(j) for j in joints]))
+
+
+def _fit_hiding(body: Body, poses: np.ndarray, points: np.ndarray, hidden: np.ndarray,
+                since: int, **kwargs) -> np.ndarray:
+    """Fits (T, P) of every frame after the first (which is the first pose), the points
+    ``hidden`` lost from frame ``since`` on."""
+    fitter = PoseFitter(body, **kwargs)
+    fitter.reset(poses[0])
+    fitted = [poses[0]]
+    for t in range(1, len(points)):
+        p = points[t].copy()
+        if t >= since:
+            p[hidden] = np.nan
+        fitted.append(fitter.fit(p))
+    return np.array(fitted)
+
+
 def _symmetric_walk(n: int, half: int) -> np.ndarray:
     """A walk (n, P) whose left limbs repeat the right ones ``half`` frames later (a stride
     of 2 * half frames), as a walk's limbs do half a stride apart."""
@@ -340,36 +365,19 @@ def test_unseen_limb_follows_its_counterpart_half_a_stride_before():
     body = synthetic_body()
     poses = _symmetric_walk(60, half)
     points, _ = model_points(poses, body.centres, body.point_joint, body.offsets)
-    hidden = np.flatnonzero(np.isin(body.point_joint, [JOINT_NAMES.index("l_knee"),
-                                                       JOINT_NAMES.index("l_ankle")]))
-    fitter = PoseFitter(body)
-    fitter.reset(poses[0])
-    fitted = [poses[0]]
-    for t in range(1, 60):
-        p = points[t].copy()
-        if t >= 30:
-            p[hidden] = np.nan
-        fitted.append(fitter.fit(p))
-    fitted = np.array(fitted)
+    hidden = _points_of(body, "l_knee", "l_ankle")
+    fitted = _fit_hiding(body, poses, points, hidden, 30)
     ankle = FIT_BAPS.index(BAP_BY_NAME["l_ankle_flexion"].id)
     r_knee = FIT_BAPS.index(BAP_BY_NAME["r_knee_flexion"].id)
     # The right knee's own fit of half a stride before, drawn towards the rest pose by the
-    # prior against the smoothness (defaults 0.002 and 0.01 m/rad), as a held limb is.
-    gain = 0.01 ** 2 / (0.01 ** 2 + 0.002 ** 2)
-    assert_allclose(fitted[30:, KNEE], gain * fitted[30 - half:60 - half, r_knee], rtol=1e-3)
+    # prior against the smoothness, as a held limb is.
+    assert_allclose(fitted[30:, KNEE], GAIN * fitted[30 - half:60 - half, r_knee], rtol=1e-3)
     for i in (KNEE, ankle):
         assert_allclose(fitted[30:, i], poses[30:, i], atol=0.08)  # it keeps walking
     assert joint_errors(fitted[30:], poses[30:], body).max() < 0.01
     # Without the prior the same gap relaxes towards the rest pose: metres of knee error.
-    plain = [poses[0]]
-    fitter = PoseFitter(body, gait_half_period=None)
-    fitter.reset(poses[0])
-    for t in range(1, 60):
-        p = points[t].copy()
-        if t >= 30:
-            p[hidden] = np.nan
-        plain.append(fitter.fit(p))
-    assert np.abs(np.array(plain)[30:, KNEE] - poses[30:, KNEE]).max() > 0.3
+    plain = _fit_hiding(body, poses, points, hidden, 30, gait_half_period=None)
+    assert np.abs(plain[30:, KNEE] - poses[30:, KNEE]).max() > 0.3
 
 
 def test_gait_prior_needs_the_counterpart_seen_and_can_start_from_a_window():
@@ -381,30 +389,19 @@ def test_gait_prior_needs_the_counterpart_seen_and_can_start_from_a_window():
     body = synthetic_body()
     poses = _symmetric_walk(45, half)
     points, _ = model_points(poses, body.centres, body.point_joint, body.offsets)
-    legs = np.flatnonzero(np.isin(body.point_joint, [JOINT_NAMES.index(n) for n in (
-        "l_knee", "l_ankle", "r_knee", "r_ankle")]))
-    fitter = PoseFitter(body)
-    fitter.reset(poses[0])
-    knees = []
-    for t in range(1, 45):
-        p = points[t].copy()
-        if t >= 20:
-            p[legs] = np.nan
-        knees.append(fitter.fit(p)[KNEES])
-    knees = np.array(knees)  # knees[k] is frame k + 1
-    rate = HELD_DECAY * 0.01 ** 2 / (0.01 ** 2 + 0.002 ** 2)
-    later = np.arange(20 + half, 44) - 1  # frames whose half-stride source was lost too
+    legs = _points_of(body, "l_knee", "l_ankle", "r_knee", "r_ankle")
+    knees = _fit_hiding(body, poses, points, legs, 20)[:, KNEES]
+    rate = HELD_DECAY * GAIN
+    later = np.arange(20 + half, 45)  # frames whose half-stride source was lost too
     assert_allclose(knees[later], rate * knees[later - 1], rtol=1e-3)
     # A window's history: the left knee lost from the first frame after it still follows.
-    hidden = np.flatnonzero(np.isin(body.point_joint, [JOINT_NAMES.index("l_knee"),
-                                                       JOINT_NAMES.index("l_ankle")]))
+    hidden = _points_of(body, "l_knee", "l_ankle")
     fitter = PoseFitter(body)
     fitter.reset(poses[half - 1], history=(poses[:half], points[:half]))
     p = points[half].copy()
     p[hidden] = np.nan
     x = fitter.fit(p)
-    gain = 0.01 ** 2 / (0.01 ** 2 + 0.002 ** 2)
-    assert x[KNEE] == pytest.approx(gain * poses[0, KNEES[1]], rel=1e-3)  # right, 13 before
+    assert x[KNEE] == pytest.approx(GAIN * poses[0, KNEES[1]], rel=1e-3)  # right, 13 before
     fitter.reset(poses[half - 1])  # no history: the knee relaxes from its last value
     assert fitter.fit(p)[KNEE] == pytest.approx(rate * poses[half - 1, KNEE], rel=1e-3)
     with pytest.raises(ValueError, match="history"):
@@ -629,3 +626,25 @@ def test_points_the_body_estimate_missed_are_learned_once_seen_consistently():
     assert np.isfinite(pred[odd]).all() and np.isnan(pred[other]).all()
     guess = fitter.guessed_points()
     assert np.isfinite(guess[other]).all() and np.isnan(np.delete(guess, other, axis=0)).all()
+
+
+def test_a_segment_seen_by_one_point_is_located_but_not_placed_by_two():
+    """joints_located(min_points): a foot whose ankle angles one foot point observes is
+    located (every degree of freedom observed), but not with two of its own points asked for
+    (its turn about that point is open); with all its points seen it is both."""
+    body = synthetic_body()
+    poses = walk(3)
+    points, _ = model_points(poses, body.centres, body.point_joint, body.offsets)
+    ankle = JOINT_NAMES.index("l_ankle")
+    foot = _points_of(body, "l_ankle")
+    assert foot.size >= 2
+    fitter = PoseFitter(body)
+    assert not fitter.joints_located(min_points=2).any()  # nothing fitted yet
+    fitter.reset(poses[0])
+    fitter.fit(points[1])
+    assert fitter.joints_located()[ankle] and fitter.joints_located(min_points=2)[ankle]
+    p = points[2].copy()
+    p[foot[1:]] = np.nan
+    fitter.fit(p)
+    assert fitter.joints_located()[ankle] and fitter.joints_located(min_points=1)[ankle]
+    assert not fitter.joints_located(min_points=2)[ankle]
