@@ -16,7 +16,8 @@ Per frame i -> i+1, for every key point and view:
 4. triangulation from the views that remain (at least two), dropping a view whose residual
    is above ``max_residual_px``;
 5. trajectory filters: a velocity and an acceleration limit, and the local uniformity of the
-   velocity field within the point's body-part cluster (the paper's surfaces).
+   velocity field within the point's body-part cluster (the paper's surfaces); a point off
+   its part's rigid shape is searched for again where the shape puts it (``reseat``).
 
 Occlusion and re-acquisition: a view that fails is lost in that view only; the point lives on
 in the others. A point seen in two views predicts where it is in the third: there spatial LSM
@@ -468,6 +469,9 @@ class Tracker:
     rigid_tol : float
         Metres a point may be off its body part's rigid shape (fitted to the part's other
         tracked points) before it is rejected; parts need four tracked points to be judged.
+    reseat : bool
+        Search a point rejected off its part's rigid shape for again where the shape puts
+        it (its reference patches, LSM), and keep it where it lands within ``rigid_tol``.
     start_frames : array_like of N int, optional
         The frame (0 = the one :meth:`start` is given, 1 the next ``step``'s, ...) each key
         point's centre-view pixel belongs to; default all 0. A point with a later frame is
@@ -492,7 +496,7 @@ class Tracker:
                  rigid_tol: float = 0.012,
                  reacquire_m: float = 0.05, body_radius: float = 1.3,
                  epipolar_depth_m: float = 0.08, redetect_px: int = 40,
-                 start_frames=None, fallback: bool = False) -> None:
+                 start_frames=None, fallback: bool = False, reseat: bool = True) -> None:
         keypoints = np.asarray(keypoints, dtype=float)
         if keypoints.ndim != 2 or keypoints.shape[1] != 2:
             raise ValueError(f"keypoints must have shape (N, 2), got {keypoints.shape}")
@@ -531,6 +535,7 @@ class Tracker:
         self.reanchor_sigma0 = reanchor_sigma0
         self.initial_sigma0 = initial_sigma0
         self.rigid_tol = rigid_tol
+        self.reseat = reseat
         self.reacquire_m = reacquire_m
         self.body_radius = body_radius
         self.epipolar_depth_m = epipolar_depth_m
@@ -1086,8 +1091,10 @@ class Tracker:
                     out.append(k)
         return np.array(sorted(out), int)
 
-    def _rigid_outliers(self, points: np.ndarray) -> np.ndarray:
-        """Indices of points off their part's rigid shape by more than ``rigid_tol`` m.
+    def _rigid_outliers(self, points: np.ndarray, where: np.ndarray | None = None
+                        ) -> np.ndarray:
+        """Indices of points off their part's rigid shape by more than ``rigid_tol`` m; with
+        ``where`` (N, 3), each one's place in the shape fitted to the others goes there.
 
         Each point's position in its part's shape (``self._shape``) is fixed the first time
         the part's motion is known with the point in it; per frame the shape is fitted to the
@@ -1114,6 +1121,9 @@ class Tracker:
                 use = np.delete(use, worst)
             else:
                 continue  # too few consistent members left to judge
+            if where is not None:
+                off = np.setdiff1d(known, use)
+                where[off] = (self._shape[off] - ca) @ R.T + cb
             # Members new to the shape join it where the fit puts them.
             new = members[~np.isfinite(self._shape[members, 0])]
             if new.size:
@@ -1188,6 +1198,30 @@ class Tracker:
                     status[v, k] = TrackStatus.REACQUIRED
                     found.add(int(k))
         return np.array(sorted(found), int)
+
+    def _reseat(self, images, pixels, status, points, idx, seat) -> None:
+        """Points ``idx`` just rejected off their part's rigid shape, searched for again with
+        their reference patches where the shape fitted to their part's other points puts them
+        (``seat`` (N, 3); as :meth:`_search_references` with the seat trusted), and kept where
+        they then triangulate within ``rigid_tol`` of it (else rejected as before). Half of the
+        rejected points are within 20 mm of the truth, slid a few pixels along the limb; only
+        a third used to be found again in the next frame, a sixth never."""
+        idx = idx[np.isfinite(seat[idx, 0])]
+        if not idx.size:
+            return
+        trusted = np.zeros(len(points), bool)
+        trusted[idx] = True
+        target = np.full_like(seat, np.nan)
+        target[idx] = seat[idx]
+        found = self._search_references(images, pixels, status, target, trusted)
+        if not found.size:
+            return
+        sub_px, sub_st = pixels[:, found], status[:, found]
+        X, _res = self._triangulate(sub_px, sub_st)  # drops views off by their residual
+        pixels[:, found], status[:, found] = sub_px, sub_st
+        ok = np.linalg.norm(X - seat[found], axis=1) < self.rigid_tol
+        points[found[ok]] = X[ok]
+        _reject(found[~ok], pixels, status, points)
 
     def _triangulate(self, pixels, status) -> tuple[np.ndarray, np.ndarray]:
         points, residuals = self.rig.triangulate(pixels)
@@ -1268,7 +1302,11 @@ class Tracker:
             _reject(np.flatnonzero(far), pixels, status, points)
         # Rigid parts: each body part's points keep their shape (the paper's surfaces); a
         # point that strays from its part's rigid motion follows an occluder or slid.
-        _reject(self._rigid_outliers(points), pixels, status, points)
+        seat = np.full((N, 3), np.nan)
+        off = self._rigid_outliers(points, seat)
+        _reject(off, pixels, status, points)
+        if self.reseat and off.size:
+            self._reseat(images, pixels, status, points, off, seat)
         # Trajectory filters: velocity and acceleration limits, per-part velocity uniformity.
         if self._points is not None:
             dt = (self._point_age + 1) / self.fps

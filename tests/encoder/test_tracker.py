@@ -567,3 +567,49 @@ def test_tracking_bench_quick_reports_every_target(tmp_path, monkeypatch):
     kept = measures["studio_tracked_of_reachable"]
     assert 0.5 < reach <= 1.0 and 0.0 < kept <= 1.0
     assert kept * reach <= tracked + 1e-9  # the kept reachable pairs are tracked pairs
+
+
+@pytest.mark.parametrize("reseat", [True, False])
+def test_a_point_off_its_parts_shape_is_found_again_where_the_shape_puts_it(studio16,
+                                                                             monkeypatch,
+                                                                             reseat):
+    """One point of a well tracked part slides 25 mm (its temporal matches in all three views
+    land where that place projects, so it triangulates cleanly): the rigid-shape filter turns
+    it down and, with ``reseat``, its reference patches find it again where the shape fitted
+    to the part's other points puts it, within a few millimetres of the truth; without, it is
+    lost in that frame."""
+    seq = studio16
+    tr, ids, f5 = _tracked_through(seq, 5, reseat=reseat)
+    parts = tr.parts
+    placed = f5.tracked & np.isfinite(tr._shape[:, 0]) & np.isfinite(f5.pixels[..., 0]).all(0)
+    part = max(tr._rigid_parts, key=lambda p: int((placed & (parts == p)).sum()))
+    members = np.flatnonzero(placed & (parts == part))
+    assert members.size >= 5
+    k = int(members[0])
+    slid = seq.points[6, ids[k]] + np.array([0.025, 0.0, 0.0])
+    temporal = Tracker._temporal
+
+    def sliding(self, images, v, pred3):
+        out = temporal(self, images, v, pred3)
+        out[k] = self.rig.cameras[v].project(slid[None])[0]
+        return out
+
+    monkeypatch.setattr(Tracker, "_temporal", sliding)
+    spatial = Tracker._spatial
+
+    def spatial_keeps_the_slide(self, images, a, b, a_px, start_px, hs):
+        out = spatial(self, images, a, b, a_px, start_px, hs)
+        mine = np.flatnonzero(np.all(np.abs(a_px - self.rig.cameras[a].project(slid[None])[0])
+                                     < 1e-9, axis=1))
+        out[mine] = start_px[mine]  # the side views agree with the slid centre view
+        return out
+
+    monkeypatch.setattr(Tracker, "_spatial", spatial_keeps_the_slide)
+    f6 = tr.step(seq.images[6])
+    if reseat:
+        assert f6.tracked[k]
+        assert np.linalg.norm(f6.points[k] - seq.points[6, ids[k]]) < 0.006
+        assert (f6.status[:, k] == TrackStatus.REACQUIRED).sum() >= 2
+    else:
+        assert not f6.tracked[k]
+        assert (f6.status[:, k] == TrackStatus.REJECTED).all()
