@@ -1205,7 +1205,8 @@ class Tracker:
         (``seat`` (N, 3); as :meth:`_search_references` with the seat trusted), and kept where
         they then triangulate within ``rigid_tol`` of it (else rejected as before). Half of the
         rejected points are within 20 mm of the truth, slid a few pixels along the limb; only
-        a third used to be found again in the next frame, a sixth never."""
+        a third used to be found again in the next frame, a sixth never. A tenth are kept (the
+        seats themselves are 15 mm off in the median: the first-sight shape's own error)."""
         idx = idx[np.isfinite(seat[idx, 0])]
         if not idx.size:
             return
