@@ -1,8 +1,10 @@
-"""Fuzzing the BAP decoder: mutated real packets and random bytes, both coding modes.
+"""Fuzzing the BAP decoder: mutated real packets and random bytes, all three coding modes.
 
 Real packets come from a motion clip (``--bvh``, default CMU 07_01 retargeted onto the H-Anim
-body; the procedural smooth motion where the clip is missing), coded in ``mpeg4`` mode and in
-``bapcast`` mode (one and five frames per packet) at quantisers 2 and 12, intra period 10.
+body; the procedural smooth motion where the clip is missing), coded in ``mpeg4`` mode, in
+``bapcast`` mode (one and five frames per packet) and in ``bapcast-dct`` mode (blocks of five
+frames, an intra and an inter block per intra period, and of ten) at quantisers 2 and 12, intra
+period 10.
 Each trial decodes one packet with a decoder of its mode that is synchronised (it decodes the
 intra packet before the trial's packet whenever an error lost it its state), so inter packets
 reach the payload decoders; the packet is, by a seeded draw:
@@ -85,8 +87,10 @@ def real_streams(values: np.ndarray, mask: np.ndarray) -> dict[str, list[tuple[b
     """Per mode, pairs (intra packet before, packet): what a decoder sees in order."""
     from protocol.codec import BapEncoder
 
-    streams: dict[str, list[tuple[bytes, bytes]]] = {"mpeg4": [], "bapcast": []}
-    for mode, fpp in (("mpeg4", 1), ("bapcast", 1), ("bapcast", 5)):
+    streams: dict[str, list[tuple[bytes, bytes]]] = {"mpeg4": [], "bapcast": [],
+                                                     "bapcast-dct": []}
+    for mode, fpp in (("mpeg4", 1), ("bapcast", 1), ("bapcast", 5), ("bapcast-dct", 5),
+                      ("bapcast-dct", 10)):
         for quant in (2, 12):
             enc = BapEncoder(mode=mode, quant=quant, intra_period=10, frames_per_packet=fpp)
             packets = []

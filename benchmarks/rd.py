@@ -4,8 +4,9 @@ The encoder path runs once (studio -> tracker -> fit -> fixed-lag smoother, as t
 sends it and as :mod:`benchmarks.fitting` measures it) on the
 studio driven by ``07_01.bvh`` (25 fps, the whole clip up to 250 frames; ``--bvh`` any motion).
 Its fitted BAP frames are then coded at each quantiser by ``protocol.codec.BapEncoder`` in the
-own mode (``bapcast``) and the standard's (``mpeg4``, reported missing while the codec lacks
-it), published through a real Zenoh session pair on loopback and decoded from the bytes the
+own predictive mode (``bapcast``: a packet a frame, and ``bapcast-1s``: a packet a second), the
+own block mode (``bapcast-dct``: a DCT along time over each second's packet) and the
+standard's (``mpeg4``, reported missing while the codec lacks it), published through a real Zenoh session pair on loopback and decoded from the bytes the
 subscriber received.
 
 What is counted
@@ -64,9 +65,11 @@ log = logging.getLogger(__name__)
 CLIP = "07_01"
 STREAM = "rd"
 # "bapcast-1s": the own mode with a packet per second (frames_per_packet 25: one header and
-# one arithmetic code per second, a second more latency); the others one frame per packet.
-MODES = ("bapcast", "bapcast-1s", "mpeg4")
-OWN_MODES = ("bapcast", "bapcast-1s")
+# one arithmetic code per second, a second more latency); "bapcast-dct": the own block mode,
+# a DCT along time over each second (one packet a second, as bapcast-1s); the others one
+# frame per packet.
+MODES = ("bapcast", "bapcast-1s", "bapcast-dct", "mpeg4")
+OWN_MODES = ("bapcast", "bapcast-1s", "bapcast-dct")
 QUANTS = (1, 2, 3, 4, 5, 6, 8, 10, 12, 15, 18, 22, 26, 31)
 QUANTS_QUICK = (2, 8, 24)
 # 07_01 is 66 frames at 25 fps; played whole, the walk starts 1.9 m left of the centre, partly
@@ -512,6 +515,8 @@ def _encoder(mode: str, quant: int):
         return BapEncoder(quant=quant)
     if mode == "bapcast-1s":
         return BapEncoder(quant=quant, frames_per_packet=25)
+    if mode == "bapcast-dct":
+        return BapEncoder(quant=quant, mode=mode)  # one block per intra period (25 frames)
     return BapEncoder(quant=quant, mode=mode)  # TypeError until the codec has modes
 
 
@@ -852,7 +857,7 @@ def _plots(args, points: list[dict], video: list[dict], ref: dict | None) -> lis
                             "rate-distortion: BAP render vs video codecs"))
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for mode, style, colour in (("bapcast", "-", "C0"), ("bapcast-1s", ":", "C2"),
-                                ("mpeg4", "--", "C1")):
+                                ("bapcast-dct", "-.", "C3"), ("mpeg4", "--", "C1")):
         pts = sorted((p for p in points if p["mode"] == mode),
                      key=lambda p: p["payload_bitrate_bps"])
         if pts:

@@ -10,6 +10,7 @@ queried again.
 
 from __future__ import annotations
 
+import collections
 import logging
 import queue
 import struct
@@ -208,7 +209,8 @@ class Pose:
 
 
 class LossAwareDecoder:
-    """Packets in, one pose per packet out, despite loss, corruption and encoder restarts.
+    """Packets in, poses out (every frame a packet carries), despite loss, corruption and
+    encoder restarts.
 
     Wraps :class:`protocol.codec.BapDecoder` (gap detection, intra resynchronisation) with
     :class:`Concealment`, and follows the stream id: a packet of a new stream id starts a
@@ -259,7 +261,15 @@ class LossAwareDecoder:
         return self._index
 
     def push(self, data: bytes) -> Pose | None:
-        """Decode one packet: the pose to show, or None before anything could be decoded.
+        """Decode one packet: the pose to show now (its last frame, or a concealed one), or None
+        before anything could be decoded; see :meth:`push_all`."""
+        poses = self.push_all(data)
+        return poses[-1] if poses else None
+
+    def push_all(self, data: bytes) -> list[Pose]:
+        """Decode one packet: a pose for each frame it carries (several in packets of several
+        frames), one concealed pose when it could not be decoded, or none before anything
+        could be.
 
         Raises ``BitstreamError`` for a corrupt packet (counted; the last pose stays).
         """
@@ -285,12 +295,56 @@ class LossAwareDecoder:
             frame = frames[-1]
             self.frames_decoded += len(frames)
             self.concealment.decoded(frame.values, index, frame.pts)
-            return Pose(frame.values, frame.pts, False, header.seq)
+            return [Pose(f.values, f.pts, False, header.seq) for f in frames]
         if not self.concealment.ready or index <= self.concealment.last_index:
-            return None  # nothing decoded yet, or a late packet
+            return []  # nothing decoded yet, or a late packet
         values, pts = self.concealment.conceal(index)
         self.frames_concealed += 1
-        return Pose(values, pts, True, header.seq)
+        return [Pose(values, pts, True, header.seq)]
+
+
+class Playout:
+    """Shows the frames of a packet at their own pace: frame ``k`` is due ``(pts_k - pts_0)``
+    after the packet was decoded (at most :data:`MAX_OFFSET_S`), so a packet of a second's
+    frames plays over that second instead of showing its last frame only. A packet decoded
+    while frames of the one before are still waiting replaces them (``dropped`` counts them):
+    the newest pose wins, and the delay stays one packet.
+
+    The attachment's capture time is the packet's last frame's (the encoder sends a packet
+    when its last frame is coded); each frame's is that less its pts difference.
+    """
+
+    MAX_OFFSET_S = 5.0
+
+    def __init__(self) -> None:
+        self._queue: collections.deque = collections.deque()
+        self.dropped = 0
+
+    def add(self, poses: list[Pose], capture_time: float | None, now: float) -> None:
+        """Schedule one packet's poses (in order), decoded at ``now`` (monotonic seconds)."""
+        if not poses:
+            return
+        self.dropped += len(self._queue)
+        self._queue.clear()
+        first, last = poses[0].pts, poses[-1].pts
+        for p in poses:
+            offset = min(max((p.pts - first) / 1e6, 0.0), self.MAX_OFFSET_S)
+            ct = None if capture_time is None else capture_time - max(last - p.pts, 0) / 1e6
+            self._queue.append((now + offset, p, ct))
+
+    def take(self, now: float) -> tuple[Pose, float | None] | None:
+        """The latest due (pose, capture time), or None; earlier due ones are skipped."""
+        out = None
+        while self._queue and self._queue[0][0] <= now:
+            if out is not None:
+                self.dropped += 1
+            _, pose, ct = self._queue.popleft()
+            out = (pose, ct)
+        return out
+
+    def wait(self, now: float) -> float | None:
+        """Seconds until the next frame is due (0 if one is), None when none is waiting."""
+        return max(self._queue[0][0] - now, 0.0) if self._queue else None
 
 
 class KeyframeRequester:
@@ -376,6 +430,7 @@ def run_decoder(s: DecoderSettings, stop: threading.Event, *, on_ready=None) -> 
             overflow[0] += 1  # counted as lost by the sequence gap it leaves
 
     decoder = LossAwareDecoder(conceal=s.conceal)
+    playout = Playout()
     requester = KeyframeRequester()
     rendered = 0
     with open_session(listen=s.listen, connect=s.connect, retries=s.connect_retries) as session:
@@ -401,13 +456,14 @@ def run_decoder(s: DecoderSettings, stop: threading.Event, *, on_ready=None) -> 
                         stats.set_bdp_received(True)
                         log.info("BDP received: %d joints, height %.2f m", len(bdp.joint_names),
                                  bdp.height or float("nan"))
+                wait = playout.wait(time.monotonic())
                 try:
-                    data, capture_time = packets.get(timeout=0.1)
+                    batch = [packets.get(timeout=0.1 if wait is None else min(wait, 0.1))]
                 except queue.Empty:
-                    continue
-                # Decode every waiting packet (prediction needs them all); render the newest.
-                batch = [(data, capture_time)]
-                while True:
+                    batch = []
+                # Decode every waiting packet (prediction needs them all); play the newest's
+                # frames at their pace.
+                while batch:
                     try:
                         batch.append(packets.get_nowait())
                     except queue.Empty:
@@ -416,14 +472,17 @@ def run_decoder(s: DecoderSettings, stop: threading.Event, *, on_ready=None) -> 
                 for data, capture_time in batch:
                     stats.record_packet(len(data))
                     try:
-                        pose = decoder.push(data)
+                        poses = decoder.push_all(data)
                     except BitstreamError as exc:
                         log.warning("corrupt packet skipped: %s", exc)
                         continue
-                    if pose is not None:
-                        newest = (pose, capture_time)
-                        if not pose.concealed:
-                            stats.record_decoded(1)
+                    if poses:
+                        newest = (poses, capture_time)
+                        decoded = sum(not p.concealed for p in poses)
+                        if decoded:
+                            stats.record_decoded(decoded)
+                if newest is not None:
+                    playout.add(*newest, time.monotonic())
                 if decoder.restarted:
                     decoder.restarted = False
                     bdp, next_query = None, 0.0  # a restarted encoder may have a new body
@@ -444,9 +503,11 @@ def run_decoder(s: DecoderSettings, stop: threading.Event, *, on_ready=None) -> 
                                    stream_restarts=decoder.restarts, stream_id=decoder.stream_id,
                                    synchronised=decoder.synchronised,
                                    keyframe_requests=requester.requests,
+                                   frames_skipped_in_playout=playout.dropped,
                                    packets_dropped_injected=dropper.dropped if dropper else 0)
-                if newest is not None:
-                    pose, capture_time = newest
+                due = playout.take(time.monotonic())
+                if due is not None:
+                    pose, capture_time = due
                     # Posed here; rendered and JPEG-encoded in the pipeline's threads, which
                     # drop (never queue) poses they cannot keep up with.
                     view.submit(pose.values, frame_index=rendered, pts_us=pose.pts,

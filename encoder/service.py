@@ -65,7 +65,9 @@ class EncoderSettings:
     stream_id: int | None = None  # 0..255 in every packet; None: random per start (restarts)
     connect_retries: int = 5  # attempts to reach the Zenoh endpoints at start
     mode: str = "bapcast"  # BAP coding mode: "bapcast" (own) or "mpeg4" (the standard's)
-    frames_per_packet: int = 1  # frames coded into one packet (less overhead, more latency)
+    # Frames coded into one packet (less overhead, more latency); None: 1, and in bapcast-dct
+    # one block per intra period.
+    frames_per_packet: int | None = None
     rate_kbps: float | None = None  # rate control: hold this bitrate over a 1 s window
     target_error_mm: float | None = None  # rate control: coarsest quantiser within this error
     smooth_lag: int = SMOOTH_LAG  # frames the fitted BAPs are smoothed over either side (0: off)
@@ -83,8 +85,12 @@ class EncoderSettings:
                   ("connect_retries", self.connect_retries >= 1, "at least 1"),
                   ("max_frames", self.max_frames is None or self.max_frames >= 1, "at least 1"),
                   ("stream_id", self.stream_id is None or 0 <= self.stream_id <= 255, "0..255"),
-                  ("mode", self.mode in ("bapcast", "mpeg4"), "'bapcast' or 'mpeg4'"),
-                  ("frames_per_packet", 1 <= self.frames_per_packet <= 64, "1..64"),
+                  ("mode", self.mode in ("bapcast", "bapcast-dct", "mpeg4"),
+                   "'bapcast', 'bapcast-dct' or 'mpeg4'"),
+                  ("frames_per_packet", self.frames_per_packet is None
+                   or 1 <= self.frames_per_packet <= 64, "1..64"),
+                  ("quant", self.mode != "bapcast-dct" or self.quant >= 1,
+                   "1..31 in mode bapcast-dct"),
                   ("smooth_lag", 0 <= self.smooth_lag <= 25, "0..25"),
                   ("gait_prior_s", 0 <= self.gait_prior_s <= 2, "0..2 (0: off)"),
                   ("rate_kbps", self.rate_kbps is None or self.rate_kbps > 0, "positive"),

@@ -1,9 +1,12 @@
-"""BAP packets and the two coding modes: ``bapcast`` (the project's) and ``mpeg4`` (the standard's).
+"""BAP packets and the coding modes: ``bapcast`` and ``bapcast-dct`` (the project's) and ``mpeg4``
+(the standard's).
 
-The packet header is the project's for both modes; the payload is the mode's. :class:`BapEncoder`
-codes one mode (``mode="bapcast"`` or ``"mpeg4"``); :class:`BapDecoder` decodes either, as each
-packet's header says. The ``mpeg4`` payload is described in :mod:`protocol.mpeg4`; this module
-holds the header and the ``bapcast`` mode.
+The packet header is the project's for every mode; the payload is the mode's. :class:`BapEncoder`
+codes one mode (``mode="bapcast"``, ``"bapcast-dct"`` or ``"mpeg4"``); :class:`BapDecoder`
+decodes any, as each packet's header says. The ``mpeg4`` payload is described in
+:mod:`protocol.mpeg4`, the ``bapcast-dct`` payload (each packet's frames as one block, a DCT
+along time per BAP, with the ``bapcast`` steps, binarisation and arithmetic coder) in
+:mod:`protocol.dct`; this module holds the header and the ``bapcast`` mode.
 
 Quantiser (``bapcast``)
 -----------------------
@@ -58,9 +61,10 @@ Packet byte layout (big-endian, both modes)
 offset     size          field
 =========  ============  =====================================================================
 0          1             magic/version: ``0xB1`` (magic nibble ``0xB``, version 1)
-1          1             flags: bits 0-2 mode (0 = mpeg4, 1 = bapcast; others invalid), bit 3
-                         intra; ``bapcast`` only (0 in ``mpeg4``): bit 4 full mask (intra
-                         only), bit 5 adaptive prediction, bit 6 several frames, bit 7
+1          1             flags: bits 0-2 mode (0 = mpeg4, 1 = bapcast, 2 = bapcast-dct;
+                         others invalid), bit 3 intra; ``bapcast`` and ``bapcast-dct`` only
+                         (0 in ``mpeg4``): bit 4 full mask (intra only), bit 5 adaptive
+                         prediction (``bapcast`` only), bit 6 several frames, bit 7
                          irregular timing (only with bit 6)
 2          1             stream id, 0..255
 3          2             sequence number (of packets), uint16, wraps
@@ -72,15 +76,17 @@ bit 6      1             frame count, 2..64
 bit 6      0..10 each    bit 7 clear: intra, one varint, the pts step of frames 2..n; inter,
                          none (steady). Bit 7 set: one varint per frame 2..n, its change of the
                          pts step
-intra      1             quantiser: bits 0-4 ``quant`` 0..31; bit 5 lever steps (``bapcast``);
-                         bits 6-7 zero
-bapcast    37 or 3..43   intra only: mask. Full: 296 bits, MSB first, BAP id order. Group
+intra      1             quantiser: bits 0-4 ``quant`` 0..31; bit 5 lever steps (``bapcast``,
+                         ``bapcast-dct``); bits 6-7 zero
+bapcast    37 or 3..43   intra only (both own modes): mask. Full: 296 bits, MSB first, BAP id order. Group
                          mask: 24 bits, one per BAP group present; per present group one bit
                          "all members", and when 0 one bit per member (id order); zero-padded
                          to a byte
 ...        rest          payload. ``bapcast``: the arithmetic-coded indices/residuals of the
                          masked BAPs (id order), frame after frame; inter frames use the last
-                         intra frame's mask and quantiser. ``mpeg4``: one ``fba_object_plane``
+                         intra frame's mask and quantiser. ``bapcast-dct``: the block's
+                         coefficients, BAP after BAP (:mod:`protocol.dct`); inter packets use
+                         the last intra packet's. ``mpeg4``: one ``fba_object_plane``
                          of the standard (its own mask, quantiser and arithmetic code; see
                          :mod:`protocol.mpeg4`)
 last 2     2             CRC-16/CCITT (``binascii.crc_hqx``, initial 0xFFFF) of all bytes before
@@ -102,7 +108,7 @@ from functools import cache
 
 import numpy as np
 
-from protocol import mpeg4
+from protocol import dct, mpeg4
 from protocol.bap_table import BAPS, NUM_BAPS, NUM_GROUPS, group_members
 from protocol.frames import BapFrame, BapPacket
 from shared.errors import BitstreamError
@@ -115,6 +121,7 @@ SCALE: tuple[int, ...] = mpeg4.SCALE
 MAGIC_VERSION = 0xB1
 MODE_MPEG4 = 0
 MODE_BAPCAST = 1
+MODE_DCT = 2
 MAX_QUANT = 31
 DEFAULT_QUANT = 2
 MAX_PACKET_BYTES = 4096
@@ -133,7 +140,8 @@ _INT32_MAX = 2**31 - 1
 _INT64_MIN = -(2**63)
 _INT64_MAX = 2**63 - 1
 _PREDICTIONS = ("previous", "adaptive")
-_MODES = {"mpeg4": MODE_MPEG4, "bapcast": MODE_BAPCAST}
+_MODES = {"mpeg4": MODE_MPEG4, "bapcast": MODE_BAPCAST, "bapcast-dct": MODE_DCT}
+_OWN = (MODE_BAPCAST, MODE_DCT)
 MAX_FRAMES_PER_PACKET = 64
 MAX_PACKET_BINS = NUM_BAPS * 69
 """Most binary decisions one packet's arithmetic code holds: a frame of 296 BAPs has at most 69
@@ -277,6 +285,11 @@ class _Contexts:
     def __init__(self, size: int) -> None:
         self.p = [_HALF_P] * size
         self.n = [0] * size
+
+    def copy(self) -> _Contexts:
+        out = _Contexts(0)
+        out.p, out.n = self.p.copy(), self.n.copy()
+        return out
 
     def update(self, ctx: int, bit: int) -> None:
         n = self.n[ctx]
@@ -770,7 +783,7 @@ def parse_header(data: bytes) -> PacketHeader:
         raise BitstreamError(f"unsupported packet version {version}")
     flags = data[1]
     mode = flags & _FLAG_MODE
-    if mode not in (MODE_MPEG4, MODE_BAPCAST):
+    if mode not in _MODES.values():
         raise BitstreamError(f"unknown coding mode {mode}")
     intra = bool(flags & _FLAG_INTRA)
     full = bool(flags & _FLAG_FULL_MASK)
@@ -779,6 +792,8 @@ def parse_header(data: bytes) -> PacketHeader:
     if mode == MODE_MPEG4 and flags & (_FLAG_FULL_MASK | _FLAG_ADAPTIVE | _FLAG_MULTI
                                        | _FLAG_IRREGULAR):
         raise BitstreamError("bapcast-only flags in an mpeg4 packet")
+    if mode == MODE_DCT and flags & _FLAG_ADAPTIVE:
+        raise BitstreamError("adaptive-prediction flag in a bapcast-dct packet")
     if full and not intra:
         raise BitstreamError("full-mask flag in an inter packet")
     if irregular and not multi:
@@ -815,12 +830,12 @@ def parse_header(data: bytes) -> PacketHeader:
             raise BitstreamError("truncated quantiser")
         quant = data[pos]
         pos += 1
-        if mode == MODE_BAPCAST:
+        if mode in _OWN:
             lever = bool(quant & _QUANT_LEVER)
             quant &= ~_QUANT_LEVER
         if quant > MAX_QUANT:
             raise BitstreamError(f"quantiser {quant} out of range")
-        if mode == MODE_BAPCAST:
+        if mode in _OWN:
             if full:
                 if end - pos < _MASK_BYTES:
                     raise BitstreamError("truncated mask")
@@ -861,14 +876,17 @@ class BapEncoder:
     prediction : {"adaptive", "previous"}
         ``bapcast`` inter prediction; ``"previous"`` is the standard's (difference from the
         last frame). Ignored by ``mpeg4``.
-    mode : {"bapcast", "mpeg4"}
+    mode : {"bapcast", "bapcast-dct", "mpeg4"}
         ``"mpeg4"``: the standard's predictive coding (:mod:`protocol.mpeg4`), one frame per
-        packet.
-    frames_per_packet : int
-        ``bapcast``: frames carried by one packet (1..64). More frames share one header and
-        one arithmetic code, at ``frames_per_packet - 1`` frames of extra latency; a packet is
-        also sent early when the next frame must be intra, on :meth:`flush`, and when its code
-        passes 512 bytes.
+        packet. ``"bapcast-dct"``: each packet's frames coded as one block by a DCT along time
+        (:mod:`protocol.dct`; quantiser 1..31).
+    frames_per_packet : int, optional
+        ``bapcast`` and ``bapcast-dct``: frames carried by one packet (1..64). More frames
+        share one header and one arithmetic code, at ``frames_per_packet - 1`` frames of extra
+        latency; a packet is also sent early when the next frame must be intra and on
+        :meth:`flush`, and in ``bapcast`` when its code passes 512 bytes (``bapcast-dct``
+        splits a block whose code would not fit a packet). Default: 1, and for
+        ``bapcast-dct`` one block per intra period (``min(intra_period, 64)``).
     steps : {"lever", "standard"}
         ``bapcast`` quantiser steps: ``"standard"`` is ``BQP * SCALE[quant]``; ``"lever"``
         scales each skeleton BAP's step by its lever arm (:data:`LEVER_REFERENCE_MM`), so every
@@ -885,14 +903,15 @@ class BapEncoder:
     Attributes
     ----------
     reconstructed : ndarray of shape (296,) int32
-        The values a decoder rebuilds for the last frame encoded (0 outside the mask).
+        The values a decoder rebuilds for the last frame encoded (0 outside the mask); in
+        ``bapcast-dct``, for the last frame of the last packet sent.
     frames_encoded, keyframes_encoded, bytes_sent, header_bytes_sent : int
         Counters; ``header_bytes_sent`` is the header and checksum part of ``bytes_sent``.
     """
 
     def __init__(self, *, quant: int = DEFAULT_QUANT, intra_period: int = 25, stream_id: int = 0,
                  prediction: str = "adaptive", mode: str = "bapcast",
-                 frames_per_packet: int = 1, steps: str = "lever",
+                 frames_per_packet: int | None = None, steps: str = "lever",
                  rate_kbps: float | None = None, target_error_mm: float | None = None,
                  fps: float = 25.0, rate_control=None) -> None:
         self.quant = _check_quant(quant)
@@ -902,22 +921,30 @@ class BapEncoder:
             raise ValueError(f"prediction must be one of {_PREDICTIONS}, got {prediction!r}")
         if mode not in _MODES:
             raise ValueError(f"mode must be one of {tuple(_MODES)}, got {mode!r}")
+        if frames_per_packet is None:
+            frames_per_packet = (min(self.intra_period, MAX_FRAMES_PER_PACKET)
+                                 if mode == "bapcast-dct" else 1)
         self.frames_per_packet = _check_int("frames_per_packet", frames_per_packet, 1,
                                             MAX_FRAMES_PER_PACKET)
         if mode == "mpeg4" and self.frames_per_packet != 1:
             raise ValueError("frames_per_packet must be 1 in mode mpeg4 (one plane per packet)")
+        if mode == "bapcast-dct" and not self.quant:
+            raise ValueError("quant must be 1..31 in mode bapcast-dct (it has no lossless "
+                             "quantiser)")
         if steps not in ("lever", "standard"):
             raise ValueError(f"steps must be 'lever' or 'standard', got {steps!r}")
         self.prediction = prediction
         self.mode = mode
         self.steps = steps
-        self._lever = steps == "lever" and mode == "bapcast"
+        self._lever = steps == "lever" and mode != "mpeg4"
+        self._dct = mode == "bapcast-dct"
         if rate_control is None and (rate_kbps is not None or target_error_mm is not None):
             from protocol.ratecontrol import RateController
 
             rate_control = RateController(
                 target_kbps=rate_kbps, target_error_mm=target_error_mm, fps=fps,
-                steps="lever" if self._lever else "standard")
+                steps="dct" if mode == "bapcast-dct" else "lever" if self._lever
+                else "standard")
         self.rate_control = rate_control
         self._state = None  # _State (bapcast) or mpeg4.Mpeg4State
         self._mask: np.ndarray | None = None
@@ -948,7 +975,7 @@ class BapEncoder:
 
     def flush(self) -> list[BapPacket]:
         """The packet being filled, if any (``frames_per_packet > 1``), as a list."""
-        return [self._finish()] if self._pending is not None else []
+        return self._finish() if self._pending is not None else []
 
     def encode_values(self, values: np.ndarray, mask: np.ndarray, pts: int, *,
                       keyframe: bool = False) -> list[BapPacket]:
@@ -988,6 +1015,8 @@ class BapEncoder:
         due = self._state is None or self._since_intra >= self.intra_period
         if due and self.rate_control is not None and self._state is not None:
             self.quant = _check_quant(self.rate_control.next_quant(self.quant))
+            if self._dct:
+                self.quant = max(self.quant, 1)
         intra = (keyframe or self._force or due or not np.array_equal(self._mask, m)
                  or self._state_quant != self.quant)
         step = 0
@@ -996,7 +1025,7 @@ class BapEncoder:
             intra = not (_INT64_MIN <= step <= _INT64_MAX
                          and _INT64_MIN <= step - self._pts_step <= _INT64_MAX)
         if intra and self._pending is not None:
-            out.append(self._finish())
+            out += self._finish()
         pre = None
         if self.mode == "bapcast" and not intra:
             state = self._state
@@ -1006,7 +1035,7 @@ class BapEncoder:
                                         (qm - pred).tolist()))
             if self._pending is not None and \
                     self._pending.coder.coded + len(pre[3]) > MAX_PACKET_BINS:
-                out.append(self._finish())
+                out += self._finish()
         if intra:
             self._mask = m.copy()
             self._state_quant = self.quant
@@ -1023,6 +1052,8 @@ class BapEncoder:
             if self.mode == "bapcast" and intra:
                 self._state = _State(self.quant, m.copy(),
                                      quantise(v, self.quant, lever=self._lever), pts, self._lever)
+            elif self._dct and intra:
+                self._state = _DctState(self.quant, m.copy(), self._lever)
             if self.mode == "bapcast":
                 self._pending.coder = _BitEncoder(self._state.ctx)
         else:
@@ -1036,12 +1067,15 @@ class BapEncoder:
         p = self._pending
         if p.count >= self.frames_per_packet or (p.coder is not None
                                                  and len(p.coder.out) > _EARLY_FINISH_BYTES):
-            out.append(self._finish())
+            out += self._finish()
         return out
 
     def _code_frame(self, v: np.ndarray, intra: bool, pre) -> None:
         p = self._pending
         rebuilt = np.zeros(NUM_BAPS, dtype=np.int64)
+        if self._dct:  # coded as a block when the packet is finished
+            p.values.append(np.clip(v[self._state.ids], -_INT32_MAX, _INT32_MAX))
+            return
         if self.mode == "mpeg4":
             iv = np.rint(np.clip(v, -_INT32_MAX, _INT32_MAX)).astype(np.int64)
             self._state, p.payload = mpeg4.encode_plane(self._state, iv, self._mask, self.quant,
@@ -1058,12 +1092,18 @@ class BapEncoder:
             rebuilt[state.ids] = state.q1 * _steps(self.quant, self._lever)[state.ids]
         self.reconstructed = rebuilt.astype(np.int32)
 
-    def _finish(self) -> BapPacket:
+    def _finish(self) -> list[BapPacket]:
         p = self._pending
         self._pending = None
+        if self._dct:
+            return self._finish_dct(p)
+        return [self._send(p, self._header(p), p.payload if self.mode == "mpeg4"
+                           else p.coder.finish())]
+
+    def _header(self, p: _Pending) -> bytearray:
         mpeg = self.mode == "mpeg4"
-        flags = (MODE_MPEG4 if mpeg else MODE_BAPCAST | (
-            _FLAG_ADAPTIVE if self.prediction == "adaptive" else 0))
+        flags = _MODES[self.mode] | (_FLAG_ADAPTIVE if self.mode == "bapcast"
+                                     and self.prediction == "adaptive" else 0)
         out = bytearray((MAGIC_VERSION, 0, self.stream_id)) + self._seq.to_bytes(2, "big")
         _put_varint(out, p.pts_field)
         if p.count > 1:
@@ -1089,8 +1129,11 @@ class BapEncoder:
                     flags |= _FLAG_FULL_MASK
                     out += _pack_bits(p.mask.astype(np.uint8).tolist())
         out[1] = flags
-        header = len(out) + _CRC_BYTES
-        out += p.payload if mpeg else p.coder.finish()
+        return out
+
+    def _send(self, p: _Pending, head: bytearray, payload: bytes) -> BapPacket:
+        header = len(head) + _CRC_BYTES
+        out = head + payload
         out += binascii.crc_hqx(bytes(out), 0xFFFF).to_bytes(2, "big")
         if len(out) > MAX_PACKET_BYTES:  # cannot happen: see _EARLY_FINISH_BYTES
             raise RuntimeError(f"packet of {len(out)} bytes exceeds {MAX_PACKET_BYTES}")
@@ -1102,12 +1145,68 @@ class BapEncoder:
             self.rate_control.record(len(out) * 8, p.count)
         return packet
 
+    def _finish_dct(self, p: _Pending) -> list[BapPacket]:
+        """Code the held frames as one block, or, where its code would pass a packet's bins or
+        bytes, as the fewest blocks (halving) that fit; blocks after the first are inter."""
+        state = self._state
+        values = np.stack(p.values) if p.values else np.zeros((0, state.ids.size))
+        out = []
+        while len(values):
+            n = len(values)
+            while True:
+                part = p if n == len(values) else p.head(n)
+                head = self._header(part)
+                ctx = state.ctx.copy()
+                pred = np.zeros(state.ids.size) if part.intra else state.last
+                q, bins = _dct_bins(values[:n], pred, state.steps, part.intra)
+                fits = len(bins[0]) <= MAX_PACKET_BINS
+                if fits:
+                    coder = _BitEncoder(ctx)
+                    coder.code_bins(*bins)
+                    payload = coder.finish()
+                    fits = len(head) + len(payload) + _CRC_BYTES <= MAX_PACKET_BYTES
+                if fits or n == 1:
+                    break
+                n = (n + 1) // 2
+            state.ctx = ctx
+            rebuilt = dct.rebuild(q, pred, state.steps)
+            state.last = rebuilt[-1].astype(np.float64)
+            self.reconstructed = np.zeros(NUM_BAPS, dtype=np.int32)
+            self.reconstructed[state.ids] = rebuilt[-1]
+            out.append(self._send(part, head, payload))
+            values = values[n:]
+            if len(values):
+                p = p.tail(n)
+        return out
+
+
+def _dct_bins(values: np.ndarray, pred: np.ndarray, steps: np.ndarray, intra: bool
+              ) -> tuple[np.ndarray, tuple[list[int], list[int]]]:
+    """Quantised coefficients (n, m) of a ``bapcast-dct`` block and its bins (contexts, bits)."""
+    q = dct.quantise(values, pred, steps)
+    cls = dct.classes(q, _NUM_CLASSES)
+    flat = q.T.ravel().tolist()
+    return q, _binarise((cls.T.ravel() * _CTX_PER_CLASS).tolist(), [0] * len(flat), flat)
+
+
+class _DctState:
+    """What both sides know in ``bapcast-dct``: quantiser, mask, contexts, the last values."""
+
+    __slots__ = ("ctx", "ids", "last", "lever", "mask", "quant", "steps")
+
+    def __init__(self, quant: int, mask: np.ndarray, lever: bool) -> None:
+        self.quant, self.mask, self.lever = quant, mask, lever
+        self.ids = np.flatnonzero(mask)
+        self.steps = _steps(quant, lever)[self.ids].astype(np.float64)
+        self.ctx = _Contexts(_NUM_CTX)
+        self.last = np.zeros(self.ids.size)
+
 
 class _Pending:
     """The packet being filled: its first frame's header fields, the coder, the frame count."""
 
     __slots__ = ("coder", "count", "intra", "mask", "payload", "pts", "pts_field", "pts_list",
-                 "pts_steps", "quant")
+                 "pts_steps", "quant", "values")
 
     def __init__(self, intra: bool, pts: int, pts_field: int, quant: int, mask: np.ndarray
                  ) -> None:
@@ -1118,6 +1217,20 @@ class _Pending:
         self.coder: _BitEncoder | None = None
         self.payload = b""
         self.count = 0
+        self.values: list[np.ndarray] = []  # bapcast-dct: the held frames' masked values
+
+    def head(self, n: int) -> _Pending:
+        """The first ``n`` frames as a packet of their own (``bapcast-dct`` splits)."""
+        out = _Pending(self.intra, self.pts, self.pts_field, self.quant, self.mask)
+        out.pts_list, out.pts_steps, out.count = self.pts_list[:n], self.pts_steps[:n - 1], n
+        return out
+
+    def tail(self, n: int) -> _Pending:
+        """The frames after the first ``n``, as the inter packet that follows them."""
+        out = _Pending(False, self.pts_list[n], self.pts_steps[n - 1], self.quant, self.mask)
+        out.pts_list, out.pts_steps = self.pts_list[n:], self.pts_steps[n:]
+        out.count = self.count - n
+        return out
 
 
 class BapDecoder:
@@ -1216,6 +1329,8 @@ class BapDecoder:
     def _decode(self, h: PacketHeader) -> list[BapFrame]:
         if h.mode == MODE_MPEG4:
             return [self._decode_mpeg4(h)]
+        if h.mode == MODE_DCT:
+            return self._decode_dct(h)
         frames = []
         state = self._state
         if h.is_intra:
@@ -1252,6 +1367,44 @@ class BapDecoder:
             values = np.zeros(NUM_BAPS, dtype=np.int64)
             values[state.ids] = q * steps
             frames.append(BapFrame(values.astype(np.int32), state.mask, pts))
+        return frames
+
+    def _decode_dct(self, h: PacketHeader) -> list[BapFrame]:
+        state = _DctState(h.quant, h.mask, h.lever) if h.is_intra else self._state
+        pred = np.zeros(state.ids.size) if h.is_intra else state.last
+        ctx = state.ctx.copy()  # a corrupt packet must leave the state as it was
+        coder = _BitDecoder(ctx, h.payload)
+        n, m = h.frames, state.ids.size
+        q = np.zeros((n, m), dtype=np.int64)
+        intra_base = _NUM_CLASSES * _CTX_PER_CLASS
+        for j in range(m):
+            a1 = a2 = 0
+            for k in range(n):
+                base = intra_base if k == 0 else dct.next_class(a1, a2 if k > 1 else a1) \
+                    * _CTX_PER_CLASS
+                v = _code_int(coder, base, 0, 0)
+                if v > dct.MAX_COEFFICIENT or v < -dct.MAX_COEFFICIENT:
+                    raise BitstreamError("decoded coefficient out of range")
+                q[k, j] = v
+                a2, a1 = a1, abs(v)
+        rebuilt = dct.rebuild(q, pred, state.steps)
+        frames = []
+        for k in range(n):
+            if k == 0 and h.is_intra:
+                pts = h.pts_field
+                self._pts1, self._pts_step = pts, 0
+            elif k == 0:
+                pts = self._next_pts(h.pts_field)
+            elif h.pts_step is None:
+                pts = self._next_pts(h.pts_steps[k - 1])
+            else:
+                pts = self._next_pts(h.pts_step - self._pts_step)
+            values = np.zeros(NUM_BAPS, dtype=np.int64)
+            values[state.ids] = rebuilt[k]
+            frames.append(BapFrame(values.astype(np.int32), state.mask, pts))
+        state.ctx = ctx
+        state.last = rebuilt[-1].astype(np.float64)
+        self._state, self._mode = state, MODE_DCT
         return frames
 
     def _decode_mpeg4(self, h: PacketHeader) -> BapFrame:

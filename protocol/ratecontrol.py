@@ -14,8 +14,9 @@ every packet it sends with :meth:`RateController.record` (bits, frames carried).
 - **Codec error** (``target_error_mm``): the largest quantiser whose modelled MPJPE stays at or
   below the target. Model: with uniform rounding the joint error grows in proportion to the
   step, ``error = mm_per_scale * SCALE[quant]``; ``mm_per_scale`` is 0.365 for the ``bapcast``
-  lever steps and 0.41 for the standard's steps (measured on the CMU walks 07_01, 02_01 and
-  08_01 retargeted onto the H-Anim body, quantisers 4-12). A caller that measures the real
+  lever steps, 0.41 for the standard's steps and 0.315 for ``bapcast-dct`` (lever steps, one
+  block a second; measured on the CMU walks 07_01, 02_01 and 08_01 retargeted onto the H-Anim
+  body, quantisers 4-12: 0.31-0.32 on each). A caller that measures the real
   error (forward kinematics of original and decoded BAPs) passes it to
   :meth:`RateController.record_error`, and the model's factor follows it (running mean over
   the window).
@@ -32,7 +33,7 @@ from collections import deque
 
 from protocol.mpeg4 import SCALE
 
-MM_PER_SCALE = {"lever": 0.365, "standard": 0.41}
+MM_PER_SCALE = {"lever": 0.365, "standard": 0.41, "dct": 0.315}
 """Modelled codec MPJPE (mm) per unit of ``SCALE[quant]``, by step table."""
 
 
@@ -49,8 +50,9 @@ class RateController:
         Frame rate the encoder runs at (> 0).
     window_s : float
         Sliding window of the rate measure, seconds (> 0; default 1).
-    steps : {"lever", "standard"}
-        The encoder's step table (selects the error model).
+    steps : {"lever", "standard", "dct"}
+        The encoder's step table, or ``"dct"`` for mode ``bapcast-dct`` (selects the error
+        model).
     min_quant, max_quant : int
         Bounds of the chosen quantiser (1..31).
     gain : float

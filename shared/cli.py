@@ -108,12 +108,14 @@ def _parser() -> argparse.ArgumentParser:
     _add_zenoh(p)
     p.add_argument("--quant", type=int, help="BAP quantiser 1..31 (default 2)")
     p.add_argument("--intra-period", type=int, help="frames between intra frames (default 25)")
-    p.add_argument("--mode", choices=("bapcast", "mpeg4"),
-                   help="BAP coding: the project's own (default) or the standard's predictive "
-                        "mode with its arithmetic coder")
+    p.add_argument("--mode", choices=("bapcast", "bapcast-dct", "mpeg4"),
+                   help="BAP coding: the project's own predictive mode (default), its block "
+                        "mode (a DCT along time over each packet: fewer bits, a packet's "
+                        "frames of latency) or the standard's predictive mode with its "
+                        "arithmetic coder")
     p.add_argument("--frames-per-packet", type=int, metavar="N",
-                   help="frames per packet 1..64 (default 1): less overhead, N-1 frames more "
-                        "latency")
+                   help="frames per packet 1..64 (default 1; bapcast-dct: the intra period): "
+                        "less overhead, N-1 frames more latency")
     p.add_argument("--rate-kbps", type=float, metavar="KBPS",
                    help="rate control: hold this bitrate over a sliding 1 s window")
     p.add_argument("--target-error-mm", type=float, metavar="MM",

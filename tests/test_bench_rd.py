@@ -61,7 +61,8 @@ def test_rd_bench_quick_json(tmp_path, monkeypatch):
     own = [p for p in doc["points"] if p["mode"] == "bapcast"]
     assert len(own) == len(rd.QUANTS_QUICK)
     for p in doc["points"]:
-        if p["mode"] == "bapcast-1s":  # up to 25 frames a packet (an intra frame starts one)
+        if p["mode"] in ("bapcast-1s", "bapcast-dct"):  # up to 25 frames a packet (an intra
+            # frame starts one)
             assert 0 < p["packets"] <= math.ceil(p["frames"] / 25) + 1 < p["frames"]
         else:
             assert p["packets"] == p["frames"] > 0

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_array_equal
 
-from decoder.service import Concealment, KeyframeRequester, LossAwareDecoder
+from decoder.service import Concealment, KeyframeRequester, LossAwareDecoder, Playout, Pose
 from protocol.codec import BapDecoder, BapEncoder
 from shared.errors import BitstreamError, TransportError
 from shared.transport import LossInjector, open_session
@@ -177,3 +177,41 @@ def test_an_unreachable_endpoint_is_retried_then_one_clear_line():
     assert took >= 0.1
     with pytest.raises(ValueError, match="endpoint"):
         open_session(connect=["127.0.0.1:7447"])
+
+
+def test_every_frame_of_a_several_frame_packet_is_a_pose_played_at_its_pace():
+    t = np.arange(50)[:, None]
+    values = np.where(MASK, 30000 * np.sin(0.1 * t + np.arange(296)), 0.0)
+    for mode in ("bapcast", "bapcast-dct"):
+        enc = BapEncoder(quant=2, mode=mode, frames_per_packet=25)
+        packets = [p for i in range(50) for p in enc.encode_values(values[i], MASK, i * 40000)]
+        assert len(packets) == 2
+        dec = LossAwareDecoder()
+        poses = dec.push_all(packets[0].data)
+        assert [p.pts for p in poses] == [i * 40000 for i in range(25)]
+        assert not any(p.concealed for p in poses) and dec.frames_decoded == 25
+        assert dec.push(packets[1].data).pts == 49 * 40000  # push: the newest only
+        play = Playout()
+        play.add(poses, capture_time=100.0, now=10.0)
+        assert play.wait(10.0) == 0.0
+        first = play.take(10.0)
+        assert first[0].pts == 0 and first[1] == pytest.approx(100.0 - 24 * 0.04)
+        assert play.take(10.039) is None and play.wait(10.02) == pytest.approx(0.02)
+        second = play.take(10.041)
+        assert second[0].pts == 40000 and second[1] == pytest.approx(100.0 - 23 * 0.04)
+        late = play.take(10.0 + 10 * 0.04 + 0.001)  # frames 2..9 skipped, 10 shown
+        assert late[0].pts == 10 * 40000 and play.dropped == 8
+        play.add(poses[:3], capture_time=None, now=11.0)  # replaces frames 11..24
+        assert play.dropped == 8 + 14
+        assert play.take(11.0) == (poses[0], None)
+        assert play.take(12.0)[0].pts == 2 * 40000 and play.dropped == 23
+        assert play.take(12.0) is None and play.wait(12.0) is None
+
+
+def test_playout_bounds_a_hostile_pts_step():
+    pose = Pose(np.zeros(296, np.int32), 0, False, 0)
+    far = Pose(np.zeros(296, np.int32), 10**12, False, 0)
+    play = Playout()
+    play.add([pose, far], None, now=0.0)
+    play.take(0.0)
+    assert play.wait(0.0) == Playout.MAX_OFFSET_S

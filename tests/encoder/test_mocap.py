@@ -69,3 +69,38 @@ def test_encode_mocap_sends_the_clip_over_zenoh():
     assert np.array_equal(last.mask, mask)
     err = np.abs(last.values[mask].astype(int) - expected[mask])
     assert np.all(err <= quantiser_steps(2, lever=True)[mask])
+
+
+@needs_clip
+def test_encode_mocap_in_the_block_mode_sends_every_frame_over_zenoh():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    endpoint = f"tcp/127.0.0.1:{port}"
+    settings = EncoderSettings(connect=[endpoint], mocap=str(CLIP), max_frames=30, loop=False,
+                               stream="mocapdct", quant=4, mode="bapcast-dct")
+    got: list[bytes] = []
+    stop = threading.Event()
+    with open_session(listen=[endpoint]) as session:
+        sub = session.declare_subscriber(bap_key("mocapdct"),
+                                         lambda sample: got.append(bytes(sample.payload)))
+        worker = threading.Thread(target=run_encoder, args=(settings, stop), daemon=True)
+        worker.start()
+        worker.join(timeout=30)
+        deadline = time.monotonic() + 5.0
+        while len(got) < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        sub.undeclare()
+    stop.set()
+    # One block per second: frames 0-24, then the 5 the encoder flushes at its end.
+    assert len(got) == 2
+    dec = BapDecoder()
+    frames = [f for data in got for f in dec.decode(data)]
+    assert [round(f.pts * 25.0 / 1e6) for f in frames] == list(range(30))
+    pipe = MocapPipeline(str(CLIP), 25.0)
+    mask = pipe.mask
+    steps = quantiser_steps(4, lever=True)[mask]
+    for a, b in ((0, 25), (25, 30)):
+        sent = np.array([pipe.values[k][mask] for k in range(a, b)])
+        err = np.array([f.values[mask] for f in frames[a:b]]) - sent
+        assert np.all(np.sqrt(np.mean(err ** 2, axis=0)) <= 0.6 * steps + 0.5)

@@ -497,7 +497,7 @@ def test_mode_arguments_and_flags_validated():
         BapEncoder(steps="coarse")
     (p,) = BapEncoder(mode="mpeg4").encode_values(np.zeros(NUM_BAPS), body_mask(), 0)
     for flags, what in ((0x08 | 0x20, "bapcast-only"), (0x01 | 0x80, "irregular"),
-                        (0x02, "unknown coding mode")):
+                        (0x03, "unknown coding mode")):
         data = bytearray(p.data)
         data[1] = flags
         with pytest.raises(BitstreamError, match=what):

@@ -1,4 +1,4 @@
-"""A short seeded fuzz of the decoder, both modes (the full one: ``bapcast bench fuzz``)."""
+"""A short seeded fuzz of the decoder, all three modes (the full one: ``bapcast bench fuzz``)."""
 
 from __future__ import annotations
 
