@@ -295,3 +295,20 @@ def test_every_prefix_and_bit_flip_raises_only_bitstream_error():
                 True)
         attempt(rng.bytes(int(rng.integers(0, 80))), True)
     assert outcomes["raised"] > 0 and outcomes["decoded"] > 0
+
+
+# --- rate control -----------------------------------------------------------------------------
+
+def test_rate_control_holds_a_target_in_the_block_mode():
+    values = smooth(400, seed=24, noise=40.0)
+    mask = body_mask()
+    enc = BapEncoder(mode="bapcast-dct", quant=2, rate_kbps=2.5)
+    packets = [p for i, v in enumerate(values) for p in enc.encode_values(v, mask, i * FRAME_US)]
+    assert all(parse_header(p.data).frames == 25 for p in packets)
+    late = sum(len(p.data) for p in packets[6:]) * 8 / (len(packets[6:]) * 25 / 25) / 1000
+    assert 2.5 * 0.85 <= late <= 2.5 * 1.15, late
+    enc = BapEncoder(mode="bapcast-dct", quant=2, target_error_mm=5.0)
+    for i, v in enumerate(values[:60]):
+        enc.encode_values(v, mask, i * FRAME_US)
+    # The coarsest with 0.315 mm x SCALE[quant] <= 5 mm: SCALE[8] = 14 (4.4 mm; 17 gives 5.4).
+    assert enc.quant == 8
