@@ -609,7 +609,13 @@ def _body_problem(points: np.ndarray, pj: np.ndarray, point_parts, prior: float,
     # surface distance on the point's offset and the scale.
     cols, ncols = _TABLES[9], _TABLES[10]
     trans_param, trans_sign = _TABLES[6], _TABLES[7]
-    n_surf = K if point_parts is not None else 0
+    # Surface distances of the points the window saw only: an unseen point's offset has no
+    # data, and it starts on its joint's axis, where the distance's gradient vanishes, so its
+    # distance stayed at minus the radius, a residual of ``surface * scale * radius`` that
+    # pulled the scale down (08_01, whose far limbs the first frames hide: 0.89-0.91 of the
+    # true scale, 1.00 on the same points without them).
+    surf_k = np.flatnonzero(seen.any(axis=0)) if point_parts is not None else np.zeros(0, int)
+    n_surf = surf_k.size
     n_res = 3 * obs.size + W * P + n_surf
     block = P + 4  # per frame and point row: [d pts / d params, d pts / d offset, d pts / d scale]
     row_cols, gather = [], []
@@ -622,7 +628,7 @@ def _body_problem(points: np.ndarray, pj: np.ndarray, point_parts, prior: float,
             gather.append(((w * K + k) * 3 + a) * block + sel)
     row_cols += [np.array([i]) for i in range(W * P)]
     row_cols += [np.array([W * P + 3 * k, W * P + 3 * k + 1, W * P + 3 * k + 2, n - 1])
-                 for k in range(n_surf)]
+                 for k in surf_k]
     # Functional joint centres: virtual points at the joints (offset 0, not unknowns).
     vj = np.array([j for j, _, _ in centre_obs], dtype=np.int64)
     V = vj.size
@@ -674,10 +680,12 @@ def _body_problem(points: np.ndarray, pj: np.ndarray, point_parts, prior: float,
         residuals = [(pts - points).reshape(W * K, 3)[obs].ravel(), (params * prior_w).ravel()]
         values = [local.ravel()[gather], prior_jac]
         if point_parts is not None:
-            rest = DEFAULT_CENTRES[pj] + offsets / scale
-            dist, grad = _surface_distance(rest, seg_start, seg_end, seg_r0, seg_r1)
+            off_s = offsets[surf_k]
+            rest = DEFAULT_CENTRES[pj[surf_k]] + off_s / scale
+            dist, grad = _surface_distance(rest, seg_start[surf_k], seg_end[surf_k],
+                                           seg_r0[surf_k], seg_r1[surf_k])
             residuals.append(surface * scale * dist)
-            d_scale = surface * (dist - np.einsum("ka,ka->k", grad, offsets) / scale)
+            d_scale = surface * (dist - np.einsum("ka,ka->k", grad, off_s) / scale)
             values.append(np.column_stack([surface * grad, d_scale]).ravel())
         if V:
             residuals.append(c_res.reshape(W * V, 3)[c_obs].ravel())
@@ -833,8 +841,8 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
     log.info("body estimate: scale %.4f, point RMS %.1f mm over %d frames (%s)", scale,
              rms * 1e3, prob.W, sol.message)
     girths = None if point_parts is None else estimate_girths(pj, offsets, scale, point_parts)
-    # A point the window never saw has an offset made up by the priors (its joint's surface):
-    # it is not known, so the fit neither uses nor predicts it.
+    # A point the window never saw keeps the offset it started from (none: it sits at its
+    # joint): it is not known, so the fit neither uses nor predicts it.
     known = seen.any(axis=0)
     if not known.all():
         log.info("body estimate: %d of %d key points never seen in the window; the fit "
@@ -858,8 +866,8 @@ LEARN_REACH_M = 0.15
 """A key point the body estimate never saw (``Body.known`` False) gets its offset once
 :class:`PoseFitter` has seen it in :data:`LEARN_FRAMES` frames whose fits placed its segment
 from other points, with the offsets of those frames within :data:`LEARN_SPREAD_M` of their
-median and the median within :data:`LEARN_REACH_M` of the offset the body estimate's surface
-prior made up (the tracker's ``GUESS_DEPTH_M``); the median is taken, and from then on the fit
+median and the median within :data:`LEARN_REACH_M` of its joint, where the body estimate left
+it (the tracker's ``GUESS_DEPTH_M``); the median is taken, and from then on the fit
 uses and predicts the point."""
 
 HELD_DECAY = 0.9
@@ -966,8 +974,7 @@ class PoseFitter:
 
     def guessed_points(self) -> np.ndarray | None:
         """Rough places (K, 3) in the predicted next pose of the points whose offsets are not
-        known (where the body estimate's surface prior put them on their segment; NaN for the
-        others), for the tracker to search for them (``Tracker.step(guessed_points=)``); None
+        known (at their joints, where the body estimate left them; NaN for the others), for the tracker to search for them (``Tracker.step(guessed_points=)``); None
         before the first fit."""
         pred = self.predict()
         if pred is None:

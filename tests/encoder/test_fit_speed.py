@@ -528,6 +528,20 @@ def test_body_estimate_starts_escape_a_local_minimum(studio, monkeypatch):
     assert default < 0.6 * single
 
 
+@pytest.mark.filterwarnings("ignore:Mean of empty slice")
+def test_body_estimate_scale_is_not_pulled_by_points_the_window_never_saw(studio):
+    # The left side and the right arm hidden for the whole window (08_01's first frames hide
+    # the far limbs alike): their offsets have no data, and their surface distances once
+    # pulled the scale down (0.960 here; 0.89-0.91 on 08_01 through tracking).
+    pts = studio.points[:8].copy()
+    hidden = np.array([p.startswith(("l_", "r_upper", "r_fore", "r_hand"))
+                       for p in studio.point_parts])
+    pts[:, hidden] = np.nan
+    body, _ = estimate_body(pts, studio.point_joints, studio.point_parts)
+    assert abs(body.scale - 1.0) < 0.01
+    assert_array_equal(body.known, ~hidden)
+
+
 @pytest.mark.parametrize("noise", [0.0, 0.001])
 def test_fit_on_studio_points(studio, noise):
     body, params = estimate_body(studio.points[:8], studio.point_joints, studio.point_parts)
