@@ -840,10 +840,12 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
     rms = np.sqrt(np.mean(sol.fun[:n_pts] ** 2)) if n_pts else np.nan
     log.info("body estimate: scale %.4f, point RMS %.1f mm over %d frames (%s)", scale,
              rms * 1e3, prob.W, sol.message)
-    girths = None if point_parts is None else estimate_girths(pj, offsets, scale, point_parts)
     # A point the window never saw keeps the offset it started from (none: it sits at its
-    # joint): it is not known, so the fit neither uses nor predicts it.
+    # joint): it is not known, so the fit neither uses nor predicts it, and it says nothing of
+    # its segment's girth.
     known = seen.any(axis=0)
+    girths = None if point_parts is None else estimate_girths(
+        pj[known], offsets[known], scale, np.asarray(list(point_parts))[known])
     if not known.all():
         log.info("body estimate: %d of %d key points never seen in the window; the fit "
                  "leaves them out", int((~known).sum()), len(known))

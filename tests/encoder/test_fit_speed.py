@@ -542,6 +542,21 @@ def test_body_estimate_scale_is_not_pulled_by_points_the_window_never_saw(studio
     assert_array_equal(body.known, ~hidden)
 
 
+def test_body_estimate_girths_come_from_the_points_the_window_saw(studio):
+    # Half the torso's points and one of the right thigh's three never seen: the torso's girth
+    # from the other four (the unseen sat on the bone, ratio 0, and spoilt the median's
+    # spread), the thigh's not estimated from two (it was, with the unseen one counted).
+    pts = studio.points[:8].copy()
+    parts = np.array(studio.point_parts)
+    torso, thigh = np.flatnonzero(parts == "torso"), np.flatnonzero(parts == "r_thigh")
+    assert torso.size == 8 and thigh.size == 3
+    pts[:, torso[:4]] = np.nan
+    pts[:, thigh[:1]] = np.nan
+    body, _ = estimate_body(pts, studio.point_joints, studio.point_parts)
+    assert abs(body.girths["torso"] - 1.0) < 0.02
+    assert "r_thigh" not in body.girths
+
+
 @pytest.mark.parametrize("noise", [0.0, 0.001])
 def test_fit_on_studio_points(studio, noise):
     body, params = estimate_body(studio.points[:8], studio.point_joints, studio.point_parts)
