@@ -760,7 +760,7 @@ START_NFEV = 20
 
 def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: float = 0.002,
                   spine_prior: float = SPINE_PRIOR, surface: float = 2.0, max_nfev: int = 80,
-                  robust_scale: float | None = 0.02,
+                  robust_scale: float | None = 0.01,
                   centre_sigma: float | None = 0.002,
                   starts: tuple[float, ...] = (8.0, 128.0)) -> tuple[Body, np.ndarray]:
     """Estimate the body (scale, point offsets) and the poses of a window of frames.
@@ -783,7 +783,17 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
         the analytic sparse Jacobian).
     robust_scale : float or None
         Metres beyond which residuals are down-weighted (SciPy's ``soft_l1`` loss), so a few
-        mistracked points do not bend the body; None solves plain least squares.
+        mistracked points do not bend the body; None solves plain least squares. 1 cm, about
+        twice the tracked points' median 3-D error: against 2 cm the window's MPJPE on eight
+        tracked studio windows went 40.1 -> 36.4 mm (0.75 cm: 35.5; 1.5 cm: 39.2), and the
+        fit through tracking on ten sequences 36.8 -> 36.4 mm, on eight more 46.8 -> 39.9
+        (0.75 cm: 38.0 on the ten). Redescending losses (Cauchy, arctan) and Huber's stall
+        far from the truth (about 180 mm): they weigh the priors' residuals too; soft_l1 on
+        the points' residuals alone (the priors', surface distances' and joint centres'
+        squared) put three of the eight windows 120-170 mm off. On the studio's true points
+        the 1 cm scale reaches the surface distances of points near the joints (skinning
+        blends them), and the fit on every true point has 1.74 degrees of joint-angle error
+        against 0.75 with 2 cm (MPJPE 0.89 mm either way).
     centre_sigma : float or None
         With ``point_parts``, the functional joint centres of neighbouring segments' point
         clusters (SCoRE, :mod:`encoder.joint_centres`) join the solve, each weighed by its
