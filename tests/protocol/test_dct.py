@@ -4,14 +4,13 @@ trips on random and real motion, block splitting, inter blocks, loss and hostile
 from __future__ import annotations
 
 import binascii
-from pathlib import Path
 
 import numpy as np
 import pytest
 from numpy.testing import assert_allclose, assert_array_equal
 
 from protocol import dct
-from protocol.bap_table import BAPS, NUM_BAPS
+from protocol.bap_table import NUM_BAPS
 from protocol.codec import (
     MAX_PACKET_BYTES,
     MODE_DCT,
@@ -21,16 +20,7 @@ from protocol.codec import (
     quantiser_steps,
 )
 from shared.errors import BitstreamError
-
-DATA = Path(__file__).resolve().parents[3] / "shared" / "data"
-FRAME_US = 40_000
-BODY_IDS = np.array([b.id for b in BAPS if b.group in (1, 2, 3, 4, 5, 6, 7, 8, 9, 19)][:40])
-
-
-def body_mask(ids=BODY_IDS) -> np.ndarray:
-    mask = np.zeros(NUM_BAPS, dtype=bool)
-    mask[np.asarray(ids) - 1] = True
-    return mask
+from tests.protocol.streams import BODY_IDS, DATA, FRAME_US, body_mask
 
 
 def smooth(n_frames: int, seed: int, noise: float = 0.0) -> np.ndarray:

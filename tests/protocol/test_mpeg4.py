@@ -4,7 +4,6 @@ syntax, bit-exact round trips on random and real motion, and hostile input."""
 from __future__ import annotations
 
 import binascii
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -24,16 +23,7 @@ from protocol.mpeg4 import (
     quant,
 )
 from shared.errors import BitstreamError
-
-DATA = Path(__file__).resolve().parents[3] / "shared" / "data"
-FRAME_US = 40_000
-BODY_IDS = np.array([b.id for b in BAPS if b.group in (1, 2, 3, 4, 5, 6, 7, 8, 9, 19)][:40])
-
-
-def body_mask(ids=BODY_IDS) -> np.ndarray:
-    mask = np.zeros(NUM_BAPS, dtype=bool)
-    mask[np.asarray(ids) - 1] = True
-    return mask
+from tests.protocol.streams import BODY_IDS, DATA, FRAME_US, body_mask
 
 
 def smooth(n_frames: int, seed: int) -> np.ndarray:
