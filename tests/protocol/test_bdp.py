@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import binascii
 import struct
 
 import numpy as np
@@ -19,6 +18,7 @@ from protocol.keys import (
     validate_stream,
 )
 from shared.errors import BitstreamError
+from tests.protocol.streams import refix_crc
 
 # A few H-Anim 200x LOA3 default centres (metres), right side mirrored.
 JOINTS = ("HumanoidRoot", "sacroiliac", "l_hip", "l_knee", "l_ankle", "r_hip", "r_knee",
@@ -30,11 +30,6 @@ CENTRES = np.array([
     [0.0065, 1.4951, -0.0387], [0.0044, 1.6209, 0.0236], [0.2029, 1.4376, -0.0387],
     [0.2014, 1.1357, -0.0682], [0.1984, 0.8663, -0.0583],
 ])
-
-
-def refix_crc(data: bytes) -> bytes:
-    body = data[:-2]
-    return body + binascii.crc_hqx(body, 0xFFFF).to_bytes(2, "big")
 
 
 @pytest.mark.parametrize(("height", "name"), [(1.7504, "H-Anim default"), (None, ""),

@@ -22,6 +22,7 @@ from protocol.codec import (
 )
 from protocol.frames import BapFrame, BapPacket
 from shared.errors import BitstreamError
+from tests.protocol.streams import refix_crc
 
 FPS = 25
 FRAME_US = 1_000_000 // FPS
@@ -60,11 +61,6 @@ def encode_all(encoder: BapEncoder, values: np.ndarray, mask: np.ndarray) -> lis
         assert len(out) == 1
         packets += out
     return packets
-
-
-def refix_crc(data: bytes) -> bytes:
-    body = data[:-2]
-    return body + binascii.crc_hqx(body, 0xFFFF).to_bytes(2, "big")
 
 
 # --- quantiser -------------------------------------------------------------------------------

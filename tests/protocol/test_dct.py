@@ -3,8 +3,6 @@ trips on random and real motion, block splitting, inter blocks, loss and hostile
 
 from __future__ import annotations
 
-import binascii
-
 import numpy as np
 import pytest
 from numpy.testing import assert_allclose, assert_array_equal
@@ -20,7 +18,14 @@ from protocol.codec import (
     quantiser_steps,
 )
 from shared.errors import BitstreamError
-from tests.protocol.streams import BODY_IDS, DATA, FRAME_US, body_mask
+from tests.protocol.streams import (
+    BODY_IDS,
+    DATA,
+    FRAME_US,
+    assert_only_bitstream_errors,
+    body_mask,
+    refix_crc,
+)
 
 
 def smooth(n_frames: int, seed: int, noise: float = 0.0) -> np.ndarray:
@@ -246,45 +251,11 @@ def test_arguments_and_header_flags_validated():
 
 # --- hostile input --------------------------------------------------------------------------------
 
-def refix_crc(data: bytes) -> bytes:
-    return data[:-2] + binascii.crc_hqx(data[:-2], 0xFFFF).to_bytes(2, "big")
-
-
 def test_every_prefix_and_bit_flip_raises_only_bitstream_error():
     packets, _, _, _ = code(smooth(8, seed=99), body_mask(BODY_IDS[:12]), quant=6,
                             frames_per_packet=4, intra_period=8)
-    packets = [p.data for p in packets]
-    assert len(packets) == 2
-    outcomes = {"raised": 0, "decoded": 0}
-
-    def attempt(data: bytes, prime: bool) -> None:
-        dec = BapDecoder()
-        if prime:
-            dec.decode(packets[0])
-        try:
-            frames = dec.decode(data)
-        except BitstreamError:
-            outcomes["raised"] += 1
-        else:
-            outcomes["decoded"] += 1
-            assert all(f.values.shape == (NUM_BAPS,) for f in frames)
-
-    for k, p in enumerate(packets):  # an intra and an inter block
-        prime = k == 1
-        for n in range(len(p)):
-            attempt(p[:n], prime)
-            attempt(refix_crc(p[:n] + b"\0\0") if n >= 1 else p[:n], prime)
-        for bit in range(len(p) * 8):
-            flipped = bytearray(p)
-            flipped[bit // 8] ^= 0x80 >> (bit % 8)
-            attempt(bytes(flipped), prime)
-            attempt(refix_crc(bytes(flipped)), prime)
-    rng = np.random.default_rng(7)
-    for _ in range(300):
-        attempt(refix_crc(packets[0][:12] + rng.bytes(int(rng.integers(0, 60))) + b"\0\0"),
-                True)
-        attempt(rng.bytes(int(rng.integers(0, 80))), True)
-    assert outcomes["raised"] > 0 and outcomes["decoded"] > 0
+    assert len(packets) == 2  # an intra and an inter block
+    assert_only_bitstream_errors([p.data for p in packets], header_bytes=12)
 
 
 # --- rate control -----------------------------------------------------------------------------

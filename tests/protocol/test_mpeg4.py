@@ -3,8 +3,6 @@ syntax, bit-exact round trips on random and real motion, and hostile input."""
 
 from __future__ import annotations
 
-import binascii
-
 import numpy as np
 import pytest
 from numpy.testing import assert_array_equal
@@ -23,7 +21,13 @@ from protocol.mpeg4 import (
     quant,
 )
 from shared.errors import BitstreamError
-from tests.protocol.streams import BODY_IDS, DATA, FRAME_US, body_mask
+from tests.protocol.streams import (
+    BODY_IDS,
+    DATA,
+    FRAME_US,
+    assert_only_bitstream_errors,
+    body_mask,
+)
 
 
 def smooth(n_frames: int, seed: int) -> np.ndarray:
@@ -283,10 +287,6 @@ def test_out_of_range_values_saturate_then_catch_up():
 
 # --- hostile input ---------------------------------------------------------------------------------
 
-def refix_crc(data: bytes) -> bytes:
-    return data[:-2] + binascii.crc_hqx(data[:-2], 0xFFFF).to_bytes(2, "big")
-
-
 def real_packets(mode: str) -> list[bytes]:
     values = smooth(6, seed=99)
     enc = BapEncoder(mode=mode, quant=6, intra_period=3)
@@ -296,34 +296,4 @@ def real_packets(mode: str) -> list[bytes]:
 
 @pytest.mark.parametrize("mode", ["mpeg4", "bapcast"])
 def test_every_prefix_and_bit_flip_raises_only_bitstream_error(mode):
-    packets = real_packets(mode)
-    outcomes = {"raised": 0, "decoded": 0}
-
-    def attempt(data: bytes, prime: bool) -> None:
-        dec = BapDecoder()
-        if prime:
-            dec.decode(packets[0])
-        try:
-            frames = dec.decode(data)
-        except BitstreamError:
-            outcomes["raised"] += 1
-        else:
-            outcomes["decoded"] += 1
-            assert all(f.values.shape == (NUM_BAPS,) for f in frames)
-
-    for k, p in enumerate(packets[:2]):  # an intra and an inter packet
-        prime = k == 1
-        for n in range(len(p)):
-            attempt(p[:n], prime)
-            attempt(refix_crc(p[:n] + b"\0\0") if n >= 1 else p[:n], prime)
-        for bit in range(len(p) * 8):
-            flipped = bytearray(p)
-            flipped[bit // 8] ^= 0x80 >> (bit % 8)
-            attempt(bytes(flipped), prime)  # the checksum catches every single flip
-            attempt(refix_crc(bytes(flipped)), prime)  # the parser itself must hold
-    rng = np.random.default_rng(7)
-    for _ in range(300):
-        attempt(refix_crc(packets[0][:8] + rng.bytes(int(rng.integers(0, 60))) + b"\0\0"),
-                True)
-        attempt(rng.bytes(int(rng.integers(0, 80))), True)
-    assert outcomes["raised"] > 0 and outcomes["decoded"] > 0
+    assert_only_bitstream_errors(real_packets(mode), header_bytes=8)
