@@ -3,16 +3,7 @@ and decoder processes, and the decoder playing every frame of each packet, not i
 
 from __future__ import annotations
 
-import pytest
-
-from tests.e2e.procs import CLIP, Processes, free_port, needs_clip, stats, wait_for
-
-
-@pytest.fixture
-def procs(tmp_path):
-    group = Processes(tmp_path / "logs")
-    yield group
-    group.close()
+from tests.e2e.procs import CLIP, free_port, needs_clip, stats, wait_for
 
 
 def _st(url):

@@ -10,25 +10,16 @@ import sys
 
 import cv2
 import numpy as np
-import pytest
 
 from tests.e2e.procs import (
     CLIP,
     REPO,
-    Processes,
     free_port,
     http_get,
     needs_clip,
     stats,
     wait_for,
 )
-
-
-@pytest.fixture
-def procs(tmp_path):
-    group = Processes(tmp_path / "logs")
-    yield group
-    group.close()
 
 
 def _st(url):
