@@ -33,28 +33,35 @@ def test_mocap_pipeline_gives_the_clips_baps():
     assert pipe.bdp().joint_names[0] == "HumanoidRoot"
 
 
-@needs_clip
-def test_encode_mocap_sends_the_clip_over_zenoh():
+def _receive(stream: str, want: int, **settings_kw) -> list[bytes]:
+    """The packets of a 30-frame run of the mocap encoder (``settings_kw``) over a real Zenoh
+    session: the test listens, the encoder connects, so the subscriber exists before anything
+    is sent; waits up to 5 s after the encoder ends for ``want`` packets (the last in flight)."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     endpoint = f"tcp/127.0.0.1:{port}"
-    # The test listens, the encoder connects: the subscriber exists before anything is sent.
     settings = EncoderSettings(connect=[endpoint], mocap=str(CLIP), max_frames=30, loop=False,
-                               stream="mocaptest", quant=2)
+                               stream=stream, **settings_kw)
     got: list[bytes] = []
     stop = threading.Event()
     with open_session(listen=[endpoint]) as session:
-        sub = session.declare_subscriber(bap_key("mocaptest"),
+        sub = session.declare_subscriber(bap_key(stream),
                                          lambda sample: got.append(bytes(sample.payload)))
         worker = threading.Thread(target=run_encoder, args=(settings, stop), daemon=True)
         worker.start()
         worker.join(timeout=30)
         deadline = time.monotonic() + 5.0
-        while len(got) < 25 and time.monotonic() < deadline:  # the last packets in flight
+        while len(got) < want and time.monotonic() < deadline:
             time.sleep(0.05)
         sub.undeclare()
     stop.set()
+    return got
+
+
+@needs_clip
+def test_encode_mocap_sends_the_clip_over_zenoh():
+    got = _receive("mocaptest", 25, quant=2)
     assert got, "no packets arrived"
     dec = BapDecoder()
     frames = [f for data in got for f in dec.decode(data)]
@@ -73,25 +80,7 @@ def test_encode_mocap_sends_the_clip_over_zenoh():
 
 @needs_clip
 def test_encode_mocap_in_the_block_mode_sends_every_frame_over_zenoh():
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    endpoint = f"tcp/127.0.0.1:{port}"
-    settings = EncoderSettings(connect=[endpoint], mocap=str(CLIP), max_frames=30, loop=False,
-                               stream="mocapdct", quant=4, mode="bapcast-dct")
-    got: list[bytes] = []
-    stop = threading.Event()
-    with open_session(listen=[endpoint]) as session:
-        sub = session.declare_subscriber(bap_key("mocapdct"),
-                                         lambda sample: got.append(bytes(sample.payload)))
-        worker = threading.Thread(target=run_encoder, args=(settings, stop), daemon=True)
-        worker.start()
-        worker.join(timeout=30)
-        deadline = time.monotonic() + 5.0
-        while len(got) < 2 and time.monotonic() < deadline:
-            time.sleep(0.05)
-        sub.undeclare()
-    stop.set()
+    got = _receive("mocapdct", 2, quant=4, mode="bapcast-dct")
     # One block per second: frames 0-24, then the 5 the encoder flushes at its end.
     assert len(got) == 2
     dec = BapDecoder()
