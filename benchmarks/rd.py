@@ -515,9 +515,8 @@ def _encoder(mode: str, quant: int):
         return BapEncoder(quant=quant)
     if mode == "bapcast-1s":
         return BapEncoder(quant=quant, frames_per_packet=25)
-    if mode == "bapcast-dct":
-        return BapEncoder(quant=quant, mode=mode)  # one block per intra period (25 frames)
-    return BapEncoder(quant=quant, mode=mode)  # TypeError until the codec has modes
+    # bapcast-dct: one block per intra period (25 frames), its default
+    return BapEncoder(quant=quant, mode=mode)
 
 
 def _point(mode: str, quant: int, coder, enc: EncoderRun, link: _Link, scene) -> dict:

@@ -986,8 +986,9 @@ class PoseFitter:
 
     def guessed_points(self) -> np.ndarray | None:
         """Rough places (K, 3) in the predicted next pose of the points whose offsets are not
-        known (at their joints, where the body estimate left them; NaN for the others), for the tracker to search for them (``Tracker.step(guessed_points=)``); None
-        before the first fit."""
+        known (at their joints, where the body estimate left them; NaN for the others), for
+        the tracker to search for them (``Tracker.step(guessed_points=)``); None before the
+        first fit."""
         pred = self.predict()
         if pred is None:
             return None

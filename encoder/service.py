@@ -23,7 +23,7 @@ from encoder.smoothing import SMOOTH_LAG, FixedLagSmoother
 from encoder.tracker import Tracker, TrackFrame, check_start_frames, first_start_frame
 from protocol.bap_table import ROTATION_UNIT
 from protocol.bdp import Bdp
-from protocol.codec import BapEncoder
+from protocol.codec import MODES, BapEncoder
 from protocol.keys import bap_key, bdp_key, keyframe_key
 from shared.body import body_segments
 from shared.camera import Rig
@@ -64,7 +64,7 @@ class EncoderSettings:
     keyframe_min_interval: int = 5  # frames between intra frames decoders ask for (0: ignore)
     stream_id: int | None = None  # 0..255 in every packet; None: random per start (restarts)
     connect_retries: int = 5  # attempts to reach the Zenoh endpoints at start
-    mode: str = "bapcast"  # BAP coding mode: "bapcast" (own) or "mpeg4" (the standard's)
+    mode: str = "bapcast"  # BAP coding mode (protocol.codec.MODES): own, own block, standard
     # Frames coded into one packet (less overhead, more latency); None: 1, and in bapcast-dct
     # one block per intra period.
     frames_per_packet: int | None = None
@@ -85,8 +85,8 @@ class EncoderSettings:
                   ("connect_retries", self.connect_retries >= 1, "at least 1"),
                   ("max_frames", self.max_frames is None or self.max_frames >= 1, "at least 1"),
                   ("stream_id", self.stream_id is None or 0 <= self.stream_id <= 255, "0..255"),
-                  ("mode", self.mode in ("bapcast", "bapcast-dct", "mpeg4"),
-                   "'bapcast', 'bapcast-dct' or 'mpeg4'"),
+                  ("mode", self.mode in MODES,
+                   ", ".join(map(repr, MODES[:-1])) + f" or {MODES[-1]!r}"),
                   ("frames_per_packet", self.frames_per_packet is None
                    or 1 <= self.frames_per_packet <= 64, "1..64"),
                   ("quant", self.mode != "bapcast-dct" or self.quant >= 1,

@@ -141,6 +141,8 @@ _INT64_MIN = -(2**63)
 _INT64_MAX = 2**63 - 1
 _PREDICTIONS = ("previous", "adaptive")
 _MODES = {"mpeg4": MODE_MPEG4, "bapcast": MODE_BAPCAST, "bapcast-dct": MODE_DCT}
+MODES = ("bapcast", "bapcast-dct", "mpeg4")
+"""The coding modes' names (``BapEncoder(mode=)``), the default first."""
 _OWN = (MODE_BAPCAST, MODE_DCT)
 MAX_FRAMES_PER_PACKET = 64
 MAX_PACKET_BINS = NUM_BAPS * 69
@@ -1326,6 +1328,18 @@ class BapDecoder:
         self._pts_step, self._pts1 = step, pts
         return pts
 
+    def _frame_pts(self, h: PacketHeader, k: int) -> int:
+        """The pts of frame ``k`` of packet ``h`` (an intra packet's first restarts the
+        timeline), in order: each call moves the timeline on."""
+        if k == 0 and h.is_intra:
+            self._pts1, self._pts_step = h.pts_field, 0
+            return h.pts_field
+        if k == 0:
+            return self._next_pts(h.pts_field)
+        if h.pts_step is None:
+            return self._next_pts(h.pts_steps[k - 1])
+        return self._next_pts(h.pts_step - self._pts_step)
+
     def _decode(self, h: PacketHeader) -> list[BapFrame]:
         if h.mode == MODE_MPEG4:
             return [self._decode_mpeg4(h)]
@@ -1346,16 +1360,10 @@ class BapDecoder:
                 state.q1 = q
                 state.q2 = q.copy()
                 state.q3 = q.copy()
-                pts = h.pts_field
-                self._pts1, self._pts_step = pts, 0
+                pts = self._frame_pts(h, k)
                 self._state, self._mode = state, MODE_BAPCAST
             else:
-                if k == 0:
-                    pts = self._next_pts(h.pts_field)
-                elif h.pts_step is None:
-                    pts = self._next_pts(h.pts_steps[k - 1])
-                else:
-                    pts = self._next_pts(h.pts_step - self._pts_step)
+                pts = self._frame_pts(h, k)
                 pred, cls, sign = state.predict(h.adaptive)
                 r = np.array(_code_inter(coder, cls, sign, [0] * state.ids.size), dtype=np.int64)
                 if np.any(np.abs(r) > 2 * state.limit):
@@ -1390,15 +1398,7 @@ class BapDecoder:
         rebuilt = dct.rebuild(q, pred, state.steps)
         frames = []
         for k in range(n):
-            if k == 0 and h.is_intra:
-                pts = h.pts_field
-                self._pts1, self._pts_step = pts, 0
-            elif k == 0:
-                pts = self._next_pts(h.pts_field)
-            elif h.pts_step is None:
-                pts = self._next_pts(h.pts_steps[k - 1])
-            else:
-                pts = self._next_pts(h.pts_step - self._pts_step)
+            pts = self._frame_pts(h, k)
             values = np.zeros(NUM_BAPS, dtype=np.int64)
             values[state.ids] = rebuilt[k]
             frames.append(BapFrame(values.astype(np.int32), state.mask, pts))
