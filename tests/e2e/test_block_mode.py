@@ -28,8 +28,10 @@ def test_block_mode_packets_play_at_the_frame_rate(procs):
     assert later["packets_corrupt"] == 0 and later["packets_lost"] == 0, later
     # Up to 25 frames a packet (the 66-frame clip loops: its third block holds 16, and the
     # restart's first frame is intra); each is shown (the renderer may drop some when it falls
-    # behind), where showing each packet's newest pose alone gave one frame a packet.
-    assert 16 * packets <= decoded <= 25 * packets, later
+    # behind), where showing each packet's newest pose alone gave one frame a packet. The
+    # decoder counts a packet when it arrives and its frames once decoded, so either snapshot
+    # may hold one packet whose frames are not counted yet (CI once read 82 frames for 3).
+    assert 16 * (packets - 1) <= decoded <= 25 * (packets + 1), later
     assert published >= 5 * packets, (published, packets, later)
     for p in (enc, dec):
         assert procs.stop(p) == 0, procs.log(p)[-2000:]
