@@ -14,8 +14,11 @@ Targets (issue 4):
   frame), ``lsm_match(frame i, frame i+1, points, start)`` refines it, and the point is kept
   while the match converges, its sigma0 stays below :data:`MAX_SIGMA0` grey levels and LSM
   from frame i+1 back to frame i returns within :data:`FB_PX` of where it started (the
-  forward-backward check). A point lost once stays lost. Pyramidal LK alone under the same
-  forward-backward check is measured beside it (``real_lk_kept``).
+  forward-backward check). A point that fails is retried once with modified parameters, as
+  the paper's tracker does: a larger patch (:data:`RETRY_HALF_SIZE`) with the shape held
+  (shift and radiometry only), which survives the motion blur and the foreshortening that make
+  the affine shape run away on a small patch. A point lost once stays lost. Pyramidal LK alone
+  under the same forward-backward check is measured beside it (``real_lk_kept``).
 - ``real_spatial_match_rate`` (measure): the fraction of the same 30 points of frame 0 for
   which NCC along the epipolar line in cam02 (both images undistorted, band
   :data:`EPI_BAND_PX` px) finds an unambiguous peak that LSM then refines within the band;
@@ -24,13 +27,16 @@ Targets (issue 4):
 The points are chosen automatically in frame 0 of cam01: the moving foreground
 (:func:`encoder.autoinit.foreground_mask`: background from the frames where each pixel is
 static, the largest blob), the Shi-Tomasi corner measure inside it
-(:func:`encoder.autoinit.textured_points`), then only points that *move* (more than
-:data:`MIN_MOTION_PX` over the first :data:`SELECT_FRAMES` frames, with LK forward-backward
-consistent there: this drops the static background the mask wrongly holds and patches that
-straddle the silhouette), spread at least :data:`MIN_SPACING_PX` apart, strongest first.
+(:func:`encoder.autoinit.textured_points`), then only points whose patch LSM accepts as
+textured (:data:`MIN_TEXTURE`), that *move* (more than :data:`MIN_MOTION_PX` over the first
+:data:`SELECT_FRAMES` frames, with LK forward-backward consistent there) and whose whole patch
+moves as one (the dense optical flow over those frames varies across the patch by less than
+:data:`FLOW_SPREAD_PX` a frame: this drops the static background the mask wrongly holds, and
+the patches that straddle the silhouette, half person and half background, which no patch
+matcher can follow), spread at least :data:`MIN_SPACING_PX` apart, strongest first.
 
 Tracking runs at half resolution (:data:`WORK_SCALE`, the first pyramid level): at about
-4 kB per 1080p frame the codec leaves no detail at full resolution that a 15x15 patch could
+4 kB per 1080p frame the codec leaves no detail at full resolution that a patch could
 use, and half the motion is easier to pull in. All pixel numbers reported are full-resolution
 pixels.
 
@@ -58,8 +64,21 @@ FRAMES_FULL = 100
 FRAMES_QUICK = 30
 #: Working scale of the temporal tracking (0.5: half resolution).
 WORK_SCALE = 0.5
-#: LSM patch half size for temporal tracking (working resolution).
-HALF_SIZE = 7
+#: LSM patch half size for temporal tracking (working resolution: 21x21 px, 42 full-res px).
+HALF_SIZE = 10
+#: The retry's patch half size (its shape is held: shift and radiometry only).
+RETRY_HALF_SIZE = 14
+#: LSM's texture floor (RMS gradient, grey levels per px, in the weakest direction). The
+#: video's compression leaves almost no noise (so LSM's default of 2, meant for sensor noise
+#: of about 3 grey levels, rejects the smooth skin it can still match).
+MIN_TEXTURE = 1.0
+#: A ``min_shape_extent`` no patch reaches: LSM then holds every shape parameter.
+_HOLD_SHAPE = 1e9
+#: Largest distance (working px) LSM may move a point from LK's start.
+MAX_SHIFT = 6.0
+#: Largest spread of the dense flow across a chosen point's patch (full-res px per frame over
+#: the selection frames: the 90th percentile distance from the patch's median flow).
+FLOW_SPREAD_PX = 1.0
 #: Forward-backward limit (full-resolution px) for LSM and LK alike.
 FB_PX = 2.0
 #: Largest LSM sigma0 (grey levels) of a kept point.
@@ -130,8 +149,9 @@ def run_real(rep: BenchReport, *, quick: bool) -> None:
     rep.notes.append(
         f"real temporal: cam01, {len(pts0)} points through {T} frames at {WORK_SCALE:g}x "
         f"resolution; kept = LSM ({2 * HALF_SIZE + 1}x{2 * HALF_SIZE + 1} working px, "
-        f"coarse start by pyramidal LK) converged, sigma0 < {MAX_SIGMA0:g}, forward-backward "
-        f"< {FB_PX:g} px, every frame; LSM kept {int(kept_lsm[-1].sum())}, LK alone "
+        f"coarse start by pyramidal LK; a failed point retried with a "
+        f"{2 * RETRY_HALF_SIZE + 1}x{2 * RETRY_HALF_SIZE + 1} patch, shape held) converged, "
+        f"sigma0 < {MAX_SIGMA0:g}, forward-backward < {FB_PX:g} px, every frame; LSM kept {int(kept_lsm[-1].sum())}, LK alone "
         f"{int(kept_lk[-1].sum())} of {N_POINTS}. The participant lunges and turns, so much "
         "of his front turns away or is covered by his arm; the selection's LK check over "
         f"frames 0-{SELECT_FRAMES} favours LK there.")
@@ -272,13 +292,16 @@ def choose_points(frames: np.ndarray) -> tuple[np.ndarray, str]:
     """Up to :data:`N_POINTS` textured, moving points on the person in frame 0 (full-res px),
     and a note saying how they were chosen."""
     from encoder.autoinit import textured_points
+    from encoder.lsm import LsmStatus, lsm_match
 
     work = _work(frames)
     mask = person_mask(work)
-    cand = textured_points(work[0], mask, 10 * N_POINTS, min_distance=4.0, erode=4,
-                           quality=0.002)
+    cand = textured_points(work[0], mask, 20 * N_POINTS, min_distance=3.0, erode=4,
+                           quality=0.001)
+    textured = lsm_match(work[0], work[0], cand, cand, half_size=HALF_SIZE,
+                         min_texture=MIN_TEXTURE).status != LsmStatus.LOW_TEXTURE
     p = cand.astype(np.float32)
-    ok = np.ones(len(p), bool)
+    ok = textured.copy()
     k_end = min(SELECT_FRAMES, len(work) - 1)
     for k in range(k_end):
         f, s1, _ = cv2.calcOpticalFlowPyrLK(work[k], work[k + 1], p, None, **_LK)
@@ -287,7 +310,10 @@ def choose_points(frames: np.ndarray) -> tuple[np.ndarray, str]:
                & (np.linalg.norm(b - p, axis=1) < FB_PX * WORK_SCALE))
         p = np.where(ok[:, None], f, p)
     moved = np.linalg.norm(p - cand, axis=1) / WORK_SCALE
-    good = np.flatnonzero(ok & (moved > MIN_MOTION_PX))
+    moving = ok & (moved > MIN_MOTION_PX)
+    spread = patch_flow_spread(work[:k_end + 1], cand, HALF_SIZE) / WORK_SCALE
+    as_one = spread < FLOW_SPREAD_PX * k_end
+    good = np.flatnonzero(moving & as_one)
     full = _to_full(cand)
     chosen: list[int] = []
     for i in good:  # candidates come strongest first
@@ -299,19 +325,61 @@ def choose_points(frames: np.ndarray) -> tuple[np.ndarray, str]:
     pts = full[chosen]
     how = (f"real points: moving person in cam01 frame 0 ({int(mask.sum() / WORK_SCALE ** 2)} "
            "px: difference from a background of static pixels, or from most frames >= "
-           f"{FAR_FRAME}, largest blob), "
-           f"{len(cand)} Shi-Tomasi corners in it, {good.size} of them moving > "
-           f"{MIN_MOTION_PX:g} px over frames 0-{k_end} with LK forward-backward < {FB_PX:g} px "
-           f"(drops the static background the mask holds and silhouette-straddling patches), "
-           f"then the {len(pts)} strongest at least {MIN_SPACING_PX:g} px apart")
+           f"{FAR_FRAME}, largest blob), {len(cand)} Shi-Tomasi corners in it, "
+           f"{int(textured.sum())} textured for LSM, {int(moving.sum())} of those moving > "
+           f"{MIN_MOTION_PX:g} px over frames 0-{k_end} with LK forward-backward < {FB_PX:g} px, "
+           f"{good.size} of those with their whole patch moving as one (dense flow spread < "
+           f"{FLOW_SPREAD_PX:g} px a frame: drops the static background the mask holds and "
+           f"silhouette-straddling patches), then the {len(pts)} strongest at least "
+           f"{MIN_SPACING_PX:g} px apart")
     return pts, how
+
+
+def patch_flow_spread(frames: np.ndarray, pts: np.ndarray, half: int) -> np.ndarray:
+    """How unevenly each point's patch moves from the first to the last of ``frames``: the 90th
+    percentile distance (px) of the dense optical flow (Farneback, chained frame to frame) over
+    the ``2 half + 1`` square patch from the patch's median flow. 0 for a patch on one rigidly
+    moving surface; about the motion itself for one half on a moving person and half on the
+    still background. NaN where the patch leaves the image."""
+    H, W = frames[0].shape
+    gx, gy = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
+    mx, my = gx.copy(), gy.copy()
+    for k in range(len(frames) - 1):
+        flow = cv2.calcOpticalFlowFarneback(frames[k], frames[k + 1], None, 0.5, 4, 15, 3, 5,
+                                            1.1, 0)
+        mx = mx + cv2.remap(flow[..., 0], mx, my, cv2.INTER_LINEAR)
+        my = my + cv2.remap(flow[..., 1], mx, my, cv2.INTER_LINEAR)
+    dx, dy = mx - gx, my - gy
+    out = np.full(len(pts), np.nan)
+    for j, (x, y) in enumerate(np.rint(np.asarray(pts)).astype(int)):
+        if not (half <= x < W - half and half <= y < H - half):
+            continue
+        px = dx[y - half:y + half + 1, x - half:x + half + 1]
+        py = dy[y - half:y + half + 1, x - half:x + half + 1]
+        d = np.hypot(px - np.median(px), py - np.median(py))
+        out[j] = np.quantile(d, 0.9)
+    return out
+
+
+def _lsm_fb(prev: np.ndarray, cur: np.ndarray, pts: np.ndarray, start: np.ndarray,
+            **kw) -> tuple[np.ndarray, np.ndarray]:
+    """LSM from ``prev`` to ``cur`` and back: (kept mask, matched points)."""
+    from encoder.lsm import LsmStatus, lsm_match
+
+    kw = {"max_shift": MAX_SHIFT, "min_texture": MIN_TEXTURE} | kw
+    fwd = lsm_match(prev, cur, pts, start, **kw)
+    conv = fwd.status == LsmStatus.CONVERGED
+    bwd = lsm_match(cur, prev, np.where(conv[:, None], fwd.points, pts), pts, **kw)
+    fb = np.linalg.norm(bwd.points - pts, axis=1)
+    with np.errstate(invalid="ignore"):
+        good = (conv & (bwd.status == LsmStatus.CONVERGED) & (fb < FB_PX * WORK_SCALE)
+                & (fwd.sigma0 < MAX_SIGMA0))
+    return good, fwd.points
 
 
 def track_temporal(frames: np.ndarray, pts0: np.ndarray
                    ) -> tuple[np.ndarray, np.ndarray, list[list[int]]]:
     """Kept masks (T, N) of temporal LSM and of LK alone; and the kept counts per frame."""
-    from encoder.lsm import LsmStatus, lsm_match
-
     work = _work(frames)
     T, N = len(work), len(pts0)
     fb_max = FB_PX * WORK_SCALE
@@ -326,19 +394,16 @@ def track_temporal(frames: np.ndarray, pts0: np.ndarray
         if alive.size:
             start, st, _ = cv2.calcOpticalFlowPyrLK(prev, cur, p_lsm[alive].astype(np.float32),
                                                     None, **_LK)
-            start = np.where((st.ravel() == 1)[:, None], start, p_lsm[alive])
-            fwd = lsm_match(prev, cur, p_lsm[alive], start.astype(float), half_size=HALF_SIZE,
-                            max_shift=3.0)
-            conv = fwd.status == LsmStatus.CONVERGED
-            back_from = np.where(conv[:, None], fwd.points, p_lsm[alive])
-            bwd = lsm_match(cur, prev, back_from, p_lsm[alive], half_size=HALF_SIZE,
-                            max_shift=3.0)
-            fb = np.linalg.norm(bwd.points - p_lsm[alive], axis=1)
-            with np.errstate(invalid="ignore"):
-                good = (conv & (bwd.status == LsmStatus.CONVERGED) & (fb < fb_max)
-                        & (fwd.sigma0 < MAX_SIGMA0))
+            start = np.where((st.ravel() == 1)[:, None], start, p_lsm[alive]).astype(float)
+            good, found = _lsm_fb(prev, cur, p_lsm[alive], start, half_size=HALF_SIZE)
+            retry = np.flatnonzero(~good)
+            if retry.size:
+                ok2, found2 = _lsm_fb(prev, cur, p_lsm[alive[retry]], start[retry],
+                                      half_size=RETRY_HALF_SIZE, min_shape_extent=_HOLD_SHAPE)
+                good[retry[ok2]] = True
+                found[retry[ok2]] = found2[ok2]
             kept_lsm[i + 1, alive[good]] = True
-            p_lsm[alive[good]] = fwd.points[good]
+            p_lsm[alive[good]] = found[good]
         alive = np.flatnonzero(kept_lk[i])
         if alive.size:
             f, s1, _ = cv2.calcOpticalFlowPyrLK(prev, cur, p_lk[alive], None, **_LK)

@@ -62,3 +62,23 @@ def test_quick_run_on_the_demo():
         assert 0.0 <= values[name] <= 1.0
     assert len(rep.extra["real_kept_curve"][0]) == 30
     assert any("30 points" in n for n in rep.notes)
+
+
+
+def test_flow_spread_tells_a_straddling_patch_from_one_on_a_surface():
+    import cv2
+
+    from benchmarks.tracking_real import patch_flow_spread
+
+    rng = np.random.default_rng(3)
+    texture = cv2.GaussianBlur(rng.uniform(0, 255, (160, 240)), (0, 0), 2.0).astype(np.uint8)
+    frames = []
+    for k in range(4):  # the left half moves 1 px a frame to the right, the right half stays
+        img = texture.copy()
+        img[:, :120] = np.roll(texture, k, axis=1)[:, :120]
+        frames.append(img)
+    spread = patch_flow_spread(np.stack(frames), np.array([[60.0, 80.0], [180.0, 80.0],
+                                                            [120.0, 80.0], [3.0, 3.0]]), 10)
+    assert spread[0] < 0.3 and spread[1] < 0.3  # inside the moving and inside the still half
+    assert spread[2] > 1.0  # half on each (the moving half went 3 px; the flow smooths the edge)
+    assert np.isnan(spread[3])  # the patch leaves the image
