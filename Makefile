@@ -7,8 +7,9 @@ setup:
 demo: setup
 	PYOPENGL_PLATFORM=osmesa .venv/bin/bapcast demo
 
+# -n auto: one pytest-xdist worker per core (the end-to-end tests mostly wait on processes)
 test: setup
-	PYOPENGL_PLATFORM=osmesa .venv/bin/python -m pytest -q --durations=15 tests
+	PYOPENGL_PLATFORM=osmesa .venv/bin/python -m pytest -q -n auto --durations=15 tests
 
 lint: setup
 	.venv/bin/ruff check .

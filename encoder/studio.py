@@ -13,6 +13,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import os
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -446,7 +447,9 @@ def load_or_render(cfg: StudioConfig, cache_dir: str | Path | None, progress=Non
     if cache_dir is not None:
         path = cache_path(cfg, cache_dir)
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp.npz")
+        # A name of its own per process, so that two renders of one sequence at once (two
+        # users, or parallel test workers) never write into each other's file.
+        tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
         np.savez(tmp, images=seq.images, bap_values=seq.bap_values,
                  joint_positions=seq.joint_positions, joint_rotations=seq.joint_rotations,
                  points=seq.points, point_vertices=seq.point_vertices,
