@@ -456,7 +456,10 @@ class Tracker:
         tracker learned, as the check). On the procedural gait seed 2, whose left leg the
         tracker loses in its first frames, it found the foot's four points again (2-8 mm off
         the truth) and took the fit's MPJPE 132 -> 109 mm; the other four studio sequences
-        did not change. 0 turns it off.
+        did not change. 70 px (37 cm at 4 m) against 40: the fit MPJPE of the ten sequences
+        of ``bapcast bench sequences`` 36.4 -> 35.7 mm, of eight more 39.9 -> 38.8 (55 px:
+        36.3 and 39.1; 85: 36.1 and 38.8; 100: 36.2), none worse, for 7 % more time: a limb
+        the fit has lost is predicted 10-35 cm off. 0 turns it off.
     epipolar_depth_m : float
         Where a view a point is seen in cannot lead LSM to it in a lost view from the
         projected prediction (off by more than LSM's pull-in), NCC searches the lost view along
@@ -495,7 +498,7 @@ class Tracker:
                  reanchor_sigma0: float = 12.0, initial_sigma0: float = 23.0,
                  rigid_tol: float = 0.012,
                  reacquire_m: float = 0.05, body_radius: float = 1.3,
-                 epipolar_depth_m: float = 0.08, redetect_px: int = 40,
+                 epipolar_depth_m: float = 0.08, redetect_px: int = 70,
                  start_frames=None, fallback: bool = False, reseat: bool = True) -> None:
         keypoints = np.asarray(keypoints, dtype=float)
         if keypoints.ndim != 2 or keypoints.shape[1] != 2:

@@ -205,10 +205,10 @@ def test_a_point_only_guessed_is_matched_again_or_found_along_its_epipolar_line(
     assert found[0.3] < found[0.12] - 0.4
 
 
-def _lose_a_part(seq, **kwargs):
+def _lose_a_part(seq, off_m=0.1, **kwargs):
     """Track four frames, then drop every point of the best-tracked limb (not the torso or
     pelvis): the tracker, the key points' ids, the limb's members and which points the fourth
-    frame had tracked; the skeleton's prediction for frame 5 puts the limb 10 cm off."""
+    frame had tracked; the skeleton's prediction for frame 5 puts the limb ``off_m`` off."""
     tr, ids, before = _tracked_through(seq, 4, **kwargs)
     parts = np.asarray(_keypoints(seq)[2])
     tracked = np.isfinite(before.points[:, 0])
@@ -218,11 +218,11 @@ def _lose_a_part(seq, **kwargs):
     assert tracked[members].sum() >= 3
     tr.reject(members)
     pred = seq.points[5, ids].copy()
-    pred[members] += (0.1, 0.0, 0.0)
+    pred[members] += (off_m, 0.0, 0.0)
     return tr, ids, members, tracked, pred
 
 
-@pytest.mark.parametrize("redetect_px", [40, 0])
+@pytest.mark.parametrize("redetect_px", [70, 0])
 def test_a_part_lost_in_every_view_is_redetected_as_a_whole(studio16, redetect_px):
     """Every point of one body part lost in all views, the skeleton's prediction 10 cm off
     (20 px, beyond the reference search and the 5 cm re-acquisition gate): the wide search,
@@ -236,6 +236,23 @@ def test_a_part_lost_in_every_view_is_redetected_as_a_whole(studio16, redetect_p
     if redetect_px:
         assert back.size >= 3
         assert np.all(f.status[:, back] == TrackStatus.REACQUIRED)
+        err = np.linalg.norm(f.points[back] - seq.points[5, ids[back]], axis=1)
+        assert err.max() < 0.015
+    else:
+        assert back.size == 0
+
+
+@pytest.mark.parametrize("redetect_px", [70, 40])
+def test_the_default_search_finds_a_part_predicted_a_quarter_metre_off(studio16, redetect_px):
+    """A limb the fit has lost is predicted 10-35 cm off (07_01's far arm and leg): the default
+    radius (70 px, 37 cm at 4 m) finds a part 25 cm (48 px) off; the former 40 px did not."""
+    seq = studio16
+    tr, ids, members, _tracked, pred = _lose_a_part(seq, off_m=0.25, redetect_px=redetect_px)
+    tr.part_shape = seq.points[5, ids]
+    f = tr.step(seq.images[5], predicted_points=pred)
+    back = members[np.isfinite(f.points[members, 0])]
+    if redetect_px == 70:
+        assert back.size >= 3
         err = np.linalg.norm(f.points[back] - seq.points[5, ids[back]], axis=1)
         assert err.max() < 0.015
     else:
