@@ -8,6 +8,12 @@ for the fit given the true 3-D key points (the key-point file's points, every fr
 error apart from fitting error), and given every point the studio placed (also those no
 key-point file holds: the fit's own accuracy where every segment carries points).
 
+Beside each angle target, ``joint_angle_err_keypointed`` (a measure) averages only the joints
+whose own segment (the thigh for a hip, the forearm for an elbow) holds at least
+:data:`KEYPOINTED_MIN` key points: a joint the key-point file gives no points to turn (02_01's
+left upper arm and forearm, never seen in two views) is the gait prior's guess, not the fit's
+error, and this shows how much of the angle error that is.
+
 The tracked line is what the encoder sends: the per-frame fit through its fixed-lag smoother
 (:mod:`encoder.smoothing`). The two true-point lines are the per-frame fit of ``bapcast fit``
 (its default): smoothing clean points only blurs them (all points 0.90 -> 1.85 mm).
@@ -31,6 +37,8 @@ CLIPS = ("02_01", "07_01")
 SOURCES = ("tracked", "true_keypoints", "all_true_points")
 ANGLE_JOINTS = ("l_hip", "r_hip", "l_knee", "r_knee", "l_ankle", "r_ankle", "l_shoulder",
                 "r_shoulder", "l_elbow", "r_elbow")
+#: Key points a joint's own segment needs for the joint to count as keypointed.
+KEYPOINTED_MIN = 2
 
 
 def run(args) -> BenchReport:
@@ -56,6 +64,10 @@ def run(args) -> BenchReport:
         rep.target(f"mpjpe_p95{tag}", 1000 * float(np.percentile(err, 95)), "mm", "<= 30")
         rep.target(f"joint_angle_err{tag}", float(np.mean(ang)), "deg", "<= 2")
         rep.target(f"bdp_segment_err{tag}", 100 * float(np.max(seg)), "%", "<= 1")
+        if source != "all_true_points":  # there every segment carries points
+            kept = np.concatenate([r["angle_err"][r["angle_keypointed"]] for r in rows])
+            rep.measure(f"joint_angle_err_keypointed{tag}",
+                        float(np.mean(kept)) if kept.size else None, "deg")
     # Per clip through tracking: the figures above mix clips whose unseen limbs differ.
     for name, v in per_clip.items():
         short = Path(name).stem if name != "gait" else name
@@ -68,6 +80,8 @@ def run(args) -> BenchReport:
                                   "angle_deg": float(np.mean(v[s]["angle_err"]))}
                               for s in SOURCES}
                           for k, v in per_clip.items()}
+    for k, v in per_clip.items():
+        rep.extra["clips"][k]["joints_not_keypointed"] = v["not_keypointed"]
     if args.quick:
         rep.notes.append("--quick: 20 frames per clip; the targets are for the full run")
     return rep
@@ -92,7 +106,10 @@ def _clip(clip, frames: int, seed: int) -> dict:
     tracked = _errors(seq, idx, np.stack([values[i] for i in idx]) * 1e-5, pipe.body.centres)
     # From the key-point file's frame (most of the walker in view) on, as the encoder.
     everything = np.arange(pipe.first_frame, len(seq.images))
-    out = {"tracked": tracked}
+    keypointed = keypointed_joints(parts)
+    tracked["angle_keypointed"] = np.repeat(keypointed, len(idx))
+    out = {"tracked": tracked,
+           "not_keypointed": [j for j, ok in zip(ANGLE_JOINTS, keypointed) if not ok]}
     # The true key points as the encoder knows them: each from the frame it was picked in.
     true_kp = seq.points[:, ids].copy()
     true_kp[np.arange(len(true_kp))[:, None] < start[None, :]] = np.nan
@@ -101,7 +118,18 @@ def _clip(clip, frames: int, seed: int) -> dict:
                                     list(seq.point_parts))):
         truth_fit = fit_points(pts, pts_parts, seq.fps, window=10)
         out[source] = _errors(seq, everything, truth_fit.bap_values * 1e-5, truth_fit.centres)
+        out[source]["angle_keypointed"] = np.repeat(
+            keypointed_joints(pts_parts), len(everything))
     return out
+
+
+def keypointed_joints(parts) -> np.ndarray:
+    """Which of :data:`ANGLE_JOINTS` (bool per joint) have at least :data:`KEYPOINTED_MIN` of
+    the points of body parts ``parts`` on their own segment."""
+    from encoder.service import part_joints
+
+    owners = part_joints(list(parts))
+    return np.array([owners.count(j) >= KEYPOINTED_MIN for j in ANGLE_JOINTS])
 
 
 def _errors(seq, idx: np.ndarray, values_si: np.ndarray, centres: np.ndarray) -> dict:

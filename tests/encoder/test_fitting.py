@@ -104,6 +104,21 @@ def test_fitting_bench_quick_reports_its_targets(tmp_path, monkeypatch):
                                               "mpjpe_all_true_points")}
     assert mpjpe["mpjpe_true_keypoints"] <= mpjpe["mpjpe"] + 1
     assert mpjpe["mpjpe_all_true_points"] <= mpjpe["mpjpe_true_keypoints"] + 1
+    measures = {m["name"]: m["value"] for m in doc["measures"]}
+    for name in ("joint_angle_err_keypointed", "joint_angle_err_keypointed_true_keypoints"):
+        assert 0 <= measures[name] < 90
+
+
+def test_keypointed_joints_need_two_points_on_their_own_segment():
+    from benchmarks.fitting import ANGLE_JOINTS, keypointed_joints
+
+    parts = (["l_thigh"] * 2 + ["l_shank"] + ["r_forearm"] * 3 + ["l_hand"] * 4
+             + ["torso"] * 5)
+    got = dict(zip(ANGLE_JOINTS, keypointed_joints(parts)))
+    assert got["l_hip"] and got["r_elbow"]  # two thigh points, three forearm points
+    assert not got["l_knee"]  # one shank point
+    # Hand points do not make the shoulder or elbow keypointed: they hang from the wrist.
+    assert not got["l_shoulder"] and not got["l_elbow"] and not got["r_shoulder"]
 
 
 def test_fit_smooths_as_the_encoder_does_when_asked(studio16, fitted):
