@@ -20,8 +20,10 @@ Targets (issue 4):
   the affine shape run away on a small patch. A point lost once stays lost. Pyramidal LK alone
   under the same forward-backward check is measured beside it (``real_lk_kept``).
 - ``real_spatial_match_rate`` (measure): the fraction of the same 30 points of frame 0 for
-  which NCC along the epipolar line in cam02 (both images undistorted, band
-  :data:`EPI_BAND_PX` px) finds an unambiguous peak that LSM then refines within the band;
+  which a plane sweep along the epipolar line in cam02 (both images undistorted; the template
+  compared with cam02 warped by the homography of a small plane at each depth, as the
+  cameras stand 49 degrees apart: :func:`encoder.matching.ncc_plane_sweep`) finds an
+  unambiguous peak that LSM then refines within :data:`EPI_BAND_PX` px of the line;
   ``real_spatial_epipolar_px`` is the median epipolar distance of those matches.
 
 The points are chosen automatically in frame 0 of cam01: the moving foreground
@@ -94,9 +96,8 @@ FAR_FRAME = 10
 DIFF_THR = 20.0
 #: Least distance (full-resolution px) between chosen points.
 MIN_SPACING_PX = 24.0
-#: Spatial matching: patch half size (full resolution), epipolar band, depth range of the
-#: searched part of the line (metres in front of cam01).
-SPATIAL_HALF_SIZE = 10
+#: Spatial matching: epipolar band (full-res px), depth range of the searched part of the
+#: line (metres in front of cam01).
 EPI_BAND_PX = 3.0
 DEPTH_RANGE_M = (1.0, 10.0)
 _LK = {"winSize": (21, 21), "maxLevel": 4,
@@ -156,16 +157,18 @@ def run_real(rep: BenchReport, *, quick: bool) -> None:
         "of his front turns away or is covered by his arm; the selection's LK check over "
         f"frames 0-{SELECT_FRAMES} favours LK there.")
 
-    rate, epi, n_ncc, geometry = match_spatial(c1, c2, cam01[0], cam02_0, pts0)
+    rate, epi, n_sweep, geometry = match_spatial(c1, c2, cam01[0], cam02_0, pts0)
     rep.measure("real_spatial_match_rate", rate, "")
     rep.measure("real_spatial_epipolar_px", epi, "px")
-    rep.measure("real_spatial_ncc_rate", n_ncc / N_POINTS, "")
+    rep.measure("real_spatial_ncc_rate", n_sweep / N_POINTS, "")
     rep.notes.append(
-        f"real spatial: cam01 -> cam02, frame 0, undistorted; {geometry}; NCC along the "
-        f"epipolar line (band {EPI_BAND_PX:g} px, depth {DEPTH_RANGE_M[0]:g}-"
-        f"{DEPTH_RANGE_M[1]:g} m, {2 * SPATIAL_HALF_SIZE + 1}px patches, NCC >= 0.7, second "
-        f"peak < 0.9 x best) accepted {n_ncc} of {N_POINTS}; LSM refined "
-        f"{round(rate * N_POINTS)} within the band. Unverified: there is no 3-D truth.")
+        f"real spatial: cam01 -> cam02, frame 0, undistorted, {WORK_SCALE:g}x resolution; "
+        f"{geometry}; NCC of the template with cam02 warped by a small plane's homography "
+        f"at each depth of the ray ({DEPTH_RANGE_M[0]:g}-{DEPTH_RANGE_M[1]:g} m, five plane "
+        f"orientations, {2 * HALF_SIZE + 1}x{2 * HALF_SIZE + 1} working px, NCC >= 0.7, "
+        f"second peak < 0.9 x best) accepted {n_sweep} of {N_POINTS}; LSM from the plane's "
+        f"affine refined {round(rate * N_POINTS)} within the band ({EPI_BAND_PX:g} px). "
+        "Unverified: there is no 3-D truth.")
     rep.measure("real_seconds", time.perf_counter() - t0, "s")
 
 
@@ -422,51 +425,54 @@ def track_temporal(frames: np.ndarray, pts0: np.ndarray
 
 def match_spatial(c1, c2, img1: np.ndarray, img2: np.ndarray, pts: np.ndarray
                   ) -> tuple[float, float | None, int, str]:
-    """Match rate, median epipolar distance (px), NCC acceptances and a line on the geometry
-    for points ``pts`` (full-res, distorted) of cam01 into cam02."""
-    from encoder.lsm import LsmStatus, lsm_match
-    from encoder.matching import fundamental_from_projections, ncc_along_epipolar
+    """Match rate, median epipolar distance (full-res px), plane-sweep acceptances and a line
+    on the geometry for points ``pts`` (full-res, distorted) of cam01 into cam02.
 
-    u1 = cv2.undistort(img1, c1.K, c1.dist, None, c1.K)
-    u2 = cv2.undistort(img2, c2.K, c2.dist, None, c2.K)
-    p1 = c1.undistort_points(pts)
-    F = fundamental_from_projections(c1.P, c2.P)
-    # The searched part of each line: the ray's points DEPTH_RANGE_M in front of cam01.
-    rays = np.linalg.solve(c1.K, np.c_[p1, np.ones(len(p1))].T).T
-    ends = []
-    for z in DEPTH_RANGE_M:
-        X = (rays * z - c1.t) @ c1.R
-        xc = c2.to_camera(X)
-        px = xc[:, :2] / xc[:, 2:3] * [c2.K[0, 0], c2.K[1, 1]] + c2.K[:2, 2]
-        px[xc[:, 2] <= 0] = np.nan
-        ends.append(px)
-    search_range = np.stack(ends, axis=1)
-    search_range[~np.all(np.isfinite(search_range), axis=(1, 2))] = np.nan
-    best, _score, ok = ncc_along_epipolar(u1, u2, p1, F, half_size=SPATIAL_HALF_SIZE,
-                                          band=EPI_BAND_PX, min_ncc=0.7, ambiguity=0.9,
-                                          search_range=search_range)
-    n_ncc = int(ok.sum())
+    The cameras stand 49 degrees apart: a square patch along the epipolar line
+    (:func:`encoder.matching.ncc_along_epipolar`, 21 px at full resolution) accepted 5 of
+    these 30 points and LSM refined none into the band. Here :func:`encoder.matching.ncc_plane_sweep` compares the template with
+    cam02 warped by the homography of a small plane at each depth of the ray (a few plane
+    orientations), at the working resolution; LSM refines the winner from the plane's local
+    affine map."""
+    from encoder.lsm import LsmStatus, lsm_match
+    from encoder.matching import fundamental_from_projections, ncc_plane_sweep
+
+    u1 = _work(cv2.undistort(img1, c1.K, c1.dist, None, c1.K)[None])[0]
+    u2 = _work(cv2.undistort(img2, c2.K, c2.dist, None, c2.K)[None])[0]
+    p1 = _to_work(c1.undistort_points(pts))
+    s = WORK_SCALE  # full-res pixel -> working pixel: x' = s (x + 0.5) - 0.5
+    S = np.array([[s, 0, 0.5 * s - 0.5], [0, s, 0.5 * s - 0.5], [0, 0, 1.0]])
+    K1, K2 = S @ c1.K, S @ c2.K
+    R = c2.R @ c1.R.T
+    t = c2.t - R @ c1.t
+    sweep = ncc_plane_sweep(u1, u2, p1, K1, K2, R, t, DEPTH_RANGE_M, half_size=HALF_SIZE,
+                            min_ncc=0.7, ambiguity=0.9)
+    F = fundamental_from_projections(K1 @ np.c_[c1.R, c1.t], K2 @ np.c_[c2.R, c2.t])
+    n_sweep = int(sweep.ok.sum())
     matched = np.zeros(len(p1), bool)
     dist = np.full(len(p1), np.nan)
-    idx = np.flatnonzero(ok)
+    idx = np.flatnonzero(sweep.ok)
     if idx.size:
-        res = lsm_match(u1, u2, p1[idx], best[idx], half_size=SPATIAL_HALF_SIZE, max_shift=3.0)
+        lin = sweep.linear[idx]
+        start = np.c_[np.zeros(idx.size), lin[:, :2], np.zeros(idx.size), lin[:, 2:]]
+        res = lsm_match(u1, u2, p1[idx], sweep.points[idx], half_size=HALF_SIZE,
+                        max_shift=3.0, initial_affine=start, min_texture=MIN_TEXTURE)
         conv = res.status == LsmStatus.CONVERGED
-        h1 = np.c_[p1[idx], np.ones(idx.size)]
-        lines = h1 @ F.T
+        lines = np.c_[p1[idx], np.ones(idx.size)] @ F.T
         with np.errstate(invalid="ignore"):
             d = (np.abs(np.sum(lines * np.c_[res.points, np.ones(idx.size)], axis=1))
-                 / np.hypot(lines[:, 0], lines[:, 1]))
+                 / np.hypot(lines[:, 0], lines[:, 1]) / s)
             good = conv & (d <= EPI_BAND_PX) & (res.sigma0 < MAX_SIGMA0)
         matched[idx[good]] = True
         dist[idx[good]] = d[good]
     rate = matched.sum() / N_POINTS
     epi = float(np.median(dist[matched])) if matched.any() else None
-    axis1, axis2 = c1.R[2], c2.R[2]
-    angle = np.degrees(np.arccos(np.clip(axis1 @ axis2, -1, 1)))
+    angle = np.degrees(np.arccos(np.clip(c1.R[2] @ c2.R[2], -1, 1)))
     base = np.linalg.norm(c1.centre - c2.centre)
-    geometry = f"baseline {base:.2f} m, {angle:.0f} deg between the optical axes"
-    return float(rate), epi, n_ncc, geometry
+    depth = (f", median depth of the matches {np.median(sweep.depth[matched]):.2f} m"
+             if matched.any() else "")
+    geometry = f"baseline {base:.2f} m, {angle:.0f} deg between the optical axes{depth}"
+    return float(rate), epi, n_sweep, geometry
 
 
 def main() -> int:

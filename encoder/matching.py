@@ -16,10 +16,12 @@ import numpy as np
 from encoder.lsm import LsmResult, LsmStatus, _check_points, lsm_match, sample_bilinear
 
 __all__ = [
+    "SweepMatch",
     "ThreeViewMatch",
     "fundamental_from_projections",
     "match_three_views",
     "ncc_along_epipolar",
+    "ncc_plane_sweep",
 ]
 
 logger = logging.getLogger(__name__)
@@ -32,6 +34,8 @@ _MIN_TEMPLATE_STD = 1e-6
 _SCORE_MARGIN = 0.05
 #: Most hill-climbing steps from a peak on the sampled band to the local NCC maximum.
 _MAX_CLIMB = 3
+#: Depths of :func:`ncc_plane_sweep` warped and scored at once.
+_SWEEP_CHUNK = 256
 
 
 def _check_projection(P: np.ndarray, name: str) -> np.ndarray:
@@ -699,3 +703,187 @@ def match_three_views(
         lsm_left=res_l,
         lsm_right=res_r,
     )
+
+
+@dataclass(frozen=True)
+class SweepMatch:
+    """Result of :func:`ncc_plane_sweep` for N points.
+
+    Attributes
+    ----------
+    points : ndarray of shape (N, 2)
+        Best match in the search image (NaN where ``ok`` is False).
+    linear : ndarray of shape (N, 4)
+        The local affine map ``(a1, a2, b1, b2)`` of the winning plane's homography at the
+        point (template patch offsets to search pixels): a start for LSM's shape.
+    depth : ndarray of shape (N,)
+        Depth (along the template camera's z axis) of the winning plane's point.
+    score : ndarray of shape (N,)
+        Best NCC.
+    ok : ndarray of shape (N,)
+        Best NCC at least ``min_ncc`` and the best peak elsewhere on the line below
+        ``ambiguity`` times it.
+    """
+
+    points: np.ndarray
+    linear: np.ndarray
+    depth: np.ndarray
+    score: np.ndarray
+    ok: np.ndarray
+
+
+def _plane_normals(ray: np.ndarray, to_b: np.ndarray, turns: tuple[float, ...]) -> np.ndarray:
+    """Candidate plane normals (D, K, 3) in camera a's frame at D points of one ray (``to_b``
+    (D, 3): from each point to camera b): facing camera a (against its ray), facing camera b,
+    their bisector, and the bisector turned by ``turns`` degrees about the vertical (the y
+    axis, where a person's surfaces turn as he turns)."""
+    face_a = np.broadcast_to(-ray / np.linalg.norm(ray), to_b.shape)
+    face_b = to_b / np.linalg.norm(to_b, axis=1, keepdims=True)
+    mid = face_a + face_b
+    mid = mid / np.linalg.norm(mid, axis=1, keepdims=True)
+    out = [face_a, face_b, mid]
+    for deg in turns:
+        c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+        out.append(np.stack([c * mid[:, 0] + s * mid[:, 2], mid[:, 1],
+                             -s * mid[:, 0] + c * mid[:, 2]], axis=1))
+    return np.stack(out, axis=1)
+
+
+def ncc_plane_sweep(
+    template: np.ndarray,
+    search: np.ndarray,
+    pts: np.ndarray,
+    K_a: np.ndarray,
+    K_b: np.ndarray,
+    R_ab: np.ndarray,
+    t_ab: np.ndarray,
+    depth_range: tuple[float, float],
+    *,
+    half_size: int = 10,
+    step_px: float = 0.5,
+    turns: tuple[float, ...] = (-30.0, 30.0),
+    min_ncc: float = 0.7,
+    ambiguity: float = 0.9,
+) -> SweepMatch:
+    """Wide-baseline matching along the epipolar line: for each template point, the point's
+    ray is swept over ``depth_range`` (metres along camera a's z axis, in steps that move the
+    match about ``step_px`` in the search image) and, at every depth, the template patch is
+    compared (NCC) with the search image warped by the homography of a small plane there.
+
+    Between cameras far apart (tens of degrees), a square patch looks sheared, scaled and
+    turned in the other view, so a square search patch (:func:`ncc_along_epipolar`) finds the
+    right place only by luck; the plane's homography ``H = K_b (R_ab + t_ab n^T / d) K_a^-1``
+    (``n . Y = d`` the plane in camera a's frame) undoes that where the surface is about
+    plane over the patch. The plane's orientation is not known: each depth tries the normals
+    of :func:`_plane_normals`, and the best counts.
+
+    Parameters
+    ----------
+    template, search : ndarray (H, W) and (H', W')
+        Grey, undistorted images of cameras a and b.
+    pts : ndarray of shape (N, 2)
+        Template points (sub-pixel; NaN = missing).
+    K_a, K_b : ndarray of shape (3, 3)
+        Intrinsics of the undistorted images.
+    R_ab, t_ab : ndarray (3, 3) and (3,)
+        Camera b's frame from camera a's: ``Y_b = R_ab Y_a + t_ab``.
+    depth_range : (near, far)
+        Depths (m) searched, ``0 < near < far``.
+    half_size : int
+        Patch half size.
+    step_px : float
+        Sweep step: about this many search-image pixels between depths.
+    turns : tuple of float
+        Extra plane normals: the bisector turned by these degrees about the vertical.
+    min_ncc, ambiguity : float
+        As :func:`ncc_along_epipolar`: the best NCC must reach ``min_ncc`` and the best peak
+        more than 3 px away along the line must stay below ``ambiguity`` times it.
+    """
+    import cv2
+
+    half_size = _check_half_size(half_size)
+    template = _check_image(template, "template", half_size)
+    search = _check_image(search, "search", half_size)
+    pts = _check_points(pts, "pts")
+    _check_ncc_options(0.0, step_px, min_ncc, ambiguity)
+    K_a, K_b, R_ab = (np.asarray(m, float) for m in (K_a, K_b, R_ab))
+    t_ab = np.asarray(t_ab, float).reshape(3)
+    if K_a.shape != (3, 3) or K_b.shape != (3, 3) or R_ab.shape != (3, 3):
+        raise ValueError("K_a, K_b and R_ab must be 3x3 matrices")
+    near, far = (float(v) for v in depth_range)
+    if not 0 < near < far:
+        raise ValueError(f"depth_range must be 0 < near < far, got {depth_range!r}")
+    n = len(pts)
+    out = SweepMatch(np.full((n, 2), np.nan), np.full((n, 4), np.nan), np.full(n, np.nan),
+                     np.full(n, np.nan), np.zeros(n, bool))
+    patches, _inside, textured = _template_patches(template, pts, half_size)
+    r = np.arange(-half_size, half_size + 1, dtype=np.float64)
+    dv, du = np.meshgrid(r, r, indexing="ij")
+    offsets = np.stack([du.ravel(), dv.ravel(), np.zeros(du.size)], axis=1)  # (M, 3)
+    K_a_inv = np.linalg.inv(K_a)
+    c_b = -R_ab.T @ t_ab  # camera b's centre in camera a's frame
+    img_b = np.ascontiguousarray(search, dtype=np.float32)
+    Hb, Wb = img_b.shape
+    for k in np.flatnonzero(textured):
+        ray = K_a_inv @ np.array([pts[k, 0], pts[k, 1], 1.0])  # z = 1
+        ends = []
+        for z in (near, far):
+            yb = R_ab @ (ray * z) + t_ab
+            ends.append(K_b @ yb / yb[2] if yb[2] > 0 else np.full(3, np.nan))
+        length = np.linalg.norm(ends[1][:2] - ends[0][:2])
+        if not np.isfinite(length):
+            continue
+        count = int(min(max(np.ceil(length / step_px), 2), 4000))
+        depths = 1.0 / np.linspace(1.0 / near, 1.0 / far, count)  # even steps on the line
+        X = ray[None, :] * depths[:, None]  # (D, 3) in camera a's frame
+        src = (offsets + [pts[k, 0], pts[k, 1], 1.0]) @ K_a_inv.T  # (M, 3) rays of the patch
+        best = np.full(count, -np.inf)
+        best_lin = np.full((count, 4), np.nan)
+        centre = np.full((count, 2), np.nan)
+        m0 = half_size * (2 * half_size + 1) + half_size  # the patch centre's index
+        row = 2 * half_size + 1
+        for lo in range(0, count, _SWEEP_CHUNK):
+            Xc = X[lo:lo + _SWEEP_CHUNK]  # (D, 3)
+            normals = _plane_normals(ray, c_b - Xc, turns)  # (D, K, 3)
+            d = np.einsum("dka,da->dk", normals, Xc)
+            # Each plane's homography K_b (R + t n^T / d), applied to the patch rays.
+            A = R_ab[None, None] + t_ab[None, None, :, None] * (normals / d[..., None])[
+                :, :, None, :]
+            yb = np.swapaxes(np.matmul(K_b @ A, src.T), 2, 3)  # (D, K, M, 3)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                xy = yb[..., :2] / yb[..., 2:3]
+            D, Kn, M = xy.shape[:3]
+            inside = (np.all(yb[..., 2] > 0, axis=2) & np.all(xy[..., 0] >= 0, axis=2)
+                      & np.all(xy[..., 1] >= 0, axis=2) & np.all(xy[..., 0] <= Wb - 1, axis=2)
+                      & np.all(xy[..., 1] <= Hb - 1, axis=2))  # (D, K)
+            maps = np.where(inside[..., None, None], xy, 0.0).reshape(D * Kn, M, 2)
+            vals = cv2.remap(img_b, maps[..., 0].astype(np.float32),
+                             maps[..., 1].astype(np.float32), cv2.INTER_LINEAR)
+            vals = vals.astype(np.float64).reshape(D, Kn, M)
+            vals -= vals.mean(axis=2, keepdims=True)
+            norm = np.linalg.norm(vals, axis=2)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                score = np.where(inside & (norm > 1e-6), vals @ patches[k] / norm, -np.inf)
+            j = np.argmax(score, axis=1)  # the best plane per depth
+            sel = np.arange(D)
+            best[lo:lo + D] = score[sel, j]
+            pick = xy[sel, j]  # (D, M, 2)
+            centre[lo:lo + D] = pick[:, m0]
+            # The homography's local affine at the centre: central differences over one px.
+            dx = (pick[:, m0 + 1] - pick[:, m0 - 1]) / 2
+            dy = (pick[:, m0 + row] - pick[:, m0 - row]) / 2
+            best_lin[lo:lo + D] = np.stack([dx[:, 0], dy[:, 0], dx[:, 1], dy[:, 1]], axis=1)
+        if not np.isfinite(best).any():
+            continue
+        i = int(np.argmax(best))
+        far_off = np.linalg.norm(centre - centre[i], axis=1) > _PEAK_SEPARATION
+        # The second peak: the best score away from the winner that is a local maximum.
+        local = np.r_[False, (best[1:-1] >= best[:-2]) & (best[1:-1] >= best[2:]), False]
+        rival = best[far_off & local]
+        second = rival.max() if rival.size else -np.inf
+        out.points[k] = centre[i]
+        out.linear[k] = best_lin[i]
+        out.depth[k] = depths[i]
+        out.score[k] = best[i]
+        out.ok[k] = best[i] >= min_ncc and second < ambiguity * best[i]
+    return out

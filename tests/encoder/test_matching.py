@@ -319,3 +319,66 @@ def test_match_three_views_bad_arguments(rig, views):
             rig["left"],
             rig["right"],
         )
+
+
+def _plane_pair(angle_deg: float):
+    """A textured plane (z = 0, facing +z) seen by camera a head-on from 3 m and by camera b
+    from ``angle_deg`` to the side: the two images, the cameras and texture points of a."""
+    import cv2
+
+    from shared.camera import look_at
+
+    rng = np.random.default_rng(7)
+    tex = cv2.GaussianBlur(rng.uniform(0, 255, (600, 600)), (0, 0), 2.5)
+    tex = cv2.normalize(tex, None, 20, 235, cv2.NORM_MINMAX).astype(np.uint8)
+    K = np.array([[700.0, 0, 319.5], [0, 700.0, 239.5], [0, 0, 1]])
+    a = np.radians(angle_deg)
+    cams = [look_at("a", (0.0, 0.0, 3.0), (0, 0, 0), K=K, size=(640, 480)),
+            look_at("b", (3.0 * np.sin(a), 0.0, 3.0 * np.cos(a)), (0, 0, 0), K=K,
+                    size=(640, 480))]
+    # Texture pixel (u, v) <-> plane point (x, y) = ((u - 299.5) / 200, (v - 299.5) / 200) m.
+    tex_to_plane = np.array([[1 / 200, 0, -299.5 / 200], [0, 1 / 200, -299.5 / 200], [0, 0, 1]])
+    images = []
+    for c in cams:
+        H = c.K @ np.c_[c.R[:, :2], c.t] @ tex_to_plane
+        images.append(cv2.warpPerspective(tex, H, (640, 480), flags=cv2.INTER_LINEAR))
+    g = np.stack(np.meshgrid(np.linspace(-0.5, 0.5, 5), np.linspace(-0.4, 0.4, 4)),
+                 axis=-1).reshape(-1, 2)
+    X = np.c_[g, np.zeros(len(g))]
+    return images, cams, X
+
+
+def test_plane_sweep_matches_across_a_wide_baseline_where_a_square_patch_fails():
+    """Camera b 55 degrees to the side sees the plane compressed to 0.57 of its width: the
+    plane sweep's warped patches find the matches (within half a pixel, at the right depth);
+    a square patch along the same epipolar line finds few."""
+    from encoder.matching import fundamental_from_projections, ncc_along_epipolar, ncc_plane_sweep
+
+    (img_a, img_b), (ca, cb), X = _plane_pair(55.0)
+    pa, pb = ca.project(X), cb.project(X)
+    R_ab = cb.R @ ca.R.T
+    t_ab = cb.t - R_ab @ ca.t
+    res = ncc_plane_sweep(img_a, img_b, pa, ca.K, cb.K, R_ab, t_ab, (2.0, 5.0), half_size=10)
+    err = np.linalg.norm(res.points - pb, axis=1)
+    assert res.ok.mean() >= 0.9
+    assert np.median(err[res.ok]) < 0.5 and err[res.ok].max() < 1.5
+    depth_true = ca.to_camera(X)[:, 2]
+    assert np.allclose(res.depth[res.ok], depth_true[res.ok], rtol=0.02)
+    # The winning plane's local affine: b sees the plane's x axis compressed.
+    assert np.all(np.abs(res.linear[res.ok, 0]) < 0.75)
+    F = fundamental_from_projections(ca.P, cb.P)
+    best, _score, ok = ncc_along_epipolar(img_a, img_b, pa, F, half_size=10, band=1.0)
+    square = ok & (np.linalg.norm(best - pb, axis=1) < 1.5)
+    assert square.sum() < 0.5 * (res.ok & (err < 1.5)).sum()
+
+
+def test_plane_sweep_rejects_bad_arguments():
+    from encoder.matching import ncc_plane_sweep
+
+    img = np.zeros((50, 50), np.uint8)
+    K = np.eye(3)
+    with pytest.raises(ValueError, match="depth_range"):
+        ncc_plane_sweep(img, img, np.zeros((1, 2)), K, K, np.eye(3), np.zeros(3), (2.0, 1.0))
+    with pytest.raises(ValueError, match="3x3"):
+        ncc_plane_sweep(img, img, np.zeros((1, 2)), K, np.eye(4), np.eye(3), np.zeros(3),
+                        (1.0, 2.0))
