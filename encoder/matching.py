@@ -11,6 +11,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from encoder.lsm import LsmResult, LsmStatus, _check_points, lsm_match, sample_bilinear
@@ -799,8 +800,6 @@ def ncc_plane_sweep(
         As :func:`ncc_along_epipolar`: the best NCC must reach ``min_ncc`` and the best peak
         more than 3 px away along the line must stay below ``ambiguity`` times it.
     """
-    import cv2
-
     half_size = _check_half_size(half_size)
     template = _check_image(template, "template", half_size)
     search = _check_image(search, "search", half_size)
@@ -846,16 +845,19 @@ def ncc_plane_sweep(
             Xc = X[lo:lo + _SWEEP_CHUNK]  # (D, 3)
             normals = _plane_normals(ray, c_b - Xc, turns)  # (D, K, 3)
             d = np.einsum("dka,da->dk", normals, Xc)
-            # Each plane's homography K_b (R + t n^T / d), applied to the patch rays.
-            A = R_ab[None, None] + t_ab[None, None, :, None] * (normals / d[..., None])[
-                :, :, None, :]
-            yb = np.swapaxes(np.matmul(K_b @ A, src.T), 2, 3)  # (D, K, M, 3)
-            with np.errstate(invalid="ignore", divide="ignore"):
+            # Each plane's homography K_b (R + t n^T / d), applied to the patch rays (a plane
+            # seen edge-on, d ~ 0, maps the patch off the image and is not scored).
+            with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+                A = R_ab[None, None] + t_ab[None, None, :, None] * (normals / d[..., None])[
+                    :, :, None, :]
+                yb = np.swapaxes(np.matmul(K_b @ A, src.T), 2, 3)  # (D, K, M, 3)
                 xy = yb[..., :2] / yb[..., 2:3]
             D, Kn, M = xy.shape[:3]
-            inside = (np.all(yb[..., 2] > 0, axis=2) & np.all(xy[..., 0] >= 0, axis=2)
-                      & np.all(xy[..., 1] >= 0, axis=2) & np.all(xy[..., 0] <= Wb - 1, axis=2)
-                      & np.all(xy[..., 1] <= Hb - 1, axis=2))  # (D, K)
+            with np.errstate(invalid="ignore"):
+                inside = (np.all(yb[..., 2] > 0, axis=2) & np.all(xy[..., 0] >= 0, axis=2)
+                          & np.all(xy[..., 1] >= 0, axis=2)
+                          & np.all(xy[..., 0] <= Wb - 1, axis=2)
+                          & np.all(xy[..., 1] <= Hb - 1, axis=2))  # (D, K)
             maps = np.where(inside[..., None, None], xy, 0.0).reshape(D * Kn, M, 2)
             vals = cv2.remap(img_b, maps[..., 0].astype(np.float32),
                              maps[..., 1].astype(np.float32), cv2.INTER_LINEAR)
