@@ -79,7 +79,11 @@ _HOLD_SHAPE = 1e9
 #: Largest distance (working px) LSM may move a point from LK's start.
 MAX_SHIFT = 6.0
 #: Largest spread of the dense flow across a chosen point's patch (full-res px per frame over
-#: the selection frames: the 90th percentile distance from the patch's median flow).
+#: the selection frames: the 90th percentile distance from the patch's median flow). Kept of
+#: 30 through the 100 frames: 12 (LK alone 7); without this test 5; 2 px: 5; 0.5 px leaves
+#: only 8 points to choose (6 kept). Also measured, each alone: a 15x15 patch (HALF_SIZE 7) 7,
+#: LSM's default texture floor of 2 grey levels 6. One clip chose these: a second would tell
+#: how far they carry.
 FLOW_SPREAD_PX = 1.0
 #: Forward-backward limit (full-resolution px) for LSM and LK alike.
 FB_PX = 2.0
