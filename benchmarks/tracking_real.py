@@ -156,7 +156,8 @@ def run_real(rep: BenchReport, *, quick: bool) -> None:
         f"resolution; kept = LSM ({2 * HALF_SIZE + 1}x{2 * HALF_SIZE + 1} working px, "
         f"coarse start by pyramidal LK; a failed point retried with a "
         f"{2 * RETRY_HALF_SIZE + 1}x{2 * RETRY_HALF_SIZE + 1} patch, shape held) converged, "
-        f"sigma0 < {MAX_SIGMA0:g}, forward-backward < {FB_PX:g} px, every frame; LSM kept {int(kept_lsm[-1].sum())}, LK alone "
+        f"sigma0 < {MAX_SIGMA0:g}, forward-backward < {FB_PX:g} px, every frame; LSM kept "
+        f"{int(kept_lsm[-1].sum())}, LK alone "
         f"{int(kept_lk[-1].sum())} of {N_POINTS}. The participant lunges and turns, so much "
         "of his front turns away or is covered by his arm; the selection's LK check over "
         f"frames 0-{SELECT_FRAMES} favours LK there.")
