@@ -65,7 +65,9 @@ def run(args) -> BenchReport:
         rep.target(f"joint_angle_err{tag}", float(np.mean(ang)), "deg", "<= 2")
         rep.target(f"bdp_segment_err{tag}", 100 * float(np.max(seg)), "%", "<= 1")
         if source != "all_true_points":  # there every segment carries points
-            kept = np.concatenate([r["angle_err"][r["angle_keypointed"]] for r in rows])
+            # angle_err is joint-major: a row of frames per joint of ANGLE_JOINTS.
+            kept = np.concatenate([m[source]["angle_err"].reshape(len(ANGLE_JOINTS), -1)[
+                m["keypointed"]].ravel() for m in per_clip.values()])
             rep.measure(f"joint_angle_err_keypointed{tag}",
                         float(np.mean(kept)) if kept.size else None, "deg")
     # Per clip through tracking: the figures above mix clips whose unseen limbs differ.
@@ -81,7 +83,8 @@ def run(args) -> BenchReport:
                               for s in SOURCES}
                           for k, v in per_clip.items()}
     for k, v in per_clip.items():
-        rep.extra["clips"][k]["joints_not_keypointed"] = v["not_keypointed"]
+        rep.extra["clips"][k]["joints_not_keypointed"] = [
+            j for j, ok in zip(ANGLE_JOINTS, v["keypointed"]) if not ok]
     if args.quick:
         rep.notes.append("--quick: 20 frames per clip; the targets are for the full run")
     return rep
@@ -106,10 +109,7 @@ def _clip(clip, frames: int, seed: int) -> dict:
     tracked = _errors(seq, idx, np.stack([values[i] for i in idx]) * 1e-5, pipe.body.centres)
     # From the key-point file's frame (most of the walker in view) on, as the encoder.
     everything = np.arange(pipe.first_frame, len(seq.images))
-    keypointed = keypointed_joints(parts)
-    tracked["angle_keypointed"] = np.repeat(keypointed, len(idx))
-    out = {"tracked": tracked,
-           "not_keypointed": [j for j, ok in zip(ANGLE_JOINTS, keypointed) if not ok]}
+    out = {"tracked": tracked, "keypointed": keypointed_joints(parts)}
     # The true key points as the encoder knows them: each from the frame it was picked in.
     true_kp = seq.points[:, ids].copy()
     true_kp[np.arange(len(true_kp))[:, None] < start[None, :]] = np.nan
@@ -118,8 +118,6 @@ def _clip(clip, frames: int, seed: int) -> dict:
                                     list(seq.point_parts))):
         truth_fit = fit_points(pts, pts_parts, seq.fps, window=10)
         out[source] = _errors(seq, everything, truth_fit.bap_values * 1e-5, truth_fit.centres)
-        out[source]["angle_keypointed"] = np.repeat(
-            keypointed_joints(pts_parts), len(everything))
     return out
 
 

@@ -267,6 +267,16 @@ def _to_work(pts: np.ndarray) -> np.ndarray:
     return (np.asarray(pts, float) + 0.5) * WORK_SCALE - 0.5
 
 
+def _work_camera(cam):
+    """``cam`` undistorted and seen at the working scale (its pixels mapped as :func:`_to_work`
+    maps them)."""
+    from dataclasses import replace
+
+    s = WORK_SCALE
+    S = np.array([[s, 0, 0.5 * s - 0.5], [0, s, 0.5 * s - 0.5], [0, 0, 1.0]])
+    return replace(cam, K=S @ cam.K, dist=np.zeros(5))
+
+
 def _to_full(pts: np.ndarray) -> np.ndarray:
     return (np.asarray(pts, float) + 0.5) / WORK_SCALE - 0.5
 
@@ -439,34 +449,30 @@ def match_spatial(c1, c2, img1: np.ndarray, img2: np.ndarray, pts: np.ndarray
     cam02 warped by the homography of a small plane at each depth of the ray (a few plane
     orientations), at the working resolution; LSM refines the winner from the plane's local
     affine map."""
-    from encoder.lsm import LsmStatus, lsm_match
+    from encoder.lsm import LsmStatus, lsm_match, start_affine
     from encoder.matching import fundamental_from_projections, ncc_plane_sweep
+    from shared.camera import relative_pose
 
     u1 = _work(cv2.undistort(img1, c1.K, c1.dist, None, c1.K)[None])[0]
     u2 = _work(cv2.undistort(img2, c2.K, c2.dist, None, c2.K)[None])[0]
     p1 = _to_work(c1.undistort_points(pts))
-    s = WORK_SCALE  # full-res pixel -> working pixel: x' = s (x + 0.5) - 0.5
-    S = np.array([[s, 0, 0.5 * s - 0.5], [0, s, 0.5 * s - 0.5], [0, 0, 1.0]])
-    K1, K2 = S @ c1.K, S @ c2.K
-    R = c2.R @ c1.R.T
-    t = c2.t - R @ c1.t
-    sweep = ncc_plane_sweep(u1, u2, p1, K1, K2, R, t, DEPTH_RANGE_M, half_size=HALF_SIZE,
-                            min_ncc=0.7, ambiguity=0.9)
-    F = fundamental_from_projections(K1 @ np.c_[c1.R, c1.t], K2 @ np.c_[c2.R, c2.t])
+    w1, w2 = _work_camera(c1), _work_camera(c2)
+    sweep = ncc_plane_sweep(u1, u2, p1, w1.K, w2.K, *relative_pose(w1, w2), DEPTH_RANGE_M,
+                            half_size=HALF_SIZE, min_ncc=0.7, ambiguity=0.9)
+    F = fundamental_from_projections(w1.P, w2.P)
     n_sweep = int(sweep.ok.sum())
     matched = np.zeros(len(p1), bool)
     dist = np.full(len(p1), np.nan)
     idx = np.flatnonzero(sweep.ok)
     if idx.size:
-        lin = sweep.linear[idx]
-        start = np.c_[np.zeros(idx.size), lin[:, :2], np.zeros(idx.size), lin[:, 2:]]
         res = lsm_match(u1, u2, p1[idx], sweep.points[idx], half_size=HALF_SIZE,
-                        max_shift=3.0, initial_affine=start, min_texture=MIN_TEXTURE)
+                        max_shift=3.0, initial_affine=start_affine(sweep.linear[idx]),
+                        min_texture=MIN_TEXTURE)
         conv = res.status == LsmStatus.CONVERGED
         lines = np.c_[p1[idx], np.ones(idx.size)] @ F.T
         with np.errstate(invalid="ignore"):
             d = (np.abs(np.sum(lines * np.c_[res.points, np.ones(idx.size)], axis=1))
-                 / np.hypot(lines[:, 0], lines[:, 1]) / s)
+                 / np.hypot(lines[:, 0], lines[:, 1]) / WORK_SCALE)
             good = conv & (d <= EPI_BAND_PX) & (res.sigma0 < MAX_SIGMA0)
         matched[idx[good]] = True
         dist[idx[good]] = d[good]

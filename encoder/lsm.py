@@ -34,7 +34,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-__all__ = ["LsmResult", "LsmStatus", "gaussian_weights", "lsm_match", "sample_bilinear"]
+__all__ = ["LsmResult", "LsmStatus", "gaussian_weights", "lsm_match", "sample_bilinear",
+           "start_affine"]
 
 logger = logging.getLogger(__name__)
 
@@ -928,6 +929,15 @@ def _crop(image: np.ndarray, pts: np.ndarray, margin: float) -> tuple[np.ndarray
     y1 = max(min(math.ceil(min(hi_y, height)), height - 1), y0 + 1)
     crop = np.ascontiguousarray(image[y0 : y1 + 1, x0 : x1 + 1], dtype=np.float64)
     return crop, np.array([x0, y0], dtype=np.int64)
+
+
+def start_affine(linear: np.ndarray) -> np.ndarray:
+    """``initial_affine`` rows (N, 6) ``(a0, a1, a2, b0, b1, b2)`` for :func:`lsm_match` from
+    linear parts (N, 4) ``(a1, a2, b1, b2)`` (the shift comes from ``initial_pts``)."""
+    linear = np.asarray(linear, dtype=float)
+    out = np.zeros((len(linear), 6))
+    out[:, [1, 2, 4, 5]] = linear
+    return out
 
 
 def gaussian_weights(half_size: int, sigma: float) -> np.ndarray:

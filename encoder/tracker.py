@@ -41,7 +41,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from encoder.lsm import gaussian_weights, lsm_match
+from encoder.lsm import gaussian_weights, lsm_match, start_affine
 from encoder.matching import fundamental_from_projections, match_three_views, ncc_along_epipolar
 from shared.camera import Rig
 
@@ -345,13 +345,6 @@ six every second frame 39.3 against 38.8 mm (with the spine prior) at about a th
 REDETECT_TURN_EVERY = 2
 
 _IDENTITY = np.array([1.0, 0.0, 0.0, 1.0])  # (a1, a2, b1, b2)
-
-
-def _affine6(lin: np.ndarray) -> np.ndarray:
-    """(N, 6) LSM start affines (a0, a1, a2, b0, b1, b2) from (N, 4) linear parts."""
-    out = np.zeros((len(lin), 6))
-    out[:, [1, 2, 4, 5]] = lin
-    return out
 
 
 def _linear(affine: np.ndarray) -> np.ndarray:
@@ -850,7 +843,7 @@ class Tracker:
             return
         mosaic, at = self._mosaic(v, idx)
         res = lsm_match(mosaic, cur, at, start[idx], half_size=self.half_size, max_shift=3.0,
-                        initial_affine=_affine6(self._lin[v, idx]),
+                        initial_affine=start_affine(self._lin[v, idx]),
                         weights=self._weights(self.half_size))
         # sigma0 grows slowly as the appearance drifts from the reference, and jumps when
         # something covers the point: limit both.
@@ -1066,7 +1059,7 @@ class Tracker:
                 fine = lsm_match(mosaic, images[c], np.repeat(at[j:j + 1], len(peaks), axis=0),
                                  np.array([p for p, _, _ in peaks]), half_size=self.half_size,
                                  max_shift=3.0,
-                                 initial_affine=_affine6(np.array([lin for _, _, lin in peaks])),
+                                 initial_affine=start_affine(np.array([lin for _, _, lin in peaks])),
                                  weights=self._weights(self.half_size))
                 tried: list[np.ndarray] = []
                 for peak in fine.points[fine.ok & (fine.sigma0 < self.max_sigma0)]:
@@ -1191,7 +1184,7 @@ class Tracker:
                     continue
                 sel = idx[sub]
                 res = lsm_match(mosaic, images[v], at[sub], begin[sub], half_size=hs,
-                                max_shift=shift, initial_affine=_affine6(self._lin[v, sel]),
+                                max_shift=shift, initial_affine=start_affine(self._lin[v, sel]),
                                 weights=self._weights(hs))
                 good = (res.ok & (res.sigma0 < self.max_sigma0)
                         & (np.linalg.norm(res.points - proj[sub], axis=1)

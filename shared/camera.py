@@ -121,6 +121,12 @@ class Camera:
             raise InputError(f"{source}: {exc}") from None
 
 
+def relative_pose(a: Camera, b: Camera) -> tuple[np.ndarray, np.ndarray]:
+    """Camera b's frame from camera a's: ``(R_ab, t_ab)`` with ``Y_b = R_ab Y_a + t_ab``."""
+    R_ab = b.R @ a.R.T
+    return R_ab, b.t - R_ab @ a.t
+
+
 def look_at(name: str, position, target, *, K: np.ndarray, size: tuple[int, int],
             up=(0.0, 1.0, 0.0), dist=None) -> Camera:
     """A camera at ``position`` looking at ``target`` with world ``up`` pointing up in the image."""

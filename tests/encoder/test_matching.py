@@ -353,11 +353,11 @@ def test_plane_sweep_matches_across_a_wide_baseline_where_a_square_patch_fails()
     plane sweep's warped patches find the matches (within half a pixel, at the right depth);
     a square patch along the same epipolar line finds few."""
     from encoder.matching import fundamental_from_projections, ncc_along_epipolar, ncc_plane_sweep
+    from shared.camera import relative_pose
 
     (img_a, img_b), (ca, cb), X = _plane_pair(55.0)
     pa, pb = ca.project(X), cb.project(X)
-    R_ab = cb.R @ ca.R.T
-    t_ab = cb.t - R_ab @ ca.t
+    R_ab, t_ab = relative_pose(ca, cb)
     res = ncc_plane_sweep(img_a, img_b, pa, ca.K, cb.K, R_ab, t_ab, (2.0, 5.0), half_size=10)
     err = np.linalg.norm(res.points - pb, axis=1)
     assert res.ok.mean() >= 0.9
