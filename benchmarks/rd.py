@@ -25,11 +25,13 @@ Distortion
 ----------
 Codec MPJPE: decoded skeleton (decoded BAPs on the BDP's joint centres) against the encoder's
 fit; system MPJPE: the same against the studio's truth; angle errors over hips, knees, ankles,
-shoulders and elbows. Images: the decoder's body (its own texture and lighting, as
-``decoder.service.BodyView`` draws it), posed by the decoded BAPs, rendered from the centre
-camera over the received background, against the studio's centre-view source frame: PSNR and
-SSIM (Gaussian 11x11, sigma 1.5) on the grey levels (the studio's views are grey), averaged over
-frames.
+shoulders and elbows. Images: the decoder's body as ``decoder.view.FramePipeline`` draws it
+(``BodyPoser`` on the received BDP; the texture the BDP carries, taken from the cameras by the
+encoder, drawn unlit), posed by the decoded BAPs, rendered from the centre camera over the
+received background, against the studio's centre-view source frame: PSNR and SSIM (Gaussian
+11x11, sigma 1.5) on the grey levels (the studio's views are grey), averaged over frames. The
+fit's render on the decoder's own cloth (its lights, the BDP's texture left out) is reported
+beside it.
 
 Video codecs (PyAV): the same centre-view frames as yuv420p (Y = the grey frame, neutral chroma),
 libx264 (preset medium), libx265 (preset fast) and SVT-AV1 (preset 8), each at average-bitrate
@@ -141,6 +143,13 @@ def run(args) -> BenchReport:
     T, fps = len(enc.index), enc.fps
     seconds = T / fps
     scene = _Scene(enc)
+    # The fit itself on the decoder's body: with the texture the BDP carries, and on the
+    # decoder's own cloth (what the render gains by the subject's appearance).
+    from protocol.bdp import Bdp
+
+    bdp_sent = Bdp.from_bytes(enc.bdp_bytes)
+    fit_render = scene.compare(enc.values, bdp_sent)
+    fit_render_cloth = scene.compare(enc.values, bdp_sent, own_cloth=True)
     points: list[dict] = []
     missing: list[str] = []
     t0 = time.monotonic()
@@ -251,9 +260,18 @@ def run(args) -> BenchReport:
         if best is not None:
             rep.measure("best_video_codec_bits_over_bap_bits_no_background",
                         best[0] / ref["bitrate_bps"], "x")
+            # A long session: the background and the BDP, sent once, amortise to nothing.
+            rep.measure("best_video_codec_bits_over_bap_packets_alone",
+                        best[0] / ref["payload_bitrate_bps"], "x")
         for name, c in crossings.items():
             rep.measure(f"{name}_kbps_at_render_psnr", _kbps(c["bitrate_bps"]), "kbit/s")
     rep.measure("own_vs_mpeg4_bits_with_bdp_at_equal_mpjpe_max", with_bdp_ratio, "ratio")
+    rep.measure("fit_render_psnr", fit_render[0], "dB")
+    rep.measure("fit_render_psnr_decoder_cloth", fit_render_cloth[0], "dB")
+    rep.measure("fit_render_ssim", fit_render[1], "")
+    rep.measure("fit_render_ssim_decoder_cloth", fit_render_cloth[1], "")
+    rep.measure("bdp_texture_bytes", len(bdp_sent.texture or b""), "B")
+    rep.measure("bdp_texture_seen_share", enc.texture_seen, "")
     rep.measure("background_bytes", scene.background_bytes, "B")
     rep.measure("background_only_psnr", scene.background_psnr, "dB")
     rep.measure("background_only_ssim", scene.background_ssim, "")
@@ -272,16 +290,17 @@ def run(args) -> BenchReport:
         f"(q{BACKGROUND_JPEG_QUALITY}) once; wire = bytes Zenoh wrote on TCP (relay count), "
         f"+tcpip adds an estimated {TCPIP_HEADER_BYTES} B per packet")
     rep.notes.append("PSNR/SSIM on grey levels (the studio's views are grey), mean of per-frame "
-                     "values; the decoded body is the decoder's own (not the studio's textured "
-                     "person), drawn at 1x without supersampling")
+                     "values; the decoded body is the decoder's (the BDP's joint centres and "
+                     "girths) wearing the texture the encoder took from the cameras (sent in "
+                     "the BDP, counted in its bytes), drawn unlit at 1x without supersampling")
     if ref is not None:
         rep.notes.append(f"reference point (render PSNR, video comparison): own mode q="
                          f"{ref['quant']}, the coarsest with codec MPJPE <= 5 mm (else q=2)")
         if ref["psnr_db"] <= scene.background_psnr:
             rep.notes.append("the decoded render's PSNR is no better than the background "
                              f"alone ({scene.background_psnr:.2f} dB): the decoder's body, "
-                             "not the studio's person and placed with the system's error, "
-                             "costs as much where it is drawn as it gains where it belongs")
+                             "placed with the system's error, costs as much where it is drawn "
+                             "as it gains where it belongs")
     if quick:
         rep.notes.append(f"--quick: {T} frames, quantisers {QUANTS_QUICK}, {n_rates} video "
                          "bitrates; the targets are for the full run")
@@ -306,6 +325,7 @@ class EncoderRun:
     mask: np.ndarray  # (296,) bool
     centres: np.ndarray  # (J, 3) the fitted body's joint centres
     bdp_bytes: bytes
+    texture_seen: float | None  # share of the BDP texture's atlas the cameras saw
     truth_positions: np.ndarray  # (T, J, 3)
     truth_rotations: np.ndarray  # (T, J, 3, 3)
     images_centre: np.ndarray  # (T, H, W) uint8, the source frames of the centre view
@@ -334,7 +354,7 @@ def encoder_path(clip: str | None, frames: int, seed: int) -> EncoderRun:
     idx = np.array(sorted(values))
     c = seq.rig.centre
     return EncoderRun(idx, np.stack([values[i] for i in idx]), pipe.mask.copy(),
-                      pipe.body.centres.copy(), pipe.bdp().to_bytes(),
+                      pipe.body.centres.copy(), pipe.bdp().to_bytes(), pipe.texture_seen,
                       seq.joint_positions[idx], seq.joint_rotations[idx], seq.images[idx, c],
                       seq.rig.cameras[c], seq.config, seq.fps)
 
@@ -545,14 +565,14 @@ def _point(mode: str, quant: int, coder, enc: EncoderRun, link: _Link, scene) ->
         raise RuntimeError(f"{mode} q={quant}: {len(frames)} of {len(enc.index)} frames "
                            "decoded")
     decoded = np.stack([f.values for f in frames]).astype(float)
-    centres = _bdp_centres(bdp)
+    centres = _bdp_centres(bdp)  # as the decoder's BodyPoser places the joints
     pos_d, rot_d = _skeleton(decoded, centres)
     pos_f, rot_f = _skeleton(enc.values, enc.centres)
     seconds = len(enc.index) / enc.fps
     payload = sum(len(p) for p in got)
     bits = 8 * (payload + len(bdp_got))
     wire_ok = wire >= payload + len(bdp_got)  # else the samples did not go through the relay
-    psnr, ssim = scene.compare(decoded, centres)
+    psnr, ssim = scene.compare(decoded, bdp)
     return {
         "mode": mode, "quant": quant, "frames": len(frames), "packets": len(got),
         "payload_bytes": payload, "bdp_bytes": len(bdp_got),
@@ -574,14 +594,10 @@ def _point(mode: str, quant: int, coder, enc: EncoderRun, link: _Link, scene) ->
 
 def _bdp_centres(bdp) -> np.ndarray:
     """Joint centres (J, 3) of a BDP, the H-Anim default where it names no joint (as the
-    decoder's ``BodyView.set_bdp``)."""
-    from shared.skeleton import DEFAULT_CENTRES, JOINT_INDEX
+    decoder's ``BodyPoser``)."""
+    from decoder.view import BodyPoser
 
-    centres = DEFAULT_CENTRES.copy()
-    for name, c in zip(bdp.joint_names, bdp.centres):
-        if name in JOINT_INDEX:
-            centres[JOINT_INDEX[name]] = c
-    return centres
+    return BodyPoser(bdp).centres
 
 
 def _skeleton(values_bap: np.ndarray, centres: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -625,34 +641,32 @@ class _Scene:
         self.background_psnr = float(np.mean([psnr(self.background, s) for s in src]))
         self.background_ssim = float(np.mean([ssim(self.background, s) for s in src]))
         self._renderer = None
-        self._bodies: dict[bytes, object] = {}
+        self._posers: dict[bytes, object] = {}
 
-    def _render_body(self):
+    def compare(self, values_bap: np.ndarray, bdp, *, own_cloth: bool = False
+                ) -> tuple[float, float]:
+        """Mean PSNR (dB) and SSIM of the decoded renders (T frames) against the source: the
+        body of ``bdp`` posed by ``values_bap`` (T, 296), drawn as the decoder draws it (its
+        texture unlit; ``own_cloth`` or a BDP without one: the decoder's cloth, lit)."""
+        from decoder.view import BodyPoser, body_textures
+        from shared.render import Renderer, to_grey
+
+        key = bdp.to_bytes()
+        if key not in self._posers:
+            self._posers[key] = BodyPoser(bdp)
+        poser = self._posers[key]
         if self._renderer is None:
-            from shared.render import Renderer
-
             w, h = self.enc.camera.size
-            self._renderer = Renderer(w, h, decoder_body_texture(), ambient=0.45)
-        return self._renderer
-
-    def compare(self, values_bap: np.ndarray, centres: np.ndarray) -> tuple[float, float]:
-        """Mean PSNR (dB) and SSIM of the decoded renders (T frames) against the source."""
-        from shared.body import build_body, skin, vertex_normals
-        from shared.render import to_grey
-        from shared.skeleton import bap_units_to_si, baps_to_pose_batch, forward_kinematics
-
-        key = np.round(centres, 9).tobytes()
-        if key not in self._bodies:
-            self._bodies[key] = build_body(centres)
-        body = self._bodies[key]
-        renderer = self._render_body()
-        rots, trans = baps_to_pose_batch(bap_units_to_si(values_bap))
-        pos, glob = forward_kinematics(rots, trans, centres)
+            self._renderer = Renderer(w, h, None, ambient=0.45)
+        renderer = self._renderer
+        baked = bdp.texture is not None and not own_cloth
+        renderer.set_body_texture(bdp.texture_image() if baked else body_textures()[0])
         ps, ss = [], []
         for t in range(len(values_bap)):
-            v = skin(body, pos[t], glob[t])
-            renderer.set_body(v, body.faces, body.uv, vertex_normals(v, body.faces, body.merge))
-            colour, depth = renderer.render(self.enc.camera)
+            v, n = poser.pose(values_bap[t])
+            colours = np.ones((len(v), 4), np.float32) if baked else renderer.vertex_shade(n)
+            renderer.set_body(v, poser.body.faces, poser.body.uv, n, colours)
+            colour, depth = renderer.render(self.enc.camera, flat=True)
             img = np.where(depth > 0, to_grey(colour), self.background)
             ps.append(psnr(img, self.enc.images_centre[t]))
             ss.append(ssim(img, self.enc.images_centre[t]))
@@ -680,15 +694,6 @@ def studio_background(cfg, camera) -> np.ndarray:
         colour, _ = r.render(supersampled(camera, S), depth=False)
     grey = to_grey(colour)
     return cv2.resize(grey, (w, h), interpolation=cv2.INTER_AREA) if S > 1 else grey
-
-
-def decoder_body_texture() -> np.ndarray:
-    """The decoder's body texture (as ``decoder.service.BodyView`` builds it), RGB uint8."""
-    from shared.body import noise_texture
-
-    grey = noise_texture(1280, seed=11, scales=(2.0, 6.0), contrast=0.35)
-    tex = np.stack([grey * 0.55 + 40, grey * 0.75 + 30, grey * 0.95 + 20], -1)
-    return np.clip(tex, 0, 255).astype(np.uint8)
 
 
 def psnr(a: np.ndarray, b: np.ndarray) -> float:

@@ -63,63 +63,6 @@ def parse_http(address: str) -> tuple[str, int]:
     return host.strip("[]"), int(port)
 
 
-class BodyView:
-    """Poses the BDP-customised body from BAP values and renders it to JPEG."""
-
-    def __init__(self, width: int, height: int, *, jpeg_quality: int = 85) -> None:
-        from shared.body import noise_texture
-        from shared.camera import look_at
-        from shared.render import Renderer
-
-        grey = noise_texture(1280, seed=11, scales=(2.0, 6.0), contrast=0.35)
-        # Clothing-like tint of the body texture; a calm floor and wall.
-        tex = np.stack([grey * 0.55 + 40, grey * 0.75 + 30, grey * 0.95 + 20], -1)
-        floor = np.stack([noise_texture(256, seed=12, contrast=0.2)] * 3, -1) * [0.8, 0.78, 0.72]
-        wall = np.stack([noise_texture(256, seed=13, contrast=0.15)] * 3, -1) * [0.55, 0.6, 0.7]
-        self.renderer = Renderer(width, height, np.clip(tex, 0, 255).astype(np.uint8),
-                                 background_textures=(floor.astype(np.uint8),
-                                                      wall.astype(np.uint8)), ambient=0.45)
-        K = np.array([[760.0, 0, (width - 1) / 2], [0, 760.0, (height - 1) / 2], [0, 0, 1]])
-        self.camera = look_at("viewer", (0.0, 1.0, 4.0), (0.0, 0.9, 0.0), K=K,
-                              size=(width, height))
-        self.quality = jpeg_quality
-        self.set_bdp(None)
-
-    def set_bdp(self, bdp: Bdp | None) -> None:
-        from shared.body import build_body
-        from shared.skeleton import DEFAULT_CENTRES, JOINT_INDEX
-
-        centres = DEFAULT_CENTRES.copy()
-        if bdp is not None:
-            for name, c in zip(bdp.joint_names, bdp.centres):
-                if name in JOINT_INDEX:
-                    centres[JOINT_INDEX[name]] = c
-        self.centres = centres
-        self.body = build_body(centres)
-
-    def render(self, values: np.ndarray) -> bytes:
-        """JPEG of the body posed by BAP values (296,) in BAP units."""
-        import cv2
-
-        from shared.body import skin, vertex_normals
-        from shared.skeleton import bap_units_to_si, baps_to_pose_batch, forward_kinematics
-
-        rots, trans = baps_to_pose_batch(bap_units_to_si(values))
-        pos, glob = forward_kinematics(rots, trans, self.centres)
-        v = skin(self.body, pos, glob)
-        self.renderer.set_body(v, self.body.faces, self.body.uv,
-                               vertex_normals(v, self.body.faces, self.body.merge))
-        colour, _ = self.renderer.render(self.camera, depth=False)
-        ok, jpg = cv2.imencode(".jpg", cv2.cvtColor(colour, cv2.COLOR_RGB2BGR),
-                               [cv2.IMWRITE_JPEG_QUALITY, self.quality])
-        if not ok:
-            raise RuntimeError("JPEG encoding failed")
-        return jpg.tobytes()
-
-    def close(self) -> None:
-        self.renderer.close()
-
-
 class Concealment:
     """The pose to show for frames that could not be decoded (lost, or waiting for an intra).
 

@@ -321,7 +321,10 @@ class FramePipeline:
         self.lighting = lighting
         self._textures = textures
         self.poser = BodyPoser()
-        self._pending_texture: np.ndarray | None = None
+        # (atlas, baked) for the render thread to apply; a baked atlas (taken from cameras,
+        # the lighting in it) is drawn unlit.
+        self._pending_texture: tuple[np.ndarray, bool] | None = None
+        self._custom_texture = False
         self._poser_lock = threading.Lock()
         self._to_render = _Slot()
         self._to_jpeg = _Slot()
@@ -354,12 +357,25 @@ class FramePipeline:
 
     def set_bdp(self, bdp: Bdp | None, *, girths: Mapping[str, float] | None = None,
                 texture: np.ndarray | None = None) -> None:
-        """Customise the body (segment lengths from the BDP's centres, girths, texture)."""
+        """Customise the body: segment lengths from the BDP's centres, its girths (``girths``
+        wins) and its texture. A texture the BDP carries was taken from the cameras with the
+        light in it and is drawn unlit; ``texture`` (H, W[, 3]) uint8 is a cloth the decoder's
+        lights shade, and wins over the BDP's. With neither, a body that had a texture gets
+        the decoder's own cloth back."""
         poser = BodyPoser(bdp, girths=girths)
+        pending = None
+        if texture is not None:
+            pending = (np.asarray(texture, dtype=np.uint8), False)
+        elif bdp is not None and bdp.texture is not None:
+            pending = (bdp.texture_image(), True)
         with self._poser_lock:
             self.poser = poser
-            if texture is not None:
-                self._pending_texture = np.asarray(texture, dtype=np.uint8)
+            if pending is not None:
+                self._pending_texture = pending
+                self._custom_texture = True
+            elif self._custom_texture:
+                self._pending_texture = ((self._textures or body_textures())[0], False)
+                self._custom_texture = False
 
     def submit(self, values: np.ndarray, *, frame_index: int, pts_us: int,
                capture_time: float | None = None) -> bool:
@@ -426,6 +442,7 @@ class FramePipeline:
         renderer = Renderer(self.views.width, self.views.height, body_tex,
                             background_textures=(floor, wall), ambient=0.45)
         flat = self.lighting == "vertex"
+        baked = False  # the body's atlas has the light in it: drawn unlit, white vertices
         try:
             with self._poser_lock:
                 body = self.poser.body
@@ -443,15 +460,20 @@ class FramePipeline:
                 with self._poser_lock:
                     texture, self._pending_texture = self._pending_texture, None
                 if texture is not None:
-                    renderer.set_body_texture(texture)
-                colours = renderer.vertex_shade(job.normals) if flat else None
+                    renderer.set_body_texture(texture[0])
+                    if texture[1] != baked:  # the vertex colours come and go: a new mesh
+                        baked, current = texture[1], None
+                if baked:
+                    colours = np.ones((len(job.vertices), 4), np.float32)
+                else:
+                    colours = renderer.vertex_shade(job.normals) if flat else None
                 if job.body is current:  # the usual case: rewrite the vertex buffer in place
                     renderer.update_body(job.vertices, job.normals, colours)
                 else:  # a new BDP: same faces, new proportions and texture coordinates
                     current = job.body
                     renderer.set_body(job.vertices, current.faces, current.uv, job.normals,
                                       colours)
-                job.layers = renderer.render_layers(self.views.camera(), flat_body=flat)
+                job.layers = renderer.render_layers(self.views.camera(), flat_body=flat or baked)
                 job.vertices = job.normals = job.body = None
                 _keep(self.render_ms, (time.monotonic() - t0) * 1000)
                 dropped = self._to_jpeg.put(job)

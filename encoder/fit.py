@@ -155,10 +155,11 @@ class Body:
     girths: dict | None = None  # segment -> multiplier of the generic radii (>= 3 points)
     known: np.ndarray | None = None  # (K,) bool: offsets estimated from data (None: all)
 
-    def bdp(self, name: str = "bapcast subject") -> Bdp:
-        """The BDP message of this body (its joint centres, standing height and girths)."""
+    def bdp(self, name: str = "bapcast subject", *, texture: bytes | None = None) -> Bdp:
+        """The BDP message of this body (its joint centres, standing height and girths, and
+        ``texture``, a JPEG atlas, where given)."""
         return Bdp(tuple(JOINT_NAMES), self.centres, height=float(self.scale * DEFAULT_HEIGHT),
-                   name=name, girths=self.girths or None)
+                   name=name, girths=self.girths or None, texture=texture)
 
 
 def model_points(params: np.ndarray, centres: np.ndarray, point_joint: np.ndarray,

@@ -35,6 +35,7 @@ from shared.transport import CAPTURE_TIME
 log = logging.getLogger(__name__)
 
 LATE_POINT_FRAMES = 3
+TEXTURE_FRAMES = 10  # frames of the body estimate's window that give the BDP's texture
 """Frames a key point picked after the first frame is tracked before the body estimate (which
 then covers every frame since the window's start) places it."""
 
@@ -72,6 +73,7 @@ class EncoderSettings:
     target_error_mm: float | None = None  # rate control: coarsest quantiser within this error
     smooth_lag: int = SMOOTH_LAG  # frames the fitted BAPs are smoothed over either side (0: off)
     gait_prior_s: float = GAIT_HALF_PERIOD_S  # the fit's gait prior: half a stride (s); 0: off
+    texture: bool = True  # send the subject's appearance (taken from the cameras) in the BDP
 
     def __post_init__(self) -> None:
         # Checked before anything starts (a bad value must not surface after the studio
@@ -142,6 +144,11 @@ class MotionPipeline:
     (``process`` returns the frames now due, with their own indices), and :meth:`flush` gives
     the frames still held at the end of the stream.
 
+    With ``texture`` (the default) the body estimate also takes the subject's appearance: the
+    last :data:`TEXTURE_FRAMES` frames of its window, posed as fitted, give the BDP's texture
+    atlas (:mod:`encoder.texture`; :attr:`texture_seen` the share of the atlas some view
+    saw), so the decoder draws the subject rather than its own cloth.
+
     Once the body is estimated, the fitted skeleton's prediction of the next frame tells the
     tracker which views the body hides (:mod:`encoder.occlusion`; ``occlusion=False`` turns
     this off): those views are lost there, not followed onto the occluder. Only segments the
@@ -158,7 +165,7 @@ class MotionPipeline:
     def __init__(self, rig: Rig, keypoints: np.ndarray, parts, *, fps: float = 25.0,
                  window: int = 10, occlusion: bool = True, start_frames=None,
                  smooth_lag: int = SMOOTH_LAG,
-                 gait_prior_s: float | None = GAIT_HALF_PERIOD_S) -> None:
+                 gait_prior_s: float | None = GAIT_HALF_PERIOD_S, texture: bool = True) -> None:
         if window < 3:
             raise ValueError(f"window must be at least 3 frames, got {window}")
         self.rig = rig
@@ -174,7 +181,12 @@ class MotionPipeline:
         self.body: Body | None = None
         self.tracker: Tracker | None = None
         self.fitter: PoseFitter | None = None
-        self._buffer: list[tuple[int, TrackFrame]] = []
+        # (index, track, images or None) of the frames waiting for the body estimate.
+        self._buffer: list[tuple[int, TrackFrame, np.ndarray | None]] = []
+        self.texture = texture
+        self._texture_bytes: bytes | None = None
+        self.texture_seen: float | None = None
+        self.texture_frames: list[int] = []  # the frames the texture was taken from
         self._first_pose: np.ndarray | None = None
         self.mask = fit_mask()
         self.last_track: TrackFrame | None = None
@@ -240,18 +252,21 @@ class MotionPipeline:
             self.last_occluded = occluded
         self.last_track = track
         if self.body is None:
-            self._buffer.append((index, track))
+            self._buffer.append((index, track, np.array(images) if self.texture else None))
+            if len(self._buffer) > TEXTURE_FRAMES:  # only the latest frames give the texture
+                i_old, t_old, _ = self._buffer[-TEXTURE_FRAMES - 1]
+                self._buffer[-TEXTURE_FRAMES - 1] = (i_old, t_old, None)
             # The body estimate starts at a frame that sees enough points (after a bad start
             # the window slides on; those frames get no BAPs rather than stopping the encoder).
             while self._buffer and np.isfinite(self._buffer[0][1].points[:, 0]).sum() < 6:
-                dropped, _ = self._buffer.pop(0)
+                dropped, *_ = self._buffer.pop(0)
                 log.warning("frame %d: too few key points tracked for the body estimate; "
                             "skipped", dropped)
             last = int(self.start_frames.max(initial=0)) - self.first_frame + \
                 LATE_POINT_FRAMES - 1
             if len(self._buffer) < self.window or self.tracker.index < last:
                 return []
-            pts = np.stack([t.points for _, t in self._buffer])
+            pts = np.stack([t.points for _, t, _ in self._buffer])
             # A point the window placed in too few of its frames (four of 07_01's 68 in one or
             # two of ten, one of them 26 mm off: the BDP went from 0.6 to 1.3 %) is left to
             # the fit to learn, as the points it never saw are.
@@ -268,7 +283,9 @@ class MotionPipeline:
             self._part_shape = np.where(known[:, None], self.body.offsets, np.nan)
             self.fitter.reset(params[-1], history=(params, pts))
             self._first_pose = params[0]
-            out = [(i, self._values(p), self.mask) for (i, _), p in zip(self._buffer, params)]
+            if self.texture:
+                self._capture_texture(params)
+            out = [(i, self._values(p), self.mask) for (i, *_), p in zip(self._buffer, params)]
             self._buffer = []
             return out
         if index == self.first_frame:
@@ -286,8 +303,29 @@ class MotionPipeline:
             self.tracker.reject(self.fitter.last_outliers, track)
         return [(index, self._values(params), self.mask)]
 
+    def _capture_texture(self, params: np.ndarray) -> None:
+        """The BDP's texture from the buffered frames that kept their images, posed by the
+        body estimate's ``params`` (one per buffered frame)."""
+        from encoder.texture import capture_texture, encode_texture
+        from shared.body import build_body, skin
+        from shared.skeleton import baps_to_pose_batch, forward_kinematics
+
+        keep = [k for k, (_, _, imgs) in enumerate(self._buffer) if imgs is not None]
+        if not keep:
+            return
+        mesh = build_body(self.body.centres, girths=self.body.girths or None)
+        rots, trans = baps_to_pose_batch(params_to_values(params[keep]))
+        pos, glob = forward_kinematics(rots, trans, self.body.centres)
+        verts = [skin(mesh, pos[k], glob[k]) for k in range(len(keep))]
+        atlas, self.texture_seen = capture_texture(mesh, verts, self.rig.cameras,
+                                                   [self._buffer[k][2] for k in keep])
+        self._texture_bytes = encode_texture(atlas)
+        self.texture_frames = [self._buffer[k][0] for k in keep]
+        log.info("texture taken from %d frames: %.0f %% of the body seen, %d bytes",
+                 len(keep), 100 * self.texture_seen, len(self._texture_bytes))
+
     def bdp(self) -> Bdp | None:
-        return None if self.body is None else self.body.bdp()
+        return None if self.body is None else self.body.bdp(texture=self._texture_bytes)
 
 
 class MocapPipeline:
@@ -389,7 +427,7 @@ def _run_encoder(s: EncoderSettings, stop: threading.Event, session, progress) -
         frames, rig, kp, parts, start_frames = prepare_source(s, progress)
         pipeline = MotionPipeline(rig, kp, parts, fps=s.fps, window=s.window,
                                   start_frames=start_frames, smooth_lag=s.smooth_lag,
-                                  gait_prior_s=s.gait_prior_s)
+                                  gait_prior_s=s.gait_prior_s, texture=s.texture)
     coder = BapEncoder(quant=s.quant, intra_period=s.intra_period, fps=s.fps, mode=s.mode,
                        frames_per_packet=s.frames_per_packet, rate_kbps=s.rate_kbps,
                        target_error_mm=s.target_error_mm)

@@ -1,8 +1,10 @@
 """Body Definition Parameters (BDP): the body a stream's BAPs animate, as one binary message.
 
 MPEG-4 carries body dimensions as the H-Anim joint centres of the body's scene graph; bapcast
-sends just those: each joint's name and rest-pose centre, plus an optional height, a name, and
-optional girths (per body segment, a multiplier of the generic body's radii).
+sends just those: each joint's name and rest-pose centre, plus an optional height, a name,
+optional girths (per body segment, a multiplier of the generic body's radii) and an optional
+texture: the subject's appearance as a grey JPEG atlas in ``shared.body.build_body``'s uv
+layout, taken from the cameras with the lighting baked in (``encoder.texture``).
 
 Byte layout (big-endian)
 ------------------------
@@ -10,7 +12,8 @@ Byte layout (big-endian)
 size        field      meaning
 ==========  =========  ====================================================================
 4           magic      ``b"BDP"`` and the version byte, 1
-1           flags      bit 0: height present; bit 1: girths present; other bits zero
+1           flags      bit 0: height present; bit 1: girths present; bit 2: texture present;
+                       other bits zero
 1 + n       name       length n (0..255), then n bytes of UTF-8
 8           height     float64 metres, only with flag bit 0
 2           J          number of joints, 1..256
@@ -19,6 +22,9 @@ J x 24      centres    J x 3 float64 metres (x, y, z per joint)
 1           G          number of girths, 1..64 (only with flag bit 1)
 G x (1+k+4) girths     per segment: length k (1..64), k ASCII bytes of its name, float32
                        multiplier (finite, 0.1..10)
+1           format     texture format, 1 = baseline JPEG (only with flag bit 2)
+4           n          texture bytes, 1..``MAX_TEXTURE_BYTES``
+n           texture    the JPEG (SOI to EOI), an atlas of 8..4096 px a side
 2           crc        CRC-16/CCITT (``binascii.crc_hqx``, initial 0xFFFF) of all bytes before
 ==========  =========  ====================================================================
 """
@@ -40,11 +46,14 @@ VERSION = 1
 MAX_JOINTS = 256
 MAX_JOINT_NAME = 64
 MAX_NAME_BYTES = 255
+MAX_TEXTURE_BYTES = 1 << 20
+TEXTURE_JPEG = 1
 MAX_BDP_BYTES = (4 + 1 + 1 + MAX_NAME_BYTES + 8 + 2 + MAX_JOINTS * (1 + MAX_JOINT_NAME + 24)
-                 + 1 + 64 * (1 + MAX_JOINT_NAME + 4) + 2)
+                 + 1 + 64 * (1 + MAX_JOINT_NAME + 4) + 1 + 4 + MAX_TEXTURE_BYTES + 2)
 
 _FLAG_HEIGHT = 0x01
 _FLAG_GIRTHS = 0x02
+_FLAG_TEXTURE = 0x04
 MAX_GIRTHS = 64
 _JOINT_NAME = re.compile(r"[A-Za-z0-9_]{1,64}")
 
@@ -68,6 +77,8 @@ class Bdp:
     girths : mapping of str to float, or None
         Per body segment (``shared.body`` segment names), the multiplier of the generic body's
         radii; segments not named keep 1. Stored as a sorted tuple of (name, float32 value).
+    texture : bytes or None
+        The subject's texture atlas as a baseline JPEG (see :func:`decode_texture`), or None.
     """
 
     joint_names: tuple[str, ...]
@@ -75,6 +86,7 @@ class Bdp:
     height: float | None = None
     name: str = ""
     girths: object = None
+    texture: bytes | None = None
 
     def __post_init__(self) -> None:
         names = self.joint_names
@@ -120,6 +132,16 @@ class Bdp:
                     raise ValueError(f"girths[{seg!r}] must be within 0.1..10, got {g}")
                 checked.append((seg, g))
             girths = tuple(checked)
+        texture = self.texture
+        if texture is not None:
+            if not isinstance(texture, (bytes, bytearray, memoryview)):
+                raise TypeError(f"texture must be JPEG bytes, got {type(texture).__name__}")
+            texture = bytes(texture)
+            try:
+                decode_texture(texture)
+            except BitstreamError as exc:
+                raise ValueError(f"texture: {exc}") from None
+        object.__setattr__(self, "texture", texture)
         object.__setattr__(self, "joint_names", names)
         object.__setattr__(self, "centres", centres)
         object.__setattr__(self, "height", height)
@@ -141,18 +163,23 @@ class Bdp:
             return NotImplemented
         return (self.joint_names == other.joint_names and self.height == other.height
                 and self.name == other.name and np.array_equal(self.centres, other.centres)
-                and self.girths == other.girths)
+                and self.girths == other.girths and self.texture == other.texture)
 
     def __hash__(self) -> int:
         return hash((self.joint_names, self.height, self.name, self.centres.tobytes(),
-                     self.girths))
+                     self.girths, self.texture))
+
+    def texture_image(self) -> np.ndarray | None:
+        """The texture atlas (H, W) uint8, or None when the BDP carries none."""
+        return None if self.texture is None else decode_texture(self.texture)
 
     def to_bytes(self) -> bytes:
         """The message; see the module docstring for its layout."""
         out = bytearray(MAGIC)
         out.append(VERSION)
         out.append((_FLAG_HEIGHT if self.height is not None else 0)
-                   | (_FLAG_GIRTHS if self.girths is not None else 0))
+                   | (_FLAG_GIRTHS if self.girths is not None else 0)
+                   | (_FLAG_TEXTURE if self.texture is not None else 0))
         name = self.name.encode("utf-8")
         out.append(len(name))
         out += name
@@ -171,6 +198,10 @@ class Bdp:
                 out.append(len(raw))
                 out += raw
                 out += struct.pack(">f", g)
+        if self.texture is not None:
+            out.append(TEXTURE_JPEG)
+            out += struct.pack(">I", len(self.texture))
+            out += self.texture
         out += binascii.crc_hqx(bytes(out), 0xFFFF).to_bytes(2, "big")
         return bytes(out)
 
@@ -193,7 +224,7 @@ class Bdp:
             raise BitstreamError("BDP checksum mismatch")
         reader = _Reader(data, 4, end)
         flags = reader.byte()
-        if flags & ~(_FLAG_HEIGHT | _FLAG_GIRTHS):
+        if flags & ~(_FLAG_HEIGHT | _FLAG_GIRTHS | _FLAG_TEXTURE):
             raise BitstreamError("reserved BDP flag bits are set")
         try:
             name = reader.take(reader.byte()).decode("utf-8")
@@ -223,12 +254,73 @@ class Bdp:
                 if not _JOINT_NAME.fullmatch(seg) or seg in girths:
                     raise BitstreamError(f"bad BDP girth segment {raw!r}")
                 girths[seg] = struct.unpack(">f", reader.take(4))[0]
+        texture = None
+        if flags & _FLAG_TEXTURE:
+            fmt = reader.byte()
+            if fmt != TEXTURE_JPEG:
+                raise BitstreamError(f"unknown BDP texture format {fmt}")
+            n = int.from_bytes(reader.take(4), "big")
+            if not 1 <= n <= MAX_TEXTURE_BYTES:
+                raise BitstreamError(f"BDP texture of {n} bytes out of 1..{MAX_TEXTURE_BYTES}")
+            texture = reader.take(n)  # checked by decode_texture in __post_init__
         if reader.pos != end:
             raise BitstreamError(f"{end - reader.pos} unexpected bytes after the BDP centres")
         try:
-            return cls(tuple(joints), centres.astype(np.float64), height, name, girths)
+            return cls(tuple(joints), centres.astype(np.float64), height, name, girths,
+                       texture)
         except ValueError as exc:  # duplicates, non-finite values, bad height
             raise BitstreamError(f"invalid BDP: {exc}") from None
+
+
+MIN_TEXTURE_SIDE = 8
+MAX_TEXTURE_SIDE = 4096
+
+
+def decode_texture(data: bytes) -> np.ndarray:
+    """A BDP texture (baseline JPEG bytes) as a grey atlas (H, W) uint8; anything that is not
+    a JPEG of 8..4096 px a side raises ``BitstreamError``."""
+    import cv2
+
+    data = bytes(data)
+    if len(data) > MAX_TEXTURE_BYTES:
+        raise BitstreamError(f"texture of {len(data)} bytes exceeds {MAX_TEXTURE_BYTES}")
+    if len(data) < 4 or data[:2] != b"\xff\xd8" or data[-2:] != b"\xff\xd9":
+        raise BitstreamError("texture is not a JPEG (no start or end marker)")
+    width, height = _jpeg_size(data)  # before decoding: a tiny file may declare a huge image
+    if not all(MIN_TEXTURE_SIDE <= n <= MAX_TEXTURE_SIDE for n in (width, height)):
+        raise BitstreamError(f"texture of {width}x{height} px is out of "
+                             f"{MIN_TEXTURE_SIDE}..{MAX_TEXTURE_SIDE} a side")
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
+    if img is None or img.shape != (height, width):
+        raise BitstreamError("texture JPEG does not decode")
+    return img
+
+
+_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}  # start-of-frame markers
+
+
+def _jpeg_size(data: bytes) -> tuple[int, int]:
+    """(width, height) from a JPEG's start-of-frame segment (``BitstreamError`` if none)."""
+    pos = 2
+    while pos + 4 <= len(data):
+        if data[pos] != 0xFF:
+            break
+        marker = data[pos + 1]
+        if marker == 0xFF:  # fill byte
+            pos += 1
+            continue
+        length = int.from_bytes(data[pos + 2:pos + 4], "big")
+        if length < 2:
+            break
+        if marker in _SOF:
+            if length < 7 or pos + 9 > len(data):
+                break
+            return (int.from_bytes(data[pos + 7:pos + 9], "big"),
+                    int.from_bytes(data[pos + 5:pos + 7], "big"))
+        if marker == 0xDA:  # start of scan before any frame header
+            break
+        pos += 2 + length
+    raise BitstreamError("texture JPEG has no frame header")
 
 
 class _Reader:

@@ -128,6 +128,10 @@ def _parser() -> argparse.ArgumentParser:
                    help="a limb no tracked point moves takes the other side's pose of this "
                         "long before: half a stride of a walk (default 0.52; 0 lets it relax "
                         "to the rest pose instead)")
+    p.add_argument("--no-texture", action="store_false", dest="texture", default=None,
+                   help="send the body without the subject's appearance (the BDP's texture, "
+                        "taken from the cameras; about 9 KB once per stream): the decoder "
+                        "draws its own cloth")
     p.add_argument("--stream-id", type=int, metavar="ID",
                    help="stream id 0..255 in every packet (default: random per start, so "
                         "decoders recognise a restart)")
@@ -277,7 +281,7 @@ def _encoder_settings(args, table):
                                                "auto_keypoints", "mocap")}
     over["intra_period"] = getattr(args, "intra_period", None)
     for k in ("mode", "frames_per_packet", "rate_kbps", "target_error_mm", "smooth_lag",
-              "gait_prior_s"):
+              "gait_prior_s", "texture"):
         over[k] = getattr(args, k, None)
     over["stream_id"] = getattr(args, "stream_id", None)
     over["connect_retries"] = getattr(args, "connect_retries", None)

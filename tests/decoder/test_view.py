@@ -342,3 +342,36 @@ def test_shader_programs_are_compiled_once(renderer, views) -> None:
         renderer.render(views.camera())
         renderer.render_layers(views.camera())
     assert len(cache) == compiled <= 4
+
+
+def test_pipeline_draws_a_bdp_texture_unlit(views) -> None:
+    """A BDP carrying a texture (taken from cameras, the light in it) is drawn unlit: a
+    uniform grey atlas comes out that grey on every body pixel, shaded side or not. A later
+    BDP without one gives the decoder's own cloth back, lit (its pixels vary and are tinted)."""
+    hub = FrameHub()
+    views.select("centre")
+    _ok, jpg = cv2.imencode(".jpg", np.full((64, 64), 200, np.uint8),
+                            [cv2.IMWRITE_JPEG_QUALITY, 95])
+    textured = Bdp(JOINT_NAMES, DEFAULT_CENTRES, texture=jpg.tobytes())
+    plain = Bdp(JOINT_NAMES, DEFAULT_CENTRES)
+
+    def frame(pipe, i):
+        seq = hub.seq
+        pipe.submit(_values(), frame_index=i, pts_us=i)
+        got = hub.wait_next_blocking(seq, timeout=TIMEOUT)
+        assert got is not None and got.frame_index == i
+        return _decode(got.jpeg).astype(int)
+
+    with FramePipeline(hub.publish, views, jpeg_quality=95) as pipe:
+        before = frame(pipe, 0)
+        pipe.set_bdp(textured)
+        grey = frame(pipe, 1)
+        pipe.set_bdp(plain)
+        after = frame(pipe, 2)
+    body = np.abs(grey - before).sum(axis=2) > 30  # where the body changed colour
+    assert body.sum() > 2000
+    inner = cv2.erode(body.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    px = grey[inner]
+    assert np.median(np.abs(px - 200)) <= 2 and np.percentile(np.abs(px - 200), 95) <= 6
+    assert np.abs(px[:, 0] - px[:, 2]).max() <= 6  # grey, not the cloth's tint
+    assert np.abs(after - before).mean() < 0.5  # the decoder's cloth again

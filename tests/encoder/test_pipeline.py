@@ -80,6 +80,22 @@ def test_pipeline_tracks_and_emits_baps(seq):
     assert np.all(np.isfinite(out[-1][1][out[-1][2]]))
     assert np.median(errs) < 0.02  # median 3-D key-point error below 2 cm
     assert pipe.bdp() is not None
+    # The BDP carries the subject's texture, taken from the window's frames as fitted: it
+    # correlates with the studio's own texture (the v-flipped atlas does not).
+    import cv2
+
+    from encoder.texture import TEXTURE_SIZE, atlas_map
+    from shared.body import build_body, noise_texture
+
+    atlas = pipe.bdp().texture_image()
+    assert atlas.shape == (TEXTURE_SIZE, TEXTURE_SIZE) and pipe.texture_frames == list(range(6))
+    assert 0.2 < pipe.texture_seen < 0.8
+    truth = cv2.resize(noise_texture(1280, seed=seq.config.seed + 1), atlas.shape,
+                       interpolation=cv2.INTER_AREA)
+    covered = atlas_map(build_body(seq.centres)).covered
+    corr = [np.corrcoef(atlas[covered].astype(float), t[covered].astype(float))[0, 1]
+            for t in (truth, truth[::-1])]
+    assert corr[0] > 0.1 and abs(corr[1]) < 0.05, corr  # 0.17 and -0.002 (unseen: means)
     # The views the fitted skeleton says the body hides are mostly truly hidden.
     assert marked >= 10
     assert hidden / marked > 0.7  # 81 of 90
@@ -163,6 +179,12 @@ def test_pipeline_starts_at_the_key_points_frame(seq):
     assert [o[0] for o in got[6]] == [3, 4, 5, 6] and [o[0] for o in got[7]] == [7]
     e = np.linalg.norm(pipe.last_track.points - seq.points[11, ids], axis=1)
     assert np.nanmedian(e) < 0.02 and pipe.last_track.tracked.mean() > 0.5
+    assert pipe.bdp().texture is not None and pipe.texture_frames == [3, 4, 5, 6]
+    off = MotionPipeline(seq.rig, kp, parts, window=4, start_frames=np.full(len(kp), 3),
+                         smooth_lag=0, texture=False)
+    for i in range(8):
+        off.process(i, seq.images[i])
+    assert off.bdp() is not None and off.bdp().texture is None and not off.texture_frames
 
 
 def test_body_estimate_waits_for_a_point_picked_after_the_window(seq):
@@ -187,6 +209,10 @@ def test_body_estimate_waits_for_a_point_picked_after_the_window(seq):
     assert [o[0] for o in got[ready + 1]] == [ready + 1]
     assert np.isfinite(pipe.last_track.points[k]).all()
     assert pipe.body.known is None or pipe.body.known[k]
+    # The texture comes from the last TEXTURE_FRAMES frames of the window only.
+    from encoder.service import TEXTURE_FRAMES
+
+    assert pipe.texture_frames == list(range(ready + 1 - TEXTURE_FRAMES, ready + 1))
     with pytest.raises(ValueError, match="start_frames"):
         MotionPipeline(seq.rig, kp, parts, start_frames=start[:-1])
 

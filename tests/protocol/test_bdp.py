@@ -169,3 +169,73 @@ def test_keys_reject_bad_stream(stream):
 def test_parse_key_rejects_foreign_keys(key):
     with pytest.raises(ValueError, match="key"):
         parse_key(key)
+
+
+def _jpeg(width: int = 48, height: int = 32) -> bytes:
+    import cv2
+
+    img = (np.arange(width * height) % 251).astype(np.uint8).reshape(height, width)
+    ok, data = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 80])
+    assert ok
+    return data.tobytes()
+
+
+def test_bdp_texture_round_trip_and_known_layout():
+    """Flag bit 2, then after the girths: format 1 (JPEG), a 4-byte length, the JPEG."""
+    from protocol.bdp import MAX_TEXTURE_BYTES, decode_texture
+
+    jpg = _jpeg()
+    plain = Bdp(JOINTS, CENTRES, height=1.75, name="body", girths={"head": 0.9})
+    tex = Bdp(JOINTS, CENTRES, height=1.75, name="body", girths={"head": 0.9}, texture=jpg)
+    data = tex.to_bytes()
+    back = Bdp.from_bytes(data)
+    assert back == tex and back != plain and hash(back) == hash(tex)
+    assert data[4] == 0x07
+    tail = bytes([1]) + struct.pack(">I", len(jpg)) + jpg
+    assert data[-2 - len(tail):-2] == tail
+    assert len(data) == len(plain.to_bytes()) + len(tail)
+    assert back.texture_image().shape == (32, 48) and plain.texture_image() is None
+    assert np.array_equal(back.texture_image(), decode_texture(jpg))
+    # Malformed textures: in the constructor ValueError, on the wire BitstreamError.
+    with pytest.raises(ValueError, match="not a JPEG"):
+        Bdp(JOINTS, CENTRES, texture=b"PNG\x00" * 10)
+    with pytest.raises(TypeError, match="JPEG bytes"):
+        Bdp(JOINTS, CENTRES, texture="x")  # type: ignore[arg-type]
+    start = len(data) - 2 - len(tail)
+    for offset, value, match in ((0, b"\x02", "texture format"),
+                                 (1, bytes(4), "texture of 0 bytes"),
+                                 (1 + 4 + 2, b"\x00", "frame header")):
+        bad = bytearray(data)
+        bad[start + offset:start + offset + len(value)] = value
+        with pytest.raises(BitstreamError, match=match):
+            Bdp.from_bytes(refix_crc(bytes(bad)))
+    bad = bytearray(data)
+    bad[start + 1:start + 5] = struct.pack(">I", MAX_TEXTURE_BYTES + 1)
+    with pytest.raises(BitstreamError, match="texture of"):
+        Bdp.from_bytes(refix_crc(bytes(bad)))
+    # A JPEG whose frame header declares 9000 px is refused before it is decoded.
+    import cv2
+
+    huge = bytearray(jpg)
+    sof = next(i for i in range(2, len(huge) - 1) if huge[i] == 0xFF and huge[i + 1] == 0xC0)
+    huge[sof + 5:sof + 7] = (9000).to_bytes(2, "big")
+    with pytest.raises(BitstreamError, match="9000"):
+        decode_texture(bytes(huge))
+    assert cv2.imdecode(np.frombuffer(jpg, np.uint8), cv2.IMREAD_GRAYSCALE) is not None
+
+
+def test_bdp_with_texture_corrupt_input_raises_only_bitstream_error():
+    rng = np.random.default_rng(1)
+    data = Bdp(JOINTS, CENTRES, name="body", texture=_jpeg()).to_bytes()
+    for k in range(600):
+        bad = bytearray(data)
+        if k % 2:
+            bad = bad[:rng.integers(len(bad))]
+        else:  # checksum fixed up: the texture's own checks must hold
+            for bit in rng.integers(8 * (len(bad) - 400), len(bad) * 8 - 16, size=3):
+                bad[bit // 8] ^= 1 << (bit % 8)
+            bad = bytearray(refix_crc(bytes(bad)))
+        try:
+            Bdp.from_bytes(bytes(bad))
+        except BitstreamError:
+            pass
