@@ -444,9 +444,12 @@ class _Link:
         self._bap, self._bdp = bap_key(STREAM), bdp_key(STREAM)
         self._cond = threading.Condition()
         self._got: list[tuple[str, bytes]] = []
-        self.sub_session = open_session(listen=[f"tcp/127.0.0.1:{port}"])
+        # No shared memory: on one host Zenoh would hand the BDP (over 3 KB with its texture)
+        # past the relay, which counts what two hosts would put on the link.
+        self.sub_session = open_session(listen=[f"tcp/127.0.0.1:{port}"], shared_memory=False)
         self.relay = _Relay(port)
-        self.pub_session = open_session(connect=[f"tcp/127.0.0.1:{self.relay.port}"])
+        self.pub_session = open_session(connect=[f"tcp/127.0.0.1:{self.relay.port}"],
+                                        shared_memory=False)
         self.sub = self.sub_session.declare_subscriber(f"{ROOT}/{STREAM}/*", self._on_sample)
         # Express: every put leaves at once in its own batch, as at a 25 fps pace; the burst
         # blocks rather than drops when the queue is full (the encoder's pace never fills it).

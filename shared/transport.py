@@ -43,8 +43,12 @@ def check_endpoint(endpoint: str) -> str:
 
 
 def zenoh_config(*, listen=(), connect=(), mode: str = "peer", multicast: bool = False,
-                 connect_timeout_ms: int = CONNECT_TIMEOUT_MS):
+                 connect_timeout_ms: int = CONNECT_TIMEOUT_MS, shared_memory: bool = True):
     """A zenoh.Config with explicit listen/connect endpoints and multicast scouting off.
+
+    ``shared_memory=False`` keeps every payload on the network link: Zenoh otherwise hands
+    payloads over 3 KB (a BDP with its texture) to a peer on the same host through shared
+    memory, past the socket (what a bench counting the bytes on the link must not allow).
 
     Opening fails when no ``connect`` endpoint answers within ``connect_timeout_ms`` (Zenoh's
     peers would otherwise start alone and wait in silence); after a lost link Zenoh retries
@@ -59,6 +63,8 @@ def zenoh_config(*, listen=(), connect=(), mode: str = "peer", multicast: bool =
     conf.insert_json5("listen/endpoints", json.dumps([check_endpoint(e) for e in listen]))
     conf.insert_json5("connect/endpoints", json.dumps([check_endpoint(e) for e in connect]))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(multicast)))
+    if not shared_memory:
+        conf.insert_json5("transport/shared_memory/enabled", "false")
     if connect:
         conf.insert_json5("connect/exit_on_failure", "true")
         conf.insert_json5("connect/timeout_ms", json.dumps(int(connect_timeout_ms)))
@@ -85,10 +91,12 @@ def session_mode(listen=(), connect=()) -> str:
 
 
 def open_session(*, listen=(), connect=(), mode: str = "auto", retries: int = 5,
-                 retry_delay: float = 1.0, connect_timeout_ms: int = CONNECT_TIMEOUT_MS):
+                 retry_delay: float = 1.0, connect_timeout_ms: int = CONNECT_TIMEOUT_MS,
+                 shared_memory: bool = True):
     """Open a Zenoh session, trying ``retries`` times; one-line TransportError on failure.
 
-    ``mode`` ``"auto"`` is :func:`session_mode`; else ``peer``, ``client`` or ``router``.
+    ``mode`` ``"auto"`` is :func:`session_mode`; else ``peer``, ``client`` or ``router``;
+    ``shared_memory`` see :func:`zenoh_config`.
 
     The message names the endpoints and what to check, e.g. ``cannot reach Zenoh endpoint
     tcp/10.0.0.2:7447 after 5 attempts over 14 s (is the encoder or router running and
@@ -102,7 +110,7 @@ def open_session(*, listen=(), connect=(), mode: str = "auto", retries: int = 5,
     if mode == "auto":
         mode = session_mode(listen, connect)
     conf_args = {"listen": listen, "connect": connect, "mode": mode,
-                 "connect_timeout_ms": connect_timeout_ms}
+                 "connect_timeout_ms": connect_timeout_ms, "shared_memory": shared_memory}
     zenoh_config(**conf_args)  # bad endpoints raise ValueError before any attempt
     zenoh.init_log_from_env_or("error")
     last = "unknown error"

@@ -67,12 +67,18 @@ def test_rd_bench_quick_json(tmp_path, monkeypatch):
         else:
             assert p["packets"] == p["frames"] > 0
         assert 0 < p["payload_bitrate_bps"] < p["bitrate_bps"] < p["image_bitrate_bps"]
-        # Zenoh's framing is counted on top of the payloads when the relay saw the samples.
-        assert p["wire_bitrate_bps"] is None or p["wire_bitrate_bps"] > p["bitrate_bps"]
+        # Zenoh's framing is counted on top of the payloads and the BDP: every byte passed
+        # the relay (no shared memory on one host).
+        assert p["wire_bitrate_bps"] > p["bitrate_bps"]
         for k in ("mpjpe_codec_mm", "mpjpe_system_mm", "angle_codec_deg", "angle_system_deg"):
             assert math.isfinite(p[k]) and p[k] >= 0
         assert p["mpjpe_codec_mm"] < p["mpjpe_system_mm"] + 50
         assert 10 < p["psnr_db"] < 60 and 0 < p["ssim"] <= 1
+    # The subject's texture (in the BDP, counted) draws the fit closer to the source frames
+    # than the decoder's own cloth does.
+    m = {x["name"]: x["value"] for x in doc["measures"]}
+    assert m["bdp_texture_bytes"] > 1000 and m["bdp_bytes"] > m["bdp_texture_bytes"]
+    assert m["fit_render_psnr"] > m["fit_render_psnr_decoder_cloth"] + 1
     # Coarser quantisers cost fewer bits and lose more.
     own.sort(key=lambda p: p["quant"])
     assert own[0]["bitrate_bps"] > own[-1]["bitrate_bps"]
