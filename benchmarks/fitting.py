@@ -98,7 +98,8 @@ def _clip(clip, frames: int, seed: int) -> dict:
 
     seq = load_or_render(StudioConfig(frames=frames, bvh=clip, seed=seed), default_cache_dir())
     kp, ids, parts, start = seq.keypoints()
-    pipe = MotionPipeline(seq.rig, kp, parts, fps=seq.fps, window=10, start_frames=start)
+    pipe = MotionPipeline(seq.rig, kp, parts, fps=seq.fps, window=10, start_frames=start,
+                          texture=False)  # the BDP's texture does not enter the fit
     values = {}
     for i in range(len(seq.images)):
         for index, v, _mask in pipe.process(i, seq.images[i]):

@@ -98,7 +98,7 @@ def track_sequence(frames: np.ndarray, rig: Rig, keypoints: np.ndarray, parts, *
     out: list[TrackFrame] = []
     if fit:
         pipe = MotionPipeline(rig, keypoints, parts, fps=fps, window=min(window, T - first),
-                              start_frames=start)
+                              start_frames=start, texture=False)  # trajectories: no BDP
         for i in range(T):
             pipe.process(i, frames[i])
             out.append(pipe.last_track)
