@@ -138,6 +138,7 @@ class Stats:
         self._stream = stream
         self._connected = False
         self._bdp_received = False
+        self._bdp_texture = False
         self.reset()
 
     # -- flags ---------------------------------------------------------------------------------
@@ -177,10 +178,12 @@ class Stats:
         with self._lock:
             return self._bdp_received
 
-    def set_bdp_received(self, received: bool = True) -> None:
-        """Mark the BDP as received (or not, e.g. after the stream changed)."""
+    def set_bdp_received(self, received: bool = True, *, texture: bool = False) -> None:
+        """Mark the BDP as received (or not, e.g. after the stream changed), and whether it
+        carries the subject's texture."""
         with self._lock:
             self._bdp_received = bool(received)
+            self._bdp_texture = bool(received and texture)
 
     # -- counters ------------------------------------------------------------------------------
 
@@ -277,7 +280,8 @@ class Stats:
         Returns
         -------
         dict
-            ``stream``, ``connected``, ``bdp_received``, ``uptime_s``, ``window_s``,
+            ``stream``, ``connected``, ``bdp_received``, ``bdp_texture`` (the BDP carries
+            the subject's texture), ``uptime_s``, ``window_s``,
             ``frames_decoded``, ``frames_published``, ``packets_received``, ``packets_lost``,
             ``packets_corrupt``, ``bytes_received``, ``loss_ratio``, ``bitrate_kbps``
             (kbit/s), ``fps``, ``latency_mean_ms``, ``latency_p95_ms``, ``latency_samples``,
@@ -300,6 +304,7 @@ class Stats:
                 "stream": self._stream,
                 "connected": self._connected,
                 "bdp_received": self._bdp_received,
+                "bdp_texture": self._bdp_texture,
                 "uptime_s": round(uptime, 3),
                 "window_s": self._window_s,
                 "frames_decoded": self.frames_decoded,

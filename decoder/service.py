@@ -396,9 +396,11 @@ def run_decoder(s: DecoderSettings, stop: threading.Event, *, on_ready=None) -> 
                     next_query = time.monotonic() + 1.0
                     if bdp is not None:
                         view.set_bdp(bdp)
-                        stats.set_bdp_received(True)
-                        log.info("BDP received: %d joints, height %.2f m", len(bdp.joint_names),
-                                 bdp.height or float("nan"))
+                        stats.set_bdp_received(True, texture=bdp.texture is not None)
+                        log.info("BDP received: %d joints, height %.2f m, %s",
+                                 len(bdp.joint_names), bdp.height or float("nan"),
+                                 "no texture" if bdp.texture is None
+                                 else f"texture {len(bdp.texture)} bytes")
                 wait = playout.wait(time.monotonic())
                 try:
                     batch = [packets.get(timeout=0.1 if wait is None else min(wait, 0.1))]

@@ -327,6 +327,11 @@ def test_stats_flags_and_validation() -> None:
     stats.set_stream("bapcast/alice/bap")
     snap = stats.snapshot()
     assert snap["connected"] and snap["bdp_received"] and snap["stream"] == "bapcast/alice/bap"
+    assert snap["bdp_texture"] is False
+    stats.set_bdp_received(True, texture=True)
+    assert stats.snapshot()["bdp_texture"] is True
+    stats.set_bdp_received(False, texture=True)  # no BDP, so no texture either
+    assert stats.snapshot()["bdp_received"] is False and stats.snapshot()["bdp_texture"] is False
     with pytest.raises(ValueError, match="window_s"):
         Stats(window_s=0)
     with pytest.raises(ValueError, match="nbytes"):

@@ -76,6 +76,7 @@ def test_encoder_and_decoder_processes(processes):
                   (s := r.json())["frames_decoded"] >= 5 and s["bitrate_kbps"] > 0 and s, 60,
                   "stats with decoded frames and a bitrate")
     assert stats["bdp_received"] is True and stats["packets_corrupt"] == 0
+    assert stats["bdp_texture"] is True  # the subject's appearance, taken by the encoder
     page = _get(url + "/")
     assert page.status_code == 200 and "video.mjpg" in page.text
     # Ctrl-C stops both processes cleanly: exit code 0 and no traceback.
