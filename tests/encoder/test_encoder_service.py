@@ -71,3 +71,14 @@ def test_a_loop_restart_is_intra_and_max_frames_is_exact():
     headers = [parse_header(p) for p in got]
     assert [h.seq for h in headers] == list(range(20))
     assert [h.seq for h in headers if h.is_intra] == [0, 16]
+
+
+def test_the_texture_is_on_by_default_and_off_by_flag_or_config():
+    """``encode`` sends the subject's texture unless ``--no-texture`` (or ``texture = false``
+    in the ``[encoder]`` table, which the flag overrides only towards off)."""
+    from shared.cli import _encoder_settings, _parser
+
+    parse = _parser().parse_args
+    assert _encoder_settings(parse(["encode"]), {}).texture is True
+    assert _encoder_settings(parse(["encode", "--no-texture"]), {}).texture is False
+    assert _encoder_settings(parse(["encode"]), {"texture": False}).texture is False
