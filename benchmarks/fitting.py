@@ -12,7 +12,11 @@ Beside each angle target, ``joint_angle_err_keypointed`` (a measure) averages on
 whose own segment (the thigh for a hip, the forearm for an elbow) holds at least
 :data:`KEYPOINTED_MIN` key points: a joint the key-point file gives no points to turn (02_01's
 left upper arm and forearm, never seen in two views) is the gait prior's guess, not the fit's
-error, and this shows how much of the angle error that is.
+error, and this shows how much of the angle error that is. ``gait_prior_bound_<clip>``
+(a measure) is what the best such guess could reach there: the studio's true motion with the
+limb taken from its counterpart's true angles half a stride before (the gait prior's own
+rule, :data:`encoder.fit.GAIT_HALF_PERIOD_S`), its mean angle error over those joints
+against the truth.
 
 The tracked line is what the encoder sends: the per-frame fit through its fixed-lag smoother
 (:mod:`encoder.smoothing`). The two true-point lines are the per-frame fit of ``bapcast fit``
@@ -85,6 +89,10 @@ def run(args) -> BenchReport:
     for k, v in per_clip.items():
         rep.extra["clips"][k]["joints_not_keypointed"] = [
             j for j, ok in zip(ANGLE_JOINTS, v["keypointed"]) if not ok]
+        if v["gait_bound"] is not None:
+            short = Path(k).stem if k != "gait" else k
+            rep.measure(f"gait_prior_bound_{short}", v["gait_bound"], "deg")
+            rep.extra["clips"][k]["gait_prior_bound_per_joint"] = v["gait_bound_joints"]
     if args.quick:
         rep.notes.append("--quick: 20 frames per clip; the targets are for the full run")
     return rep
@@ -111,6 +119,10 @@ def _clip(clip, frames: int, seed: int) -> dict:
     # From the key-point file's frame (most of the walker in view) on, as the encoder.
     everything = np.arange(pipe.first_frame, len(seq.images))
     out = {"tracked": tracked, "keypointed": keypointed_joints(parts)}
+    missing = [j for j, ok in zip(ANGLE_JOINTS, out["keypointed"]) if not ok]
+    per_joint = gait_prior_bound(seq, missing)
+    out["gait_bound_joints"] = per_joint
+    out["gait_bound"] = float(np.mean(list(per_joint.values()))) if per_joint else None
     # The true key points as the encoder knows them: each from the frame it was picked in.
     true_kp = seq.points[:, ids].copy()
     true_kp[np.arange(len(true_kp))[:, None] < start[None, :]] = np.nan
@@ -119,6 +131,34 @@ def _clip(clip, frames: int, seed: int) -> dict:
                                     list(seq.point_parts))):
         truth_fit = fit_points(pts, pts_parts, seq.fps, window=10)
         out[source] = _errors(seq, everything, truth_fit.bap_values * 1e-5, truth_fit.centres)
+    return out
+
+
+def gait_prior_bound(seq, joints) -> dict[str, float]:
+    """Per joint of ``joints`` (names of :data:`ANGLE_JOINTS`), the mean angle error (deg)
+    against the truth of the gait prior's rule applied to the true motion: each fitted BAP of
+    the joint's limb taken from its counterpart on the other side
+    :data:`encoder.fit.GAIT_HALF_PERIOD_S` before (the frames with such a past only)."""
+    from scipy.spatial.transform import Rotation
+
+    from encoder.fit import _MIRROR, FIT_BAPS, GAIT_HALF_PERIOD_S
+    from shared.skeleton import JOINT_INDEX, baps_to_pose_batch
+
+    d = round(GAIT_HALF_PERIOD_S * seq.fps)
+    if not joints or len(seq.bap_values) <= d:
+        return {}
+    ids = np.array(FIT_BAPS) - 1
+    params = seq.bap_values[:, ids]
+    limb = _MIRROR >= 0
+    guess = seq.bap_values[d:].copy()
+    guess[:, ids[limb]] = params[:-d][:, _MIRROR[limb]]
+    rots, _ = baps_to_pose_batch(guess)
+    out = {}
+    for name in joints:
+        j = JOINT_INDEX[name]
+        rel = Rotation.from_matrix(np.einsum("tji,tjk->tik", rots[:, j],
+                                             seq.joint_rotations[d:, j]))
+        out[name] = float(np.degrees(rel.magnitude()).mean())
     return out
 
 

@@ -9,6 +9,7 @@ import pytest
 
 from encoder.fit import FIT_BAPS
 from encoder.fitting import FitResult, fit_points
+from protocol.bap_table import BAPS
 from protocol.bdp import Bdp
 from shared.errors import InputError
 
@@ -119,6 +120,38 @@ def test_keypointed_joints_need_two_points_on_their_own_segment():
     assert not got["l_knee"]  # one shank point
     # Hand points do not make the shoulder or elbow keypointed: they hang from the wrist.
     assert not got["l_shoulder"] and not got["l_elbow"] and not got["r_shoulder"]
+
+
+def test_gait_prior_bound_is_zero_for_a_mirrored_walk():
+    """The bound of the gait prior's rule: zero for a left limb that repeats the right one's
+    true angles half a stride later, tens of degrees for one that moves on its own."""
+    from types import SimpleNamespace
+
+    from benchmarks.fitting import gait_prior_bound
+    from encoder.fit import _MIRROR, FIT_BAPS, GAIT_HALF_PERIOD_S
+    from shared.skeleton import baps_to_pose_batch
+
+    fps, T = 25.0, 60
+    d = round(GAIT_HALF_PERIOD_S * fps)
+    rng = np.random.default_rng(3)
+    ids = np.array(FIT_BAPS) - 1
+    t = np.arange(T)[:, None]
+    values = np.zeros((T, 296))
+    values[:, ids] = 0.4 * np.sin(2 * np.pi * t / 27 + rng.uniform(0, 6, len(ids)))
+    left = np.array([BAPS[i].name.startswith("l_") for i in ids])
+    mirrored = values.copy()
+    src = ids[_MIRROR[left]]  # each left BAP's right counterpart
+    mirrored[d:, ids[left]] = values[:-d, src]
+    for vals, expect_zero in ((mirrored, True), (values, False)):
+        rots, _ = baps_to_pose_batch(vals)
+        seq = SimpleNamespace(bap_values=vals, joint_rotations=rots, fps=fps)
+        got = gait_prior_bound(seq, ["l_elbow", "l_knee", "l_shoulder"])
+        assert set(got) == {"l_elbow", "l_knee", "l_shoulder"}
+        if expect_zero:
+            assert max(got.values()) < 1e-6
+        else:
+            assert min(got.values()) > 5
+    assert gait_prior_bound(seq, []) == {}
 
 
 def test_fit_smooths_as_the_encoder_does_when_asked(studio16, fitted):
