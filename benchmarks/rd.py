@@ -444,7 +444,7 @@ class _Link:
         self._bap, self._bdp = bap_key(STREAM), bdp_key(STREAM)
         self._cond = threading.Condition()
         self._got: list[tuple[str, bytes]] = []
-        # No shared memory: on one host Zenoh would hand the BDP (over 3 KB with its texture)
+        # No shared memory: on one host Zenoh would hand the BDP (9 KB with its texture)
         # past the relay, which counts what two hosts would put on the link.
         self.sub_session = open_session(listen=[f"tcp/127.0.0.1:{port}"], shared_memory=False)
         self.relay = _Relay(port)

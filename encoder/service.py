@@ -35,9 +35,11 @@ from shared.transport import CAPTURE_TIME
 log = logging.getLogger(__name__)
 
 LATE_POINT_FRAMES = 3
-TEXTURE_FRAMES = 10  # frames of the body estimate's window that give the BDP's texture
 """Frames a key point picked after the first frame is tracked before the body estimate (which
 then covers every frame since the window's start) places it."""
+TEXTURE_FRAMES = 10
+"""The last frames of the body estimate's window that give the BDP's texture (their images
+are kept until then; on 07_01 20 frames gave 0.2 dB more render PSNR, 5 frames 0.15 less)."""
 
 
 @dataclass

@@ -47,8 +47,9 @@ def zenoh_config(*, listen=(), connect=(), mode: str = "peer", multicast: bool =
     """A zenoh.Config with explicit listen/connect endpoints and multicast scouting off.
 
     ``shared_memory=False`` keeps every payload on the network link: Zenoh otherwise hands
-    payloads over 3 KB (a BDP with its texture) to a peer on the same host through shared
-    memory, past the socket (what a bench counting the bytes on the link must not allow).
+    large payloads to a peer on the same host through shared memory, past the socket (a 9 KB
+    BDP with its texture did, from its second put on; a bench counting the bytes on the link
+    must not allow that).
 
     Opening fails when no ``connect`` endpoint answers within ``connect_timeout_ms`` (Zenoh's
     peers would otherwise start alone and wait in silence); after a lost link Zenoh retries
