@@ -4,11 +4,14 @@ The decoder draws the body the BDP describes; without an appearance it paints it
 on it. The encoder knows better: it has the fitted body in the frames of the body estimate
 and the images those frames came from. :func:`capture_texture` projects every texel of the
 body's atlas (``shared.body.build_body``'s uv layout: a tile per segment) into each view
-where the posed body shows it (the depth of the fitted body rendered from that camera), and
-averages the grey values it lands on over views and frames, weighted by how squarely the
-surface faces the camera. Texels no view saw take their segment's mean (the body's mean where
-a segment was never seen). The lighting is baked in: the decoder draws a captured texture
-unlit.
+where the posed body shows it, and averages the grey values it lands on over views and
+frames, weighted by how squarely the surface faces the camera. What is in front comes from
+the texel points themselves, splatted into a depth and segment buffer per view (no OpenGL in
+the encoder): a texel within ``DEPTH_TOLERANCE`` of the nearest surface there is seen, within
+``OTHER_TOLERANCE`` where another segment is nearest (the capsules overlap at the joints).
+Texels no view saw grow from seen neighbours of their tile, then take their segment's mean
+(the body's mean where a segment was never seen). The lighting is baked in: the decoder draws
+a captured texture unlit.
 
 :func:`encode_texture` / ``protocol.bdp.decode_texture`` put it on the wire as a JPEG.
 """
@@ -178,7 +181,8 @@ class TextureAccumulator:
 
     def image(self) -> np.ndarray:
         """The atlas (size, size) uint8: seen texels their weighted mean, unseen ones filled
-        from seen neighbours in their tile, then their segment's mean, then the body's."""
+        from seen neighbours in their tile, then their segment's mean, then the body's; the
+        margins between tiles carry the tiles' edges on."""
         import cv2
 
         size = self.atlas.size
@@ -190,20 +194,32 @@ class TextureAccumulator:
         value[r, c] = self.total[seen] / self.weight[seen]
         have[r, c] = True
         seg = self.atlas.segment
-        # Grow seen values into unseen texels of the same segment, a ring at a time.
         kernel = np.ones((3, 3), np.float32)
+        for s_id in np.unique(seg[seg >= 0]):
+            tile = seg == s_id
+            # Grow seen values into unseen texels of the same segment, a ring at a time.
+            for _ in range(FILL_DILATE):
+                mine = have & tile
+                s = cv2.filter2D(value * mine, -1, kernel, borderType=cv2.BORDER_CONSTANT)
+                k = cv2.filter2D(mine.astype(np.float64), -1, kernel,
+                                 borderType=cv2.BORDER_CONSTANT)
+                grow = tile & ~have & (k > 0)
+                if not grow.any():
+                    break
+                value[grow] = s[grow] / k[grow]
+                have = have | grow
+            known = tile & have
+            value[tile & ~have] = float(value[known].mean()) if known.any() else body_mean
+        # Between the tiles: the tiles' edges carried on a few texels (the renderer's
+        # filtering and mipmaps reach there), the body's mean beyond.
+        have = seg >= 0
         for _ in range(FILL_DILATE):
             s = cv2.filter2D(value * have, -1, kernel, borderType=cv2.BORDER_CONSTANT)
             k = cv2.filter2D(have.astype(np.float64), -1, kernel, borderType=cv2.BORDER_CONSTANT)
-            grow = ~have & (k > 0) & (seg >= 0)
+            grow = ~have & (k > 0)
             value[grow] = s[grow] / k[grow]
             have = have | grow
-        for s_id in np.unique(seg[seg >= 0]):
-            tile = seg == s_id
-            known = tile & have
-            fill = float(value[known].mean()) if known.any() else body_mean
-            value[tile & ~have] = fill
-        value[seg < 0] = body_mean  # between tiles: never sampled by the renderer's uv
+        value[~have] = body_mean
         return np.clip(np.round(value), 0, 255).astype(np.uint8)
 
 

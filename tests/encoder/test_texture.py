@@ -90,6 +90,15 @@ def test_a_rendered_atlas_is_taken_back(rest_body):
     # Unseen texels are filled (from seen neighbours, else their segment's mean), not black.
     filled = got[acc.atlas.covered & ~seen]
     assert filled.min() > 0 and abs(filled.mean() - truth.mean()) < 15
+    # The margins between tiles carry the tiles' edges on (the renderer filters across).
+    import cv2
+
+    covered = acc.atlas.covered.astype(np.uint8)
+    ring = (cv2.dilate(covered, np.ones((3, 3), np.uint8)) > 0) & ~acc.atlas.covered
+    edge = cv2.dilate(got * covered, np.ones((3, 3), np.uint8))  # a covered neighbour's grey
+    assert ring.sum() > 1000
+    assert np.median(np.abs(got[ring].astype(int) - edge[ring])) < 25
+    assert got[ring].std() > 10  # not one constant fill
 
 
 def test_what_the_body_hides_is_not_sampled(rest_body):
