@@ -372,6 +372,13 @@ def run_decoder(s: DecoderSettings, stop: threading.Event, *, on_ready=None) -> 
         except queue.Full:
             overflow[0] += 1  # counted as lost by the sequence gap it leaves
 
+    bdp_lock = threading.Lock()
+    bdp_pushed: list[bytes | None] = [None]  # the latest BDP sample, for the decoder loop
+
+    def on_bdp(sample) -> None:
+        with bdp_lock:
+            bdp_pushed[0] = bytes(sample.payload.to_bytes())
+
     decoder = LossAwareDecoder(conceal=s.conceal)
     playout = Playout()
     requester = KeyframeRequester()
@@ -382,6 +389,9 @@ def run_decoder(s: DecoderSettings, stop: threading.Event, *, on_ready=None) -> 
         http.start()
         try:
             sub = session.declare_subscriber(bap_key(s.stream), on_sample)
+            # BDPs the encoder puts (its first, and where it changed: the texture refined);
+            # a decoder started later asks the queryable instead.
+            bdp_sub = session.declare_subscriber(bdp_key(s.stream), on_bdp)
             ask = session.declare_publisher(keyframe_key(s.stream))
             stats.set_connected(True)
             if on_ready is not None:
@@ -391,16 +401,26 @@ def run_decoder(s: DecoderSettings, stop: threading.Event, *, on_ready=None) -> 
             next_query = 0.0
             lost_before = corrupt_before = 0
             while not stop.is_set():
-                if bdp is None and time.monotonic() >= next_query:
-                    bdp = _query_bdp(session, s.stream)
+                got = None
+                with bdp_lock:
+                    pushed, bdp_pushed[0] = bdp_pushed[0], None
+                if pushed is not None:
+                    try:
+                        got = Bdp.from_bytes(pushed)
+                    except BitstreamError as exc:
+                        log.warning("bad BDP sample ignored: %s", exc)
+                if got is None and bdp is None and time.monotonic() >= next_query:
+                    got = _query_bdp(session, s.stream)
                     next_query = time.monotonic() + 1.0
-                    if bdp is not None:
-                        view.set_bdp(bdp)
-                        stats.set_bdp_received(True, texture=bdp.texture is not None)
-                        log.info("BDP received: %d joints, height %.2f m, %s",
-                                 len(bdp.joint_names), bdp.height or float("nan"),
-                                 "no texture" if bdp.texture is None
-                                 else f"texture {len(bdp.texture)} bytes")
+                if got is not None and got != bdp:
+                    view.set_bdp(got)
+                    stats.set_bdp_received(True, texture=got.texture is not None)
+                    log.info("BDP %s: %d joints, height %.2f m, %s",
+                             "received" if bdp is None else "updated", len(got.joint_names),
+                             got.height or float("nan"),
+                             "no texture" if got.texture is None
+                             else f"texture {len(got.texture)} bytes")
+                    bdp = got
                 wait = playout.wait(time.monotonic())
                 try:
                     batch = [packets.get(timeout=0.1 if wait is None else min(wait, 0.1))]
@@ -459,6 +479,7 @@ def run_decoder(s: DecoderSettings, stop: threading.Event, *, on_ready=None) -> 
                                 capture_time=capture_time)
                     rendered += 1
             sub.undeclare()
+            bdp_sub.undeclare()
             ask.undeclare()
         finally:
             hub.close()

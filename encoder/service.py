@@ -40,6 +40,14 @@ then covers every frame since the window's start) places it."""
 TEXTURE_FRAMES = 10
 """The last frames of the body estimate's window that give the BDP's texture (their images
 are kept until then; on 07_01 20 frames gave 0.2 dB more render PSNR, 5 frames 0.15 less)."""
+TEXTURE_REFINE_FRAMES = 50
+TEXTURE_REFINE_EVERY = 5
+TEXTURE_REFINE_GAIN = 0.03
+"""After the body estimate, every ``TEXTURE_REFINE_EVERY``-th of the next
+``TEXTURE_REFINE_FRAMES`` frames adds to the texture (the walker turns, other sides show: on
+07_01 seven frames of the 35 after the window took the share of the atlas seen from 34 to
+42 %, and the fit's render PSNR from 30.0 to 30.3 dB, for 8.5 KB instead of 7.7); the BDP is
+sent again with it where the share grew by ``TEXTURE_REFINE_GAIN``."""
 
 
 @dataclass
@@ -149,7 +157,9 @@ class MotionPipeline:
     With ``texture`` (the default) the body estimate also takes the subject's appearance: the
     last :data:`TEXTURE_FRAMES` frames of its window, posed as fitted, give the BDP's texture
     atlas (:mod:`encoder.texture`; :attr:`texture_seen` the share of the atlas some view
-    saw), so the decoder draws the subject rather than its own cloth.
+    saw), so the decoder draws the subject rather than its own cloth. Frames of the next
+    ``texture_refine_frames`` (:data:`TEXTURE_REFINE_FRAMES`; 0: none) add to it, and the BDP
+    changes once more where they showed more of the body (:attr:`bdp_version`).
 
     Once the body is estimated, the fitted skeleton's prediction of the next frame tells the
     tracker which views the body hides (:mod:`encoder.occlusion`; ``occlusion=False`` turns
@@ -167,7 +177,8 @@ class MotionPipeline:
     def __init__(self, rig: Rig, keypoints: np.ndarray, parts, *, fps: float = 25.0,
                  window: int = 10, occlusion: bool = True, start_frames=None,
                  smooth_lag: int = SMOOTH_LAG,
-                 gait_prior_s: float | None = GAIT_HALF_PERIOD_S, texture: bool = True) -> None:
+                 gait_prior_s: float | None = GAIT_HALF_PERIOD_S, texture: bool = True,
+                 texture_refine_frames: int = TEXTURE_REFINE_FRAMES) -> None:
         if window < 3:
             raise ValueError(f"window must be at least 3 frames, got {window}")
         self.rig = rig
@@ -188,7 +199,13 @@ class MotionPipeline:
         self.texture = texture
         self._texture_bytes: bytes | None = None
         self.texture_seen: float | None = None
-        self.texture_frames: list[int] = []  # the frames the texture was taken from
+        self.texture_frames: list[int] = []  # the frames the BDP's texture was taken from
+        self._refine_frames: list[int] = []  # frames added since, not yet in the BDP
+        self.texture_refine_frames = int(texture_refine_frames)
+        self._texture_acc = None  # open while the texture is refined
+        self._texture_mesh = None
+        self._texture_from = 0
+        self.bdp_version = 0  # counts the BDP's changes after the first (texture refined)
         self._first_pose: np.ndarray | None = None
         self.mask = fit_mask()
         self.last_track: TrackFrame | None = None
@@ -293,6 +310,8 @@ class MotionPipeline:
         if index == self.first_frame:
             self.fitter.reset(self._first_pose)
         params = self.fitter.fit(track.points)
+        if self._texture_acc is not None:
+            self._refine_texture(index, params, images)
         if self.fitter.last_learned.size:  # points the body estimate missed, placed now
             self.body = self.fitter.body
             learned = self.fitter.last_learned
@@ -305,26 +324,59 @@ class MotionPipeline:
             self.tracker.reject(self.fitter.last_outliers, track)
         return [(index, self._values(params), self.mask)]
 
+    def _pose_mesh(self, params: np.ndarray) -> list[np.ndarray]:
+        """The texture mesh's vertices posed by each of ``params`` (n, P)."""
+        from shared.body import skin
+        from shared.skeleton import baps_to_pose_batch, forward_kinematics
+
+        rots, trans = baps_to_pose_batch(params_to_values(np.atleast_2d(params)))
+        pos, glob = forward_kinematics(rots, trans, self.body.centres)
+        return [skin(self._texture_mesh, pos[k], glob[k]) for k in range(len(pos))]
+
     def _capture_texture(self, params: np.ndarray) -> None:
         """The BDP's texture from the buffered frames that kept their images, posed by the
-        body estimate's ``params`` (one per buffered frame)."""
-        from encoder.texture import capture_texture, encode_texture
-        from shared.body import build_body, skin
-        from shared.skeleton import baps_to_pose_batch, forward_kinematics
+        body estimate's ``params`` (one per buffered frame); the accumulator stays open for
+        :meth:`_refine_texture`."""
+        from encoder.texture import TextureAccumulator, encode_texture
+        from shared.body import build_body
 
         keep = [k for k, (_, _, imgs) in enumerate(self._buffer) if imgs is not None]
         if not keep:
             return
-        mesh = build_body(self.body.centres, girths=self.body.girths or None)
-        rots, trans = baps_to_pose_batch(params_to_values(params[keep]))
-        pos, glob = forward_kinematics(rots, trans, self.body.centres)
-        verts = [skin(mesh, pos[k], glob[k]) for k in range(len(keep))]
-        atlas, self.texture_seen = capture_texture(mesh, verts, self.rig.cameras,
-                                                   [self._buffer[k][2] for k in keep])
-        self._texture_bytes = encode_texture(atlas)
+        self._texture_mesh = build_body(self.body.centres, girths=self.body.girths or None)
+        acc = TextureAccumulator(self._texture_mesh)
+        for k, verts in zip(keep, self._pose_mesh(params[keep]), strict=True):
+            acc.add(verts, self.rig.cameras, self._buffer[k][2])
+        self.texture_seen = acc.seen_share
+        self._texture_bytes = encode_texture(acc.image())
         self.texture_frames = [self._buffer[k][0] for k in keep]
+        self._texture_from = self.texture_frames[-1]
+        self._texture_acc = acc if self.texture_refine_frames > 0 else None
         log.info("texture taken from %d frames: %.0f %% of the body seen, %d bytes",
                  len(keep), 100 * self.texture_seen, len(self._texture_bytes))
+
+    def _refine_texture(self, index: int, params: np.ndarray, images: np.ndarray) -> None:
+        """Every :data:`TEXTURE_REFINE_EVERY` frames of the ``texture_refine_frames`` after
+        the body estimate, this frame (posed as fitted) adds to the texture; at their end (or
+        at a loop restart) the BDP takes the new atlas if it shows at least
+        :data:`TEXTURE_REFINE_GAIN` more of the body (:attr:`bdp_version` counts up)."""
+        from encoder.texture import encode_texture
+
+        age = index - self._texture_from
+        acc = self._texture_acc
+        if 0 < age <= self.texture_refine_frames and age % TEXTURE_REFINE_EVERY == 0:
+            acc.add(self._pose_mesh(params)[0], self.rig.cameras, images)
+            self._refine_frames.append(index)
+        if age < self.texture_refine_frames and age >= 0:
+            return
+        self._texture_acc = None
+        if acc.seen_share >= self.texture_seen + TEXTURE_REFINE_GAIN:
+            log.info("texture refined with %d more frames: %.0f -> %.0f %% of the body seen",
+                     len(self._refine_frames), 100 * self.texture_seen, 100 * acc.seen_share)
+            self.texture_seen = acc.seen_share
+            self._texture_bytes = encode_texture(acc.image())
+            self.texture_frames += self._refine_frames
+            self.bdp_version += 1
 
     def bdp(self) -> Bdp | None:
         return None if self.body is None else self.body.bdp(texture=self._texture_bytes)
@@ -353,6 +405,7 @@ class MocapPipeline:
                         name=f"H-Anim default ({path})")
         self.last_track = None
         self.first_frame = 0
+        self.bdp_version = 0  # the BDP never changes
 
     def __len__(self) -> int:
         return len(self.values)
@@ -442,7 +495,8 @@ def _run_encoder(s: EncoderSettings, stop: threading.Event, session, progress) -
     keyframes_forced = 0
     last_intra = -(10**9)
     bdp_lock = threading.Lock()
-    bdp_bytes: list[bytes] = []
+    bdp_bytes: list[bytes] = []  # the BDP published last (none yet: empty)
+    bdp_version = 0
     sent_bytes = 0
     sent = 0
     t_report = time.monotonic()
@@ -501,16 +555,25 @@ def _run_encoder(s: EncoderSettings, stop: threading.Event, session, progress) -
                 break
             captured[index] = time.time()
             results = pipeline.process(index, images)
-            bdp = None if bdp_bytes else pipeline.bdp()
+            # The BDP once the body is estimated, and again where it changed (the texture
+            # refined): put for subscribers, and the latest answers queries.
+            bdp = pipeline.bdp() if not bdp_bytes or pipeline.bdp_version != bdp_version \
+                else None
             if bdp is not None:
                 data = bdp.to_bytes()
+                first = not bdp_bytes
                 with bdp_lock:
-                    bdp_bytes.append(data)
+                    bdp_bytes[:] = [data]
+                bdp_version = pipeline.bdp_version
                 session.put(bdp_key(s.stream), data)
                 sent_bytes += len(data)
-                log.info("body estimated (height %.3f m); BDP %d bytes published",
-                         bdp.height, len(data))
-                next_t = time.monotonic()
+                if first:
+                    log.info("body estimated (height %.3f m); BDP %d bytes published",
+                             bdp.height, len(data))
+                    next_t = time.monotonic()
+                else:
+                    log.info("BDP updated (the texture refined): %d bytes published",
+                             len(data))
             send(results)
             # Frames that gave no BAPs (before the body estimate, or a previous loop's) are not
             # waited for.

@@ -159,7 +159,7 @@ def test_studio_picks_where_most_of_the_body_is_in_view(seq):
     assert set(ids) == set(np.flatnonzero(seq.visible[3, c]).tolist()) & set(ids)
 
 
-def test_pipeline_starts_at_the_key_points_frame(seq):
+def test_pipeline_starts_at_the_key_points_frame(seq, monkeypatch):
     """Key points picked in frame 3 (a key-point file's ``frame``): frames 0-2 give nothing
     (all lost), tracking starts in frame 3 and the BAPs from the window's end on."""
     kp, ids, parts, _start = seq.keypoints()
@@ -180,6 +180,32 @@ def test_pipeline_starts_at_the_key_points_frame(seq):
     e = np.linalg.norm(pipe.last_track.points - seq.points[11, ids], axis=1)
     assert np.nanmedian(e) < 0.02 and pipe.last_track.tracked.mean() > 0.5
     assert pipe.bdp().texture is not None and pipe.texture_frames == [3, 4, 5, 6]
+    # The frames after the estimate add to the texture every TEXTURE_REFINE_EVERY frames;
+    # at the end of the refinement the BDP changes where they showed more of the body by
+    # TEXTURE_REFINE_GAIN (one more frame of this short gait shows 1 % more: the gain set
+    # under and over that).
+    from encoder import service
+
+    every = service.TEXTURE_REFINE_EVERY
+    for gain, changes in ((0.005, True), (0.05, False)):
+        monkeypatch.setattr(service, "TEXTURE_REFINE_GAIN", gain)
+        refine = MotionPipeline(seq.rig, kp, parts, window=4,
+                                start_frames=np.full(len(kp), 3), smooth_lag=0,
+                                texture_refine_frames=every)
+        for i in range(6 + every + 1):
+            refine.process(i, seq.images[i])
+            if i == 6:
+                first, seen0 = refine.bdp(), refine.texture_seen
+        assert refine._texture_acc is None  # the refinement is over
+        if changes:
+            assert refine.texture_frames == [3, 4, 5, 6, 6 + every]
+            assert refine.texture_seen >= seen0 + gain
+            assert refine.bdp_version == 1 and refine.bdp() != first
+            assert refine.bdp().texture != first.texture
+            assert np.array_equal(refine.bdp().centres, first.centres)
+        else:
+            assert refine.texture_frames == [3, 4, 5, 6] and refine.texture_seen == seen0
+            assert refine.bdp_version == 0 and refine.bdp() == first
     off = MotionPipeline(seq.rig, kp, parts, window=4, start_frames=np.full(len(kp), 3),
                          smooth_lag=0, texture=False)
     for i in range(8):
