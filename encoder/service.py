@@ -367,7 +367,7 @@ class MotionPipeline:
         if 0 < age <= self.texture_refine_frames and age % TEXTURE_REFINE_EVERY == 0:
             acc.add(self._pose_mesh(params)[0], self.rig.cameras, images)
             self._refine_frames.append(index)
-        if age < self.texture_refine_frames and age >= 0:
+        if 0 <= age < self.texture_refine_frames:
             return
         self._texture_acc = None
         if acc.seen_share >= self.texture_seen + TEXTURE_REFINE_GAIN:
