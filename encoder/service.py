@@ -497,7 +497,8 @@ def _run_encoder(s: EncoderSettings, stop: threading.Event, session, progress) -
     bdp_lock = threading.Lock()
     bdp_bytes: list[bytes] = []  # the BDP published last (none yet: empty)
     bdp_version = 0
-    sent_bytes = 0
+    sent_bytes = 0  # everything put: the BAP packets and the BDPs
+    bdp_sent = 0
     sent = 0
     t_report = time.monotonic()
     bytes_report = 0
@@ -567,6 +568,7 @@ def _run_encoder(s: EncoderSettings, stop: threading.Event, session, progress) -
                 bdp_version = pipeline.bdp_version
                 session.put(bdp_key(s.stream), data)
                 sent_bytes += len(data)
+                bdp_sent += len(data)
                 if first:
                     log.info("body estimated (height %.3f m); BDP %d bytes published",
                              bdp.height, len(data))
@@ -609,6 +611,8 @@ def _run_encoder(s: EncoderSettings, stop: threading.Event, session, progress) -
             queryable.undeclare()
             pub.undeclare()
     seconds = sent / s.fps if sent else 0.0
-    return {"frames": sent, "bytes": sent_bytes, "stream_id": stream_id,
+    packet_bytes = sent_bytes - bdp_sent
+    return {"frames": sent, "bytes": sent_bytes, "bdp_bytes": bdp_sent, "stream_id": stream_id,
             "keyframe_requests": keyframe_requests, "keyframes_forced": keyframes_forced,
-            "kbit_per_s": (sent_bytes * 8 / seconds / 1e3) if seconds else 0.0}
+            "kbit_per_s": (sent_bytes * 8 / seconds / 1e3) if seconds else 0.0,
+            "packet_kbit_per_s": (packet_bytes * 8 / seconds / 1e3) if seconds else 0.0}

@@ -300,7 +300,9 @@ def cmd_encode(args) -> int:
         s.listen = ["tcp/127.0.0.1:7447"]
     stop = _stop_on_signals()
     summary = run_encoder(s, stop, progress=Progress("rendering studio"))
-    log.info("encoder stopped: %d frames, %.2f kbit/s", summary["frames"], summary["kbit_per_s"])
+    log.info("encoder stopped: %d frames, BAP packets %.2f kbit/s, BDP %d bytes (%.2f kbit/s "
+             "with it)", summary["frames"], summary["packet_kbit_per_s"], summary["bdp_bytes"],
+             summary["kbit_per_s"])
     return 0
 
 

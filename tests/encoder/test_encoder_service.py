@@ -22,13 +22,14 @@ def _endpoint() -> str:
         return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
-def _receive(settings: EncoderSettings, n: int) -> list[bytes]:
+def _receive(settings: EncoderSettings, n: int, summary: dict | None = None) -> list[bytes]:
     got: list[bytes] = []
+    summary = {} if summary is None else summary
     with open_session(listen=settings.connect) as session:
         sub = session.declare_subscriber(bap_key(settings.stream),
                                          lambda sample: got.append(bytes(sample.payload)))
-        worker = threading.Thread(target=run_encoder, args=(settings, threading.Event()),
-                                  daemon=True)
+        worker = threading.Thread(target=lambda: summary.update(
+            run_encoder(settings, threading.Event())), daemon=True)
         worker.start()
         worker.join(timeout=120)
         deadline = time.monotonic() + 5.0
@@ -48,7 +49,12 @@ def test_the_encoder_sends_every_frame_the_smoother_held_at_the_end():
     """A 16-frame studio clip played once: all 16 frames arrive, the SMOOTH_LAG the smoother
     still held when the clip ended included, with the values the pipeline gives (smoothed)."""
     settings = _settings(loop=False, stream="smooth-once")
-    got = _receive(settings, 16)
+    summary: dict = {}
+    got = _receive(settings, 16, summary)
+    # The summary counts the packets and the BDP (with its texture) apart.
+    assert summary["frames"] == 16 and summary["bdp_bytes"] > 1000
+    assert summary["bytes"] == sum(len(p) for p in got) + summary["bdp_bytes"]
+    assert 0 < summary["packet_kbit_per_s"] < summary["kbit_per_s"]
     dec = BapDecoder()
     frames = [f for p in got for f in dec.decode(p)]
     assert [f.pts for f in frames] == [round(k * 1e4) for k in range(16)]
