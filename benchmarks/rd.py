@@ -568,7 +568,7 @@ def _point(mode: str, quant: int, coder, enc: EncoderRun, link: _Link, scene) ->
         raise RuntimeError(f"{mode} q={quant}: {len(frames)} of {len(enc.index)} frames "
                            "decoded")
     decoded = np.stack([f.values for f in frames]).astype(float)
-    centres = _bdp_centres(bdp)  # as the decoder's BodyPoser places the joints
+    centres = scene.poser(bdp).centres  # as the decoder's BodyPoser places the joints
     pos_d, rot_d = _skeleton(decoded, centres)
     pos_f, rot_f = _skeleton(enc.values, enc.centres)
     seconds = len(enc.index) / enc.fps
@@ -593,14 +593,6 @@ def _point(mode: str, quant: int, coder, enc: EncoderRun, link: _Link, scene) ->
         "angle_system_deg": _angle_error(rot_d, enc.truth_rotations),
         "psnr_db": psnr, "ssim": ssim,
     }
-
-
-def _bdp_centres(bdp) -> np.ndarray:
-    """Joint centres (J, 3) of a BDP, the H-Anim default where it names no joint (as the
-    decoder's ``BodyPoser``)."""
-    from decoder.view import BodyPoser
-
-    return BodyPoser(bdp).centres
 
 
 def _skeleton(values_bap: np.ndarray, centres: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -646,18 +638,25 @@ class _Scene:
         self._renderer = None
         self._posers: dict[bytes, object] = {}
 
+    def poser(self, bdp):
+        """The decoder's ``BodyPoser`` of ``bdp`` (built once per BDP: every point of the sweep
+        receives the same one)."""
+        from decoder.view import BodyPoser
+
+        key = bdp.to_bytes()
+        if key not in self._posers:
+            self._posers[key] = BodyPoser(bdp)
+        return self._posers[key]
+
     def compare(self, values_bap: np.ndarray, bdp, *, own_cloth: bool = False
                 ) -> tuple[float, float]:
         """Mean PSNR (dB) and SSIM of the decoded renders (T frames) against the source: the
         body of ``bdp`` posed by ``values_bap`` (T, 296), drawn as the decoder draws it (its
         texture unlit; ``own_cloth`` or a BDP without one: the decoder's cloth, lit)."""
-        from decoder.view import BodyPoser, body_textures
+        from decoder.view import body_textures
         from shared.render import Renderer, to_grey
 
-        key = bdp.to_bytes()
-        if key not in self._posers:
-            self._posers[key] = BodyPoser(bdp)
-        poser = self._posers[key]
+        poser = self.poser(bdp)
         if self._renderer is None:
             w, h = self.enc.camera.size
             self._renderer = Renderer(w, h, None, ambient=0.45)

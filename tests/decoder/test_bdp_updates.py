@@ -4,6 +4,7 @@ changed (the texture refined), over a real Zenoh session."""
 from __future__ import annotations
 
 import json
+import logging
 import socket
 import threading
 import time
@@ -30,7 +31,7 @@ def _stats(url: str) -> dict:
         return json.loads(r.read())
 
 
-def test_the_decoder_takes_a_changed_bdp_the_encoder_puts():
+def test_the_decoder_takes_a_changed_bdp_the_encoder_puts(caplog):
     endpoint = _endpoint()
     s = DecoderSettings(listen=[endpoint], http="127.0.0.1:0", stream="bdpupdate")
     stop = threading.Event()
@@ -60,9 +61,13 @@ def test_the_decoder_takes_a_changed_bdp_the_encoder_puts():
                         break
                     time.sleep(0.2)
                 assert seen is not None and seen["bdp_received"] and seen["bdp_texture"] is want
-            # A malformed sample is skipped; the decoder keeps the body it has.
-            session.put(bdp_key(s.stream), b"BDP\x01garbage")
-            time.sleep(0.5)
+            # A malformed sample is skipped (the decoder says so); it keeps the body it has.
+            caplog.set_level(logging.WARNING, logger="decoder.service")
+            deadline = time.monotonic() + 30
+            while "bad BDP sample ignored" not in caplog.text and time.monotonic() < deadline:
+                session.put(bdp_key(s.stream), b"BDP\x01garbage")
+                time.sleep(0.1)
+            assert "bad BDP sample ignored" in caplog.text
             assert _stats(url)["bdp_texture"] is True
     finally:
         stop.set()
