@@ -11,8 +11,10 @@ Targets (issue 4):
   those pairs frame-to-frame LSM could follow from an exact prediction
   (:mod:`benchmarks.reachable`), a ceiling on the tracked share of a patch tracker;
 - throughput of the whole encoder path after capture (tracking, triangulation, filtering, fit,
-  coding) >= 100 frame triplets/s, printed beside cv2.calcOpticalFlowPyrLK doing the temporal
-  step alone on the same frames;
+  coding) >= 100 frame triplets/s for 40 key points (the key-point file's, one of every part
+  in turn: :func:`keypoint_subset`; ``pipeline_throughput_all_keypoints`` is the run with all
+  of them), printed beside cv2.calcOpticalFlowPyrLK doing the temporal step alone on the same
+  frames;
 - real video (Pose2Sim demo): temporal LSM keeps >= 80 % of 30 points on the person through the
   100 frames; spatial matching cam01 -> cam02 reported (:mod:`benchmarks.tracking_real`).
 """
@@ -44,6 +46,42 @@ def run(args) -> BenchReport:
         rep.notes.append("--quick: shorter sequences and fewer patches; targets are for the "
                          "full run")
     return rep
+
+
+#: Key points of the throughput target (issue 4: "for 40 key points").
+THROUGHPUT_KEYPOINTS = 40
+
+
+def keypoint_subset(parts, n: int) -> np.ndarray:
+    """Indices (sorted) of ``n`` of the key points of body parts ``parts``: one of every part
+    in turn (in the file's order within a part), so every part keeps points; all of them
+    where there are at most ``n``."""
+    by_part: dict[str, list[int]] = {}
+    for k, p in enumerate(parts):
+        by_part.setdefault(p, []).append(k)
+    queues = list(by_part.values())
+    out: list[int] = []
+    while len(out) < min(n, len(parts)):
+        for q in queues:
+            if q and len(out) < n:
+                out.append(q.pop(0))
+    return np.array(sorted(out), int)
+
+
+def _pipeline_times(seq, kp, parts, start, fps: float, window: int) -> np.ndarray:
+    """Seconds (T,) the encoder path after capture takes per frame (tracking, fit, coding)."""
+    from encoder.service import MotionPipeline
+    from protocol.codec import BapEncoder
+
+    pipe = MotionPipeline(seq.rig, kp, parts, fps=fps, window=window, start_frames=start)
+    coder = BapEncoder(quant=2)
+    times = []
+    for i in range(len(seq.images)):
+        t0 = time.perf_counter()
+        for index, values, mask in pipe.process(i, seq.images[i]):
+            coder.encode_values(values, mask, int(index * 1e6 / fps))
+        times.append(time.perf_counter() - t0)
+    return np.array(times)
 
 
 def _studio(rep: BenchReport, args) -> None:
@@ -113,9 +151,18 @@ def _studio(rep: BenchReport, args) -> None:
     rep.measure("studio_frames", T, "frames")
     # Steady state: after the body estimate of the first `window` frames (a one-off).
     steady = np.array(times[first + window + 1:])
-    rep.target("pipeline_throughput", 1.0 / steady.mean() if steady.size else None,
-               "triplets/s", ">= 100")
+    rep.measure("pipeline_throughput_all_keypoints",
+                1.0 / steady.mean() if steady.size else None, "triplets/s")
     rep.measure("pipeline_body_estimate", times[first + window - 1], "s")
+    # The target's own case: the same path for 40 key points (a subset of the file's, every
+    # part kept), its own run.
+    sub = keypoint_subset(parts, THROUGHPUT_KEYPOINTS)
+    times40 = _pipeline_times(seq, kp[sub], [parts[k] for k in sub], start[sub], cfg.fps,
+                              window)
+    steady40 = times40[first + window + 1:]
+    rep.target("pipeline_throughput", 1.0 / steady40.mean() if steady40.size else None,
+               "triplets/s", ">= 100")
+    rep.measure("pipeline_throughput_keypoints", len(sub), "points")
     # Baseline: pyramidal Lucas-Kanade doing the temporal step alone, three views.
     pts = [seq.projections[0, c, ids].astype(np.float32).reshape(-1, 1, 2) for c in range(3)]
     t0 = time.perf_counter()

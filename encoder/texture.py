@@ -108,35 +108,46 @@ class TextureAccumulator:
     def texel_points(self, vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Surface points (N, 3) and unit normals (N, 3) of the covered texels on a posed body."""
         normals = body_normals(self.body, vertices)
-        b = self._bary[..., None]
-        p = np.sum(vertices[self._corners] * b, axis=1)
-        n = np.sum(normals[self._corners] * b, axis=1)
+        c, b = self._corners, self._bary
+        # Corner by corner, summed in the order np.sum over the corners would take.
+        p = vertices[c[:, 0]] * b[:, :1] + vertices[c[:, 1]] * b[:, 1:2] \
+            + vertices[c[:, 2]] * b[:, 2:]
+        n = normals[c[:, 0]] * b[:, :1] + normals[c[:, 1]] * b[:, 1:2] \
+            + normals[c[:, 2]] * b[:, 2:]
         return p, n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
     def _front(self, camera: Camera, iu: np.ndarray, iv: np.ndarray, z: np.ndarray,
-               seg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The surface in front, from the texel points themselves: per pixel (H, W) the
-        nearest point's depth and segment among those landing within ``SPLAT_PX`` (the
-        points lie up to about 3 px apart on the torso; inf and -1 where none is near)."""
+               seg: np.ndarray) -> tuple[np.ndarray, np.ndarray, int, int]:
+        """The surface in front, from the texel points themselves: per pixel the nearest
+        point's depth and segment among those landing within ``SPLAT_PX`` (the points lie up
+        to about 3 px apart on the torso; inf and -1 where none is near), on the points'
+        bounding box grown by the splat and clipped to the image (the body covers a sixth of
+        a view; no pixel outside has a point near): ``(depth, segment, x0, y0)``, the box's
+        pixel (x, y) at ``[y - y0, x - x0]``."""
         w, h = camera.size
-        idx = iv * w + iu
-        zbuf = np.full(h * w, np.inf)
+        r = SPLAT_PX
+        if not len(z):
+            return np.full((0, 0), np.inf), np.full((0, 0), -1, np.int64), 0, 0
+        x0, y0 = max(int(iu.min()) - r, 0), max(int(iv.min()) - r, 0)
+        x1, y1 = min(int(iu.max()) + r + 1, w), min(int(iv.max()) + r + 1, h)
+        bw, bh = x1 - x0, y1 - y0
+        idx = (iv - y0) * bw + (iu - x0)
+        zbuf = np.full(bh * bw, np.inf)
         np.minimum.at(zbuf, idx, z)
-        sbuf = np.full(h * w, -1, np.int64)
+        sbuf = np.full(bh * bw, -1, np.int64)
         nearest = z <= zbuf[idx]
         sbuf[idx[nearest]] = seg[nearest]
-        r = SPLAT_PX
-        zp = np.pad(zbuf.reshape(h, w), r, constant_values=np.inf)
-        sp = np.pad(sbuf.reshape(h, w), r, constant_values=-1)
-        zf, sf = zp[r:r + h, r:r + w].copy(), sp[r:r + h, r:r + w].copy()
+        zp = np.pad(zbuf.reshape(bh, bw), r, constant_values=np.inf)
+        sp = np.pad(sbuf.reshape(bh, bw), r, constant_values=-1)
+        zb, sb = zp[r:r + bh, r:r + bw].copy(), sp[r:r + bh, r:r + bw].copy()
         for dy in range(-r, r + 1):
             for dx in range(-r, r + 1):
                 if (dy or dx) and dy * dy + dx * dx <= r * r + r:
-                    zs = zp[r + dy:r + dy + h, r + dx:r + dx + w]
-                    closer = zs < zf
-                    zf[closer] = zs[closer]
-                    sf[closer] = sp[r + dy:r + dy + h, r + dx:r + dx + w][closer]
-        return zf, sf
+                    zs = zp[r + dy:r + dy + bh, r + dx:r + dx + bw]
+                    closer = zs < zb
+                    zb[closer] = zs[closer]
+                    sb[closer] = sp[r + dy:r + dy + bh, r + dx:r + dx + bw][closer]
+        return zb, sb, x0, y0
 
     def add(self, vertices: np.ndarray, cameras: Sequence[Camera],
             images: Sequence[np.ndarray]) -> int:
@@ -161,8 +172,10 @@ class TextureAccumulator:
             inside = (z > 0) & (iu >= 0) & (iu < w) & (iv >= 0) & (iv < h) & (facing > MIN_FACING)
             ok = np.zeros(len(p), bool)
             front = (z > 0) & (iu >= 0) & (iu < w) & (iv >= 0) & (iv < h)  # hidden or not
-            zf, sf = self._front(cam, iu[front], iv[front], z[front], self._segment[front])
-            zi, si = zf[iv[inside], iu[inside]], sf[iv[inside], iu[inside]]
+            zf, sf, x0, y0 = self._front(cam, iu[front], iv[front], z[front],
+                                         self._segment[front])
+            # every point inside is in front: within the box
+            zi, si = zf[iv[inside] - y0, iu[inside] - x0], sf[iv[inside] - y0, iu[inside] - x0]
             mine = si == self._segment[inside]
             ok[inside] = z[inside] < zi + np.where(mine, DEPTH_TOLERANCE, OTHER_TOLERANCE)
             if not ok.any():

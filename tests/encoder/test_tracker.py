@@ -578,6 +578,9 @@ def test_tracking_bench_quick_reports_every_target(tmp_path, monkeypatch):
         assert set(t) == {"name", "value", "unit", "target", "holds"}
     measures = {m["name"]: m["value"] for m in doc["measures"]}
     assert "pyrlk_temporal_only_throughput" in measures
+    # The throughput target is for 40 key points; the run with all of them is beside it.
+    assert measures["pipeline_throughput_keypoints"] == 40
+    assert measures["pipeline_throughput_all_keypoints"] > 0
     # The ceiling beside the tracked share: a share, and the tracked share of it.
     tracked = next(t["value"] for t in doc["targets"] if t["name"] == "studio_tracked_fraction")
     reach = measures["studio_lsm_reachable_fraction"]
@@ -630,3 +633,17 @@ def test_a_point_off_its_parts_shape_is_found_again_where_the_shape_puts_it(stud
     else:
         assert not f6.tracked[k]
         assert (f6.status[:, k] == TrackStatus.REJECTED).all()
+
+
+def test_keypoint_subset_takes_every_part_in_turn():
+    from benchmarks.tracking import keypoint_subset
+
+    parts = ["torso"] * 5 + ["head"] * 3 + ["l_hand"] * 1 + ["pelvis"] * 4
+    sub = keypoint_subset(parts, 7)
+    assert sub.tolist() == sorted(sub.tolist()) and len(set(sub.tolist())) == 7
+    chosen = [parts[k] for k in sub]
+    # two rounds over the four parts, the hand's one point only once: 2 + 2 + 1 + 2
+    assert {p: chosen.count(p) for p in set(chosen)} == {"torso": 2, "head": 2, "l_hand": 1,
+                                                         "pelvis": 2}
+    assert sub.tolist() == [0, 1, 5, 6, 8, 9, 10]  # the first of each part, in file order
+    assert keypoint_subset(parts, 40).tolist() == list(range(len(parts)))
