@@ -177,8 +177,12 @@ def functional_centres(points: np.ndarray, parts, *, ridge: float = 1e-6,
             Rr, tr = Rb[ref_a], tb[ref_a]
             Rb = np.einsum("wab,cb->wac", Rb, Rr)
             tb = tb - np.einsum("wab,b->wa", Rb, tr)
-        # The ridge's target: midway between the two clusters at frame ref_a.
-        ca = np.nanmean(points[ref_a, ma], axis=0)
+        # The ridge's target: midway between the two clusters at frame ref_a. Where none of
+        # the parent's points is seen there, no centre (it could only come out NaN).
+        parent_seen = np.isfinite(points[ref_a, ma]).all(axis=-1)
+        if not parent_seen.any():
+            continue
+        ca = points[ref_a, ma[parent_seen]].mean(axis=0)
         child_seen = np.isfinite(points[ref_a, mb]).all(axis=-1)
         prior = 0.5 * (ca + points[ref_a, mb[child_seen]].mean(axis=0)) if child_seen.any() \
             else ca

@@ -82,6 +82,19 @@ def test_too_few_frames_or_points():
     assert np.isnan(pos).all() and np.isnan(cov).all() and sigma == np.inf
 
 
+def test_a_parent_never_seen_gives_no_centre_and_no_warning():
+    """A window where the parent's points are all missing (a far limb the cameras never
+    placed): no centre for that joint, and no NumPy warning on the user's console."""
+    import warnings
+
+    rng = np.random.default_rng(7)
+    pts, parts, _ = _two_segments(rng, 10)
+    pts[:, :3] = np.nan  # the thigh's three points: never seen
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert functional_centres(pts, parts) == []
+
+
 def test_studio_centres_match_truth(studio16):
     """On the studio's true key points, the joints that turn in three axes come out within a
     millimetre; hinges are reported as such."""
