@@ -800,7 +800,23 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
         clusters (SCoRE, :mod:`encoder.joint_centres`) join the solve, each weighed by its
         covariance so that a centre known to one standard deviation counts like a point off by
         ``centre_sigma`` metres: they fix where the bones lie, which the points alone leave
-        loosely determined over a short window. None leaves them out.
+        loosely determined over a short window. None leaves them out. The points alone leave
+        each segment free to turn about its joint with the offsets turning back (a constant
+        angle the window's motion cannot tell from the offsets): from 07_01's tracked window
+        the fitted hip twist came out 14 degrees off and the shoulder flexion 16, so the right
+        ankle sat 62 mm from the truth in every later frame, even fitted to the true
+        points (1 mm with a body estimated from the true positions of the same tracked
+        points, 6 mm fitting the tracked points themselves: the window's body, not the
+        per-frame fit, is most of the error there; 39.2 -> 26.3 mm MPJPE over the frames
+        after the window, open loop).
+        Stronger centres were measured and not adopted: at 1 mm the fit through tracking on
+        18 studio sequences went 37.8 -> 36.0 mm (14 of 18 better, 02_01 seed 3 28 -> 46;
+        1.5 mm: 36.3, 0.7 mm: 37.5, 0.5 mm: 36.9) and ``bench fitting``'s tracked line
+        29.8 -> 26.6 mm (BDP 1.35 -> 0.90 %), but its fit of the true key points went 4.6 ->
+        9.1 mm and of every true point 0.9 -> 4.2 mm (1.5 mm: 8.3 and 1.0). The centres
+        from tracked points are 2-40 cm off, 5-17 of their standard deviations (the cluster
+        poses' errors are larger than their spread says); on clean points the skinned
+        mesh's blending near the joints biases them.
     starts : tuple of float
         The solve falls into local minima: from its neutral-pose start, offsets absorb a bent
         knee or elbow (on the studio's gait, true key points: 30 mm MPJPE at a cost 90 times
