@@ -1160,7 +1160,7 @@ class BapEncoder:
                 head = self._header(part)
                 ctx = state.ctx.copy()
                 pred = np.zeros(state.ids.size) if part.intra else state.last
-                q, bins = _dct_bins(values[:n], pred, state.steps, part.intra)
+                q, bins = _dct_bins(values[:n], pred, state.steps, part.intra, ctx)
                 fits = len(bins[0]) <= MAX_PACKET_BINS
                 if fits:
                     coder = _BitEncoder(ctx)
@@ -1182,10 +1182,95 @@ class BapEncoder:
         return out
 
 
-def _dct_bins(values: np.ndarray, pred: np.ndarray, steps: np.ndarray, intra: bool
+RDO_LAMBDA = 0.2
+"""``bapcast-dct``: the rate-distortion trade of the encoder's coefficient choice, in squared
+quantiser steps per bit (0: the plain dead-zone quantiser, :func:`protocol.dct.quantise`).
+See :func:`_rdo_quantise`."""
+
+_LOG2 = np.log2(np.arange(1, _ONE + 1, dtype=np.float64) / _ONE)  # log2(k / 65536), k >= 1
+
+
+def _rdo_quantise(values: np.ndarray, pred: np.ndarray, steps: np.ndarray, ctx: _Contexts,
+                  lam: float) -> np.ndarray:
+    """Coefficients (n, m) of a ``bapcast-dct`` block chosen for distortion plus ``lam`` times
+    their estimated bits, in the order they are coded (BAP by BAP, frequency by frequency).
+
+    For each coefficient ``c`` (in steps) the candidates are ``round(c)``, one step nearer
+    zero and zero; each is priced at ``(c - q)^2 + lam * bits``, the bits those of its bins
+    under the adaptive probabilities as the arithmetic coder would hold them there (copied
+    from ``ctx`` and updated with every bin chosen, so the estimate follows the block; bypass
+    bins one bit). The decoder is not involved: any coefficients are a valid block."""
+    c = dct.basis(len(values)) @ ((np.asarray(values, float) - pred) / steps)
+    n, m = c.shape
+    p, cnt = list(ctx.p), list(ctx.n)
+    log2 = _LOG2
+    intra_base = _NUM_CLASSES * _CTX_PER_CLASS
+    last_exp = _NUM_EXP_CTX - 1
+    out = np.zeros((n, m), dtype=np.int64)
+
+    def bins_of(base: int, v: int) -> list[tuple[int, int]]:
+        if v == 0:
+            return [(base + _CTX_ZERO, 1)]
+        mag = -v if v < 0 else v
+        e = min(mag.bit_length() - 1, _MAX_EXP)
+        b = [(base + _CTX_ZERO, 0), (base + _CTX_SIGN, int(v < 0))]
+        exp_base = base + _CTX_EXP
+        b += [(exp_base + min(i, last_exp), 1) for i in range(e)]
+        if e < _MAX_EXP:
+            b.append((exp_base + min(e, last_exp), 0))
+        if e:
+            b.append((base + _CTX_MANT + min(e, _NUM_MANT_CTX - 1), (mag >> (e - 1)) & 1))
+            b += [(-1, 0)] * (e - 1)
+        return b
+
+    def bits(b: list[tuple[int, int]]) -> float:
+        total = 0.0
+        for k, bit in b:
+            if k < 0:
+                total += 1.0
+            else:
+                q1 = p[k]
+                total -= log2[(q1 if bit else _ONE - q1) - 1]
+        return total
+
+    for j in range(m):
+        a1 = a2 = 0
+        for k in range(n):
+            base = intra_base if k == 0 else dct.next_class(a1, a2 if k > 1 else a1) \
+                * _CTX_PER_CLASS
+            x = float(c[k, j])
+            r = int(np.clip(np.rint(x), -dct.MAX_COEFFICIENT, dct.MAX_COEFFICIENT))
+            cands = {r, 0}
+            if r:
+                cands.add(r - 1 if r > 0 else r + 1)
+            best = None
+            for v in cands:
+                b = bins_of(base, v)
+                cost = (x - v) ** 2 + lam * bits(b)
+                if best is None or cost < best[0]:
+                    best = (cost, v, b)
+            _, v, b = best
+            out[k, j] = v
+            for kk, bit in b:  # _Contexts.update, on the copy
+                if kk < 0:
+                    continue
+                t = cnt[kk]
+                shift = _RATES[min(t, _RATE_LAST)]
+                q1 = p[kk]
+                q1 = q1 + ((_ONE - q1) >> shift) if bit else q1 - (q1 >> shift)
+                p[kk] = max(_P_MIN, min(q1, _P_MAX))
+                cnt[kk] = t + 1
+            a2, a1 = a1, abs(v)
+    return out
+
+
+def _dct_bins(values: np.ndarray, pred: np.ndarray, steps: np.ndarray, intra: bool,
+              ctx: _Contexts | None = None
               ) -> tuple[np.ndarray, tuple[list[int], list[int]]]:
-    """Quantised coefficients (n, m) of a ``bapcast-dct`` block and its bins (contexts, bits)."""
-    q = dct.quantise(values, pred, steps)
+    """Quantised coefficients (n, m) of a ``bapcast-dct`` block and its bins (contexts, bits);
+    with :data:`RDO_LAMBDA` and the coder's contexts ``ctx``, chosen by :func:`_rdo_quantise`."""
+    q = _rdo_quantise(values, pred, steps, ctx, RDO_LAMBDA) if RDO_LAMBDA > 0 \
+        and ctx is not None else dct.quantise(values, pred, steps)
     cls = dct.classes(q, _NUM_CLASSES)
     flat = q.T.ravel().tolist()
     return q, _binarise((cls.T.ravel() * _CTX_PER_CLASS).tolist(), [0] * len(flat), flat)

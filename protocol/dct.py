@@ -13,7 +13,12 @@ For BAP ``i`` with step ``s_i`` (the ``bapcast`` lever steps at the packet's qua
 prediction ``p_i``, the block's values ``v_i[t]`` (t = 0..n-1) become
 ``y_i[t] = (v_i[t] - p_i) / s_i`` and ``c_i = B y_i`` with ``B`` the orthonormal DCT-II matrix
 of size ``n`` (``B[k, t] = sqrt((1 + (k > 0)) / n) cos(pi (2 t + 1) k / (2 n))``). The encoder
-quantises ``q = sign(c) floor(|c| + ROUNDING)`` (a dead zone: :data:`ROUNDING` < 0.5); both
+chooses each ``q`` among ``round(c)``, one step nearer zero and zero for the least squared
+error plus :data:`protocol.codec.RDO_LAMBDA` (0.2 step^2) times its bits under the arithmetic
+coder's adaptive probabilities (:func:`protocol.codec._rdo_quantise`; against the plain dead
+zone below, 4-5 % fewer bits at 5 mm codec MPJPE on the studio's fitted 07_01 and 02_01, 6 %
+on 07_01's mocap; lambda 0.1: 2-3 %, 0.3: 3-4 %); with ``RDO_LAMBDA = 0`` it quantises
+``q = sign(c) floor(|c| + ROUNDING)`` (a dead zone: :data:`ROUNDING` < 0.5). Both
 sides rebuild ``v_i[t] = rint(p_i + s_i (B^T q_i)[t])``, clamped to int32, in float64 with the
 same matrix. Because ``B`` is orthonormal the squared error of the values is that of the
 coefficients, so one step per BAP serves every frequency.

@@ -14,9 +14,10 @@ every packet it sends with :meth:`RateController.record` (bits, frames carried).
 - **Codec error** (``target_error_mm``): the largest quantiser whose modelled MPJPE stays at or
   below the target. Model: with uniform rounding the joint error grows in proportion to the
   step, ``error = mm_per_scale * SCALE[quant]``; ``mm_per_scale`` is 0.365 for the ``bapcast``
-  lever steps, 0.41 for the standard's steps and 0.315 for ``bapcast-dct`` (lever steps, one
-  block a second; measured on the CMU walks 07_01, 02_01 and 08_01 retargeted onto the H-Anim
-  body, quantisers 4-12: 0.31-0.32 on each). A caller that measures the real
+  lever steps, 0.41 for the standard's steps and 0.355 for ``bapcast-dct`` (lever steps, one
+  block a second, the encoder's rate-distortion choice of coefficients; measured on the CMU
+  walks 07_01, 02_01 and 08_01 retargeted onto the H-Anim body, quantisers 4-12: 0.30-0.42,
+  mean 0.354; 0.315 with the dead zone alone). A caller that measures the real
   error (forward kinematics of original and decoded BAPs) passes it to
   :meth:`RateController.record_error`, and the model's factor follows it (running mean over
   the window).
@@ -33,7 +34,7 @@ from collections import deque
 
 from protocol.mpeg4 import SCALE
 
-MM_PER_SCALE = {"lever": 0.365, "standard": 0.41, "dct": 0.315}
+MM_PER_SCALE = {"lever": 0.365, "standard": 0.41, "dct": 0.355}
 """Modelled codec MPJPE (mm) per unit of ``SCALE[quant]``, by step table."""
 
 

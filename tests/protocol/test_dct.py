@@ -28,6 +28,15 @@ from tests.protocol.streams import (
 )
 
 
+@pytest.fixture
+def dead_zone(monkeypatch):
+    """The encoder's plain dead-zone quantiser (no rate-distortion choice): its blocks are the
+    documented formulas' to the last unit."""
+    from protocol import codec
+
+    monkeypatch.setattr(codec, "RDO_LAMBDA", 0.0)
+
+
 def smooth(n_frames: int, seed: int, noise: float = 0.0) -> np.ndarray:
     rng = np.random.default_rng(seed)
     t = np.arange(n_frames)[:, None] / 25
@@ -92,7 +101,7 @@ def test_context_classes_follow_the_two_coefficients_before():
 # --- round trips --------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("quant", [1, 4, 12, 31])
-def test_round_trip_bit_exact_and_within_the_dead_zone(quant):
+def test_round_trip_bit_exact_and_within_the_dead_zone(quant, dead_zone):
     values = smooth(60, seed=quant, noise=40.0)
     mask = body_mask()
     packets, frames, _, enc = code(values, mask, quant=quant)
@@ -115,7 +124,7 @@ def test_round_trip_bit_exact_and_within_the_dead_zone(quant):
     assert_array_equal(enc.reconstructed, got[-1])
 
 
-def test_inter_blocks_predict_from_the_last_frame_before():
+def test_inter_blocks_predict_from_the_last_frame_before(dead_zone):
     values = smooth(30, seed=5)
     mask = body_mask()
     packets, frames, _, _ = code(values, mask, quant=6, frames_per_packet=5, intra_period=15)
@@ -133,7 +142,7 @@ def test_inter_blocks_predict_from_the_last_frame_before():
     assert sum(map(len, (p.data for p in packets[1:3]))) < 2 * len(packets[0].data)
 
 
-def test_round_trip_real_bap_files():
+def test_round_trip_real_bap_files(dead_zone):
     from protocol.bapfile import read_bap
 
     for name in ("no.bap", "sit.bap", "pivot.bap"):
@@ -201,6 +210,55 @@ def test_cmu_clip_fewer_bits_and_less_error_than_predictive_blocks():
 
 
 # --- packets ---------------------------------------------------------------------------------
+
+def test_rate_distortion_choice_is_rounding_one_step_nearer_zero_or_zero():
+    """The encoder's coefficient choice (``_rdo_quantise``) keeps to its three candidates,
+    zeroes more of the small coefficients than the dead zone, and the decoder rebuilds what
+    the encoder says it sent."""
+    from protocol.codec import _NUM_CTX, RDO_LAMBDA, _Contexts, _rdo_quantise
+
+    assert RDO_LAMBDA > 0  # on by default
+    values = smooth(25, seed=3, noise=300.0)
+    ids = np.flatnonzero(body_mask())
+    steps = quantiser_steps(8, lever=True)[ids].astype(float)
+    block = values[:, ids]
+    c = dct.basis(25) @ (block / steps)
+    q = _rdo_quantise(block, np.zeros(ids.size), steps, _Contexts(_NUM_CTX), RDO_LAMBDA)
+    r = np.rint(c)
+    assert np.all((q == r) | (q == r - np.sign(r)) | (q == 0))
+    dz = dct.quantise(block, np.zeros(ids.size), steps)
+    assert (q == 0).sum() > (dz == 0).sum()
+    assert_array_equal(_rdo_quantise(block, np.zeros(ids.size), steps, _Contexts(_NUM_CTX),
+                                     0.0), r)  # no rate weight: plain rounding
+    _, frames, _, enc = code(values, body_mask(), quant=8)
+    got = np.array([f.values for f in frames])
+    assert_array_equal(enc.reconstructed, got[-1])
+    rms = np.sqrt(np.mean((got[:, ids] - block) ** 2, axis=0))
+    assert np.all(rms <= 2 * steps + 0.5)
+
+
+def test_rate_distortion_choice_needs_fewer_bits_at_equal_error_on_a_cmu_walk(monkeypatch):
+    """On 07_01 (retargeted), the bit rate at 5 mm of codec MPJPE (interpolated in log-rate
+    over quantisers 4-12) is lower with the rate-distortion choice than with the dead zone
+    alone (6 % here; 4-5 % on the studio's fitted 07_01 and 02_01)."""
+    from protocol import codec
+
+    values, mask = cmu_values()
+
+    def rate_at_5mm(lam: float) -> float:
+        monkeypatch.setattr(codec, "RDO_LAMBDA", lam)
+        err, rate = [], []
+        for quant in (4, 6, 8, 10, 12):
+            packets, frames, _, _ = code(values, mask, quant=quant)
+            got = np.array([f.values for f in frames], dtype=float)
+            err.append(joint_error_mm(got, values))
+            rate.append(np.log(sum(len(p.data) for p in packets)))
+        order = np.argsort(err)
+        return float(np.exp(np.interp(5.0, np.array(err)[order], np.array(rate)[order])))
+
+    with_rdo, plain = rate_at_5mm(0.2), rate_at_5mm(0.0)
+    assert with_rdo < 0.99 * plain, (with_rdo, plain)
+
 
 def test_a_block_too_big_for_a_packet_is_split_into_blocks_that_fit():
     rng = np.random.default_rng(1)
