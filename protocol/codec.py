@@ -1202,35 +1202,18 @@ def _rdo_quantise(values: np.ndarray, pred: np.ndarray, steps: np.ndarray, ctx: 
     bins one bit). The decoder is not involved: any coefficients are a valid block."""
     c = dct.basis(len(values)) @ ((np.asarray(values, float) - pred) / steps)
     n, m = c.shape
-    p, cnt = list(ctx.p), list(ctx.n)
-    log2 = _LOG2
+    sim = ctx.copy()  # the coder's probabilities as they will evolve through the block
+    p = sim.p
     intra_base = _NUM_CLASSES * _CTX_PER_CLASS
-    last_exp = _NUM_EXP_CTX - 1
     out = np.zeros((n, m), dtype=np.int64)
 
-    def bins_of(base: int, v: int) -> list[tuple[int, int]]:
-        if v == 0:
-            return [(base + _CTX_ZERO, 1)]
-        mag = -v if v < 0 else v
-        e = min(mag.bit_length() - 1, _MAX_EXP)
-        b = [(base + _CTX_ZERO, 0), (base + _CTX_SIGN, int(v < 0))]
-        exp_base = base + _CTX_EXP
-        b += [(exp_base + min(i, last_exp), 1) for i in range(e)]
-        if e < _MAX_EXP:
-            b.append((exp_base + min(e, last_exp), 0))
-        if e:
-            b.append((base + _CTX_MANT + min(e, _NUM_MANT_CTX - 1), (mag >> (e - 1)) & 1))
-            b += [(-1, 0)] * (e - 1)
-        return b
-
-    def bits(b: list[tuple[int, int]]) -> float:
+    def bits(ctxs: list[int], bins: list[int]) -> float:
         total = 0.0
-        for k, bit in b:
+        for k, bit in zip(ctxs, bins, strict=True):
             if k < 0:
-                total += 1.0
+                total += 1.0  # bypass
             else:
-                q1 = p[k]
-                total -= log2[(q1 if bit else _ONE - q1) - 1]
+                total -= _LOG2[(p[k] if bit else _ONE - p[k]) - 1]
         return total
 
     for j in range(m):
@@ -1240,26 +1223,17 @@ def _rdo_quantise(values: np.ndarray, pred: np.ndarray, steps: np.ndarray, ctx: 
                 * _CTX_PER_CLASS
             x = float(c[k, j])
             r = int(np.clip(np.rint(x), -dct.MAX_COEFFICIENT, dct.MAX_COEFFICIENT))
-            cands = {r, 0}
-            if r:
-                cands.add(r - 1 if r > 0 else r + 1)
             best = None
-            for v in cands:
-                b = bins_of(base, v)
-                cost = (x - v) ** 2 + lam * bits(b)
+            for v in {r, 0, r - 1 if r > 0 else r + 1 if r < 0 else 0}:
+                ctxs, bins = _binarise([base], [0], [v])
+                cost = (x - v) ** 2 + lam * bits(ctxs, bins)
                 if best is None or cost < best[0]:
-                    best = (cost, v, b)
-            _, v, b = best
+                    best = (cost, v, ctxs, bins)
+            _, v, ctxs, bins = best
             out[k, j] = v
-            for kk, bit in b:  # _Contexts.update, on the copy
-                if kk < 0:
-                    continue
-                t = cnt[kk]
-                shift = _RATES[min(t, _RATE_LAST)]
-                q1 = p[kk]
-                q1 = q1 + ((_ONE - q1) >> shift) if bit else q1 - (q1 >> shift)
-                p[kk] = max(_P_MIN, min(q1, _P_MAX))
-                cnt[kk] = t + 1
+            for kk, bit in zip(ctxs, bins, strict=True):
+                if kk >= 0:
+                    sim.update(kk, bit)
             a2, a1 = a1, abs(v)
     return out
 
