@@ -584,9 +584,14 @@ def _run_encoder(s: EncoderSettings, stop: threading.Event, session, progress) -
             now = time.monotonic()
             if now - t_report >= 5.0:
                 rate = (sent - sent_report) / (now - t_report)
-                log.info("encoder: %d frames sent, %.2f kbit/s, %.1f frames/s over the last "
-                         "%.0f s", sent, bytes_report * 8 / (now - t_report) / 1e3, rate,
-                         now - t_report)
+                kbps = bytes_report * 8 / (now - t_report) / 1e3
+                # Slower than the source, the link carries less per second than the stream
+                # holds per second of video (the figure the stop line and the benches give).
+                media = (f" ({bytes_report * 8 * s.fps / (sent - sent_report) / 1e3:.2f} per "
+                         "second of video)" if sent > sent_report and rate < 0.9 * s.fps
+                         else "")
+                log.info("encoder: %d frames sent, %.2f kbit/s%s, %.1f frames/s over the last "
+                         "%.0f s", sent, kbps, media, rate, now - t_report)
                 if not slow_warned and sent_report and rate < 0.8 * s.fps:
                     slow_warned = True
                     log.warning("encoder: %.1f frames/s, under the source's %g: the decoded "
