@@ -124,6 +124,60 @@ def test_what_the_body_hides_is_not_sampled(rest_body):
     assert np.all(got[acc.atlas.covered] == 99)  # the grey seen, and filled in from it
 
 
+def test_a_view_that_sees_the_body_in_part_or_not_at_all(rest_body):
+    """The front buffer is worked out on the texels' box: a view that shows the body only at
+    its image edge samples only what lands inside, and one that looks away samples nothing
+    (and leaves the sums as they were)."""
+    body, v = rest_body
+    img = np.full((480, 640), 77, np.uint8)
+    acc = TextureAccumulator(body)
+    away = look_at("away", (0.0, 1.0, 3.0), (0.0, 1.0, 6.0), K=K, size=(640, 480))
+    assert acc.add(v, [away], [img]) == 0 and not acc.weight.any()
+    # The body 1.3 m to the side of the optical axis at 3 m: part of it in the image.
+    edge = look_at("edge", (1.3, 1.0, 3.0), (1.3, 1.0, 0.0), K=K, size=(640, 480))
+    n = acc.add(v, [edge], [img])
+    p, _ = acc.texel_points(v)
+    iu, iv = np.round(edge.project(p)).astype(int).T  # the pixel a texel lands on
+    in_view = (iu >= 0) & (iu < 640) & (iv >= 0) & (iv < 480)
+    assert 0 < n < in_view.sum()  # only front texels, and only those in the image
+    assert not (acc.weight[~in_view] > 0).any()
+    assert np.all(acc.image()[acc.atlas.covered] == 77)
+    # The same as the front buffer over the whole image (the definition, spelled out).
+    ref = _WholeImageFront(body, atlas=acc.atlas)
+    box = TextureAccumulator(body, atlas=acc.atlas)
+    shots = [(edge, img), (look_at("front", (0.2, 1.1, 3.5), (0.0, 1.0, 0.0), K=K,
+                                   size=(640, 480)), noise_texture(640, seed=3)[:480])]
+    for cam, im in shots:
+        assert ref.add(v, [cam], [im]) == box.add(v, [cam], [im])
+    assert np.array_equal(ref.weight, box.weight) and np.array_equal(ref.total, box.total)
+
+
+class _WholeImageFront(TextureAccumulator):
+    """The front buffer worked out over the whole image, pixel by splat offset."""
+
+    def _front(self, camera, iu, iv, z, seg):
+        from encoder.texture import SPLAT_PX
+
+        w, h = camera.size
+        zbuf = np.full((h, w), np.inf)
+        np.minimum.at(zbuf, (iv, iu), z)
+        sbuf = np.full((h, w), -1, np.int64)
+        nearest = z <= zbuf[iv, iu]
+        sbuf[iv[nearest], iu[nearest]] = seg[nearest]
+        r = SPLAT_PX
+        zp = np.pad(zbuf, r, constant_values=np.inf)
+        sp = np.pad(sbuf, r, constant_values=-1)
+        zf, sf = zbuf.copy(), sbuf.copy()
+        for dy in range(-r, r + 1):
+            for dx in range(-r, r + 1):
+                if (dy or dx) and dy * dy + dx * dx <= r * r + r:
+                    zs = zp[r + dy:r + dy + h, r + dx:r + dx + w]
+                    closer = zs < zf
+                    zf[closer] = zs[closer]
+                    sf[closer] = sp[r + dy:r + dy + h, r + dx:r + dx + w][closer]
+        return zf, sf, 0, 0
+
+
 def test_the_studio_texture_is_found_from_its_views(studio16):
     """The studio's three views of the body in its true poses give back the studio's own
     texture (shaded by its lights) on the texels they saw."""
