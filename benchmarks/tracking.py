@@ -68,28 +68,30 @@ def keypoint_subset(parts, n: int) -> np.ndarray:
     return np.array(sorted(out), int)
 
 
-def _pipeline_times(seq, kp, parts, start, fps: float, window: int) -> np.ndarray:
-    """Seconds (T,) the encoder path after capture takes per frame (tracking, fit, coding)."""
+def _run_pipeline(seq, kp, parts, start, fps: float, window: int):
+    """The encoder path after capture (tracking, fit, coding) over the sequence: the
+    pipeline, the seconds (T,) each frame took and each frame's track."""
     from encoder.service import MotionPipeline
     from protocol.codec import BapEncoder
 
     pipe = MotionPipeline(seq.rig, kp, parts, fps=fps, window=window, start_frames=start)
     coder = BapEncoder(quant=2)
-    times = []
+    times, tracks = [], []
     for i in range(len(seq.images)):
         t0 = time.perf_counter()
         for index, values, mask in pipe.process(i, seq.images[i]):
             coder.encode_values(values, mask, int(index * 1e6 / fps))
         times.append(time.perf_counter() - t0)
-    return np.array(times)
+        tracks.append(pipe.last_track)
+    for index, values, mask in pipe.flush():
+        coder.encode_values(values, mask, int(index * 1e6 / fps))
+    return pipe, np.array(times), tracks
 
 
 def _studio(rep: BenchReport, args) -> None:
     import cv2
 
-    from encoder.service import MotionPipeline
     from encoder.studio import StudioConfig, load_or_render
-    from protocol.codec import BapEncoder
     from shared.cli import default_cache_dir
 
     bvh = args.bvh
@@ -107,17 +109,7 @@ def _studio(rep: BenchReport, args) -> None:
     kp, ids, parts, start = seq.keypoints()
     T = len(seq.images)
     window = 10
-    pipe = MotionPipeline(seq.rig, kp, parts, fps=cfg.fps, window=window, start_frames=start)
-    coder = BapEncoder(quant=2)
-    tracks, times = [], []
-    for i in range(T):
-        t0 = time.perf_counter()
-        for index, values, mask in pipe.process(i, seq.images[i]):
-            coder.encode_values(values, mask, int(index * 1e6 / cfg.fps))
-        times.append(time.perf_counter() - t0)
-        tracks.append(pipe.last_track)
-    for index, values, mask in pipe.flush():
-        coder.encode_values(values, mask, int(index * 1e6 / cfg.fps))
+    pipe, times, tracks = _run_pipeline(seq, kp, parts, start, cfg.fps, window)
     P = np.stack([t.points for t in tracks])
     truth = seq.points[:, ids]
     # A key point picked in a later frame (a part the first frame hides) counts from there.
@@ -150,15 +142,15 @@ def _studio(rep: BenchReport, args) -> None:
         "studio_tracked_of_reachable is the share of those the tracker kept")
     rep.measure("studio_frames", T, "frames")
     # Steady state: after the body estimate of the first `window` frames (a one-off).
-    steady = np.array(times[first + window + 1:])
+    steady = times[first + window + 1:]
     rep.measure("pipeline_throughput_all_keypoints",
                 1.0 / steady.mean() if steady.size else None, "triplets/s")
     rep.measure("pipeline_body_estimate", times[first + window - 1], "s")
     # The target's own case: the same path for 40 key points (a subset of the file's, every
     # part kept), its own run.
     sub = keypoint_subset(parts, THROUGHPUT_KEYPOINTS)
-    times40 = _pipeline_times(seq, kp[sub], [parts[k] for k in sub], start[sub], cfg.fps,
-                              window)
+    _, times40, _ = _run_pipeline(seq, kp[sub], [parts[k] for k in sub], start[sub], cfg.fps,
+                                  window)
     steady40 = times40[first + window + 1:]
     rep.target("pipeline_throughput", 1.0 / steady40.mean() if steady40.size else None,
                "triplets/s", ">= 100")

@@ -169,9 +169,9 @@ class TextureAccumulator:
             uv = cam.project(p)
             z = cam.to_camera(p)[:, 2]
             iu, iv = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
-            inside = (z > 0) & (iu >= 0) & (iu < w) & (iv >= 0) & (iv < h) & (facing > MIN_FACING)
-            ok = np.zeros(len(p), bool)
             front = (z > 0) & (iu >= 0) & (iu < w) & (iv >= 0) & (iv < h)  # hidden or not
+            inside = front & (facing > MIN_FACING)
+            ok = np.zeros(len(p), bool)
             zf, sf, x0, y0 = self._front(cam, iu[front], iv[front], z[front],
                                          self._segment[front])
             # every point inside is in front: within the box

@@ -1160,7 +1160,7 @@ class BapEncoder:
                 head = self._header(part)
                 ctx = state.ctx.copy()
                 pred = np.zeros(state.ids.size) if part.intra else state.last
-                q, bins = _dct_bins(values[:n], pred, state.steps, part.intra, ctx)
+                q, bins = _dct_bins(values[:n], pred, state.steps, ctx)
                 fits = len(bins[0]) <= MAX_PACKET_BINS
                 if fits:
                     coder = _BitEncoder(ctx)
@@ -1238,13 +1238,13 @@ def _rdo_quantise(values: np.ndarray, pred: np.ndarray, steps: np.ndarray, ctx: 
     return out
 
 
-def _dct_bins(values: np.ndarray, pred: np.ndarray, steps: np.ndarray, intra: bool,
-              ctx: _Contexts | None = None
+def _dct_bins(values: np.ndarray, pred: np.ndarray, steps: np.ndarray, ctx: _Contexts
               ) -> tuple[np.ndarray, tuple[list[int], list[int]]]:
     """Quantised coefficients (n, m) of a ``bapcast-dct`` block and its bins (contexts, bits);
-    with :data:`RDO_LAMBDA` and the coder's contexts ``ctx``, chosen by :func:`_rdo_quantise`."""
+    with :data:`RDO_LAMBDA`, chosen by :func:`_rdo_quantise` under the coder's contexts
+    ``ctx``."""
     q = _rdo_quantise(values, pred, steps, ctx, RDO_LAMBDA) if RDO_LAMBDA > 0 \
-        and ctx is not None else dct.quantise(values, pred, steps)
+        else dct.quantise(values, pred, steps)
     cls = dct.classes(q, _NUM_CLASSES)
     flat = q.T.ravel().tolist()
     return q, _binarise((cls.T.ravel() * _CTX_PER_CLASS).tolist(), [0] * len(flat), flat)
