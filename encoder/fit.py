@@ -749,6 +749,12 @@ def centre_observations(points: np.ndarray, point_parts, sigma: float) -> list:
     return out
 
 
+NOISY_POINT_RMS_M = 0.0012
+"""Point RMS residual (m) of the body estimate's solution above which its window counts as
+noisy (``estimate_body(noisy_centre_sigma=)``): tracked windows of the studio give 1.8 mm or
+more, its true points 0.6 mm or less."""
+NOISY_CENTRE_SIGMA = 0.0007
+"""``estimate_body``'s joint-centre weight (m) for a noisy window (its ``noisy_centre_sigma``)."""
 EXPLORE_LSMR_ITER: int | None = 30
 """Inner (LSMR) iterations of each trust-region step while :func:`estimate_body` explores its
 starts; the winner is then converged with exact steps (None: exact steps throughout). The
@@ -763,6 +769,7 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
                   spine_prior: float = SPINE_PRIOR, surface: float = 2.0, max_nfev: int = 80,
                   robust_scale: float | None = 0.01,
                   centre_sigma: float | None = 0.002,
+                  noisy_centre_sigma: float | None = NOISY_CENTRE_SIGMA,
                   starts: tuple[float, ...] = (8.0, 128.0)) -> tuple[Body, np.ndarray]:
     """Estimate the body (scale, point offsets) and the poses of a window of frames.
 
@@ -817,6 +824,18 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
         from tracked points are 2-40 cm off, 5-17 of their standard deviations (the cluster
         poses' errors are larger than their spread says); on clean points the skinned
         mesh's blending near the joints biases them.
+    noisy_centre_sigma : float or None
+        Where the solution's point RMS exceeds :data:`NOISY_POINT_RMS_M` (tracked points:
+        1.8-14 mm on 18 studio sequences; true points 0.1-0.6 mm), the joint centres at this
+        weight instead of ``centre_sigma`` and the problem solved again from the solution
+        (exact steps, ``max_nfev``): noisy points pin the segments' turns about their joints
+        worse than the centres do, clean ones better. The fit through tracking on the 18
+        sequences went 37.8 -> 33.7 mm on average (15 of 18 better; 0.6, 0.85, 1.0, 1.5 mm:
+        34.8, 34.3, 35.7, 35.8; 0.5 and 0.3 mm put 08_01's seeds 0 and 2 at 86-107 mm) and
+        ``bench fitting``'s tracked line 29.6 -> 22.8 mm, BDP 1.35 -> 0.54 %, while the fits
+        of true points stay as they were (at 1 mm throughout they had gone 4.6 -> 9.1 mm on
+        the key points). Solved from the starts again instead of from the solution, 1 mm gave
+        36.0 mm. None: never.
     starts : tuple of float
         The solve falls into local minima: from its neutral-pose start, offsets absorb a bent
         knee or elbow (on the studio's gait, true key points: 30 mm MPJPE at a cost 90 times
@@ -839,10 +858,6 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
     seen = np.all(np.isfinite(points), axis=-1)
     if seen[0].sum() < 6:
         raise ValueError(f"points: too few key points seen in the first frame ({seen[0].sum()})")
-    obs = () if point_parts is None or centre_sigma is None else \
-        centre_observations(points, point_parts, centre_sigma)
-    prob = _body_problem(points, pj, point_parts, prior, surface, obs, spine_prior)
-
     def solve(pr, x_start, nfev=max_nfev, inner=EXPLORE_LSMR_ITER):
         return least_squares(lambda x: pr.evaluate(x)[0], x_start,
                              jac=lambda x: pr.evaluate(x)[1], bounds=(pr.lo, pr.hi),
@@ -851,20 +866,39 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
                              loss="linear" if robust_scale is None else "soft_l1",
                              f_scale=1.0 if robust_scale is None else robust_scale)
 
-    sol = solve(prob, prob.x0)
-    for w_surf in starts if point_parts is not None else ():
-        pre = solve(_body_problem(points, pj, point_parts, prior, w_surf, obs, spine_prior),
-                    prob.x0, START_NFEV)
-        alt = solve(prob, pre.x)
-        log.debug("body estimate: start with surface weight %g: cost %.3g (best %.3g)", w_surf,
-                  alt.cost, sol.cost)
-        if alt.cost < sol.cost:
-            sol = alt
-    if EXPLORE_LSMR_ITER is not None:
-        sol = solve(prob, sol.x, inner=None)  # converge the winner with exact steps
+    def solve_all(sigma, x0=None):
+        """The problem with the joint centres at ``sigma``, its solution (from the starts,
+        or converged from ``x0``) and the points' RMS residual."""
+        obs = () if point_parts is None or sigma is None else \
+            centre_observations(points, point_parts, sigma)
+        prob = _body_problem(points, pj, point_parts, prior, surface, obs, spine_prior)
+        if x0 is not None:
+            sol = solve(prob, x0, inner=None)
+        else:
+            sol = solve(prob, prob.x0)
+            for w_surf in starts if point_parts is not None else ():
+                pre = solve(_body_problem(points, pj, point_parts, prior, w_surf, obs,
+                                          spine_prior), prob.x0, START_NFEV)
+                alt = solve(prob, pre.x)
+                log.debug("body estimate: start with surface weight %g: cost %.3g (best %.3g)",
+                          w_surf, alt.cost, sol.cost)
+                if alt.cost < sol.cost:
+                    sol = alt
+            if EXPLORE_LSMR_ITER is not None:
+                sol = solve(prob, sol.x, inner=None)  # converge the winner with exact steps
+        n_pts = prob.n_point_residuals
+        rms = np.sqrt(np.mean(sol.fun[:n_pts] ** 2)) if n_pts else np.nan
+        return prob, sol, rms
+
+    prob, sol, rms = solve_all(centre_sigma)
+    if noisy_centre_sigma is not None and centre_sigma is not None and rms > NOISY_POINT_RMS_M:
+        # Noisy points leave the bones' turn to the joint centres: solved again with them
+        # stronger, from the solution (see noisy_centre_sigma).
+        log.info("body estimate: point RMS %.1f mm over %.1f: solved again with the joint "
+                 "centres at %.1f mm", rms * 1e3, NOISY_POINT_RMS_M * 1e3,
+                 noisy_centre_sigma * 1e3)
+        prob, sol, rms = solve_all(noisy_centre_sigma, sol.x)
     params, offsets, scale = prob.unpack(sol.x)
-    n_pts = prob.n_point_residuals
-    rms = np.sqrt(np.mean(sol.fun[:n_pts] ** 2)) if n_pts else np.nan
     # The evaluation cap is the usual end (more evaluations changed nothing: tracked
     # windows of 07_01, 02_01, 08_01 at 80, 200 and 400 gave the same fit within 1 mm).
     how = (f"stopped at its {max_nfev} evaluations" if sol.status == 0

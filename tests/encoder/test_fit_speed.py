@@ -1,6 +1,8 @@
 """Known answers for the compiled pose fit (analytic Jacobian, bounded Levenberg-Marquardt), the
 body estimate's analytic sparse Jacobian and the codec's fast encoding path. No timings."""
 
+import logging
+
 import numpy as np
 import pytest
 from numpy.testing import assert_allclose, assert_array_equal
@@ -526,6 +528,33 @@ def test_body_estimate_starts_escape_a_local_minimum(studio, monkeypatch):
     single = error(starts=())
     assert single > 0.012
     assert default < 0.3 * single
+
+
+def test_body_estimate_solves_a_noisy_window_again_with_stronger_centres(studio, caplog):
+    """Points with 3 mm of noise (tracked windows: 1.8-14 mm RMS) are solved again with the
+    joint centres at NOISY_CENTRE_SIGMA, which places the joints better (measured 7.2 -> 3.7
+    mm over the window; seeds 1 and 2: 15.1 -> 12.6, 9.7 -> 4.9); clean points (0.2 mm) are
+    solved once."""
+    from encoder.service import part_joints
+
+    _kp, ids, parts, _start = studio.keypoints()
+    joints_of = part_joints(parts)
+
+    def error(pts, **kw):
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger="encoder.fit"):
+            body, params = estimate_body(pts, joints_of, parts, **kw)
+        _, joints = model_points(params, body.centres, body.point_joint, body.offsets)
+        again = any("solved again" in r.getMessage() for r in caplog.records)
+        return np.linalg.norm(joints - studio.joint_positions[:10], axis=-1).mean(), again
+
+    clean = studio.points[:10, ids]
+    assert not error(clean)[1]
+    noisy = clean + np.random.default_rng(0).normal(0, 0.003, clean.shape)
+    stronger, again = error(noisy)
+    plain, again_off = error(noisy, noisy_centre_sigma=None)
+    assert again and not again_off
+    assert stronger < 0.7 * plain
 
 
 @pytest.mark.filterwarnings("ignore:Mean of empty slice")
