@@ -262,14 +262,16 @@ def test_rate_distortion_choice_needs_fewer_bits_at_equal_error_on_a_cmu_walk(mo
 
 def test_a_block_too_big_for_a_packet_is_split_into_blocks_that_fit():
     rng = np.random.default_rng(1)
-    values = rng.uniform(-2e9, 2e9, (64, NUM_BAPS))  # white noise over the int32 range
+    # White noise over the int32 range: each of 24 frames needs a packet of its own (64
+    # frames took 95 s of the suite: every halving codes its frames again).
+    values = rng.uniform(-2e9, 2e9, (24, NUM_BAPS))
     mask = np.ones(NUM_BAPS, dtype=bool)
-    pts = np.cumsum([0] + [40000 + 7 * (i % 3) for i in range(63)])
-    packets, frames, _, _ = code(values, mask, pts=pts, quant=1, frames_per_packet=64,
-                                   intra_period=64)
+    pts = np.cumsum([0] + [40000 + 7 * (i % 3) for i in range(23)])
+    packets, frames, _, _ = code(values, mask, pts=pts, quant=1, frames_per_packet=24,
+                                   intra_period=24)
     assert len(packets) > 1 and all(len(p.data) <= MAX_PACKET_BYTES for p in packets)
     assert [p.is_keyframe for p in packets] == [True] + [False] * (len(packets) - 1)
-    assert sum(parse_header(p.data).frames for p in packets) == 64
+    assert sum(parse_header(p.data).frames for p in packets) == 24
     assert [f.pts for f in frames] == pts.tolist()
     got = np.array([f.values for f in frames], dtype=float)
     steps = quantiser_steps(1, lever=True).astype(float)
