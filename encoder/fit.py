@@ -894,8 +894,8 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
     if noisy_centre_sigma is not None and centre_sigma is not None and rms > NOISY_POINT_RMS_M:
         # Noisy points leave the bones' turn to the joint centres: solved again with them
         # stronger, from the solution (see noisy_centre_sigma).
-        log.info("body estimate: point RMS %.1f mm over %.1f: solved again with the joint "
-                 "centres at %.1f mm", rms * 1e3, NOISY_POINT_RMS_M * 1e3,
+        log.info("body estimate: points %.1f mm RMS off (noisy: over %.1f mm); solved again "
+                 "with the joint centres at %.1f mm", rms * 1e3, NOISY_POINT_RMS_M * 1e3,
                  noisy_centre_sigma * 1e3)
         prob, sol, rms = solve_all(noisy_centre_sigma, sol.x)
     params, offsets, scale = prob.unpack(sol.x)
