@@ -734,7 +734,14 @@ def estimate_girths(pj: np.ndarray, offsets: np.ndarray, scale: float, point_par
 def centre_observations(points: np.ndarray, point_parts, sigma: float) -> list:
     """Functional joint centres (:mod:`encoder.joint_centres`) of a window as the residual
     terms of :func:`_body_problem`: (joint index, positions, whitening), the whitening scaled
-    so that a centre known to one standard deviation weighs like a point off by ``sigma``."""
+    so that a centre known to one standard deviation weighs like a point off by ``sigma``
+    (the weight goes with ``sigma`` squared: a smaller ``sigma`` is a weaker centre)."""
+    return _weighted(_centre_terms(points, point_parts), sigma)
+
+
+def _centre_terms(points: np.ndarray, point_parts) -> list:
+    """:func:`centre_observations` at ``sigma`` 1 (the functional centres, worked out once
+    for any weight)."""
     from encoder.joint_centres import functional_centres
 
     out = []
@@ -742,11 +749,16 @@ def centre_observations(points: np.ndarray, point_parts, sigma: float) -> list:
         ok = np.all(np.isfinite(jc.positions), axis=1)
         if ok.sum() < 3:
             continue
-        white = np.zeros(jc.cov.shape)
+        unit = np.zeros(jc.cov.shape)
         e, U = np.linalg.eigh(jc.cov[ok])
-        white[ok] = sigma * np.einsum("wa,wba->wab", 1 / np.sqrt(np.maximum(e, 1e-12)), U)
-        out.append((JOINT_INDEX[jc.joint], jc.positions, white))
+        unit[ok] = np.einsum("wa,wba->wab", 1 / np.sqrt(np.maximum(e, 1e-12)), U)
+        out.append((JOINT_INDEX[jc.joint], jc.positions, unit))
     return out
+
+
+def _weighted(terms: list, sigma: float) -> list:
+    """Centre terms of :func:`_centre_terms` with their whitening scaled by ``sigma``."""
+    return [(j, pos, sigma * unit) for j, pos, unit in terms]
 
 
 NOISY_POINT_RMS_M = 0.0012
@@ -754,7 +766,8 @@ NOISY_POINT_RMS_M = 0.0012
 noisy (``estimate_body(noisy_centre_sigma=)``): tracked windows of the studio give 1.8 mm or
 more, its true points 0.6 mm or less."""
 NOISY_CENTRE_SIGMA = 0.0007
-"""``estimate_body``'s joint-centre weight (m) for a noisy window (its ``noisy_centre_sigma``)."""
+"""``estimate_body``'s joint-centre weight (m) for a noisy window (its ``noisy_centre_sigma``;
+weaker than its ``centre_sigma`` of 2 mm: the weight goes with the square)."""
 EXPLORE_LSMR_ITER: int | None = 30
 """Inner (LSMR) iterations of each trust-region step while :func:`estimate_body` explores its
 starts; the winner is then converged with exact steps (None: exact steps throughout). The
@@ -815,8 +828,10 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
         points (1 mm with a body estimated from the true positions of the same tracked
         points, 6 mm fitting the tracked points themselves: the window's body, not the
         per-frame fit, is most of the error there; 39.2 -> 26.3 mm MPJPE over the frames
-        after the window, open loop).
-        Stronger centres were measured and not adopted: at 1 mm the fit through tracking on
+        after the window, open loop). The weight goes with ``centre_sigma`` squared (the
+        residual of a centre one standard deviation off is ``centre_sigma`` metres): a smaller
+        value is a weaker centre.
+        Weaker centres everywhere were measured and not adopted: at 1 mm the fit through tracking on
         18 studio sequences went 37.8 -> 36.0 mm (14 of 18 better, 02_01 seed 3 28 -> 46;
         1.5 mm: 36.3, 0.7 mm: 37.5, 0.5 mm: 36.9) and ``bench fitting``'s tracked line
         29.8 -> 26.6 mm (BDP 1.35 -> 0.90 %), but its fit of the true key points went 4.6 ->
@@ -827,15 +842,19 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
     noisy_centre_sigma : float or None
         Where the solution's point RMS exceeds :data:`NOISY_POINT_RMS_M` (tracked points:
         1.8-14 mm on 18 studio sequences; true points 0.1-0.6 mm), the joint centres at this
-        weight instead of ``centre_sigma`` and the problem solved again from the solution
-        (exact steps, ``max_nfev``): noisy points pin the segments' turns about their joints
-        worse than the centres do, clean ones better. The fit through tracking on the 18
+        weight instead of ``centre_sigma`` (0.7 mm against 2: about an eighth of the weight)
+        and the problem solved again from the solution (exact steps, ``max_nfev``): the
+        centres from noisy points are far off (07_01's window: four of seven 5-12 of their
+        standard deviations from the first solution), those from clean points close, so the
+        clean fit needs them at full weight and the tracked one less. The fit through
+        tracking on the 18
         sequences went 37.8 -> 33.7 mm on average (15 of 18 better; 0.6, 0.85, 1.0, 1.5 mm:
         34.8, 34.3, 35.7, 35.8; 0.5 and 0.3 mm put 08_01's seeds 0 and 2 at 86-107 mm) and
         ``bench fitting``'s tracked line 29.6 -> 22.8 mm, BDP 1.35 -> 0.54 %, while the fits
         of true points stay as they were (at 1 mm throughout they had gone 4.6 -> 9.1 mm on
         the key points). Solved from the starts again instead of from the solution, 1 mm gave
-        36.0 mm. None: never.
+        36.0 mm; dropping the centres the first solution puts over 3 or 6 standard deviations
+        off, 34.5 and 33.7. None: never.
     starts : tuple of float
         The solve falls into local minima: from its neutral-pose start, offsets absorb a bent
         knee or elbow (on the studio's gait, true key points: 30 mm MPJPE at a cost 90 times
@@ -858,6 +877,7 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
     seen = np.all(np.isfinite(points), axis=-1)
     if seen[0].sum() < 6:
         raise ValueError(f"points: too few key points seen in the first frame ({seen[0].sum()})")
+
     def solve(pr, x_start, nfev=max_nfev, inner=EXPLORE_LSMR_ITER):
         return least_squares(lambda x: pr.evaluate(x)[0], x_start,
                              jac=lambda x: pr.evaluate(x)[1], bounds=(pr.lo, pr.hi),
@@ -866,11 +886,13 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
                              loss="linear" if robust_scale is None else "soft_l1",
                              f_scale=1.0 if robust_scale is None else robust_scale)
 
+    terms = [] if point_parts is None or centre_sigma is None else \
+        _centre_terms(points, point_parts)
+
     def solve_all(sigma, x0=None):
         """The problem with the joint centres at ``sigma``, its solution (from the starts,
         or converged from ``x0``) and the points' RMS residual."""
-        obs = () if point_parts is None or sigma is None else \
-            centre_observations(points, point_parts, sigma)
+        obs = _weighted(terms, sigma)
         prob = _body_problem(points, pj, point_parts, prior, surface, obs, spine_prior)
         if x0 is not None:
             sol = solve(prob, x0, inner=None)
@@ -892,8 +914,8 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
 
     prob, sol, rms = solve_all(centre_sigma)
     if noisy_centre_sigma is not None and centre_sigma is not None and rms > NOISY_POINT_RMS_M:
-        # Noisy points leave the bones' turn to the joint centres: solved again with them
-        # stronger, from the solution (see noisy_centre_sigma).
+        # Centres from noisy points are far off: solved again with them weaker, from the
+        # solution (see noisy_centre_sigma).
         log.info("body estimate: points %.1f mm RMS off (noisy: over %.1f mm); solved again "
                  "with the joint centres at %.1f mm", rms * 1e3, NOISY_POINT_RMS_M * 1e3,
                  noisy_centre_sigma * 1e3)

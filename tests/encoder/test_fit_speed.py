@@ -530,7 +530,7 @@ def test_body_estimate_starts_escape_a_local_minimum(studio, monkeypatch):
     assert default < 0.3 * single
 
 
-def test_body_estimate_solves_a_noisy_window_again_with_stronger_centres(studio, caplog):
+def test_body_estimate_solves_a_noisy_window_again_with_weaker_centres(studio, caplog):
     """Points with 3 mm of noise (tracked windows: 1.8-14 mm RMS) are solved again with the
     joint centres at NOISY_CENTRE_SIGMA, which places the joints better (measured 7.2 -> 3.7
     mm over the window; seeds 1 and 2: 15.1 -> 12.6, 9.7 -> 4.9); clean points (0.2 mm) are
