@@ -126,10 +126,13 @@ def _clip(clip, frames: int, seed: int) -> dict:
     # The true key points as the encoder knows them: each from the frame it was picked in.
     true_kp = seq.points[:, ids].copy()
     true_kp[np.arange(len(true_kp))[:, None] < start[None, :]] = np.nan
-    for source, pts, pts_parts in (("true_keypoints", true_kp[everything], parts),
-                                   ("all_true_points", seq.points[everything],
-                                    list(seq.point_parts))):
-        truth_fit = fit_points(pts, pts_parts, seq.fps, window=10)
+    # The key points face the cameras (the encoder's body estimate starts from that); every
+    # point lies all round the body.
+    cameras = np.mean([cam.centre for cam in seq.rig.cameras], axis=0)
+    for source, pts, pts_parts, seen_from in (
+            ("true_keypoints", true_kp[everything], parts, cameras),
+            ("all_true_points", seq.points[everything], list(seq.point_parts), None)):
+        truth_fit = fit_points(pts, pts_parts, seq.fps, window=10, viewpoint=seen_from)
         out[source] = _errors(seq, everything, truth_fit.bap_values * 1e-5, truth_fit.centres)
     return out
 

@@ -556,18 +556,29 @@ class _BodyProblem:
 
 
 def _body_problem(points: np.ndarray, pj: np.ndarray, point_parts, prior: float,
-                  surface: float, centre_obs=(), spine_prior: float = SPINE_PRIOR
-                  ) -> _BodyProblem:
+                  surface: float, centre_obs=(), spine_prior: float = SPINE_PRIOR,
+                  viewpoint: np.ndarray | None = None) -> _BodyProblem:
     """``centre_obs``: (joint index, positions (W, 3), whitening (W, 3, 3)) of functional joint
-    centres; each adds the residual ``whitening @ (joint position - centre)`` per frame."""
+    centres; each adds the residual ``whitening @ (joint position - centre)`` per frame.
+    ``viewpoint`` (3,): where the cameras are (see :func:`estimate_body`)."""
     W, K, _ = points.shape
     seen = np.all(np.isfinite(points), axis=-1)
     # Initial guess: neutral pose at the heading of travel, root under the point cloud.
     params0 = np.zeros((W, P))
     params0[:, _TURN] = initial_heading(points)
     rest_pts, _ = model_points(np.zeros(P), DEFAULT_CENTRES, pj, np.zeros((K, 3)))
+    near = np.zeros((W, K, 3))
+    if viewpoint is not None and point_parts is not None:
+        # The cameras see the body's near side: each point lies about its segment's radius
+        # from its bone towards them, so the cloud's mean is that far in front of the joints.
+        from shared.body import body_segments
+
+        radius = {sg.name: 0.5 * (sg.r_start + sg.r_end) for sg in body_segments(DEFAULT_CENTRES)}
+        r_k = np.array([radius[p] for p in point_parts])
+        towards = np.asarray(viewpoint, float) - points
+        near = r_k[None, :, None] * towards / np.linalg.norm(towards, axis=-1, keepdims=True)
     for w in range(W):
-        shift = np.nanmean(points[w] - rest_pts, axis=0)
+        shift = np.nanmean(points[w] - near[w] - rest_pts, axis=0)
         params0[w, :3] = np.where(np.isfinite(shift), shift, 0.0)[[0, 1, 2]]
     # Offsets from frame 0 in the initial pose.
     _, pos0 = model_points(params0[0], DEFAULT_CENTRES, pj, np.zeros((K, 3)))
@@ -783,7 +794,8 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
                   robust_scale: float | None = 0.01,
                   centre_sigma: float | None = 0.002,
                   noisy_centre_sigma: float | None = NOISY_CENTRE_SIGMA,
-                  starts: tuple[float, ...] = (8.0, 128.0)) -> tuple[Body, np.ndarray]:
+                  starts: tuple[float, ...] = (8.0, 128.0),
+                  viewpoint: np.ndarray | None = None) -> tuple[Body, np.ndarray]:
     """Estimate the body (scale, point offsets) and the poses of a window of frames.
 
     Parameters
@@ -866,6 +878,19 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
         steps (:data:`EXPLORE_LSMR_ITER`), take the window's MPJPE from 28.9 to 10.3 mm on
         average (most of the rest: 07_01's segments without key points), at about twice the
         time of the neutral start alone (8.0 s against 3.6 s on a tracked gait window here).
+    viewpoint : ndarray of shape (3,), optional
+        Where the cameras that saw the points stand (the encoder passes the mean of its
+        cameras' centres). They see the body's near side, so each point lies about its
+        segment's radius from its bone towards them, and the start's root goes that far
+        behind the cloud (with ``point_parts``; None: under the cloud's mean, right for points
+        from all round the body). The cloud's mean put the start's root 100-160 mm in front of
+        the true root on seven studio sequences (true key points), with the radius 50-90 mm.
+        The tracked windows fall into fewer basins of offsets that absorb a misplaced root:
+        started from the true poses, 02_01 seed 3's window reaches a lower cost than its own
+        solution (0.0038 against 0.0064) and 21 mm instead of 47; from the true root
+        translation alone, 26 mm at a lower cost too. The fit through tracking on the 18
+        studio sequences went 33.7 -> 31.9 mm on average (11 better, 3 worse by 0.7-11 mm);
+        2/pi of the radius (the mean depth of a visible half-cylinder's points): 32.3.
 
     Returns
     -------
@@ -893,14 +918,15 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
         """The problem with the joint centres at ``sigma``, its solution (from the starts,
         or converged from ``x0``) and the points' RMS residual."""
         obs = _weighted(terms, sigma)
-        prob = _body_problem(points, pj, point_parts, prior, surface, obs, spine_prior)
+        prob = _body_problem(points, pj, point_parts, prior, surface, obs, spine_prior,
+                             viewpoint)
         if x0 is not None:
             sol = solve(prob, x0, inner=None)
         else:
             sol = solve(prob, prob.x0)
             for w_surf in starts if point_parts is not None else ():
                 pre = solve(_body_problem(points, pj, point_parts, prior, w_surf, obs,
-                                          spine_prior), prob.x0, START_NFEV)
+                                          spine_prior, viewpoint), prob.x0, START_NFEV)
                 alt = solve(prob, pre.x)
                 log.debug("body estimate: start with surface weight %g: cost %.3g (best %.3g)",
                           w_surf, alt.cost, sol.cost)

@@ -80,13 +80,16 @@ def _load_npz(path) -> dict:
 
 def fit_points(points: np.ndarray, parts, fps: float, *, window: int = 10,
                progress: Callable[[int, int], None] | None = None,
-               smooth_lag: int = 0, gait_prior_s: float | None = None) -> FitResult:
+               smooth_lag: int = 0, gait_prior_s: float | None = None,
+               viewpoint=None) -> FitResult:
     """Fit the H-Anim skeleton to 3-D key points (T, N, 3) of body parts ``parts``. With
     ``smooth_lag`` > 0 the per-frame fits are smoothed over that many frames either side, as
     the encoder smooths what it sends (:mod:`encoder.smoothing`, ``SMOOTH_LAG``). 0 (the
     default) keeps the per-frame fit: on clean points smoothing only blurs (every studio
     point: 0.90 -> 1.85 mm MPJPE). ``gait_prior_s``: the fit's gait prior, half a stride in
-    seconds (None: :data:`encoder.fit.GAIT_HALF_PERIOD_S`; 0 turns it off)."""
+    seconds (None: :data:`encoder.fit.GAIT_HALF_PERIOD_S`; 0 turns it off). ``viewpoint``
+    (3,): where the cameras that saw the points stood, for the body estimate's start
+    (``encoder.fit.estimate_body(viewpoint=)``); None for points from all round the body."""
     from encoder.fit import (
         GAIT_HALF_PERIOD_S,
         PoseFitter,
@@ -117,7 +120,8 @@ def fit_points(points: np.ndarray, parts, fps: float, *, window: int = 10,
         raise InputError("no frame has six or more points: nothing to fit")
     window = max(3, min(window, T - first))
     try:
-        body, params = estimate_body(points[first:first + window], joints, list(parts))
+        body, params = estimate_body(points[first:first + window], joints, list(parts),
+                                     viewpoint=viewpoint)
     except ValueError as exc:
         raise InputError(f"the body estimate failed: {exc}") from None
     fitter = PoseFitter(body, fps=fps, gait_half_period=gait_prior_s or None)

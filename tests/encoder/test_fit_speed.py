@@ -557,6 +557,33 @@ def test_body_estimate_solves_a_noisy_window_again_with_weaker_centres(studio, c
     assert stronger < 0.7 * plain
 
 
+def test_body_estimate_starts_the_root_behind_the_points_it_sees(studio):
+    """The cameras see the body's near side: with the viewpoint, the start's root moves a
+    segment radius behind each point, away from the cameras (measured: 142 -> 87 mm from the
+    true root on the gait's true key points, the error towards the cameras 138 -> 76 mm);
+    without it, under the cloud's mean as before."""
+    from encoder.service import part_joints
+
+    _kp, ids, parts, _start = studio.keypoints()
+    pj = np.array([JOINT_INDEX[j] for j in part_joints(parts)])
+    pts = studio.points[:10, ids]
+    cameras = np.mean([cam.centre for cam in studio.rig.cameras], axis=0)
+    true = studio.bap_values[:10][:, np.array(FIT_BAPS[:3]) - 1]
+
+    def start(viewpoint):
+        prob = _body_problem(pts, pj, parts, 0.002, 2.0, (), SPINE_PRIOR, viewpoint)
+        return prob.x0[:10 * P].reshape(10, P)[:, :3]
+
+    plain, seen = start(None), start(cameras)
+    assert_allclose(plain, start(None))
+    towards = (cameras - pts.mean(axis=(0, 1)))[[0, 2]]  # the cameras' side, on the floor
+    towards /= np.linalg.norm(towards)
+    assert np.mean((plain - true)[:, [0, 2]] @ towards) > 0.1  # in front of the root
+    err = [np.linalg.norm(t - true, axis=1).mean() for t in (plain, seen)]
+    assert err[1] < 0.7 * err[0]
+    assert np.mean((seen - plain)[:, [0, 2]] @ towards) < -0.04  # moved away from them
+
+
 @pytest.mark.filterwarnings("ignore:Mean of empty slice")
 def test_body_estimate_scale_is_not_pulled_by_points_the_window_never_saw(studio):
     # The left side and the right arm hidden for the whole window (08_01's first frames hide
