@@ -567,14 +567,19 @@ def _body_problem(points: np.ndarray, pj: np.ndarray, point_parts, prior: float,
     params0 = np.zeros((W, P))
     params0[:, _TURN] = initial_heading(points)
     rest_pts, _ = model_points(np.zeros(P), DEFAULT_CENTRES, pj, np.zeros((K, 3)))
+    if point_parts is not None:
+        from shared.body import body_segments
+
+        segs = {sg.name: sg for sg in body_segments(DEFAULT_CENTRES)}
+        try:
+            chosen = [segs[p] for p in point_parts]
+        except KeyError as exc:
+            raise ValueError(f"point_parts: unknown body part {exc.args[0]!r}") from None
     near = np.zeros((W, K, 3))
     if viewpoint is not None and point_parts is not None:
         # The cameras see the body's near side: each point lies about its segment's radius
         # from its bone towards them, so the cloud's mean is that far in front of the joints.
-        from shared.body import body_segments
-
-        radius = {sg.name: 0.5 * (sg.r_start + sg.r_end) for sg in body_segments(DEFAULT_CENTRES)}
-        r_k = np.array([radius[p] for p in point_parts])
+        r_k = np.array([0.5 * (sg.r_start + sg.r_end) for sg in chosen])
         towards = np.asarray(viewpoint, float) - points
         near = r_k[None, :, None] * towards / np.linalg.norm(towards, axis=-1, keepdims=True)
     for w in range(W):
@@ -604,13 +609,6 @@ def _body_problem(points: np.ndarray, pj: np.ndarray, point_parts, prior: float,
     prior_w = np.where(loose[:, None] & _SPINE[None, :], np.maximum(prior_w, spine_prior),
                        prior_w[None, :])
     if point_parts is not None:
-        from shared.body import body_segments
-
-        segs = {sg.name: sg for sg in body_segments(DEFAULT_CENTRES)}
-        try:
-            chosen = [segs[p] for p in point_parts]
-        except KeyError as exc:
-            raise ValueError(f"point_parts: unknown body part {exc.args[0]!r}") from None
         seg_start = np.array([sg.start for sg in chosen])
         seg_end = np.array([sg.end for sg in chosen])
         seg_r0 = np.array([sg.r_start for sg in chosen])
