@@ -128,9 +128,8 @@ def _clip(clip, frames: int, seed: int) -> dict:
     true_kp[np.arange(len(true_kp))[:, None] < start[None, :]] = np.nan
     # The key points face the cameras (the encoder's body estimate starts from that); every
     # point lies all round the body.
-    cameras = np.mean([cam.centre for cam in seq.rig.cameras], axis=0)
     for source, pts, pts_parts, seen_from in (
-            ("true_keypoints", true_kp[everything], parts, cameras),
+            ("true_keypoints", true_kp[everything], parts, seq.rig.viewpoint),
             ("all_true_points", seq.points[everything], list(seq.point_parts), None)):
         truth_fit = fit_points(pts, pts_parts, seq.fps, window=10, viewpoint=seen_from)
         out[source] = _errors(seq, everything, truth_fit.bap_values * 1e-5, truth_fit.centres)

@@ -563,7 +563,8 @@ def _body_problem(points: np.ndarray, pj: np.ndarray, point_parts, prior: float,
     ``viewpoint`` (3,): where the cameras are (see :func:`estimate_body`)."""
     W, K, _ = points.shape
     seen = np.all(np.isfinite(points), axis=-1)
-    # Initial guess: neutral pose at the heading of travel, root under the point cloud.
+    # Initial guess: neutral pose at the heading of travel, root under the point cloud (behind
+    # it, away from the cameras, with a viewpoint).
     params0 = np.zeros((W, P))
     params0[:, _TURN] = initial_heading(points)
     rest_pts, _ = model_points(np.zeros(P), DEFAULT_CENTRES, pj, np.zeros((K, 3)))
@@ -877,8 +878,8 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
         average (most of the rest: 07_01's segments without key points), at about twice the
         time of the neutral start alone (8.0 s against 3.6 s on a tracked gait window here).
     viewpoint : ndarray of shape (3,), optional
-        Where the cameras that saw the points stand (the encoder passes the mean of its
-        cameras' centres). They see the body's near side, so each point lies about its
+        Where the cameras that saw the points stand (the encoder passes its rig's
+        ``viewpoint``, the mean of its cameras' centres). They see the body's near side, so each point lies about its
         segment's radius from its bone towards them, and the start's root goes that far
         behind the cloud (with ``point_parts``; None: under the cloud's mean, right for points
         from all round the body). The cloud's mean put the start's root 100-160 mm in front of

@@ -291,9 +291,8 @@ class MotionPipeline:
             # the fit to learn, as the points it never saw are.
             least = _min_window_frames(self.window)
             pts[:, np.isfinite(pts[..., 0]).sum(axis=0) < least] = np.nan
-            self.body, params = estimate_body(
-                pts, self.joints, self.parts,
-                viewpoint=np.mean([cam.centre for cam in self.rig.cameras], axis=0))
+            self.body, params = estimate_body(pts, self.joints, self.parts,
+                                              viewpoint=self.rig.viewpoint)
             self.fitter = PoseFitter(self.body, fps=self.fps,
                                      gait_half_period=self.gait_prior_s)
             self._spheres = BodySpheres.build(self.body.centres, self.body.girths)

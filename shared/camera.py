@@ -161,6 +161,11 @@ class Rig:
     def names(self) -> tuple[str, ...]:
         return tuple(c.name for c in self.cameras)
 
+    @property
+    def viewpoint(self) -> np.ndarray:
+        """Where the rig looks from (3,): the mean of its cameras' centres."""
+        return np.mean([c.centre for c in self.cameras], axis=0)
+
     def project(self, points: np.ndarray) -> np.ndarray:
         """Pixels (C, ..., 2) of world points (..., 3) in every camera."""
         return np.stack([c.project(points) for c in self.cameras])

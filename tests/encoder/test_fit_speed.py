@@ -567,7 +567,7 @@ def test_body_estimate_starts_the_root_behind_the_points_it_sees(studio):
     _kp, ids, parts, _start = studio.keypoints()
     pj = np.array([JOINT_INDEX[j] for j in part_joints(parts)])
     pts = studio.points[:10, ids]
-    cameras = np.mean([cam.centre for cam in studio.rig.cameras], axis=0)
+    cameras = studio.rig.viewpoint
     true = studio.bap_values[:10][:, np.array(FIT_BAPS[:3]) - 1]
 
     def start(viewpoint):
