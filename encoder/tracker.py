@@ -990,8 +990,7 @@ class Tracker:
         refined by spatial LSM; NaN where not found."""
         out = np.full((len(a_px), 2), np.nan)
         ca, cu = self.rig.cameras[a], self.rig.cameras[u]
-        ray = np.c_[a_px, np.ones(len(a_px))] @ np.linalg.inv(ca.K).T @ ca.R  # world dirs
-        ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+        ray = ca.rays(a_px)
         o = ca.centre
         lam = np.sum((target - o) * ray, axis=1)  # the ray's point closest to the target
         depth = self.epipolar_depth_m if depth is None else depth
@@ -1263,6 +1262,12 @@ class Tracker:
                 rough = ~np.isfinite(target[:, 0]) & np.isfinite(guess[:, 0])
                 target[rough] = guess[rough]
                 tol[rough] = GUESS_DEPTH_M
+            # A view that alone follows a point (no 3-D position) is unverified: where the
+            # part's motion, the skeleton or a guess places the point, the view's ray must pass
+            # within the tolerance of that place, else the track slid onto the background or
+            # a neighbour (a patch at the silhouette stuck on the static backdrop) and it
+            # would keep the point from being searched for by its reference patches.
+            self._drop_stray_views(pixels, status, target, tol, had3d)
             # Points never placed in 3-D and placed by nothing else (before the body estimate,
             # or only guessed after it): matched into the side views again, every few frames.
             matched = np.zeros(0, int)
@@ -1356,6 +1361,22 @@ class Tracker:
         self._history.append(points.copy())
         del self._history[:-self.history_frames]
         return TrackFrame(self.index, pixels.copy(), points, residuals, status.copy())
+
+    def _drop_stray_views(self, pixels, status, target, tol, had3d) -> None:
+        """Points seen in one view only, without a 3-D position, whose ray in that view passes
+        farther than ``tol`` (N,) from ``target`` (N, 3): that view rejected (in place)."""
+        seen = np.isfinite(pixels[..., 0])
+        alone = np.flatnonzero((seen.sum(axis=0) == 1) & ~had3d & np.isfinite(target[:, 0]))
+        for v in range(len(self.rig)):
+            ks = alone[seen[v, alone]]
+            if not ks.size:
+                continue
+            cam = self.rig.cameras[v]
+            off = np.linalg.norm(np.cross(target[ks] - cam.centre, cam.rays(pixels[v, ks])),
+                                 axis=1)
+            bad = ks[off > tol[ks]]
+            pixels[v, bad] = np.nan
+            status[v, bad] = TrackStatus.REJECTED
 
     def _check(self, images: np.ndarray) -> np.ndarray:
         images = np.asarray(images)

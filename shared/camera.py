@@ -59,6 +59,14 @@ class Camera:
     def has_distortion(self) -> bool:
         return bool(np.any(self.dist != 0))
 
+    def rays(self, pixels: np.ndarray) -> np.ndarray:
+        """Unit world directions (..., 3) of the rays through undistorted ``pixels`` (..., 2)
+        (from :attr:`centre`)."""
+        pixels = np.asarray(pixels, float)
+        d = np.concatenate([pixels, np.ones(pixels.shape[:-1] + (1,))], axis=-1) \
+            @ np.linalg.inv(self.K).T @ self.R
+        return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
     def to_camera(self, points: np.ndarray) -> np.ndarray:
         """World points (..., 3) in camera coordinates (..., 3)."""
         return np.asarray(points, dtype=float) @ self.R.T + self.t

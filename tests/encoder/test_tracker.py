@@ -647,3 +647,36 @@ def test_keypoint_subset_takes_every_part_in_turn():
                                                          "pelvis": 2}
     assert sub.tolist() == [0, 1, 5, 6, 8, 9, 10]  # the first of each part, in file order
     assert keypoint_subset(parts, 40).tolist() == list(range(len(parts)))
+
+
+def test_a_view_that_alone_follows_a_point_is_dropped_where_its_ray_misses_the_target(
+        studio16):
+    # A patch at the silhouette that slid onto the static backdrop stays "tracked" in one view
+    # (07_01: 137 (point, frame) pairs more than 10 px off) and keeps the point from being
+    # searched for by its reference patches. Its ray must pass within the tolerance of where
+    # the part's motion, the skeleton or a guess places the point.
+    seq = studio16
+    kp, ids, parts = _keypoints(seq)
+    tr = Tracker(seq.rig, kp, parts)
+    C, N = len(seq.rig), len(kp)
+    target = seq.points[0, ids].copy()
+    pixels = np.full((C, N, 2), np.nan)
+    status = np.full((C, N), TrackStatus.OK)
+    on, off, both = 0, 1, 2
+    pixels[1, on] = seq.rig.cameras[1].project(target[on])  # its ray through the target
+    shifted = target[off] + np.array([0.0, 0.2, 0.0])  # 20 cm off the target
+    pixels[1, off] = seq.rig.cameras[1].project(shifted)
+    pixels[:2, both] = seq.rig.cameras[1].project(shifted)  # two views: not judged here
+    tol = np.full(N, 0.05)
+    had3d = np.zeros(N, bool)
+    had3d[both] = True
+    tr._drop_stray_views(pixels, status, target, tol, had3d)
+    assert np.isfinite(pixels[1, on]).all() and status[1, on] == TrackStatus.OK
+    assert np.isnan(pixels[1, off]).all() and status[1, off] == TrackStatus.REJECTED
+    assert np.isfinite(pixels[:2, both]).all()
+    # Within a looser tolerance (a rough guess's) the same track is kept.
+    pixels[1, off] = seq.rig.cameras[1].project(shifted)
+    status[1, off] = TrackStatus.OK
+    tol[off] = 0.25
+    tr._drop_stray_views(pixels, status, target, tol, had3d)
+    assert status[1, off] == TrackStatus.OK

@@ -57,3 +57,15 @@ def test_rig_file_round_trip_and_errors(tmp_path):
         Rig.load(tmp_path / "bad.toml")
     with pytest.raises(InputError, match="not found"):
         Rig.load(tmp_path / "missing.toml")
+
+
+def test_rays_through_projected_points_pass_through_them():
+    K = np.array([[760.0, 0, 319.5], [0, 760.0, 239.5], [0, 0, 1]])
+    cam = look_at("c", (0.4, 1.0, 4.0), (0.0, 0.9, 0.0), K=K, size=(640, 480))
+    pts = np.array([[0.0, 0.9, 0.0], [-1.2, 1.6, 0.3], [0.5, 0.1, -0.4]])
+    d = cam.rays(cam.project(pts))
+    assert_allclose(np.linalg.norm(d, axis=-1), 1.0)
+    rel = pts - cam.centre
+    assert_allclose(np.cross(rel, d), 0.0, atol=1e-9)  # along the ray
+    assert np.all(np.einsum("ka,ka->k", rel, d) > 0)  # in front
+    assert cam.rays(cam.project(pts)[None]).shape == (1, 3, 3)
