@@ -6,6 +6,7 @@ import logging
 import secrets
 import threading
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -203,6 +204,10 @@ class MotionPipeline:
         self._refine_frames: list[int] = []  # frames added since, not yet in the BDP
         self.texture_refine_frames = int(texture_refine_frames)
         self._texture_acc = None  # open while the texture is refined
+        # The refinement's frames are added on a worker thread (numpy releases the GIL: on
+        # the second core, off the tracker's path), in order, and waited for at the end.
+        self._texture_pool: ThreadPoolExecutor | None = None
+        self._texture_jobs: list[Future] = []
         self._texture_mesh = None
         self._texture_from = 0
         self.bdp_version = 0  # counts the BDP's changes after the first (texture refined)
@@ -325,13 +330,16 @@ class MotionPipeline:
             self.tracker.reject(self.fitter.last_outliers, track)
         return [(index, self._values(params), self.mask)]
 
-    def _pose_mesh(self, params: np.ndarray) -> list[np.ndarray]:
-        """The texture mesh's vertices posed by each of ``params`` (n, P)."""
+    def _pose_mesh(self, params: np.ndarray, centres: np.ndarray | None = None
+                   ) -> list[np.ndarray]:
+        """The texture mesh's vertices posed by each of ``params`` (n, P) on the body's joint
+        ``centres`` (default the body's now)."""
         from shared.body import skin
         from shared.skeleton import baps_to_pose_batch, forward_kinematics
 
+        centres = self.body.centres if centres is None else centres
         rots, trans = baps_to_pose_batch(params_to_values(np.atleast_2d(params)))
-        pos, glob = forward_kinematics(rots, trans, self.body.centres)
+        pos, glob = forward_kinematics(rots, trans, centres)
         return [skin(self._texture_mesh, pos[k], glob[k]) for k in range(len(pos))]
 
     def _capture_texture(self, params: np.ndarray) -> None:
@@ -366,11 +374,16 @@ class MotionPipeline:
         age = index - self._texture_from
         acc = self._texture_acc
         if 0 < age <= self.texture_refine_frames and age % TEXTURE_REFINE_EVERY == 0:
-            acc.add(self._pose_mesh(params)[0], self.rig.cameras, images)
+            if self._texture_pool is None:
+                self._texture_pool = ThreadPoolExecutor(1, thread_name_prefix="texture")
+            pose, centres, frame = params.copy(), self.body.centres.copy(), np.array(images)
+            self._texture_jobs.append(self._texture_pool.submit(
+                lambda: acc.add(self._pose_mesh(pose, centres)[0], self.rig.cameras, frame)))
             self._refine_frames.append(index)
         if 0 <= age < self.texture_refine_frames:
             return
         self._texture_acc = None
+        self._finish_texture_jobs()
         if acc.seen_share >= self.texture_seen + TEXTURE_REFINE_GAIN:
             log.info("texture refined with %d more frames: %.0f -> %.0f %% of the body seen",
                      len(self._refine_frames), 100 * self.texture_seen, 100 * acc.seen_share)
@@ -378,6 +391,18 @@ class MotionPipeline:
             self._texture_bytes = encode_texture(acc.image())
             self.texture_frames += self._refine_frames
             self.bdp_version += 1
+
+    def _finish_texture_jobs(self) -> None:
+        """Waits for the refinement's frames on the worker (its errors raise here) and stops
+        the worker."""
+        jobs, self._texture_jobs = self._texture_jobs, []
+        pool, self._texture_pool = self._texture_pool, None
+        try:
+            for job in jobs:
+                job.result()
+        finally:
+            if pool is not None:
+                pool.shutdown(wait=True)
 
     def bdp(self) -> Bdp | None:
         return None if self.body is None else self.body.bdp(texture=self._texture_bytes)

@@ -197,6 +197,7 @@ def test_pipeline_starts_at_the_key_points_frame(seq, monkeypatch):
             if i == 6:
                 first, seen0 = refine.bdp(), refine.texture_seen
         assert refine._texture_acc is None  # the refinement is over
+        assert refine._texture_pool is None and not refine._texture_jobs  # its worker too
         if changes:
             assert refine.texture_frames == [3, 4, 5, 6, 6 + every]
             assert refine.texture_seen >= seen0 + gain
