@@ -343,6 +343,10 @@ the turns took the fit's MPJPE 60.1 -> 51.0 mm (07_01: 80 -> 49; its lost left s
 are found again); eight turns (+-15..60) every frame gave 51.0 mm at 36 ms a frame on 07_01,
 six every second frame 39.3 against 38.8 mm (with the spine prior) at about a third of that."""
 REDETECT_TURN_EVERY = 2
+SEARCH_ROTATIONS = (-60.0, -40.0, -20.0, 20.0, 40.0, 60.0)
+"""Turns (degrees) of a lost point's reference patch that the search around its target also
+tries where the patch as it is finds no NCC peak (07_01's left shank, lost while the leg swung:
+0.3 at the truth as it is, 0.8-0.9 turned by 50-70 degrees, its prediction 2-5 px off)."""
 
 _IDENTITY = np.array([1.0, 0.0, 0.0, 1.0])  # (a1, a2, b1, b2)
 
@@ -1176,14 +1180,27 @@ class Tracker:
             start = ncc_search(mosaic, images[v], at, proj, half_size=hs,
                                radius=_REFERENCE_SEARCH_PX, min_ncc=0.7)
             ok = np.isfinite(start[:, 0])
-            direct = ~ok & trusted[idx] if trusted is not None else np.zeros(len(idx), bool)
-            for sub, begin, shift in ((ok, start, 3.0),
+            lin = self._lin[v, idx].copy()
+            # The patch may have turned since it was taken (a limb that swung while lost):
+            # the reference turned, its best peak, LSM from that turn.
+            turned = np.zeros(len(idx), bool)
+            if SEARCH_ROTATIONS:
+                for j in np.flatnonzero(~ok):
+                    peaks = rotated_ncc_peaks(mosaic, images[v], at[j], proj[j],
+                                              rotations=SEARCH_ROTATIONS, half_size=hs,
+                                              radius=_REFERENCE_SEARCH_PX, min_ncc=0.7, n=1)
+                    if peaks:
+                        start[j], _ncc, lin[j] = peaks[0]
+                        turned[j] = True
+            direct = ~ok & ~turned & trusted[idx] if trusted is not None \
+                else np.zeros(len(idx), bool)
+            for sub, begin, shift in ((ok | turned, start, 3.0),
                                       (direct, proj, float(_REFERENCE_SEARCH_PX))):
                 if not sub.any():
                     continue
                 sel = idx[sub]
                 res = lsm_match(mosaic, images[v], at[sub], begin[sub], half_size=hs,
-                                max_shift=shift, initial_affine=start_affine(self._lin[v, sel]),
+                                max_shift=shift, initial_affine=start_affine(lin[sub]),
                                 weights=self._weights(hs))
                 good = (res.ok & (res.sigma0 < self.max_sigma0)
                         & (np.linalg.norm(res.points - proj[sub], axis=1)

@@ -680,3 +680,42 @@ def test_a_view_that_alone_follows_a_point_is_dropped_where_its_ray_misses_the_t
     tol[off] = 0.25
     tr._drop_stray_views(pixels, status, target, tol, had3d)
     assert status[1, off] == TrackStatus.OK
+
+
+def test_a_lost_point_whose_patch_turned_is_found_by_its_turned_reference(studio16,
+                                                                         monkeypatch):
+    # A limb that swung while lost shows its reference patches turned (07_01's left shank:
+    # NCC 0.3 at the truth as they are, 0.8-0.9 turned by 50-70 degrees): the search around
+    # the target also tries the references turned, and LSM refines from that turn.
+    import encoder.tracker as T
+
+    seq = studio16
+    tr, ids, f = _tracked_through(seq, 3)
+    C, N = len(seq.rig), len(ids)
+    k = int(np.flatnonzero(np.isfinite(f.pixels[..., 0]).all(axis=0))[0])
+    for v in range(C):  # its references as they would look turned by -40 degrees
+        M = cv2.getRotationMatrix2D(tuple(tr._ref_at[v, k]), -40.0, 1.0)
+        tr._ref[v, k] = cv2.warpAffine(tr._ref[v, k], M, tr._ref[v, k].shape[::-1],
+                                       flags=cv2.INTER_CUBIC)
+        tr._lin[v, k] = (1.0, 0.0, 0.0, 1.0)
+    truth = seq.projections[3, :, ids[k]]
+    target = np.full((N, 3), np.nan)
+    target[k] = seq.points[3, ids[k]] + 0.01  # a prediction 17 mm off
+    pixels = f.pixels.copy()
+    pixels[:, k] = np.nan
+    status = f.status.copy()
+
+    def search():
+        px, st = pixels.copy(), status.copy()
+        return tr._search_references(seq.images[3], px, st, target), px, st
+
+    found, px, st = search()
+    assert found.tolist() == [k] and (st[:, k] == TrackStatus.REACQUIRED).all()
+    # Within half a pixel of the truth (the references were taken in frame 0: the tracked
+    # pixels themselves are up to 0.3 px off here).
+    assert np.abs(px[:, k] - truth).max() < 0.5
+    # Without the turns the references score too low there (and an untrusted target is not
+    # tried from itself).
+    monkeypatch.setattr(T, "SEARCH_ROTATIONS", ())
+    found, px, _ = search()
+    assert not found.size and np.isnan(px[:, k]).all()
