@@ -19,7 +19,8 @@ What is counted
   express publication per packet, as a 25 fps stream sends them). IPv4+TCP headers are not seen
   by a relay: they are estimated as 52 bytes per packet (one segment each, timestamps on).
 * image bitrate: ``bitrate`` plus the static background (the empty studio seen by the centre
-  camera, sent once as a JPEG), amortised over the sequence.
+  camera, sent once as an AVIF still, :data:`BACKGROUND_AVIF_QUALITY`), amortised over the
+  sequence.
 
 Distortion
 ----------
@@ -79,7 +80,11 @@ QUANTS_QUICK = (2, 8, 24)
 # Its first 50 frames (the fitting bench's) keep the person in view.
 FRAMES, FRAMES_QUICK = 50, 20
 WINDOW = 10  # frames of the encoder's body estimate (as the encoder's default)
-BACKGROUND_JPEG_QUALITY = 75
+BACKGROUND_AVIF_QUALITY = 66
+"""The background's AVIF quality (OpenCV's libavif: AV1 intra, the still-image form of the
+best video codec compared): on 07_01's centre view 33.5 KB at 41.19 dB PSNR, where JPEG at
+quality 75, used before, took 46.7 KB at 41.13 dB; the render's PSNR is unchanged."""
+BACKGROUND_JPEG_QUALITY = 75  # where OpenCV cannot write AVIF (the run's notes say so)
 TCPIP_HEADER_BYTES = 52  # IPv4 20 + TCP 20 + timestamps 12, one segment per packet (estimate)
 VIDEO_CODECS = (  # (name, encoder, decoder, options, options of its lowest quality)
     ("x264", "libx264", "h264", {"preset": "medium"}, {"crf": "51"}),
@@ -286,8 +291,9 @@ def run(args) -> BenchReport:
         f"{Path(clip).name if clip else 'the procedural gait'} (frames {enc.index[0]}.."
         f"{enc.index[-1]}); the full-body target counts the BAP packets Zenoh delivered "
         "(headers and CRC included; the BDP, sent once per stream, is reported beside it); "
-        "bitrate in the table = packets + BDP once, amortised over the run; image bitrate adds the background JPEG "
-        f"(q{BACKGROUND_JPEG_QUALITY}) once; wire = bytes Zenoh wrote on TCP (relay count), "
+        "bitrate in the table = packets + BDP once, amortised over the run; image bitrate adds "
+        f"the background ({scene.background_format}, q{scene.background_quality}) once; "
+        "wire = bytes Zenoh wrote on TCP (relay count), "
         f"+tcpip adds an estimated {TCPIP_HEADER_BYTES} B per packet")
     rep.notes.append("PSNR/SSIM on grey levels (the studio's views are grey), mean of per-frame "
                      "values; the decoded body is the decoder's (the BDP's joint centres and "
@@ -627,11 +633,20 @@ class _Scene:
 
         self.enc = enc
         bg = studio_background(enc.config, enc.camera)
-        ok, jpg = cv2.imencode(".jpg", bg, [cv2.IMWRITE_JPEG_QUALITY, BACKGROUND_JPEG_QUALITY])
+        self.background_format, self.background_quality = "AVIF", BACKGROUND_AVIF_QUALITY
+        try:
+            ok, still = cv2.imencode(".avif", bg, [cv2.IMWRITE_AVIF_QUALITY,
+                                                   BACKGROUND_AVIF_QUALITY])
+        except cv2.error:  # an OpenCV built without libavif
+            ok = False
         if not ok:
-            raise RuntimeError("JPEG encoding of the background failed")
-        self.background_bytes = len(jpg)
-        self.background = cv2.imdecode(jpg, cv2.IMREAD_GRAYSCALE)
+            self.background_format, self.background_quality = "JPEG", BACKGROUND_JPEG_QUALITY
+            ok, still = cv2.imencode(".jpg", bg, [cv2.IMWRITE_JPEG_QUALITY,
+                                                  BACKGROUND_JPEG_QUALITY])
+        if not ok:
+            raise RuntimeError("encoding the background failed")
+        self.background_bytes = len(still)
+        self.background = cv2.imdecode(still, cv2.IMREAD_GRAYSCALE)
         src = enc.images_centre
         self.background_psnr = float(np.mean([psnr(self.background, s) for s in src]))
         self.background_ssim = float(np.mean([ssim(self.background, s) for s in src]))

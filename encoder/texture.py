@@ -13,7 +13,8 @@ Texels no view saw grow from seen neighbours of their tile, then take their segm
 (the body's mean where a segment was never seen). The lighting is baked in: the decoder draws
 a captured texture unlit.
 
-:func:`encode_texture` / ``protocol.bdp.decode_texture`` put it on the wire as a JPEG.
+:func:`encode_texture` / ``protocol.bdp.decode_texture`` put it on the wire (lossy WebP;
+baseline JPEG reads too).
 """
 
 from __future__ import annotations
@@ -27,7 +28,11 @@ from shared.body import BodyMesh, body_normals
 from shared.camera import Camera
 
 TEXTURE_SIZE = 320  # atlas pixels a side (64 per segment tile; the studio's views give ~1 px)
-TEXTURE_QUALITY = 70  # JPEG quality on the wire
+TEXTURE_FORMAT = "webp"
+TEXTURE_QUALITY = 70
+"""The texture on the wire: lossy WebP at quality 70. On 07_01's atlas (320 px a side) it
+takes 5,384 bytes at 38.96 dB PSNR against the atlas where baseline JPEG at quality 70 took
+8,158 at 38.80 (AVIF: 6,438 at 39.74, quality 60)."""
 DEPTH_TOLERANCE = 0.02  # m: a texel behind the nearest surface point by more is hidden
 OTHER_TOLERANCE = 0.003  # m: the same where another segment is in front (joints overlap)
 SPLAT_PX = 2  # radius of the texel points' splats in the depth buffer
@@ -266,14 +271,23 @@ def capture_texture(body: BodyMesh, vertices: Sequence[np.ndarray], cameras: Seq
     return acc.image(), acc.seen_share
 
 
-def encode_texture(atlas: np.ndarray, quality: int = TEXTURE_QUALITY) -> bytes:
-    """The atlas as JPEG bytes (grey, baseline)."""
+def encode_texture(atlas: np.ndarray, quality: int = TEXTURE_QUALITY,
+                   fmt: str = TEXTURE_FORMAT) -> bytes:
+    """The atlas as texture bytes for the BDP: ``fmt`` "webp" (lossy) or "jpeg" (baseline),
+    grey, at ``quality`` (1..100)."""
     import cv2
 
     atlas = np.asarray(atlas)
     if atlas.dtype != np.uint8 or atlas.ndim != 2:
         raise ValueError(f"atlas must be (H, W) uint8, got {atlas.dtype} {atlas.shape}")
-    ok, data = cv2.imencode(".jpg", atlas, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not 1 <= int(quality) <= 100:
+        raise ValueError(f"quality must be within 1..100, got {quality}")
+    params = {"webp": (".webp", cv2.IMWRITE_WEBP_QUALITY),
+              "jpeg": (".jpg", cv2.IMWRITE_JPEG_QUALITY)}
+    if fmt not in params:
+        raise ValueError(f"texture format must be one of {sorted(params)}, got {fmt!r}")
+    ext, key = params[fmt]
+    ok, data = cv2.imencode(ext, atlas, [key, int(quality)])
     if not ok:
-        raise RuntimeError("JPEG encoding of the texture failed")
+        raise RuntimeError(f"{fmt} encoding of the texture failed")
     return data.tobytes()

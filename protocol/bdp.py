@@ -3,8 +3,9 @@
 MPEG-4 carries body dimensions as the H-Anim joint centres of the body's scene graph; bapcast
 sends just those: each joint's name and rest-pose centre, plus an optional height, a name,
 optional girths (per body segment, a multiplier of the generic body's radii) and an optional
-texture: the subject's appearance as a grey JPEG atlas in ``shared.body.build_body``'s uv
-layout, taken from the cameras with the lighting baked in (``encoder.texture``).
+texture: the subject's appearance as a grey atlas in ``shared.body.build_body``'s uv layout
+(lossy WebP or baseline JPEG), taken from the cameras with the lighting baked in
+(``encoder.texture``).
 
 Byte layout (big-endian)
 ------------------------
@@ -22,9 +23,10 @@ J x 24      centres    J x 3 float64 metres (x, y, z per joint)
 1           G          number of girths, 1..64 (only with flag bit 1)
 G x (1+k+4) girths     per segment: length k (1..64), k ASCII bytes of its name, float32
                        multiplier (finite, 0.1..10)
-1           format     texture format, 1 = baseline JPEG (only with flag bit 2)
+1           format     texture format (only with flag bit 2): 1 = baseline JPEG, 2 = lossy
+                       WebP (RIFF, one ``VP8 `` key frame)
 4           n          texture bytes, 1..``MAX_TEXTURE_BYTES``
-n           texture    the JPEG (SOI to EOI), an atlas of 8..4096 px a side
+n           texture    the JPEG (SOI to EOI) or the WebP file, an atlas of 8..4096 px a side
 2           crc        CRC-16/CCITT (``binascii.crc_hqx``, initial 0xFFFF) of all bytes before
 ==========  =========  ====================================================================
 """
@@ -48,6 +50,7 @@ MAX_JOINT_NAME = 64
 MAX_NAME_BYTES = 255
 MAX_TEXTURE_BYTES = 1 << 20
 TEXTURE_JPEG = 1
+TEXTURE_WEBP = 2
 MAX_BDP_BYTES = (4 + 1 + 1 + MAX_NAME_BYTES + 8 + 2 + MAX_JOINTS * (1 + MAX_JOINT_NAME + 24)
                  + 1 + 64 * (1 + MAX_JOINT_NAME + 4) + 1 + 4 + MAX_TEXTURE_BYTES + 2)
 
@@ -78,7 +81,8 @@ class Bdp:
         Per body segment (``shared.body`` segment names), the multiplier of the generic body's
         radii; segments not named keep 1. Stored as a sorted tuple of (name, float32 value).
     texture : bytes or None
-        The subject's texture atlas as a baseline JPEG (see :func:`decode_texture`), or None.
+        The subject's texture atlas as a lossy WebP or a baseline JPEG file (see
+        :func:`decode_texture`), or None.
     """
 
     joint_names: tuple[str, ...]
@@ -135,7 +139,8 @@ class Bdp:
         texture = self.texture
         if texture is not None:
             if not isinstance(texture, (bytes, bytearray, memoryview)):
-                raise TypeError(f"texture must be JPEG bytes, got {type(texture).__name__}")
+                raise TypeError(f"texture must be WebP or JPEG bytes, got "
+                                f"{type(texture).__name__}")
             texture = bytes(texture)
             try:
                 decode_texture(texture)
@@ -199,7 +204,7 @@ class Bdp:
                 out += raw
                 out += struct.pack(">f", g)
         if self.texture is not None:
-            out.append(TEXTURE_JPEG)
+            out.append(texture_format(self.texture))
             out += struct.pack(">I", len(self.texture))
             out += self.texture
         out += binascii.crc_hqx(bytes(out), 0xFFFF).to_bytes(2, "big")
@@ -257,12 +262,14 @@ class Bdp:
         texture = None
         if flags & _FLAG_TEXTURE:
             fmt = reader.byte()
-            if fmt != TEXTURE_JPEG:
+            if fmt not in (TEXTURE_JPEG, TEXTURE_WEBP):
                 raise BitstreamError(f"unknown BDP texture format {fmt}")
             n = int.from_bytes(reader.take(4), "big")
             if not 1 <= n <= MAX_TEXTURE_BYTES:
                 raise BitstreamError(f"BDP texture of {n} bytes out of 1..{MAX_TEXTURE_BYTES}")
             texture = reader.take(n)  # checked by decode_texture in __post_init__
+            if texture_format(texture) != fmt:
+                raise BitstreamError(f"BDP texture format {fmt} does not match its bytes")
         if reader.pos != end:
             raise BitstreamError(f"{end - reader.pos} unexpected bytes after the BDP centres")
         try:
@@ -276,24 +283,58 @@ MIN_TEXTURE_SIDE = 8
 MAX_TEXTURE_SIDE = 4096
 
 
+def texture_format(data: bytes) -> int:
+    """The BDP texture format of ``data`` by its signature: :data:`TEXTURE_WEBP` for a RIFF
+    WebP file, :data:`TEXTURE_JPEG` otherwise (:func:`decode_texture` checks the rest)."""
+    data = bytes(data[:12])
+    return TEXTURE_WEBP if data[:4] == b"RIFF" and data[8:12] == b"WEBP" else TEXTURE_JPEG
+
+
 def decode_texture(data: bytes) -> np.ndarray:
-    """A BDP texture (baseline JPEG bytes) as a grey atlas (H, W) uint8; anything that is not
-    a JPEG of 8..4096 px a side raises ``BitstreamError``."""
+    """A BDP texture (lossy WebP or baseline JPEG bytes) as a grey atlas (H, W) uint8;
+    anything that is not such a file of 8..4096 px a side raises ``BitstreamError`` (the
+    size is read from the header before decoding: a tiny file may declare a huge image)."""
     import cv2
 
     data = bytes(data)
     if len(data) > MAX_TEXTURE_BYTES:
         raise BitstreamError(f"texture of {len(data)} bytes exceeds {MAX_TEXTURE_BYTES}")
-    if len(data) < 4 or data[:2] != b"\xff\xd8" or data[-2:] != b"\xff\xd9":
-        raise BitstreamError("texture is not a JPEG (no start or end marker)")
-    width, height = _jpeg_size(data)  # before decoding: a tiny file may declare a huge image
+    if texture_format(data) == TEXTURE_WEBP:
+        kind = "WebP"
+        width, height = _webp_size(data)
+    else:
+        kind = "JPEG"
+        if len(data) < 4 or data[:2] != b"\xff\xd8" or data[-2:] != b"\xff\xd9":
+            raise BitstreamError("texture is not a WebP or a JPEG (no JPEG start or end "
+                                 "marker)")
+        width, height = _jpeg_size(data)
     if not all(MIN_TEXTURE_SIDE <= n <= MAX_TEXTURE_SIDE for n in (width, height)):
         raise BitstreamError(f"texture of {width}x{height} px is out of "
                              f"{MIN_TEXTURE_SIDE}..{MAX_TEXTURE_SIDE} a side")
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
     if img is None or img.shape != (height, width):
-        raise BitstreamError("texture JPEG does not decode")
+        raise BitstreamError(f"texture {kind} does not decode")
     return img
+
+
+def _webp_size(data: bytes) -> tuple[int, int]:
+    """(width, height) from a lossy WebP file's VP8 key frame header (``BitstreamError`` for
+    anything else: another chunk first, sizes that disagree with the data, no key frame)."""
+    if len(data) < 30:
+        raise BitstreamError(f"texture WebP of {len(data)} bytes is too short")
+    riff = int.from_bytes(data[4:8], "little")
+    if riff + 8 != len(data):
+        raise BitstreamError(f"texture WebP's RIFF size {riff} does not match its "
+                             f"{len(data)} bytes")
+    if data[12:16] != b"VP8 ":
+        raise BitstreamError(f"texture WebP chunk {data[12:16]!r} is not a lossy VP8 frame")
+    chunk = int.from_bytes(data[16:20], "little")
+    if not chunk <= len(data) - 20 <= chunk + 1:  # chunks are padded to an even size
+        raise BitstreamError(f"texture WebP's VP8 chunk of {chunk} bytes does not fit")
+    if data[20] & 1 or data[23:26] != b"\x9d\x01\x2a":
+        raise BitstreamError("texture WebP does not start with a VP8 key frame")
+    return (int.from_bytes(data[26:28], "little") & 0x3FFF,
+            int.from_bytes(data[28:30], "little") & 0x3FFF)
 
 
 _SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}  # start-of-frame markers

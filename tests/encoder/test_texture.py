@@ -205,12 +205,18 @@ def test_the_studio_texture_is_found_from_its_views(studio16):
     assert corr > 0.7  # 0.82 (shading and the views' resolution blur the 1280 px texture)
 
 
-def test_texture_jpeg_round_trip_and_bad_input(rest_body):
+@pytest.mark.parametrize("fmt, magic", [("webp", b"RIFF"), ("jpeg", b"\xff\xd8")])
+def test_texture_round_trip_and_bad_input(rest_body, fmt, magic):
     atlas = noise_texture(64, seed=2)
-    data = encode_texture(atlas, 90)
+    data = encode_texture(atlas, 90, fmt)
+    assert data[:len(magic)] == magic
     back = decode_texture(data)
     assert back.shape == (64, 64) and np.abs(back.astype(int) - atlas).mean() < 3
     with pytest.raises(ValueError, match="uint8"):
         encode_texture(atlas.astype(float))
+    with pytest.raises(ValueError, match="format"):
+        encode_texture(atlas, 90, "png")
+    with pytest.raises(ValueError, match="quality"):
+        encode_texture(atlas, 0, fmt)
     with pytest.raises(ValueError, match="poses"):
         capture_texture(rest_body[0], [rest_body[1]], [], [])

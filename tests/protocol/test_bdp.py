@@ -197,9 +197,9 @@ def test_bdp_texture_round_trip_and_known_layout():
     assert back.texture_image().shape == (32, 48) and plain.texture_image() is None
     assert np.array_equal(back.texture_image(), decode_texture(jpg))
     # Malformed textures: in the constructor ValueError, on the wire BitstreamError.
-    with pytest.raises(ValueError, match="not a JPEG"):
+    with pytest.raises(ValueError, match="not a WebP or a JPEG"):
         Bdp(JOINTS, CENTRES, texture=b"PNG\x00" * 10)
-    with pytest.raises(TypeError, match="JPEG bytes"):
+    with pytest.raises(TypeError, match="WebP or JPEG bytes"):
         Bdp(JOINTS, CENTRES, texture="x")  # type: ignore[arg-type]
     start = len(data) - 2 - len(tail)
     for offset, value, match in ((0, b"\x02", "texture format"),
@@ -224,9 +224,65 @@ def test_bdp_texture_round_trip_and_known_layout():
     assert cv2.imdecode(np.frombuffer(jpg, np.uint8), cv2.IMREAD_GRAYSCALE) is not None
 
 
-def test_bdp_with_texture_corrupt_input_raises_only_bitstream_error():
+def _webp(width: int = 48, height: int = 32, quality: int = 70) -> bytes:
+    import cv2
+
+    img = (np.arange(width * height) % 251).astype(np.uint8).reshape(height, width)
+    ok, data = cv2.imencode(".webp", img, [cv2.IMWRITE_WEBP_QUALITY, quality])
+    assert ok
+    return data.tobytes()
+
+
+def test_bdp_webp_texture_round_trip_known_layout_and_bad_headers():
+    """Format 2: a lossy WebP file (RIFF, one VP8 key frame), its size read from the frame
+    header before it is decoded; the format byte must match the bytes."""
+    from protocol.bdp import TEXTURE_WEBP, decode_texture, texture_format
+
+    webp = _webp()
+    assert texture_format(webp) == TEXTURE_WEBP and texture_format(_jpeg()) == 1
+    tex = Bdp(JOINTS, CENTRES, name="body", texture=webp)
+    data = tex.to_bytes()
+    back = Bdp.from_bytes(data)
+    assert back == tex and back.texture == webp
+    tail = bytes([2]) + struct.pack(">I", len(webp)) + webp
+    assert data[-2 - len(tail):-2] == tail
+    img = back.texture_image()
+    ramp = (np.arange(48 * 32) % 251).reshape(32, 48)
+    assert img.shape == (32, 48) and np.abs(img.astype(int) - ramp).mean() < 8
+    # The format byte says JPEG but the bytes are a WebP (and the reverse).
+    start = len(data) - 2 - len(tail)
+    bad = bytearray(data)
+    bad[start] = 1
+    with pytest.raises(BitstreamError, match="format 1 does not match"):
+        Bdp.from_bytes(refix_crc(bytes(bad)))
+    jpg_data = Bdp(JOINTS, CENTRES, name="body", texture=_jpeg()).to_bytes()
+    bad = bytearray(jpg_data)
+    bad[len(jpg_data) - 2 - len(_jpeg()) - 5] = 2
+    with pytest.raises(BitstreamError, match="format 2 does not match"):
+        Bdp.from_bytes(refix_crc(bytes(bad)))
+
+    def broken(offset: int, value: bytes) -> bytes:
+        out = bytearray(webp)
+        out[offset:offset + len(value)] = value
+        return bytes(out)
+
+    for blob, match in ((webp[:20], "too short"),
+                        (webp + b"\x00\x00", "RIFF size"),
+                        (broken(12, b"VP8L"), "not a lossy VP8"),
+                        (broken(16, (len(webp)).to_bytes(4, "little")), "does not fit"),
+                        (broken(20, bytes([webp[20] | 1])), "key frame"),
+                        (broken(23, b"\x00\x00\x00"), "key frame"),
+                        (broken(26, (9000).to_bytes(2, "little")), "9000x32"),
+                        (broken(28, (4).to_bytes(2, "little")), "48x4")):
+        with pytest.raises(BitstreamError, match=match):
+            decode_texture(blob)
+
+
+@pytest.mark.parametrize("fmt", ["jpeg", "webp"])
+def test_bdp_with_texture_corrupt_input_raises_only_bitstream_error(fmt):
     rng = np.random.default_rng(1)
-    data = Bdp(JOINTS, CENTRES, name="body", texture=_jpeg()).to_bytes()
+    texture = _jpeg() if fmt == "jpeg" else _webp(64, 64)
+    data = Bdp(JOINTS, CENTRES, name="body", texture=texture).to_bytes()
     for k in range(600):
         bad = bytearray(data)
         if k % 2:
