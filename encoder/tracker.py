@@ -193,6 +193,74 @@ def ncc_peaks(template: np.ndarray, search: np.ndarray, template_pt: np.ndarray,
         radius=radius, min_ncc=min_ncc, n=n, spacing=spacing)]
 
 
+def turned_patches(template: np.ndarray, template_pt: np.ndarray, rotations, half_size: int
+                   ) -> tuple[np.ndarray, np.ndarray, tuple[float, float]] | None:
+    """The ``2 half_size + 1`` square patch of ``template`` around ``template_pt`` turned by each
+    of ``rotations`` (degrees, counter-clockwise on screen) about the point: ``(patches (R, s,
+    s) float32, lins (R, 4), (fx, fy))``, ``lins`` the row-major 2x2 linear parts of the turns
+    (template to search pixels), ``(fx, fy)`` the point's place in a patch; None where the
+    patch leaves the template. The turns resample a crop around the point large enough for
+    the patch at any turn (zero where it passes the template's edge: a turned patch keeps
+    within its own circle)."""
+    th, tw = template.shape
+    h0, w0 = round(template_pt[1]) - half_size, round(template_pt[0]) - half_size
+    if h0 < 0 or w0 < 0 or h0 + 2 * half_size + 1 > th or w0 + 2 * half_size + 1 > tw:
+        return None
+    c = int(np.ceil(half_size * np.sqrt(2))) + 2
+    tx0, ty0 = round(template_pt[0]) - c, round(template_pt[1]) - c
+    crop = np.zeros((2 * c + 1, 2 * c + 1), np.float32)
+    ya, xa = max(ty0, 0), max(tx0, 0)
+    yb, xb = min(ty0 + 2 * c + 1, th), min(tx0 + 2 * c + 1, tw)
+    crop[ya - ty0:yb - ty0, xa - tx0:xb - tx0] = template[ya:yb, xa:xb]
+    at = (float(template_pt[0] - tx0), float(template_pt[1] - ty0))
+    size = 2 * half_size + 1
+    px0, py0 = round(at[0]) - half_size, round(at[1]) - half_size  # the patch in the crop
+    patches = np.empty((len(rotations), size, size), np.float32)
+    lins = np.empty((len(rotations), 4))
+    for i, angle in enumerate(rotations):
+        M = cv2.getRotationMatrix2D(at, float(angle), 1.0)
+        turned = crop if angle == 0 else cv2.warpAffine(crop, M, crop.shape[::-1],
+                                                        flags=cv2.INTER_LINEAR)
+        patches[i] = turned[py0:py0 + size, px0:px0 + size]
+        lins[i] = M[:, :2].ravel()
+    return patches, lins, (at[0] - px0, at[1] - py0)
+
+
+def turned_ncc_peaks(turned: tuple[np.ndarray, np.ndarray, tuple[float, float]],
+                     search: np.ndarray, predicted: np.ndarray, *, radius: int,
+                     min_ncc: float, n: int = 1, spacing: int = 4
+                     ) -> list[tuple[np.ndarray, float, np.ndarray]]:
+    """Up to ``n`` NCC peaks per turn of :func:`turned_patches`' ``turned`` within ``radius``
+    px of ``predicted`` that reach ``min_ncc``, at least ``spacing`` px apart: ``(pixel (2,),
+    ncc, lin (4,))`` each, all turns' together, best first; none where the window leaves
+    ``search``."""
+    patches, lins, (fx, fy) = turned
+    if not np.all(np.isfinite(predicted)):
+        return []
+    size = patches.shape[-1]
+    half_size = size // 2
+    px, py = round(predicted[0]), round(predicted[1])
+    r = half_size + radius
+    H, W = search.shape
+    ax0, ay0 = max(px - r, 0), max(py - r, 0)
+    ax1, ay1 = min(px + r + 1, W), min(py + r + 1, H)
+    if ax1 - ax0 < size or ay1 - ay0 < size:
+        return []
+    area = np.asarray(search[ay0:ay1, ax0:ax1], np.float32)
+    out = []
+    for patch, lin in zip(patches, lins):
+        score = cv2.matchTemplate(area, patch, cv2.TM_CCOEFF_NORMED)
+        for _ in range(n):
+            iy, ix = np.unravel_index(np.argmax(score), score.shape)
+            if not score[iy, ix] >= min_ncc:
+                break
+            out.append((np.array([ax0 + ix + fx, ay0 + iy + fy]), float(score[iy, ix]), lin))
+            score[max(iy - spacing, 0):iy + spacing + 1,
+                  max(ix - spacing, 0):ix + spacing + 1] = -1
+    out.sort(key=lambda p: -p[1])
+    return out
+
+
 def rotated_ncc_peaks(template: np.ndarray, search: np.ndarray, template_pt: np.ndarray,
                       predicted: np.ndarray, *, rotations=(0.0,), half_size: int = 7,
                       radius: int = 40, min_ncc: float = 0.75, n: int = 3,
@@ -205,41 +273,11 @@ def rotated_ncc_peaks(template: np.ndarray, search: np.ndarray, template_pt: np.
     shank: NCC 0.3 at the truth with its reference patch, 0.8-0.9 turned by 40-60 degrees)."""
     if not (np.all(np.isfinite(template_pt)) and np.all(np.isfinite(predicted))):
         return []
-    px, py = round(predicted[0]), round(predicted[1])
-    r = half_size + radius
-    box = (px - r, py - r, px + r + 1, py + r + 1)
-    # A crop around the template point, large enough for the patch at any turn (zero where
-    # it passes the template's edge: a turned patch keeps within its own circle).
-    c = int(np.ceil(half_size * np.sqrt(2))) + 2
-    tx0, ty0 = round(template_pt[0]) - c, round(template_pt[1]) - c
-    th, tw = template.shape
-    h0, w0 = round(template_pt[1]) - half_size, round(template_pt[0]) - half_size
-    if h0 < 0 or w0 < 0 or h0 + 2 * half_size + 1 > th or w0 + 2 * half_size + 1 > tw:
+    turned = turned_patches(template, template_pt, rotations, half_size)
+    if turned is None:
         return []
-    crop = np.zeros((2 * c + 1, 2 * c + 1), np.float32)
-    ya, xa = max(ty0, 0), max(tx0, 0)
-    yb, xb = min(ty0 + 2 * c + 1, th), min(tx0 + 2 * c + 1, tw)
-    crop[ya - ty0:yb - ty0, xa - tx0:xb - tx0] = template[ya:yb, xa:xb]
-    at = (float(template_pt[0] - tx0), float(template_pt[1] - ty0))
-    out = []
-    for angle in rotations:
-        M = cv2.getRotationMatrix2D(at, float(angle), 1.0)
-        turned = crop if angle == 0 else cv2.warpAffine(crop, M, crop.shape[::-1],
-                                                        flags=cv2.INTER_LINEAR)
-        window = _ncc_window(turned, search, at[0], at[1], half_size, box)
-        if window is None:
-            return []
-        score, ax0, ay0, (fx, fy) = window
-        lin = M[:, :2].ravel()
-        for _ in range(n):
-            iy, ix = np.unravel_index(np.argmax(score), score.shape)
-            if not score[iy, ix] >= min_ncc:
-                break
-            out.append((np.array([ax0 + ix + fx, ay0 + iy + fy]), float(score[iy, ix]), lin))
-            score[max(iy - spacing, 0):iy + spacing + 1,
-                  max(ix - spacing, 0):ix + spacing + 1] = -1
-    out.sort(key=lambda p: -p[1])
-    return out
+    return turned_ncc_peaks(turned, search, predicted, radius=radius, min_ncc=min_ncc, n=n,
+                            spacing=spacing)
 
 
 def check_start_frames(start_frames, n: int) -> np.ndarray:
@@ -560,6 +598,7 @@ class Tracker:
         self._point_vel = np.full((N, 3), np.nan)
         self._point_age = np.zeros(N, int)  # frames since the 3-D position was last updated
         self._reanchor_next: dict[int, set] = {}  # view -> points to re-anchor after this frame
+        self._turned: dict[tuple[int, int], tuple | None] = {}  # (view, point) -> turned refs
         self._occluded = np.zeros((C, N), bool)  # views the body hides this frame
         self._history: list[np.ndarray] = []  # 3-D points of recent frames (cluster motion)
         self._shape = np.full((N, 3), np.nan)  # each point in its part's rigid shape
@@ -860,6 +899,15 @@ class Tracker:
         self._lin[v, ok] = _linear(res.affine[good])
         self._sigma[v, ok] = res.sigma0[good]
 
+    def _turned_reference(self, v: int, k: int):
+        """Point k's reference patch of view v turned by :data:`SEARCH_ROTATIONS`
+        (:func:`turned_patches`), kept until the point is anchored again."""
+        key = (v, k)
+        if key not in self._turned:
+            self._turned[key] = turned_patches(self._ref[v, k], self._ref_at[v, k],
+                                               SEARCH_ROTATIONS, self.half_size)
+        return self._turned[key]
+
     def _weights(self, hs: int) -> np.ndarray | None:
         """LSM observation weights of a patch of half size ``hs`` (see ``lsm_sigma``)."""
         if hs not in self._weight_cache:
@@ -901,6 +949,7 @@ class Tracker:
         for k in idx:
             x, y = pixels_v[k]
             x0, y0 = round(x) - r, round(y) - r
+            self._turned.pop((v, k), None)
             if x0 < 0 or y0 < 0 or x0 + 2 * r + 1 > W or y0 + 2 * r + 1 > H:
                 self._ref_at[v, k] = np.nan
                 continue
@@ -1186,9 +1235,9 @@ class Tracker:
             turned = np.zeros(len(idx), bool)
             if SEARCH_ROTATIONS:
                 for j in np.flatnonzero(~ok):
-                    peaks = rotated_ncc_peaks(mosaic, images[v], at[j], proj[j],
-                                              rotations=SEARCH_ROTATIONS, half_size=hs,
-                                              radius=_REFERENCE_SEARCH_PX, min_ncc=0.7, n=1)
+                    turns = self._turned_reference(v, int(idx[j]))
+                    peaks = [] if turns is None else turned_ncc_peaks(
+                        turns, images[v], proj[j], radius=_REFERENCE_SEARCH_PX, min_ncc=0.7)
                     if peaks:
                         start[j], _ncc, lin[j] = peaks[0]
                         turned[j] = True

@@ -716,6 +716,14 @@ def test_a_lost_point_whose_patch_turned_is_found_by_its_turned_reference(studio
     assert np.abs(px[:, k] - truth).max() < 0.5
     # Without the turns the references score too low there (and an untrusted target is not
     # tried from itself).
+    # The turned references are kept until the point is anchored again.
+    assert all((v, k) in tr._turned for v in range(C))
+    tr._anchor(seq.images[3], 0, [k], px[0])
+    assert (0, k) not in tr._turned and (1, k) in tr._turned
+    M = cv2.getRotationMatrix2D(tuple(tr._ref_at[0, k]), -40.0, 1.0)  # turned again
+    tr._ref[0, k] = cv2.warpAffine(tr._ref[0, k], M, tr._ref[0, k].shape[::-1],
+                                   flags=cv2.INTER_CUBIC)
     monkeypatch.setattr(T, "SEARCH_ROTATIONS", ())
+    tr._turned.clear()
     found, px, _ = search()
     assert not found.size and np.isnan(px[:, k]).all()
