@@ -1210,10 +1210,11 @@ class Tracker:
         """Points lost in every view searched for with their reference patches within
         :data:`_REFERENCE_SEARCH_PX` of where ``target`` (N, 3) projects (the match may land
         anywhere in that window: the 3-D check against ``reacquire_m`` judges it); returns the
-        indices found in at least one view. Where ``target`` is ``trusted`` (N,: the part's
-        rigid motion, or a skeleton prediction the caller marks reliable) and NCC finds no peak
-        (the patch has turned since it was taken), LSM starts from the projected target itself,
-        allowed to move as far as the window."""
+        indices found in at least one view. Where the patch as it is finds no NCC peak, the
+        reference turned by :data:`SEARCH_ROTATIONS` is tried (its best peak, LSM from that
+        turn); where that finds none either and ``target`` is ``trusted`` (N,: the part's rigid
+        motion, or a skeleton prediction the caller marks reliable), LSM starts from the
+        projected target itself, allowed to move as far as the window."""
         hs = self.half_size
         lost = np.flatnonzero(~np.isfinite(pixels[..., 0]).any(axis=0)
                               & np.isfinite(target[:, 0]))
