@@ -157,7 +157,7 @@ class Body:
 
     def bdp(self, name: str = "bapcast subject", *, texture: bytes | None = None) -> Bdp:
         """The BDP message of this body (its joint centres, standing height and girths, and
-        ``texture``, a JPEG atlas, where given)."""
+        ``texture``, a WebP or JPEG atlas, where given)."""
         return Bdp(tuple(JOINT_NAMES), self.centres, height=float(self.scale * DEFAULT_HEIGHT),
                    name=name, girths=self.girths or None, texture=texture)
 
