@@ -76,11 +76,12 @@ GROSS_PX = 0.5
 
 def run_lsm(rep: BenchReport, *, seed: int, quick: bool) -> None:
     """Add the LSM-vs-ECC targets and measures to ``rep``."""
+    from encoder.lsm import compile_kernels
     from shared.body import noise_texture
 
     n = 80 if quick else 400
     rng = np.random.default_rng(seed)
-    rep.measure("lsm_first_call", _warm_up(), "s")
+    rep.measure("lsm_first_call", compile_kernels(), "s")
     timing = _Timing()
     studio = noise_texture(1024, seed=seed).astype(np.float64)
     centres = _random_centres(studio, n, rng)
@@ -127,19 +128,6 @@ class _Timing:
 
     def ecc_us(self) -> float:
         return 1e6 * self.ecc / self.n
-
-
-def _warm_up() -> float:
-    """Compile (or load from numba's cache) the LSM kernel for uint8 images before timing;
-    the seconds it took."""
-    from encoder.lsm import lsm_match
-
-    t0 = time.perf_counter()
-    tile = np.random.default_rng(0).integers(0, 255, (1, 41, 41), dtype=np.uint8)
-    lsm_match(tile, tile[0], [[20.0, 20.0]], [[20.0, 20.0]])
-    seconds = time.perf_counter() - t0
-    log.info("lsm_match first call (numba compile or cache load): %.2f s", seconds)
-    return seconds
 
 
 def _texture_strength(image: np.ndarray, half: int) -> np.ndarray:

@@ -953,6 +953,24 @@ def gaussian_weights(half_size: int, sigma: float) -> np.ndarray:
     return np.outer(g, g)
 
 
+def compile_kernels() -> float:
+    """Compile the LSM kernels (or load them from numba's cache) with one small match; the
+    seconds it took. ``make setup`` runs it in a process of its own, so that every later
+    process loads the same machine code from the cache: a kernel compiled in the process that
+    runs it gives results differing in the last bit from the cached one (``fastmath``'s
+    reassociation; on one of 07_01's matches, 1.8e-15 px), which the tracker's feedback from
+    the fit amplifies into different tracks, so a first run after a fresh checkout would not
+    repeat."""
+    import time
+
+    t0 = time.perf_counter()
+    tile = np.random.default_rng(0).integers(0, 255, (1, 41, 41), dtype=np.uint8)
+    lsm_match(tile, tile[0], [[20.0, 20.0]], [[20.0, 20.0]])
+    seconds = time.perf_counter() - t0
+    logger.info("lsm_match first call (numba compile or cache load): %.2f s", seconds)
+    return seconds
+
+
 def lsm_match(
     template: np.ndarray,
     search: np.ndarray,

@@ -597,3 +597,17 @@ def test_gaussian_weights():
     for bad in ((0, 3.0), (7, 0.0), (7, np.nan)):
         with pytest.raises(ValueError):
             gaussian_weights(*bad)
+
+
+def test_compile_kernels_compiles_the_one_specialisation_the_matcher_uses():
+    # `make setup` compiles the kernel into numba's cache in a process of its own, so every
+    # later process runs the same (cached) machine code; the matcher's inputs always reach it
+    # as the same types, so one specialisation serves every call.
+    from encoder.lsm import _lsm_kernel, compile_kernels, lsm_match
+
+    seconds = compile_kernels()
+    assert seconds >= 0 and len(_lsm_kernel.signatures) == 1
+    img = np.random.default_rng(3).integers(0, 255, (60, 80), dtype=np.uint8)
+    lsm_match(img.astype(np.float32), img, [[30.0, 30.0]], [[30.5, 29.5]])  # other dtypes
+    lsm_match(img[None], img, [[30.0, 30.0]], [[30.5, 29.5]], weights=np.ones((15, 15)))
+    assert len(_lsm_kernel.signatures) == 1
