@@ -214,6 +214,35 @@ def test_pipeline_starts_at_the_key_points_frame(seq, monkeypatch):
     assert off.bdp() is not None and off.bdp().texture is None and not off.texture_frames
 
 
+def test_a_failed_refining_frame_raises_at_the_end_of_the_refinement(seq, monkeypatch):
+    """The texture's refining frames run on a worker thread: an error there is raised by the
+    frame that ends the refinement (not lost with the thread), and the worker is stopped."""
+    from encoder import service, texture
+
+    kp, ids, parts, _start = seq.keypoints()
+    c = seq.rig.centre
+    keep = seq.visible[3, c, ids]
+    kp, parts = seq.projections[3, c, ids[keep]], [p for p, k in zip(parts, keep) if k]
+    every = 3  # (the 16-frame gait is too short for the default's two refining frames)
+    monkeypatch.setattr(service, "TEXTURE_REFINE_EVERY", every)
+    pipe = MotionPipeline(seq.rig, kp, parts, window=4, start_frames=np.full(len(kp), 3),
+                          smooth_lag=0, texture_refine_frames=2 * every)
+    for i in range(7):  # through the body estimate (frame 6), whose texture is taken here
+        pipe.process(i, seq.images[i])
+    assert pipe._texture_acc is not None
+
+    def broken(self, vertices, cameras, images):
+        raise RuntimeError("texel sampling failed")
+
+    monkeypatch.setattr(texture.TextureAccumulator, "add", broken)
+    for i in range(7, 6 + 2 * every):  # a refining frame queued, nothing raised yet
+        pipe.process(i, seq.images[i])
+    assert len(pipe._texture_jobs) == 1 and pipe._texture_pool is not None
+    with pytest.raises(RuntimeError, match="texel sampling failed"):
+        pipe.process(6 + 2 * every, seq.images[6 + 2 * every])
+    assert pipe._texture_pool is None and not pipe._texture_jobs
+
+
 def test_body_estimate_waits_for_a_point_picked_after_the_window(seq):
     """With a key point picked in frame 8 and a 4-frame window, the body estimate waits until
     it has been tracked for LATE_POINT_FRAMES frames (frames 8-10), then gives the BAPs of
