@@ -598,7 +598,7 @@ class Tracker:
         self._point_vel = np.full((N, 3), np.nan)
         self._point_age = np.zeros(N, int)  # frames since the 3-D position was last updated
         self._reanchor_next: dict[int, set] = {}  # view -> points to re-anchor after this frame
-        self._turned: dict[tuple[int, int], tuple | None] = {}  # (view, point) -> turned refs
+        self._turned: dict[tuple[int, int], dict] = {}  # (view, point) -> turns -> patches
         self._occluded = np.zeros((C, N), bool)  # views the body hides this frame
         self._history: list[np.ndarray] = []  # 3-D points of recent frames (cluster motion)
         self._shape = np.full((N, 3), np.nan)  # each point in its part's rigid shape
@@ -899,14 +899,15 @@ class Tracker:
         self._lin[v, ok] = _linear(res.affine[good])
         self._sigma[v, ok] = res.sigma0[good]
 
-    def _turned_reference(self, v: int, k: int):
-        """Point k's reference patch of view v turned by :data:`SEARCH_ROTATIONS`
+    def _turned_reference(self, v: int, k: int, rotations=SEARCH_ROTATIONS):
+        """Point k's reference patch of view v turned by ``rotations``
         (:func:`turned_patches`), kept until the point is anchored again."""
-        key = (v, k)
-        if key not in self._turned:
-            self._turned[key] = turned_patches(self._ref[v, k], self._ref_at[v, k],
-                                               SEARCH_ROTATIONS, self.half_size)
-        return self._turned[key]
+        turns = self._turned.setdefault((v, k), {})
+        key = tuple(rotations)
+        if key not in turns:
+            turns[key] = turned_patches(self._ref[v, k], self._ref_at[v, k], rotations,
+                                        self.half_size)
+        return turns[key]
 
     def _weights(self, hs: int) -> np.ndarray | None:
         """LSM observation weights of a patch of half size ``hs`` (see ``lsm_sigma``)."""
@@ -1101,10 +1102,11 @@ class Tracker:
                     mosaic, images[c], at[j], proj[j], half_size=self.half_size,
                     radius=self.redetect_px, min_ncc=REDETECT_NCC, n=REDETECT_PEAKS)]
                 if REDETECT_ROTATIONS and self.index % REDETECT_TURN_EVERY == 0:
-                    peaks += rotated_ncc_peaks(
-                        mosaic, images[c], at[j], proj[j], rotations=REDETECT_ROTATIONS,
-                        half_size=self.half_size, radius=self.redetect_px,
-                        min_ncc=REDETECT_NCC, n=1)[:REDETECT_PEAKS]
+                    turns = self._turned_reference(c, int(k), REDETECT_ROTATIONS)
+                    if turns is not None:
+                        peaks += turned_ncc_peaks(turns, images[c], proj[j],
+                                                  radius=self.redetect_px,
+                                                  min_ncc=REDETECT_NCC)[:REDETECT_PEAKS]
                 if not peaks:
                     continue
                 # Each peak refined by LSM against the reference patch, from its turn.
