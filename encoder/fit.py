@@ -788,6 +788,71 @@ START_NFEV = 20
 """Residual evaluations of each extra start's first solve (see ``estimate_body(starts=)``)."""
 
 
+FAR_SIDE_COS = -0.3
+"""A limb segment whose key points the body estimate puts behind their bone as the cameras
+see it (the median over its points of the cosine between a point's offset across the bone and
+its line of sight to the cameras, each the median over the window frames that saw it, below
+this) is solved again mirrored (see :func:`far_side_segments`)."""
+FLIP_HOLD_M = 0.01
+"""Half width of the box that holds a mirrored segment's offsets in the first solve after the
+mirror (then released)."""
+FLIP_COST_TOL = 0.1
+"""Largest relative increase of the window's cost that a mirrored solution may bring."""
+_LIMB_JOINTS = tuple(JOINT_INDEX[s + j] for s in ("l_", "r_")
+                     for j in ("hip", "knee", "ankle", "shoulder", "elbow", "wrist"))
+
+
+def far_side_segments(params: np.ndarray, offsets: np.ndarray, scale: float, pj: np.ndarray,
+                      seen: np.ndarray, viewpoint: np.ndarray) -> dict[int, np.ndarray]:
+    """Limb segments whose points lie on the far side of their bone from the cameras.
+
+    The cameras see a limb's near side, so a point's offset across its bone should point
+    towards them; a window solution can put the bone on the other side of the points instead
+    (the points and the surface prior alike are satisfied with the bone mirrored along the
+    line of sight: 02_01's and the gait's shanks and forearms, 4-9 cm off). For each limb
+    segment (hip = thigh, ... wrist = hand) with seen points: the median over its points of
+    the median over the frames that saw each of the cosine between the offset's component
+    across the bone and the line of sight's (both in the joint's frame; end segments, which
+    have no bone, the whole offset). Returns joint index -> the unit direction (joint frame,
+    across the bone) of the mean line of sight, for the segments below :data:`FAR_SIDE_COS`.
+    """
+    rots, trans = baps_to_pose_batch(params_to_values(params))
+    centres = DEFAULT_CENTRES * scale
+    pos, glob = forward_kinematics(rots, trans, centres)
+    pts = pos[:, pj] + np.einsum("wkab,kb->wka", glob[:, pj], offsets)
+    sight = np.asarray(viewpoint, float) - pts
+    sight /= np.maximum(np.linalg.norm(sight, axis=-1, keepdims=True), 1e-12)
+    sight_local = np.einsum("wkba,wkb->wka", glob[:, pj], sight)  # G^T s
+    out = {}
+    for j in _LIMB_JOINTS:
+        ks = np.flatnonzero((pj == j) & seen.any(axis=0))
+        if not ks.size:
+            continue
+        child = np.flatnonzero(PARENTS == j)
+        axis = None
+        if child.size:
+            a = DEFAULT_CENTRES[child[0]] - DEFAULT_CENTRES[j]
+            axis = a / np.linalg.norm(a)
+        cos, dirs = [], []
+        for k in ks:
+            d = offsets[k] if axis is None else offsets[k] - (offsets[k] @ axis) * axis
+            u = sight_local[seen[:, k], k]
+            if axis is not None:
+                u = u - np.outer(u @ axis, axis)
+            dn = np.linalg.norm(d)
+            un = np.linalg.norm(u, axis=1)
+            if dn < 1e-6 or not (un > 1e-6).any():
+                continue
+            cos.append(np.median((u @ d)[un > 1e-6] / (dn * un[un > 1e-6])))
+            dirs.append(u[un > 1e-6].mean(axis=0))
+        if cos and np.median(cos) < FAR_SIDE_COS:
+            m = np.mean(dirs, axis=0)
+            if axis is not None:
+                m -= (m @ axis) * axis
+            out[int(j)] = m / np.linalg.norm(m)
+    return out
+
+
 def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: float = 0.002,
                   spine_prior: float = SPINE_PRIOR, surface: float = 2.0, max_nfev: int = 80,
                   robust_scale: float | None = 0.01,
@@ -890,6 +955,18 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
         translation alone, 26 mm at a lower cost too. The fit through tracking on the 18
         studio sequences went 33.7 -> 31.9 mm on average (11 better, 3 worse by 0.7-11 mm);
         2/pi of the radius (the mean depth of a visible half-cylinder's points): 32.3.
+        With it, too, a limb segment the solution puts behind its own points
+        (:func:`far_side_segments`) is solved again with its offsets mirrored along the line
+        of sight, and the mirror kept where the segment then lies on the near side at a cost
+        at most :data:`FLIP_COST_TOL` higher: the points and the surface prior are as happy
+        with the bone on either side of them, and the window had settled on the far side for
+        07_01's left forearm (elbow 78 mm off), 07_01 seed 5's right shank and the gait seed
+        3's left shank and foot (knee 93 mm off). Through tracking, MPJPE 29.96 -> 29.54 mm on
+        the 18 studio sequences the tracker was tuned on and 36.90 -> 35.45 on 12 others
+        (07_01 seeds 4-6, 02_01 seeds 4-6, 08_01 seeds 3-5, gait seeds 7-9); 7 of the 30
+        changed, 5 for the better (07_01 seed 5 47.6 -> 30.4, gait seed 3 26.1 -> 20.2), two
+        worse (07_01 seed 2 27.4 -> 29.9: its right forearm fixed, the left arm, held by the
+        gait prior, further off; gait seed 4 21.8 -> 22.4).
 
     Returns
     -------
@@ -945,6 +1022,8 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
                  "with the joint centres at %.1f mm", rms * 1e3, NOISY_POINT_RMS_M * 1e3,
                  noisy_centre_sigma * 1e3)
         prob, sol, rms = solve_all(noisy_centre_sigma, sol.x)
+    if viewpoint is not None and point_parts is not None:
+        sol, rms = _mirror_far_sides(prob, sol, rms, pj, seen, viewpoint, solve)
     params, offsets, scale = prob.unpack(sol.x)
     # The evaluation cap is the usual end (more evaluations changed nothing: tracked
     # windows of 07_01, 02_01, 08_01 at 80, 200 and 400 gave the same fit within 1 mm).
@@ -962,6 +1041,42 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
         log.info("body estimate: %d of %d key points never seen in the window; the fit "
                  "leaves them out", int((~known).sum()), len(known))
     return Body(DEFAULT_CENTRES * scale, pj, offsets, float(scale), girths, known), params
+
+
+def _mirror_far_sides(prob, sol, rms, pj, seen, viewpoint, solve):
+    """The window's solution with the segments :func:`far_side_segments` finds solved again
+    with their offsets mirrored along the line of sight (held within :data:`FLIP_HOLD_M` of the
+    mirror for :data:`START_NFEV` evaluations, then released); taken where those segments then
+    lie on the near side at a cost at most :data:`FLIP_COST_TOL` higher."""
+    params, offsets, scale = prob.unpack(sol.x)
+    far = far_side_segments(params, offsets, scale, pj, seen, viewpoint)
+    if not far:
+        return sol, rms
+    W = prob.W
+    x, lo, hi = sol.x.copy(), prob.lo.copy(), prob.hi.copy()
+    for j, u in far.items():
+        for k in np.flatnonzero(pj == j):
+            at = slice(W * P + 3 * k, W * P + 3 * k + 3)
+            x[at] = offsets[k] - 2 * (offsets[k] @ u) * u
+            lo[at] = np.maximum(x[at] - FLIP_HOLD_M, prob.lo[at])
+            hi[at] = np.minimum(x[at] + FLIP_HOLD_M, prob.hi[at])
+    x = np.clip(x, lo + 1e-9, hi - 1e-9)
+    pre = solve(replace(prob, lo=lo, hi=hi), x, START_NFEV)
+    alt = solve(prob, np.clip(pre.x, prob.lo + 1e-9, prob.hi - 1e-9), inner=None)
+    a_params, a_offsets, a_scale = prob.unpack(alt.x)
+    still = far_side_segments(a_params, a_offsets, a_scale, pj, seen, viewpoint)
+    names = ", ".join(JOINT_NAMES[j] for j in far)
+    if any(j in still for j in far) or alt.cost > sol.cost * (1 + FLIP_COST_TOL):
+        log.info("body estimate: %s behind their bones; mirrored, cost %.3g against %.3g, %s: "
+                 "kept", names, alt.cost, sol.cost,
+                 "still behind" if any(j in still for j in far) else "dearer")
+        return sol, rms
+    n_pts = prob.n_point_residuals
+    a_rms = np.sqrt(np.mean(alt.fun[:n_pts] ** 2)) if n_pts else np.nan
+    log.info("body estimate: %s behind their bones; solved again mirrored (cost %.3g against "
+             "%.3g, point RMS %.1f -> %.1f mm)", names, alt.cost, sol.cost, rms * 1e3,
+             a_rms * 1e3)
+    return alt, a_rms
 
 
 def observed_dofs(point_joint: np.ndarray) -> np.ndarray:

@@ -613,6 +613,93 @@ def test_body_estimate_girths_come_from_the_points_the_window_saw(studio):
     assert "r_thigh" not in body.girths
 
 
+def _true_window(studio, frames: int = 8):
+    """The body estimate's problem on the studio's true key points where two or more views see
+    them (with the viewpoint), its solution and what :func:`encoder.fit._mirror_far_sides` needs beside them."""
+    from encoder.service import part_joints
+
+    _kp, ids, parts, _start = studio.keypoints()
+    pts = studio.points[:frames, ids].copy()
+    pts[studio.visible[:frames, :, ids].sum(axis=1) < 2] = np.nan  # as tracking sees them
+    pj = np.array([JOINT_INDEX[j] for j in part_joints(parts)])
+    seen = np.all(np.isfinite(pts), axis=-1)
+    prob = _body_problem(pts, pj, parts, 0.002, 2.0, (), SPINE_PRIOR, studio.rig.viewpoint)
+
+    def solve(pr, x, nfev=80, inner=None):
+        return least_squares(lambda v: pr.evaluate(v)[0], x, jac=lambda v: pr.evaluate(v)[1],
+                             bounds=(pr.lo, pr.hi), method="trf", x_scale="jac",
+                             max_nfev=nfev, loss="soft_l1", f_scale=0.01)
+
+    return prob, solve(prob, prob.x0), pj, seen, solve
+
+
+def _behind(offsets, pj, joint):
+    """``offsets`` with those of ``joint``'s segment turned half a turn about its bone: the
+    points then lie across the bone from where they were."""
+    from shared.skeleton import PARENTS
+
+    a = DEFAULT_CENTRES[np.flatnonzero(PARENTS == joint)[0]] - DEFAULT_CENTRES[joint]
+    a /= np.linalg.norm(a)
+    out = offsets.copy()
+    k = pj == joint
+    out[k] = 2 * np.outer(out[k] @ a, a) - out[k]
+    return out
+
+
+def test_far_side_segments_finds_points_behind_their_bone(studio):
+    """The studio's true key points lie on the near side of their limbs as the cameras see
+    them; the same solution with the left shank's points turned half a turn about its bone
+    puts them behind it, and that segment alone is found, with a direction across the bone
+    towards the cameras."""
+    from encoder.fit import far_side_segments
+    from shared.skeleton import PARENTS
+
+    prob, sol, pj, seen, _solve = _true_window(studio)
+    params, offsets, scale = prob.unpack(sol.x)
+    view = studio.rig.viewpoint
+    assert far_side_segments(params, offsets, scale, pj, seen, view) == {}
+    knee = JOINT_INDEX["l_knee"]
+    far = far_side_segments(params, _behind(offsets, pj, knee), scale, pj, seen, view)
+    assert list(far) == [knee]
+    bone = DEFAULT_CENTRES[np.flatnonzero(PARENTS == knee)[0]] - DEFAULT_CENTRES[knee]
+    assert abs(far[knee] @ bone) < 1e-9 and abs(np.linalg.norm(far[knee]) - 1) < 1e-9
+    # In the knee's frame, the direction points from the shank's points towards the cameras.
+    from encoder.fit import params_to_values
+    from shared.skeleton import baps_to_pose_batch, forward_kinematics
+
+    rots, trans = baps_to_pose_batch(params_to_values(params[0]))
+    pos, glob = forward_kinematics(rots, trans, DEFAULT_CENTRES * scale)
+    towards = glob[knee].T @ (view - pos[knee])
+    assert far[knee] @ towards > 0
+
+
+def test_body_estimate_mirrors_a_segment_found_behind_its_bone(studio):
+    """A window solution with the left shank's points behind their bone (the ambiguity the
+    studio's tracked windows fell into: 02_01's and the gait's shanks and forearms, 4-9 cm
+    off) is solved again from its mirror and comes back to the near side, the offsets within
+    1 cm of the true solution's and the cost no higher."""
+    from encoder.fit import _mirror_far_sides, far_side_segments
+
+    prob, sol, pj, seen, solve = _true_window(studio)
+    _params, offsets, _scale = prob.unpack(sol.x)
+    knee = JOINT_INDEX["l_knee"]
+    x = sol.x.copy()
+    x[prob.W * P:prob.W * P + 3 * prob.K] = _behind(offsets, pj, knee).ravel()
+    bad = solve(prob, np.clip(x, prob.lo + 1e-9, prob.hi - 1e-9), nfev=5)
+    b_params, b_offsets, b_scale = prob.unpack(bad.x)
+    assert knee in far_side_segments(b_params, b_offsets, b_scale, pj, seen,
+                                     studio.rig.viewpoint)
+    fixed, _rms = _mirror_far_sides(prob, bad, 0.0, pj, seen, studio.rig.viewpoint, solve)
+    f_params, f_offsets, f_scale = prob.unpack(fixed.x)
+    assert far_side_segments(f_params, f_offsets, f_scale, pj, seen, studio.rig.viewpoint) == {}
+    assert fixed.cost <= bad.cost
+    shank = pj == knee
+    assert np.abs(f_offsets[shank] - offsets[shank]).max() < 0.01
+    # A solution on the near side is returned as it is.
+    same, _ = _mirror_far_sides(prob, sol, 0.0, pj, seen, studio.rig.viewpoint, solve)
+    assert same is sol
+
+
 @pytest.mark.parametrize("noise", [0.0, 0.001])
 def test_fit_on_studio_points(studio, noise):
     body, params = estimate_body(studio.points[:8], studio.point_joints, studio.point_parts)
