@@ -19,6 +19,17 @@ Targets (issue 4):
   (shift and radiometry only), which survives the motion blur and the foreshortening that make
   the affine shape run away on a small patch. A point lost once stays lost. Pyramidal LK alone
   under the same forward-backward check is measured beside it (``real_lk_kept``).
+
+  Where the points go (cam01, looked at frame by frame): the hand's points in frames 10-18, the
+  legs' and feet's in frames 56-81, when the other leg swings across them or the thigh turns
+  at the shorts' edge; the torso's points stay. Re-acquisition was measured and not adopted:
+  a lost point searched for in later frames with its last good patch (NCC >= 0.8 and
+  unambiguous within a window around its constant-velocity place or its tracked neighbours'
+  motion, then LSM with the forward-backward check against that frame) kept 53 -> 62-67 of
+  the 120 points of all four cameras (cam01 12 -> 14-16), but of cam01's eight re-acquisitions
+  three were the same surface and the others on the shorts' edge or the skin of another place
+  (up to 340 px away): this compressed skin passes NCC 0.8 where it should not, and there is
+  no truth to tell the good ones. Bridging gaps of up to 5 frames alone added one point.
 - ``real_spatial_match_rate`` (measure): the fraction of the same 30 points of frame 0 for
   which a plane sweep along the epipolar line in cam02 (both images undistorted; the template
   compared with cam02 warped by the homography of a small plane at each depth, as the
