@@ -806,16 +806,20 @@ def far_side_segments(params: np.ndarray, offsets: np.ndarray, scale: float, pj:
                       seen: np.ndarray, viewpoint: np.ndarray) -> dict[int, np.ndarray]:
     """Limb segments whose points lie on the far side of their bone from the cameras.
 
-    The cameras see a limb's near side, so a point's offset across its bone should point
-    towards them; a window solution can put the bone on the other side of the points instead
-    (the points and the surface prior alike are satisfied with the bone mirrored along the
-    line of sight: 02_01's and the gait's shanks and forearms, 4-9 cm off). For each limb
-    segment (hip = thigh, ... wrist = hand) with seen points: the median over its points of
-    the median over the frames that saw each of the cosine between the offset's component
-    across the bone and the line of sight's (both in the joint's frame; end segments, which
-    have no bone, the whole offset). Returns joint index -> the unit direction (joint frame,
-    across the bone) of the mean line of sight, for the segments below :data:`FAR_SIDE_COS`.
+    The cameras see a limb's near side, so a point's offset from its segment's axis should
+    point towards them; a window solution can put the bone on the other side of the points
+    instead (the points and the surface prior alike are satisfied with the bone mirrored
+    along the line of sight: 07_01's forearm, the gait's shanks, 4-9 cm off). For each limb
+    segment (the thigh of the hip, ... the hand of the wrist) with seen points: the median
+    over its points of the median over the frames that saw each of the cosine between the
+    point's offset across the axis of the segment's capsule (``shared.body.body_segments``
+    at the body's scale; heel to toe for a foot) and its line of sight to ``viewpoint``
+    across that axis, both in the joint's frame. Returns joint index -> the unit direction
+    (joint frame, across the axis) of the mean line of sight, for the segments below
+    :data:`FAR_SIDE_COS`.
     """
+    from shared.body import body_segments
+
     rots, trans = baps_to_pose_batch(params_to_values(params))
     centres = DEFAULT_CENTRES * scale
     pos, glob = forward_kinematics(rots, trans, centres)
@@ -823,34 +827,44 @@ def far_side_segments(params: np.ndarray, offsets: np.ndarray, scale: float, pj:
     sight = np.asarray(viewpoint, float) - pts
     sight /= np.maximum(np.linalg.norm(sight, axis=-1, keepdims=True), 1e-12)
     sight_local = np.einsum("wkba,wkb->wka", glob[:, pj], sight)  # G^T s
+    capsule = {JOINT_INDEX[sg.joint]: sg for sg in body_segments(centres)}
     out = {}
     for j in _LIMB_JOINTS:
         ks = np.flatnonzero((pj == j) & seen.any(axis=0))
         if not ks.size:
             continue
-        child = np.flatnonzero(PARENTS == j)
-        axis = None
-        if child.size:
-            a = DEFAULT_CENTRES[child[0]] - DEFAULT_CENTRES[j]
-            axis = a / np.linalg.norm(a)
+        sg = capsule[j]
+        axis = (sg.end - sg.start) / np.linalg.norm(sg.end - sg.start)
         cos, dirs = [], []
         for k in ks:
-            d = offsets[k] if axis is None else offsets[k] - (offsets[k] @ axis) * axis
+            rest = centres[j] + offsets[k] - sg.start  # joint frames are the world's at rest
+            d = rest - (rest @ axis) * axis
             u = sight_local[seen[:, k], k]
-            if axis is not None:
-                u = u - np.outer(u @ axis, axis)
-            dn = np.linalg.norm(d)
-            un = np.linalg.norm(u, axis=1)
-            if dn < 1e-6 or not (un > 1e-6).any():
+            u = u - np.outer(u @ axis, axis)
+            dn, un = np.linalg.norm(d), np.linalg.norm(u, axis=1)
+            ok = un > 1e-6
+            if dn < 1e-6 or not ok.any():
                 continue
-            cos.append(np.median((u @ d)[un > 1e-6] / (dn * un[un > 1e-6])))
-            dirs.append(u[un > 1e-6].mean(axis=0))
+            cos.append(np.median((u[ok] @ d) / (dn * un[ok])))
+            dirs.append((u[ok] / un[ok, None]).mean(axis=0))
         if cos and np.median(cos) < FAR_SIDE_COS:
             m = np.mean(dirs, axis=0)
-            if axis is not None:
-                m -= (m @ axis) * axis
+            m -= (m @ axis) * axis
             out[int(j)] = m / np.linalg.norm(m)
     return out
+
+
+def _mirrored_offsets(offsets: np.ndarray, scale: float, pj: np.ndarray, joint: int,
+                      direction: np.ndarray) -> np.ndarray:
+    """The offsets (n, 3) of ``joint``'s points mirrored along ``direction`` (unit, across
+    the axis of the segment's capsule) about the plane through that axis."""
+    from shared.body import body_segments
+
+    centres = DEFAULT_CENTRES * scale
+    sg = next(g for g in body_segments(centres) if JOINT_INDEX[g.joint] == joint)
+    o = offsets[pj == joint]
+    across = (centres[joint] + o - sg.start) @ direction
+    return o - 2 * across[:, None] * direction[None, :]
 
 
 def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: float = 0.002,
@@ -960,13 +974,15 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
         of sight, and the mirror kept where the segment then lies on the near side at a cost
         at most :data:`FLIP_COST_TOL` higher: the points and the surface prior are as happy
         with the bone on either side of them, and the window had settled on the far side for
-        07_01's left forearm (elbow 78 mm off), 07_01 seed 5's right shank and the gait seed
-        3's left shank and foot (knee 93 mm off). Through tracking, MPJPE 29.96 -> 29.54 mm on
-        the 18 studio sequences the tracker was tuned on and 36.90 -> 35.45 on 12 others
-        (07_01 seeds 4-6, 02_01 seeds 4-6, 08_01 seeds 3-5, gait seeds 7-9); 7 of the 30
-        changed, 5 for the better (07_01 seed 5 47.6 -> 30.4, gait seed 3 26.1 -> 20.2), two
-        worse (07_01 seed 2 27.4 -> 29.9: its right forearm fixed, the left arm, held by the
-        gait prior, further off; gait seed 4 21.8 -> 22.4).
+        07_01's left forearm (elbow 78 mm off), 02_01 seed 2's right foot (ankle 87 mm), the
+        gait seed 3's left shank and foot (knee 93 mm). Through tracking, MPJPE 29.96 ->
+        28.88 mm on the 18 studio sequences the tracker was tuned on and 36.90 -> 34.66 on 12
+        others (07_01 seeds 4-6, 02_01 seeds 4-6, 08_01 seeds 3-5, gait seeds 7-9): 10 of the
+        30 changed, 8 for the better (07_01 seed 5 47.6 -> 29.6, seed 3 45.1 -> 35.4, 02_01
+        seed 2 23.0 -> 18.2, gait seed 3 26.1 -> 19.9), two worse (07_01 seed 2 27.4 -> 29.9:
+        its right forearm fixed, the left arm, held by the gait prior, further off; 08_01 seed
+        0 by 0.1). Measured with the axis through the joint and its child instead of the
+        capsule's (a foot's from the heel to the toe): 29.54 and 35.45 mm.
 
     Returns
     -------
@@ -1055,11 +1071,12 @@ def _mirror_far_sides(prob, sol, rms, pj, seen, viewpoint, solve):
     W = prob.W
     x, lo, hi = sol.x.copy(), prob.lo.copy(), prob.hi.copy()
     for j, u in far.items():
-        for k in np.flatnonzero(pj == j):
+        for k, o in zip(np.flatnonzero(pj == j), _mirrored_offsets(offsets, scale, pj, j, u),
+                        strict=True):
             at = slice(W * P + 3 * k, W * P + 3 * k + 3)
-            x[at] = offsets[k] - 2 * (offsets[k] @ u) * u
-            lo[at] = np.maximum(x[at] - FLIP_HOLD_M, prob.lo[at])
-            hi[at] = np.minimum(x[at] + FLIP_HOLD_M, prob.hi[at])
+            x[at] = o
+            lo[at] = np.maximum(o - FLIP_HOLD_M, prob.lo[at])
+            hi[at] = np.minimum(o + FLIP_HOLD_M, prob.hi[at])
     x = np.clip(x, lo + 1e-9, hi - 1e-9)
     pre = solve(replace(prob, lo=lo, hi=hi), x, START_NFEV)
     alt = solve(prob, np.clip(pre.x, prob.lo + 1e-9, prob.hi - 1e-9), inner=None)
