@@ -49,6 +49,9 @@ log = logging.getLogger(__name__)
 
 
 UNKNOWN_PART = "unknown"
+REFINE_PX = 0.5
+"""Farthest (px) the per-frame spatial step's refinement (``Tracker(refine_sigma=)``) may move
+an accepted side view; beyond it the first match stands."""
 
 
 class TrackStatus(enum.IntEnum):
@@ -466,6 +469,20 @@ class Tracker:
         another limb, counts less than where the point is; None gives unit weights. Measured on
         the studio's walks and gait (50 frames): 4 px against unit weights kept 1-8 % more of
         the visible pairs, with lower 3-D RMS on all three and the worst error halved on two.
+    refine_sigma : float or None
+        Each frame's spatial step, once a side view agrees with its temporal result, matches
+        it again from there with the Gaussian weights narrowed to this many pixels and takes
+        that match where it lies within :data:`REFINE_PX`; None skips it. A 15x15 patch spans
+        8 cm of body at the studio's 4 m, where a limb's surface curves away and the disparity
+        varies across the patch by up to a pixel, which the affine map does not follow: from
+        the true centre pixel, spatial LSM into the side views misses the true side pixel by
+        0.31 px RMS along the epipolar line with ``lsm_sigma`` 4 and 0.21 with 2, and the
+        triangulated point by 12.7 against 8.3 mm RMS (median 4.9 against 2.6; 07_01, 25
+        frames). Every decision (agreement, retry, rejection) stays with ``lsm_sigma``: sigma 2
+        there, or in every spatial match, kept more gross errors (on the 18 studio sequences
+        3-D RMS 15.4 -> 17.0-20.4 mm). Measured through the encoder path: the median 3-D
+        error of tracked points 5.9 -> 4.2 mm on the 18 studio sequences and 6.5 -> 4.7 on 12
+        others, lower on each of the 30.
     max_sigma0 : float
         Largest LSM sigma0 (grey levels) of an accepted match; a match whose sigma0 more than
         doubles from the point's last one (an arm passing in front) is lost, not followed.
@@ -529,6 +546,7 @@ class Tracker:
                  max_accel: float = 250.0, cluster_tolerance: float = 1.5,
                  search_radius: int = 14, retry_radius: int = 7, reacquire_px: float = 3.0,
                  coast_frames: int = 12, lsm_sigma: float | None = 4.0,
+                 refine_sigma: float | None = 2.0,
                  reanchor_scale: float = 0.15, max_sigma0: float = 24.0,
                  reanchor_sigma0: float = 12.0, initial_sigma0: float = 23.0,
                  rigid_tol: float = 0.012,
@@ -564,7 +582,10 @@ class Tracker:
         if lsm_sigma is not None and not lsm_sigma > 0:
             raise ValueError(f"lsm_sigma must be positive or None, got {lsm_sigma!r}")
         self.lsm_sigma = lsm_sigma
-        self._weight_cache: dict[int, np.ndarray | None] = {}
+        if refine_sigma is not None and not refine_sigma > 0:
+            raise ValueError(f"refine_sigma must be positive or None, got {refine_sigma!r}")
+        self.refine_sigma = refine_sigma
+        self._weight_cache: dict[tuple[int, float | None], np.ndarray | None] = {}
         self.reacquire_px = reacquire_px
         self.coast_frames = coast_frames
         self.reanchor_scale = reanchor_scale
@@ -764,6 +785,14 @@ class Tracker:
                 pixels[v, retry[agree2]] = sp2[agree2]
                 pixels[v, retry[~agree2]] = np.nan
                 status[v, retry[~agree2]] = TrackStatus.REJECTED
+            if self.refine_sigma is not None:
+                # The accepted side view refined with a narrower window (see refine_sigma).
+                kept = both[np.isfinite(pixels[v, both, 0])]
+                if kept.size:
+                    fine = self._spatial(images, c, v, temporal[c, kept], pixels[v, kept],
+                                         self.half_size, self.refine_sigma)
+                    near = np.linalg.norm(fine - pixels[v, kept], axis=1) < REFINE_PX
+                    pixels[v, kept[near]] = fine[near]
         self.index += 1
         started = np.flatnonzero(self.start_frames == self.index)
         if started.size:
@@ -909,17 +938,20 @@ class Tracker:
                                         self.half_size)
         return turns[key]
 
-    def _weights(self, hs: int) -> np.ndarray | None:
-        """LSM observation weights of a patch of half size ``hs`` (see ``lsm_sigma``)."""
-        if hs not in self._weight_cache:
-            self._weight_cache[hs] = None if self.lsm_sigma is None else gaussian_weights(
-                hs, self.lsm_sigma * hs / self.half_size)
-        return self._weight_cache[hs]
+    def _weights(self, hs: int, sigma: float | None = None) -> np.ndarray | None:
+        """LSM observation weights of a patch of half size ``hs``: a Gaussian of ``sigma``
+        (default ``lsm_sigma``) px at the base patch size, scaled with ``hs``."""
+        sigma = self.lsm_sigma if sigma is None else sigma
+        if (hs, sigma) not in self._weight_cache:
+            self._weight_cache[hs, sigma] = None if sigma is None else gaussian_weights(
+                hs, sigma * hs / self.half_size)
+        return self._weight_cache[hs, sigma]
 
-    def _spatial(self, images, a, b, a_px, start_px, hs) -> np.ndarray:
-        """Spatial LSM view a -> view b; NaN where it fails or leaves the epipolar band."""
+    def _spatial(self, images, a, b, a_px, start_px, hs, sigma=None) -> np.ndarray:
+        """Spatial LSM view a -> view b (weights of ``sigma``, default ``lsm_sigma``); NaN
+        where it fails or leaves the epipolar band."""
         res = lsm_match(images[a], images[b], a_px, start_px, half_size=hs, max_shift=3.0,
-                        weights=self._weights(hs))
+                        weights=self._weights(hs, sigma))
         out = np.where((res.ok & (res.sigma0 < self.max_sigma0))[:, None], res.points, np.nan)
         ok = np.isfinite(out[:, 0])
         if ok.any():

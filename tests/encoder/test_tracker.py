@@ -9,6 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from numpy.testing import assert_allclose
 
 from encoder.track import Trajectories, track_sequence
 from encoder.tracker import Tracker, TrackStatus
@@ -537,6 +538,39 @@ def test_trajectories_start_at_the_key_points_frame(studio16, fit):
         track_sequence(seq.images[:8], seq.rig, kp, parts, fit=fit, start_frames=start + 5)
 
 
+def test_refined_side_views_place_the_points_nearer_the_truth(studio16):
+    """The spatial step's refinement with narrower weights (refine_sigma) moves accepted side
+    views by less than REFINE_PX and brings the tracked points nearer the truth: on the
+    studio's first 12 frames, the median 3-D error of the pairs both runs track is lower with
+    it, and the two runs track nearly the same pairs."""
+    from encoder.tracker import REFINE_PX
+
+    seq = studio16
+    kp, ids, parts = _keypoints(seq)
+    runs = {}
+    for sigma in (None, 2.0):
+        tr = Tracker(seq.rig, kp, parts, refine_sigma=sigma)
+        frames = [tr.start(seq.images[0])] + [tr.step(seq.images[i]) for i in range(1, 12)]
+        runs[sigma] = (np.stack([f.points for f in frames]), np.stack([f.pixels for f in frames]))
+    (p0, px0), (p1, px1) = runs[None], runs[2.0]
+    both = np.isfinite(p0[..., 0]) & np.isfinite(p1[..., 0])
+    assert both.sum() > 0.95 * max(np.isfinite(p0[..., 0]).sum(), np.isfinite(p1[..., 0]).sum())
+    e0 = np.linalg.norm(p0 - seq.points[:12, ids], axis=-1)[both]
+    e1 = np.linalg.norm(p1 - seq.points[:12, ids], axis=-1)[both]
+    assert np.median(e1) < 0.9 * np.median(e0)
+    # The first frame is matched as before; in the next the centre view (the template) stays
+    # where it was, and the side views move by less than REFINE_PX (all but those the step
+    # the step's later stages placed again from the refined points).
+    assert_allclose(px1[0], px0[0], equal_nan=True)
+    c = seq.rig.centre
+    moved = np.linalg.norm(px1[1] - px0[1], axis=-1)
+    assert np.nanmedian(moved[c]) == 0 and np.nanmax(moved[c]) < 1e-3
+    sides = np.delete(moved, c, axis=0)
+    assert np.nanpercentile(sides, 90) < REFINE_PX and np.nanmedian(sides) > 0.01
+    with pytest.raises(ValueError, match="refine_sigma"):
+        Tracker(seq.rig, kp, parts, refine_sigma=-1.0)
+
+
 def test_bad_input(studio16):
     seq = studio16
     kp, _ids, parts = _keypoints(seq)
@@ -617,8 +651,8 @@ def test_a_point_off_its_parts_shape_is_found_again_where_the_shape_puts_it(stud
     monkeypatch.setattr(Tracker, "_temporal", sliding)
     spatial = Tracker._spatial
 
-    def spatial_keeps_the_slide(self, images, a, b, a_px, start_px, hs):
-        out = spatial(self, images, a, b, a_px, start_px, hs)
+    def spatial_keeps_the_slide(self, images, a, b, a_px, start_px, hs, sigma=None):
+        out = spatial(self, images, a, b, a_px, start_px, hs, sigma)
         mine = np.flatnonzero(np.all(np.abs(a_px - self.rig.cameras[a].project(slid[None])[0])
                                      < 1e-9, axis=1))
         out[mine] = start_px[mine]  # the side views agree with the slid centre view
