@@ -18,6 +18,9 @@ limit), converges within :data:`REACH_PX` of the true pixel with sigma0 below th
 ``max_sigma0``. In its start frame every visible view counts (the
 first frame is matched in space, not in time). A (point, frame) pair is reachable when it is
 visible in two or more views and reachable in two or more.
+
+:func:`spatial_floor` is the same kind of ceiling for precision: the 3-D error that the
+tracker's spatial matching alone leaves when it starts from the true centre pixel.
 """
 
 from __future__ import annotations
@@ -68,3 +71,76 @@ def tracker_settings(tracker) -> dict:
     """The keyword arguments of :func:`lsm_reachable` that a ``Tracker`` uses."""
     return {"half_size": tracker.half_size, "lsm_sigma": tracker.lsm_sigma,
             "max_sigma0": tracker.max_sigma0}
+
+
+def spatial_floor(seq, ids: np.ndarray, *, half_size: int = 7, lsm_sigma: float | None = 4.0,
+                  refine_sigma: float | None = 2.0, refine_px: float = 0.5,
+                  max_sigma0: float = 24.0, every: int = 2, seed: int = 0) -> dict:
+    """How precisely the tracker's spatial matching alone places points on a studio sequence.
+
+    In every ``every``-th frame, each key point ``ids`` visible in all three views is matched
+    from its *true* centre pixel into both side views by ``lsm_match`` (the tracker's half
+    size, Gaussian weights, 3 px pull-in and sigma0 limit; then, as the tracker's spatial
+    step does, refined with ``refine_sigma`` weights where that stays within ``refine_px``),
+    started within 1 px of the true side pixel (uniform, seeded), and triangulated from the
+    three views. No temporal step, prediction or filter: the 3-D error left is the spatial
+    match's own, a floor under the tracker's (its drift and gross errors come on top).
+
+    Returns ``rms_mm``, ``median_mm`` and ``p95_mm`` of the triangulated points against the
+    truth, ``disparity_rms_px`` and ``disparity_median_px`` (the side views' error along
+    x, the studio rig's epipolar direction), ``depth_per_px_mm`` (the depth change per pixel
+    of disparity between the centre and a side camera at the points' median depth:
+    ``Z^2 / (f B)``), ``matches`` (points triangulated) and ``tried``.
+    """
+    from encoder.lsm import gaussian_weights, lsm_match
+    from shared.camera import triangulate
+
+    cams = seq.rig.cameras
+    c = seq.rig.centre
+    sides = [v for v in range(len(cams)) if v != c]
+    rng = np.random.default_rng(seed)
+    w = None if lsm_sigma is None else gaussian_weights(half_size, lsm_sigma)
+    w_fine = None if refine_sigma is None else gaussian_weights(half_size, refine_sigma)
+    errs, disp, depths, tried = [], [], [], 0
+    for t in range(0, len(seq.images), every):
+        k = ids[seq.visible[t][:, ids].all(axis=0)]
+        if not k.size:
+            continue
+        tried += k.size
+        centre = seq.projections[t, c, k]
+        px = np.full((len(cams), k.size, 2), np.nan)
+        px[c] = centre
+        for v in sides:
+            true = seq.projections[t, v, k]
+            r = lsm_match(seq.images[t, c], seq.images[t, v], centre,
+                          true + rng.uniform(-1, 1, true.shape), half_size=half_size,
+                          max_shift=3.0, weights=w)
+            ok = r.ok & (r.sigma0 < max_sigma0)
+            found = np.where(ok[:, None], r.points, np.nan)
+            if w_fine is not None and ok.any():
+                f = lsm_match(seq.images[t, c], seq.images[t, v], centre[ok], found[ok],
+                              half_size=half_size, max_shift=3.0, weights=w_fine)
+                near = (f.ok & (f.sigma0 < max_sigma0)
+                        & (np.linalg.norm(f.points - found[ok], axis=1) < refine_px))
+                idx = np.flatnonzero(ok)[near]
+                found[idx] = f.points[near]
+            px[v] = found
+            d = found[:, 0] - true[:, 0]
+            disp.append(d[np.isfinite(d)])
+        both = np.all(np.isfinite(px), axis=(0, 2))
+        if both.any():
+            X, _ = triangulate(cams, px[:, both])
+            errs.append(np.linalg.norm(X - seq.points[t, k[both]], axis=1))
+            depths.append((cams[c].R @ seq.points[t, k[both]].T).T[:, 2] + cams[c].t[2])
+    e = np.concatenate(errs) * 1000 if errs else np.zeros(0)
+    d = np.concatenate(disp) if disp else np.zeros(0)
+    z = float(np.median(np.concatenate(depths))) if depths else float("nan")
+    centres = [-cam.R.T @ cam.t for cam in cams]
+    baseline = float(np.mean([np.linalg.norm(centres[v] - centres[c]) for v in sides]))
+    return {"rms_mm": float(np.sqrt(np.mean(e ** 2))) if e.size else None,
+            "median_mm": float(np.median(e)) if e.size else None,
+            "p95_mm": float(np.percentile(e, 95)) if e.size else None,
+            "disparity_rms_px": float(np.sqrt(np.mean(d ** 2))) if d.size else None,
+            "disparity_median_px": float(np.median(np.abs(d))) if d.size else None,
+            "depth_per_px_mm": 1000 * z ** 2 / (cams[c].K[0, 0] * baseline),
+            "matches": int(e.size), "tried": tried}

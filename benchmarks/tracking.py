@@ -27,7 +27,7 @@ import time
 import numpy as np
 
 from benchmarks.common import BenchReport, data_dir
-from benchmarks.reachable import REACH_PX, lsm_reachable, tracker_settings
+from benchmarks.reachable import REACH_PX, lsm_reachable, spatial_floor, tracker_settings
 
 DESCRIPTION = "LSM vs ECC, the tracker vs the studio truth, throughput vs pyramidal LK, real video"
 
@@ -140,6 +140,27 @@ def _studio(rep: BenchReport, args) -> None:
         f"point into the truth's neighbourhood ({REACH_PX:g} px) in two or more views, i.e. "
         "what frame-to-frame matching could track with an exact prediction; "
         "studio_tracked_of_reachable is the share of those the tracker kept")
+    # The spatial matching's own precision from the true centre pixel (benchmarks.reachable).
+    from encoder.tracker import REFINE_PX
+
+    tr = pipe.tracker
+    floor = spatial_floor(seq, ids, half_size=tr.half_size, lsm_sigma=tr.lsm_sigma,
+                          refine_sigma=tr.refine_sigma, refine_px=REFINE_PX,
+                          max_sigma0=tr.max_sigma0)
+    rep.measure("studio_spatial_floor_rms_3d_err", floor["rms_mm"], "mm")
+    rep.measure("studio_spatial_floor_median_3d_err", floor["median_mm"], "mm")
+    rep.measure("studio_spatial_disparity_rms", floor["disparity_rms_px"], "px")
+    rep.measure("studio_depth_per_disparity_px", floor["depth_per_px_mm"], "mm")
+    rep.notes.append(
+        "studio spatial floor: every second frame, each key point all three views see matched "
+        "from its true centre pixel into both side views by the tracker's spatial LSM (started "
+        "within 1 px of the true side pixel) and triangulated, no temporal step or filter: "
+        f"{floor['matches']} of {floor['tried']} triangulated, {floor['rms_mm']:.1f} mm RMS "
+        f"(median {floor['median_mm']:.1f}); the side views {floor['disparity_rms_px']:.2f} px "
+        "RMS off along the epipolar line, and one pixel of disparity between the centre and a "
+        f"side camera is {floor['depth_per_px_mm']:.0f} mm of depth here, so the 3-mm RMS "
+        "target needs the disparity right to about a tenth of a pixel on a curved, "
+        "foreshortened limb: the rig's short baselines, not the tracker, set this floor")
     rep.measure("studio_frames", T, "frames")
     # Steady state: after the body estimate of the first `window` frames (a one-off).
     steady = times[first + window + 1:]

@@ -59,3 +59,25 @@ def test_the_settings_are_the_trackers():
     tracker = Tracker(rig, np.array([[320.0, 240.0]]), ["torso"], half_size=9, lsm_sigma=None,
                       max_sigma0=18.0)
     assert tracker_settings(tracker) == {"half_size": 9, "lsm_sigma": None, "max_sigma0": 18.0}
+
+
+def test_spatial_floor_against_the_truth(studio16):
+    """From the true centre pixel, the spatial matches triangulate within a few millimetres of
+    the truth (the refinement with narrower weights nearer still); with the side views'
+    starts 1 px off the truth the matches are what moves, and the depth per pixel of
+    disparity is the rig's Z^2 / (f B)."""
+    from benchmarks.reachable import spatial_floor
+
+    _kp, ids, _parts, _start = studio16.keypoints()
+    refined = spatial_floor(studio16, ids)
+    plain = spatial_floor(studio16, ids, refine_sigma=None)
+    assert refined["matches"] > 0.9 * refined["tried"] > 0
+    assert refined["median_mm"] < 6 and refined["disparity_median_px"] < 0.2
+    assert refined["median_mm"] < plain["median_mm"]
+    assert refined["disparity_rms_px"] < plain["disparity_rms_px"]
+    cams = studio16.rig.cameras
+    c = studio16.rig.centre
+    z = np.median((cams[c].R @ studio16.points[:, ids].reshape(-1, 3).T)[2] + cams[c].t[2])
+    baseline = np.linalg.norm(-cams[0].R.T @ cams[0].t + cams[c].R.T @ cams[c].t)
+    assert abs(refined["depth_per_px_mm"] / (1000 * z ** 2 / (cams[c].K[0, 0] * baseline))
+               - 1) < 0.05
