@@ -15,11 +15,16 @@ and on average:
 - ``reachable``: the share of those pairs frame-to-frame LSM could follow from an exact
   prediction (:mod:`benchmarks.reachable`: a ceiling on ``tracked`` for a patch tracker with the
   tracker's settings), and ``tracked_of_reachable``: the share of those the tracker kept;
-- ``rms`` and ``worst``: the 3-D error of the tracked points (mm).
+- ``rms``, ``median`` and ``worst``: the 3-D error of the tracked points (mm); the median is
+  the steadiest of the figures (a change of the tracker's precision shows in it on every
+  sequence, where the fit's MPJPE moves with the chaos of a few).
 
 The sequences: the CMU walks 07_01, 02_01 and 08_01 (``../shared/data/mocap``) with texture
 seeds 0 and 1, and the procedural gait with seeds 0-3 (without the data: the gait alone).
-``--bvh FILE`` runs that clip with seeds 0 and 1 instead; ``--seed N`` adds N to every seed;
+``--bvh FILE`` runs that clip with seeds 0 and 1 instead; ``--seed N`` adds N to every seed
+(these ten were the tuning set of many changes, and their mean flatters: 12 other seeds of the
+same clips, 07_01, 02_01 and 08_01 with seeds 3-6 and the gait with 7-9, averaged 36.3 mm where
+these ten gave 26.5, so judge a change on a fresh ``--seed`` too);
 ``--quick`` runs two sequences (07_01 and the gait, seed 0) of 16 frames. There are no targets:
 the issues' targets are on single clips (``bapcast bench tracking``, ``fitting``); these are
 the measures behind their notes.
@@ -80,6 +85,7 @@ def evaluate(seq, *, window: int = WINDOW) -> dict:
             "reachable": float(reach.sum() / max(eligible.sum(), 1)),
             "tracked_of_reachable": float((tracked & reach).sum() / max(reach.sum(), 1)),
             "rms_mm": float(np.sqrt(np.mean(e3 ** 2))) if e3.size else None,
+            "median_mm": float(np.median(e3)) if e3.size else None,
             "worst_mm": float(e3.max()) if e3.size else None,
             "frames": T, "keypoints": len(ids)}
 
@@ -120,7 +126,7 @@ def run(args) -> BenchReport:
         progress(n + 1, len(chosen))
     for key, unit in (("mpjpe_mm", "mm"), ("angle_deg", "deg"), ("tracked", ""),
                       ("reachable", ""), ("tracked_of_reachable", ""), ("rms_mm", "mm"),
-                      ("worst_mm", "mm")):
+                      ("median_mm", "mm"), ("worst_mm", "mm")):
         vals = [r[key] for r in rows.values() if r[key] is not None]
         short = key.rsplit("_", 1)[0] if unit else key
         rep.measure(f"mean_{short}", float(np.mean(vals)) if vals else None, unit)

@@ -18,6 +18,7 @@ def test_evaluate_measures_the_encoder_path_against_the_truth(studio16):
     assert 0.5 < r["tracked"] <= 1.0
     assert 0.8 < r["reachable"] <= 1.0 and 0.5 < r["tracked_of_reachable"] <= 1.0
     assert 0 < r["rms_mm"] <= r["worst_mm"] < 500
+    assert 0 < r["median_mm"] < r["worst_mm"]
     assert 0 < r["mpjpe_mm"] < 60 and 0 < r["angle_deg"] < 45
 
 
