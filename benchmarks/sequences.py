@@ -23,7 +23,7 @@ The sequences: the CMU walks 07_01, 02_01 and 08_01 (``../shared/data/mocap``) w
 seeds 0 and 1, and the procedural gait with seeds 0-3 (without the data: the gait alone).
 ``--bvh FILE`` runs that clip with seeds 0 and 1 instead; ``--seed N`` adds N to every seed
 (these ten were the tuning set of many changes, and their mean flatters: 12 other seeds of the
-same clips, 07_01, 02_01 and 08_01 with seeds 3-6 and the gait with 7-9, averaged 36.3 mm where
+same clips (07_01 and 02_01 with seeds 4-6, 08_01 with 3-5, the gait with 7-9) averaged 36.3 mm where
 these ten gave 26.5, so judge a change on a fresh ``--seed`` too);
 ``--quick`` runs two sequences (07_01 and the gait, seed 0) of 16 frames. There are no targets:
 the issues' targets are on single clips (``bapcast bench tracking``, ``fitting``); these are
