@@ -30,7 +30,7 @@ from shared.body import body_segments
 from shared.camera import Rig
 from shared.errors import InputError
 from shared.rigfiles import load_rig
-from shared.skeleton import JOINT_NAMES
+from shared.skeleton import JOINT_INDEX, JOINT_NAMES
 from shared.transport import CAPTURE_TIME
 
 log = logging.getLogger(__name__)
@@ -38,6 +38,18 @@ log = logging.getLogger(__name__)
 LATE_POINT_FRAMES = 3
 """Frames a key point picked after the first frame is tracked before the body estimate (which
 then covers every frame since the window's start) places it."""
+SURFACE_GATE_M: float | None = 0.04
+"""A tracked point whose offset the body estimate did not learn (the fit neither uses nor
+checks it) is rejected where it lies farther than this from the surface of its segment's
+capsule in the frame's fitted pose, if the fit placed that segment from seen points
+(:meth:`MotionPipeline._off_surface`; None turns it off). Such points are matched again from a
+single view or a guess at their joint and kept within 15-25 cm of it
+(``encoder.tracker.GUESS_DEPTH_M``, ``PART_REACH_M``), where a match on a neighbouring surface
+passes: 07_01's right forearm points picked in frame 2 were followed 10-16 cm off for up to 20
+frames (the tracking bench's worst point, 115 mm). With it, 3-D RMS of tracked points 15.7 ->
+15.5 mm on the 18 studio sequences, 20.0 -> 19.5 on 12 held-out ones, the tracked share the
+same within 0.001 and the fit's MPJPE within 0.03 mm (the fit does not use such points); the
+tracking bench's 07_01 10.4 -> 9.3 mm."""
 TEXTURE_FRAMES = 10
 """The last frames of the body estimate's window that give the BDP's texture (their images
 are kept until then; on 07_01 20 frames gave 0.2 dB more render PSNR, 5 frames 0.15 less)."""
@@ -326,9 +338,48 @@ class MotionPipeline:
         # the fit left out were > 50 mm off the truth, none < 20 mm): the tracker drops them
         # from this frame's output and its state, so they are searched for again where the
         # skeleton puts them instead of followed.
-        if self.fitter.last_outliers.size:
-            self.tracker.reject(self.fitter.last_outliers, track)
+        off = self.fitter.last_outliers
+        if SURFACE_GATE_M is not None:
+            off = np.union1d(off, self._off_surface(track.points, params))
+        if off.size:
+            self.tracker.reject(off, track)
         return [(index, self._values(params), self.mask)]
+
+    def _off_surface(self, points: np.ndarray, params: np.ndarray) -> np.ndarray:
+        """Points without a known offset (the fit does not use them) whose tracked place lies
+        farther than :data:`SURFACE_GATE_M` from the surface of their segment's capsule in the
+        fitted pose ``params``, where every degree of freedom that moves the segment was
+        observed (``PoseFitter.joints_located``)."""
+        from shared.skeleton import baps_to_pose_batch, forward_kinematics
+
+        known = self.fitter.body.known
+        if known is None:
+            return np.zeros(0, np.int64)
+        unknown = ~known & np.isfinite(points[:, 0])
+        if not unknown.any():
+            return np.zeros(0, np.int64)
+        located = self.fitter.joints_located()  # the capsule's axis, whatever its turn
+        idx = np.flatnonzero(unknown & located[self.body.point_joint])
+        if not idx.size:
+            return np.zeros(0, np.int64)
+        rots, trans = baps_to_pose_batch(params_to_values(params))
+        pos, glob = forward_kinematics(rots, trans, self.body.centres)
+        segs = {sg.name: sg for sg in body_segments(self.body.centres, self.body.girths)}
+        out = []
+        for k in idx:
+            sg = segs[self.parts[k]]
+            j = JOINT_INDEX[sg.joint]
+            a = pos[j] + glob[j] @ (sg.start - self.body.centres[j])
+            b = pos[j] + glob[j] @ (sg.end - self.body.centres[j])
+            ab = b - a
+            t = float(np.clip((points[k] - a) @ ab / max(ab @ ab, 1e-12), 0.0, 1.0))
+            dist = np.linalg.norm(points[k] - (a + t * ab))
+            if abs(dist - (sg.r_start + t * (sg.r_end - sg.r_start))) > SURFACE_GATE_M:
+                out.append(k)
+        if out:
+            log.debug("%d point(s) without an offset off their segment's surface: rejected",
+                      len(out))
+        return np.array(out, np.int64)
 
     def _pose_mesh(self, params: np.ndarray, centres: np.ndarray | None = None
                    ) -> list[np.ndarray]:

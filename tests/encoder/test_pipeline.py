@@ -280,3 +280,47 @@ def test_body_estimate_needs_a_share_of_the_window_per_point():
 
     assert [_min_window_frames(w) for w in (3, 4, 6, 7, 10)] == [2, 2, 2, 3, 3]
     assert all(_min_window_frames(w) <= LATE_POINT_FRAMES for w in range(3, 200))
+
+
+def test_points_without_an_offset_are_rejected_off_their_segments_surface(seq):
+    """A point whose offset the body estimate did not learn is checked against its segment's
+    capsule in the fitted pose: at its true place (on the body's surface) it stays, 12 cm off
+    the surface it is rejected, and a point with a known offset is left to the fit."""
+    from dataclasses import replace
+
+    from encoder.service import SURFACE_GATE_M
+
+    kp, ids, parts, start = seq.keypoints()
+    pipe = MotionPipeline(seq.rig, kp, parts, window=6, start_frames=start, texture=False)
+    for i in range(9):
+        pipe.process(i, seq.images[i])
+    params = pipe.fitter.fit(pipe.last_track.points)
+    located = pipe.fitter.joints_located()
+    on = np.flatnonzero(located[pipe.body.point_joint] & pipe.body.known
+                        & np.array([p in ("r_thigh", "l_thigh", "torso") for p in parts]))
+    assert on.size >= 3
+    truth = seq.points[8, ids]
+    assert SURFACE_GATE_M is not None and SURFACE_GATE_M < 0.12
+    pipe.fitter.body = replace(pipe.fitter.body, known=pipe.body.known.copy())
+    pipe.fitter.body.known[on] = False  # as if the body estimate had not learned them
+    assert pipe._off_surface(truth, params).size == 0
+    # 12 cm out, away from the axis of the segment's capsule in the fitted pose.
+    from encoder.fit import params_to_values
+    from shared.body import body_segments
+    from shared.skeleton import JOINT_INDEX, baps_to_pose_batch, forward_kinematics
+
+    rots, trans = baps_to_pose_batch(params_to_values(params))
+    pos, glob = forward_kinematics(rots, trans, pipe.body.centres)
+    segs = {sg.name: sg for sg in body_segments(pipe.body.centres, pipe.body.girths)}
+    moved = truth.copy()
+    for k in on:
+        sg = segs[parts[k]]
+        j = JOINT_INDEX[sg.joint]
+        a = pos[j] + glob[j] @ (sg.start - pipe.body.centres[j])
+        b = pos[j] + glob[j] @ (sg.end - pipe.body.centres[j])
+        t = np.clip((truth[k] - a) @ (b - a) / ((b - a) @ (b - a)), 0, 1)
+        away = truth[k] - (a + t * (b - a))
+        moved[k] += 0.12 * away / np.linalg.norm(away)
+    assert set(pipe._off_surface(moved, params).tolist()) == set(on.tolist())
+    pipe.fitter.body.known[on] = True  # known: the fit's own outlier test, not this one
+    assert pipe._off_surface(moved, params).size == 0
