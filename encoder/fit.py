@@ -518,7 +518,7 @@ def initial_heading(points: np.ndarray) -> float:
     return float(np.arctan2(d[0], d[2]))
 
 
-def _surface_distance(rest_points: np.ndarray, starts: np.ndarray, ends: np.ndarray,
+def surface_distance(rest_points: np.ndarray, starts: np.ndarray, ends: np.ndarray,
                       r0: np.ndarray, r1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Signed distance (K,) of rest-pose points from their segments' capsule surfaces, and its
     gradient (K, 3) with respect to the points."""
@@ -693,7 +693,7 @@ def _body_problem(points: np.ndarray, pj: np.ndarray, point_parts, prior: float,
         if point_parts is not None:
             off_s = offsets[surf_k]
             rest = DEFAULT_CENTRES[pj[surf_k]] + off_s / scale
-            dist, grad = _surface_distance(rest, seg_start[surf_k], seg_end[surf_k],
+            dist, grad = surface_distance(rest, seg_start[surf_k], seg_end[surf_k],
                                            seg_r0[surf_k], seg_r1[surf_k])
             residuals.append(surface * scale * dist)
             d_scale = surface * (dist - np.einsum("ka,ka->k", grad, off_s) / scale)

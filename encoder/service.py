@@ -18,6 +18,7 @@ from encoder.fit import (
     estimate_body,
     fit_mask,
     params_to_values,
+    surface_distance,
 )
 from encoder.occlusion import BodySpheres, occluded_views, segment_index
 from encoder.smoothing import SMOOTH_LAG, FixedLagSmoother
@@ -365,21 +366,19 @@ class MotionPipeline:
         rots, trans = baps_to_pose_batch(params_to_values(params))
         pos, glob = forward_kinematics(rots, trans, self.body.centres)
         segs = {sg.name: sg for sg in body_segments(self.body.centres, self.body.girths)}
-        out = []
-        for k in idx:
-            sg = segs[self.parts[k]]
-            j = JOINT_INDEX[sg.joint]
-            a = pos[j] + glob[j] @ (sg.start - self.body.centres[j])
-            b = pos[j] + glob[j] @ (sg.end - self.body.centres[j])
-            ab = b - a
-            t = float(np.clip((points[k] - a) @ ab / max(ab @ ab, 1e-12), 0.0, 1.0))
-            dist = np.linalg.norm(points[k] - (a + t * ab))
-            if abs(dist - (sg.r_start + t * (sg.r_end - sg.r_start))) > SURFACE_GATE_M:
-                out.append(k)
-        if out:
+        chosen = [segs[self.parts[k]] for k in idx]
+        j = np.array([JOINT_INDEX[sg.joint] for sg in chosen])
+        # Each point in its segment's rest frame (joint frames are the world's at rest).
+        rest = self.body.centres[j] + np.einsum("kba,kb->ka", glob[j], points[idx] - pos[j])
+        dist, _ = surface_distance(rest, np.array([sg.start for sg in chosen]),
+                                   np.array([sg.end for sg in chosen]),
+                                   np.array([sg.r_start for sg in chosen]),
+                                   np.array([sg.r_end for sg in chosen]))
+        out = idx[np.abs(dist) > SURFACE_GATE_M]
+        if out.size:
             log.debug("%d point(s) without an offset off their segment's surface: rejected",
-                      len(out))
-        return np.array(out, np.int64)
+                      out.size)
+        return out.astype(np.int64)
 
     def _pose_mesh(self, params: np.ndarray, centres: np.ndarray | None = None
                    ) -> list[np.ndarray]:
