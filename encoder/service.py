@@ -31,7 +31,7 @@ from shared.body import body_segments
 from shared.camera import Rig
 from shared.errors import InputError
 from shared.rigfiles import load_rig
-from shared.skeleton import JOINT_INDEX, JOINT_NAMES
+from shared.skeleton import JOINT_INDEX, JOINT_NAMES, baps_to_pose_batch, forward_kinematics
 from shared.transport import CAPTURE_TIME
 
 log = logging.getLogger(__name__)
@@ -231,6 +231,7 @@ class MotionPipeline:
         self.last_occluded: np.ndarray | None = None  # (C, N) views the body hid, last frame
         self._segment = segment_index(self.parts)
         self._spheres: BodySpheres | None = None
+        self._capsules: dict = {}  # segment name -> the estimated body's capsule
         self._part_shape: np.ndarray | None = None
         self.smoother = FixedLagSmoother(smooth_lag)
         self.gait_prior_s = gait_prior_s or None  # PoseFitter's gait_half_period (0: off)
@@ -314,6 +315,8 @@ class MotionPipeline:
             self.fitter = PoseFitter(self.body, fps=self.fps,
                                      gait_half_period=self.gait_prior_s)
             self._spheres = BodySpheres.build(self.body.centres, self.body.girths)
+            self._capsules = {sg.name: sg for sg in body_segments(self.body.centres,
+                                                                  self.body.girths)}
             # The points' places in their parts' rigid frames (their offsets; NaN unknown),
             # for the tracker's whole-part re-detection.
             known = np.ones(len(self.body.offsets), bool) if self.body.known is None \
@@ -351,8 +354,6 @@ class MotionPipeline:
         farther than :data:`SURFACE_GATE_M` from the surface of their segment's capsule in the
         fitted pose ``params``, where every degree of freedom that moves the segment was
         observed (``PoseFitter.joints_located``)."""
-        from shared.skeleton import baps_to_pose_batch, forward_kinematics
-
         known = self.fitter.body.known
         if known is None:
             return np.zeros(0, np.int64)
@@ -365,8 +366,7 @@ class MotionPipeline:
             return np.zeros(0, np.int64)
         rots, trans = baps_to_pose_batch(params_to_values(params))
         pos, glob = forward_kinematics(rots, trans, self.body.centres)
-        segs = {sg.name: sg for sg in body_segments(self.body.centres, self.body.girths)}
-        chosen = [segs[self.parts[k]] for k in idx]
+        chosen = [self._capsules[self.parts[k]] for k in idx]
         j = np.array([JOINT_INDEX[sg.joint] for sg in chosen])
         # Each point in its segment's rest frame (joint frames are the world's at rest).
         rest = self.body.centres[j] + np.einsum("kba,kb->ka", glob[j], points[idx] - pos[j])
@@ -385,7 +385,6 @@ class MotionPipeline:
         """The texture mesh's vertices posed by each of ``params`` (n, P) on the body's joint
         ``centres`` (default the body's now)."""
         from shared.body import skin
-        from shared.skeleton import baps_to_pose_batch, forward_kinematics
 
         centres = self.body.centres if centres is None else centres
         rots, trans = baps_to_pose_batch(params_to_values(np.atleast_2d(params)))
