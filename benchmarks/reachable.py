@@ -135,7 +135,7 @@ def spatial_floor(seq, ids: np.ndarray, *, half_size: int = 7, lsm_sigma: float 
     e = np.concatenate(errs) * 1000 if errs else np.zeros(0)
     d = np.concatenate(disp) if disp else np.zeros(0)
     z = float(np.median(np.concatenate(depths))) if depths else float("nan")
-    centres = [-cam.R.T @ cam.t for cam in cams]
+    centres = [cam.centre for cam in cams]
     baseline = float(np.mean([np.linalg.norm(centres[v] - centres[c]) for v in sides]))
     return {"rms_mm": float(np.sqrt(np.mean(e ** 2))) if e.size else None,
             "median_mm": float(np.median(e)) if e.size else None,

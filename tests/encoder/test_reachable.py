@@ -78,6 +78,6 @@ def test_spatial_floor_against_the_truth(studio16):
     cams = studio16.rig.cameras
     c = studio16.rig.centre
     z = np.median((cams[c].R @ studio16.points[:, ids].reshape(-1, 3).T)[2] + cams[c].t[2])
-    baseline = np.linalg.norm(-cams[0].R.T @ cams[0].t + cams[c].R.T @ cams[c].t)
+    baseline = np.linalg.norm(cams[0].centre - cams[c].centre)
     assert abs(refined["depth_per_px_mm"] / (1000 * z ** 2 / (cams[c].K[0, 0] * baseline))
                - 1) < 0.05
