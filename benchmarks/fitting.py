@@ -18,6 +18,15 @@ limb taken from its counterpart's true angles half a stride before (the gait pri
 rule, :data:`encoder.fit.GAIT_HALF_PERIOD_S`), its mean angle error over those joints
 against the truth.
 
+``*_true_where_tracked`` (measures) split the tracked line's error in two: the same fit given
+the *true* 3-D key points at exactly the (point, frame) pairs the tracker placed, and nothing
+where it lost them. What separates it from the tracked line is the tracker's precision (and
+its gross errors); what separates it from ``true_keypoints`` is its coverage, the pairs it
+lost. On 07_01 (seed 0) the tracked fit is 24.3 mm, the true points where tracked 18.7 mm, the
+true key points 2.6 mm: most of the error is coverage, mostly the far-side (left) arm, which
+the tracker keeps in 3-5 of the 12-21 frames it could be matched in (given exactly there too,
+11.7 mm).
+
 The tracked line is what the encoder sends: the per-frame fit through its fixed-lag smoother
 (:mod:`encoder.smoothing`). The two true-point lines are the per-frame fit of ``bapcast fit``
 (its default): smoothing clean points only blurs them (all points 0.90 -> 1.85 mm).
@@ -68,6 +77,15 @@ def run(args) -> BenchReport:
         rep.target(f"mpjpe_p95{tag}", 1000 * float(np.percentile(err, 95)), "mm", "<= 30")
         rep.target(f"joint_angle_err{tag}", float(np.mean(ang)), "deg", "<= 2")
         rep.target(f"bdp_segment_err{tag}", 100 * float(np.max(seg)), "%", "<= 1")
+        if source == "tracked":
+            # The tracker's coverage apart from its precision (see the module).
+            where = [m["true_where_tracked"] for m in per_clip.values()]
+            e = np.concatenate([r["joint_err"] for r in where])
+            rep.measure("mpjpe_true_where_tracked", 1000 * float(np.mean(e)), "mm")
+            rep.measure("mpjpe_p95_true_where_tracked", 1000 * float(np.percentile(e, 95)),
+                        "mm")
+            rep.measure("joint_angle_err_true_where_tracked",
+                        float(np.mean(np.concatenate([r["angle_err"] for r in where]))), "deg")
         if source != "all_true_points":  # there every segment carries points
             # angle_err is joint-major: a row of frames per joint of ANGLE_JOINTS.
             kept = np.concatenate([m[source]["angle_err"].reshape(len(ANGLE_JOINTS), -1)[
@@ -78,13 +96,15 @@ def run(args) -> BenchReport:
     for name, v in per_clip.items():
         short = Path(name).stem if name != "gait" else name
         rep.measure(f"mpjpe_{short}", 1000 * float(np.mean(v["tracked"]["joint_err"])), "mm")
+        rep.measure(f"mpjpe_true_where_tracked_{short}",
+                    1000 * float(np.mean(v["true_where_tracked"]["joint_err"])), "mm")
         rep.measure(f"mpjpe_true_keypoints_{short}",
                     1000 * float(np.mean(v["true_keypoints"]["joint_err"])), "mm")
         rep.measure(f"bdp_segment_err_{short}", 100 * float(np.max(v["tracked"]["segment_err"])),
                     "%")
     rep.extra["clips"] = {k: {s: {"mpjpe_mm": 1000 * float(np.mean(v[s]["joint_err"])),
                                   "angle_deg": float(np.mean(v[s]["angle_err"]))}
-                              for s in SOURCES}
+                              for s in (*SOURCES, "true_where_tracked")}
                           for k, v in per_clip.items()}
     for k, v in per_clip.items():
         rep.extra["clips"][k]["joints_not_keypointed"] = [
@@ -109,9 +129,11 @@ def _clip(clip, frames: int, seed: int) -> dict:
     pipe = MotionPipeline(seq.rig, kp, parts, fps=seq.fps, window=10, start_frames=start,
                           texture=False)  # the BDP's texture does not enter the fit
     values = {}
+    placed = np.zeros((len(seq.images), len(ids)), bool)  # the tracker's 3-D points
     for i in range(len(seq.images)):
         for index, v, _mask in pipe.process(i, seq.images[i]):
             values[index] = v
+        placed[i] = pipe.last_track.tracked
     for index, v, _mask in pipe.flush():  # the frames the smoother still held
         values[index] = v
     idx = np.array(sorted(values))
@@ -128,7 +150,9 @@ def _clip(clip, frames: int, seed: int) -> dict:
     true_kp[np.arange(len(true_kp))[:, None] < start[None, :]] = np.nan
     # The key points face the cameras (the encoder's body estimate starts from that); every
     # point lies all round the body.
+    where_tracked = np.where(placed[:, :, None], seq.points[:, ids], np.nan)
     for source, pts, pts_parts, seen_from in (
+            ("true_where_tracked", where_tracked[everything], parts, seq.rig.viewpoint),
             ("true_keypoints", true_kp[everything], parts, seq.rig.viewpoint),
             ("all_true_points", seq.points[everything], list(seq.point_parts), None)):
         truth_fit = fit_points(pts, pts_parts, seq.fps, window=10, viewpoint=seen_from)

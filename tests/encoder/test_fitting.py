@@ -106,8 +106,15 @@ def test_fitting_bench_quick_reports_its_targets(tmp_path, monkeypatch):
     assert mpjpe["mpjpe_true_keypoints"] <= mpjpe["mpjpe"] + 1
     assert mpjpe["mpjpe_all_true_points"] <= mpjpe["mpjpe_true_keypoints"] + 1
     measures = {m["name"]: m["value"] for m in doc["measures"]}
-    for name in ("joint_angle_err_keypointed", "joint_angle_err_keypointed_true_keypoints"):
+    for name in ("joint_angle_err_keypointed", "joint_angle_err_keypointed_true_keypoints",
+                 "joint_angle_err_true_where_tracked"):
         assert 0 <= measures[name] < 90
+    # The true points where the tracker placed its own: the tracker's coverage without its
+    # error. Exact points fit better than tracked ones on the same pairs, and all of the
+    # key points' true positions at least as well as those where tracked.
+    where = measures["mpjpe_true_where_tracked"]
+    assert mpjpe["mpjpe_true_keypoints"] <= where + 1
+    assert where <= mpjpe["mpjpe"] + 1
 
 
 def test_keypointed_joints_need_two_points_on_their_own_segment():
