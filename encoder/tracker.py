@@ -384,6 +384,14 @@ the turns took the fit's MPJPE 60.1 -> 51.0 mm (07_01: 80 -> 49; its lost left s
 are found again); eight turns (+-15..60) every frame gave 51.0 mm at 36 ms a frame on 07_01,
 six every second frame 39.3 against 38.8 mm (with the spine prior) at about a third of that."""
 REDETECT_TURN_EVERY = 2
+REDETECT_BACKOFF = 3
+REDETECT_SLOW_EVERY = 4
+"""A part the re-detection has missed :data:`REDETECT_BACKOFF` times in a row is then searched
+for only in every :data:`REDETECT_SLOW_EVERY`-th frame (turned references included), until it is
+found or placed again. On the 30 studio sequences (18 tuned, 12 held out; 50 frames) the
+searches found 2 parts in 643 tries on four of them, and with the back-off 29 sequences came
+out the same to the last digit (one 0.2 mm better); the encoder path at 40 points went from a
+median 56.2 to 53.9 ms a frame (three interleaved runs each, 07_01)."""
 SEARCH_ROTATIONS = (-60.0, -40.0, -20.0, 20.0, 40.0, 60.0)
 """Turns (degrees) of a lost point's reference patch that the search around its target also
 tries where the patch as it is finds no NCC peak (07_01's left shank, lost while the leg swung:
@@ -624,6 +632,7 @@ class Tracker:
         self._history: list[np.ndarray] = []  # 3-D points of recent frames (cluster motion)
         self._shape = np.full((N, 3), np.nan)  # each point in its part's rigid shape
         self._ever3d = np.zeros(N, bool)  # placed in 3-D in some frame
+        self._redetect_misses: dict[str, int] = {}  # part -> re-detections failed in a row
         # Each point's place in its part's rigid frame as the caller knows it (the body
         # estimate's offsets); where set, the part re-detection checks shapes against it.
         self.part_shape: np.ndarray | None = None
@@ -1117,12 +1126,17 @@ class Tracker:
         for part in self._rigid_parts:
             members = np.flatnonzero(self.parts == part)
             if placed[members].any():
+                self._redetect_misses.pop(part, None)
+                continue
+            misses = self._redetect_misses.get(part, 0)
+            if misses >= REDETECT_BACKOFF and self.index % REDETECT_SLOW_EVERY:
                 continue
             cand = members[np.isfinite(self._ref_at[c, members, 0])
                            & np.isfinite(pred3[members, 0]) & np.isfinite(shape[members, 0])
                            & ~self._occluded[c, members]]
             if cand.size < REDETECT_MEMBERS:
                 continue
+            self._redetect_misses[part] = misses + 1
             need = min(3, cand.size)
             proj = cam_c.project(pred3[cand])
             mosaic, at = self._mosaic(c, cand)
@@ -1133,7 +1147,8 @@ class Tracker:
                 peaks = [(p, v, self._lin[c, k]) for p, v, _ in rotated_ncc_peaks(
                     mosaic, images[c], at[j], proj[j], half_size=self.half_size,
                     radius=self.redetect_px, min_ncc=REDETECT_NCC, n=REDETECT_PEAKS)]
-                if REDETECT_ROTATIONS and self.index % REDETECT_TURN_EVERY == 0:
+                if REDETECT_ROTATIONS and self.index % REDETECT_TURN_EVERY == 0 or \
+                        misses >= REDETECT_BACKOFF:
                     turns = self._turned_reference(c, int(k), REDETECT_ROTATIONS)
                     if turns is not None:
                         peaks += turned_ncc_peaks(turns, images[c], proj[j],
@@ -1167,6 +1182,7 @@ class Tracker:
                         options.setdefault(int(k), []).append((X[0], pix))
             chosen = _rigid_subset(options, shape, self.rigid_tol)
             if len(chosen) >= need:
+                self._redetect_misses.pop(part, None)
                 for k, (_X, pix) in chosen.items():
                     pixels[:, k] = pix
                     status[:, k] = TrackStatus.REACQUIRED

@@ -310,6 +310,60 @@ def test_a_part_seen_in_single_views_only_is_redetected(studio16, monkeypatch):
     assert err.max() < 0.015
 
 
+def test_a_part_missed_again_and_again_is_searched_for_less_often(studio16, monkeypatch):
+    """A lost part the re-detection misses REDETECT_BACKOFF times in a row is then searched
+    for only every REDETECT_SLOW_EVERY frames (with the turned references each time); once
+    found, it is searched for every frame again."""
+    import encoder.tracker as T
+
+    seq = studio16
+    tr, ids, members, _tracked, _pred = _lose_a_part(seq)
+    tr.part_shape = seq.points[5, ids]
+    part = tr.parts[members[0]]
+    searched = []
+    peaks = T.rotated_ncc_peaks
+
+    def counting(*a, **k):
+        searched.append(tr.index)
+        return peaks(*a, **k)
+
+    monkeypatch.setattr(T, "rotated_ncc_peaks", counting)
+    N = len(ids)
+    placed = np.ones(N, bool)  # every other part placed: only this one is searched for
+    placed[members] = False
+    images = seq.images[5]
+
+    def search(index, where):
+        tr.index = index
+        pixels = np.full((len(seq.rig), N, 2), np.nan)
+        status = np.full((len(seq.rig), N), TrackStatus.LOST)
+        searched.clear()
+        found = tr._redetect_parts(images, pixels, status, where, placed)
+        return bool(searched), found
+
+    near = seq.points[5, ids]
+    # Predicted 3 m off (out of every view): searched for, and missed, frame after frame.
+    frames = range(10, 10 + T.REDETECT_BACKOFF + 2 * T.REDETECT_SLOW_EVERY)
+    tried = [search(i, _off_image(near, members))[0] for i in frames]
+    assert tried[:T.REDETECT_BACKOFF] == [True] * T.REDETECT_BACKOFF
+    assert tried[T.REDETECT_BACKOFF:] == [i % T.REDETECT_SLOW_EVERY == 0
+                                          for i in frames[T.REDETECT_BACKOFF:]]
+    assert tr._redetect_misses[part] >= T.REDETECT_BACKOFF
+    # Found on a frame it is searched on: every frame again.
+    i = next(i for i in range(30, 40) if i % T.REDETECT_SLOW_EVERY == 0)
+    tried, found = search(i, near)
+    assert tried and set(found) & set(members)
+    assert part not in tr._redetect_misses
+    assert search(i + 1, _off_image(near, members))[0]
+
+
+def _off_image(points, members):
+    """``points`` with ``members`` moved 3 m up, out of every view."""
+    out = points.copy()
+    out[members] += (0.0, 3.0, 0.0)
+    return out
+
+
 def test_rigid_subset_keeps_the_candidates_that_keep_the_shape():
     from encoder.tracker import _rigid_subset
 
