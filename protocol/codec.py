@@ -77,7 +77,8 @@ bit 6      0..10 each    bit 7 clear: intra, one varint, the pts step of frames 
                          none (steady). Bit 7 set: one varint per frame 2..n, its change of the
                          pts step
 intra      1             quantiser: bits 0-4 ``quant`` 0..31; bit 5 lever steps (``bapcast``,
-                         ``bapcast-dct``); bits 6-7 zero
+                         ``bapcast-dct``); bit 6 trained context probabilities
+                         (``bapcast-dct`` only; :func:`trained_contexts`); bit 7 zero
 bapcast    37 or 3..43   intra only (both own modes): mask. Full: 296 bits, MSB first, BAP id order. Group
                          mask: 24 bits, one per BAP group present; per present group one bit
                          "all members", and when 0 one bit per member (id order); zero-padded
@@ -132,6 +133,7 @@ _FLAG_FULL_MASK = 0x10
 _FLAG_ADAPTIVE = 0x20
 _FLAG_MULTI = 0x40
 _QUANT_LEVER = 0x20
+_QUANT_TRAINED = 0x40
 _FLAG_IRREGULAR = 0x80
 _FIXED_HEADER = 5
 _CRC_BYTES = 2
@@ -764,6 +766,7 @@ class PacketHeader:
     pts_steps: tuple[int, ...] = ()
     lever: bool = False
     pts_step: int | None = None
+    trained: bool = False
 
 
 def parse_header(data: bytes) -> PacketHeader:
@@ -824,7 +827,7 @@ def parse_header(data: bytes) -> PacketHeader:
         else:
             pts_steps = (0,) * (frames - 1)
     quant = mask = None
-    lever = False
+    lever = trained = False
     if intra:
         if not _INT64_MIN <= pts_field <= _INT64_MAX:
             raise BitstreamError("timestamp out of range")
@@ -835,6 +838,9 @@ def parse_header(data: bytes) -> PacketHeader:
         if mode in _OWN:
             lever = bool(quant & _QUANT_LEVER)
             quant &= ~_QUANT_LEVER
+        if mode == MODE_DCT:
+            trained = bool(quant & _QUANT_TRAINED)
+            quant &= ~_QUANT_TRAINED
         if quant > MAX_QUANT:
             raise BitstreamError(f"quantiser {quant} out of range")
         if mode in _OWN:
@@ -848,7 +854,7 @@ def parse_header(data: bytes) -> PacketHeader:
                 mask, pos = _read_group_mask(data, pos, end)
     return PacketHeader(version, mode, intra, bool(flags & _FLAG_ADAPTIVE), stream_id, seq,
                         pts_field, quant, mask, data[pos:end], frames, pts_steps, lever,
-                        pts_step)
+                        pts_step, trained)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -915,7 +921,7 @@ class BapEncoder:
                  prediction: str = "adaptive", mode: str = "bapcast",
                  frames_per_packet: int | None = None, steps: str = "lever",
                  rate_kbps: float | None = None, target_error_mm: float | None = None,
-                 fps: float = 25.0, rate_control=None) -> None:
+                 fps: float = 25.0, rate_control=None, trained_contexts: bool = True) -> None:
         self.quant = _check_quant(quant)
         self.intra_period = _check_int("intra_period", intra_period, 1)
         self.stream_id = _check_int("stream_id", stream_id, 0, 255)
@@ -938,6 +944,7 @@ class BapEncoder:
         self.prediction = prediction
         self.mode = mode
         self.steps = steps
+        self.trained_contexts = bool(trained_contexts)
         self._lever = steps == "lever" and mode != "mpeg4"
         self._dct = mode == "bapcast-dct"
         if rate_control is None and (rate_kbps is not None or target_error_mm is not None):
@@ -1055,7 +1062,8 @@ class BapEncoder:
                 self._state = _State(self.quant, m.copy(),
                                      quantise(v, self.quant, lever=self._lever), pts, self._lever)
             elif self._dct and intra:
-                self._state = _DctState(self.quant, m.copy(), self._lever)
+                self._state = _DctState(self.quant, m.copy(), self._lever,
+                                        self.trained_contexts)
             if self.mode == "bapcast":
                 self._pending.coder = _BitEncoder(self._state.ctx)
         else:
@@ -1122,7 +1130,8 @@ class BapEncoder:
                     _put_varint(out, s)
         if p.intra:
             flags |= _FLAG_INTRA
-            out.append(p.quant | (_QUANT_LEVER if self._lever else 0))
+            out.append(p.quant | (_QUANT_LEVER if self._lever else 0)
+                       | (_QUANT_TRAINED if self._dct and self.trained_contexts else 0))
             if not mpeg:
                 group = _group_mask_bytes(p.mask)
                 if len(group) < _MASK_BYTES:
@@ -1250,16 +1259,60 @@ def _dct_bins(values: np.ndarray, pred: np.ndarray, steps: np.ndarray, ctx: _Con
     return q, _binarise((cls.T.ravel() * _CTX_PER_CLASS).tolist(), [0] * len(flat), flat)
 
 
+TRAINED_COUNT = 8
+"""Updates a trained context counts as having seen already (:func:`trained_contexts`): its
+adaptation starts at the rate of a context eight bins old (a shift of 4, :data:`_RATES`)
+rather than at the fast rate of an untrained one, which would throw the trained estimate away
+on the first few bins. On the studio's fitted 07_01 stream (bench rd's, not trained on) the
+table saves this share of the coefficients' bits at quantiser 8: 0.3 % counted as 0 bins old,
+4.1 % as 2, 4.8 % as 4, 5.6 % as 6, 5.9 % as 8 and as 12."""
+CONTEXTS_FILE = "dct_contexts.txt"
+
+
+@cache
+def _trained_table() -> tuple[tuple[int, ...], tuple[bool, ...]]:
+    from importlib.resources import files
+
+    text = files("protocol").joinpath("data", CONTEXTS_FILE).read_text(encoding="ascii")
+    rows = [line.split("#")[0].strip() for line in text.splitlines()]
+    rows = [r for r in rows if r]
+    if len(rows) != _NUM_CTX:
+        raise RuntimeError(f"{CONTEXTS_FILE}: {len(rows)} contexts, the coder has {_NUM_CTX}")
+    p, known = [], []
+    for r in rows:
+        known.append(r != "-")
+        v = int(r) if r != "-" else _HALF_P
+        if not _P_MIN <= v <= _P_MAX:
+            raise RuntimeError(f"{CONTEXTS_FILE}: probability {v} out of range")
+        p.append(v)
+    return tuple(p), tuple(known)
+
+
+def trained_contexts() -> _Contexts:
+    """The ``bapcast-dct`` coder's contexts as an intra packet with the trained flag starts
+    them: each context's probability of a one from ``protocol/data/dct_contexts.txt``, the bins
+    of 25-frame blocks of CMU walks and runs that bench rd does not use (02_01, 02_03, 08_01,
+    09_01; ``python -m benchmarks.train_contexts`` writes it), counted as :data:`TRAINED_COUNT`
+    updates old; contexts the training never used start at 1/2, as untrained ones. A fixed
+    start both sides know (as H.264's CABAC initialises its contexts from tables), not sent."""
+    p, known = _trained_table()
+    ctx = _Contexts(_NUM_CTX)
+    ctx.p = list(p)
+    ctx.n = [TRAINED_COUNT if k else 0 for k in known]
+    return ctx
+
+
 class _DctState:
     """What both sides know in ``bapcast-dct``: quantiser, mask, contexts, the last values."""
 
     __slots__ = ("ctx", "ids", "last", "lever", "mask", "quant", "steps")
 
-    def __init__(self, quant: int, mask: np.ndarray, lever: bool) -> None:
+    def __init__(self, quant: int, mask: np.ndarray, lever: bool, trained: bool = False
+                 ) -> None:
         self.quant, self.mask, self.lever = quant, mask, lever
         self.ids = np.flatnonzero(mask)
         self.steps = _steps(quant, lever)[self.ids].astype(np.float64)
-        self.ctx = _Contexts(_NUM_CTX)
+        self.ctx = trained_contexts() if trained else _Contexts(_NUM_CTX)
         self.last = np.zeros(self.ids.size)
 
 
@@ -1437,7 +1490,7 @@ class BapDecoder:
         return frames
 
     def _decode_dct(self, h: PacketHeader) -> list[BapFrame]:
-        state = _DctState(h.quant, h.mask, h.lever) if h.is_intra else self._state
+        state = _DctState(h.quant, h.mask, h.lever, h.trained) if h.is_intra else self._state
         pred = np.zeros(state.ids.size) if h.is_intra else state.last
         ctx = state.ctx.copy()  # a corrupt packet must leave the state as it was
         coder = _BitDecoder(ctx, h.payload)

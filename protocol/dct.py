@@ -35,7 +35,9 @@ Coefficients are coded BAP by BAP (id order), frequency by frequency, each binar
 class of coefficient ``k`` is the intra class for ``k = 0``, else the bit length of
 ``|q[k-1]| + |q[k-2]|`` (of ``2 |q[0]|`` at ``k = 1``), at most 9: a walk's spectrum falls
 smoothly, so the last two coefficients tell the size of the next. Contexts restart at every
-intra packet and run on through the inter packets after it.
+intra packet and run on through the inter packets after it; an intra packet whose quantiser
+byte has bit 6 set (the encoder's default) starts them from the trained table
+(:func:`protocol.codec.trained_contexts`), else at 1/2.
 """
 
 from __future__ import annotations

@@ -309,6 +309,56 @@ def test_arguments_and_header_flags_validated():
         parse_header(refix_crc(bytes(data)))
 
 
+def test_trained_contexts_flagged_decodable_and_cheaper_on_a_clip_not_trained_on():
+    """Intra packets say whether their contexts start from the trained table (quantiser byte
+    bit 6, the default) or flat; both decode bit-exactly to the same kind of values, and on
+    07_01 (not among the training clips) the trained start needs fewer bytes at equal
+    quantiser, with no more error."""
+    from protocol.codec import _NUM_CTX, _P_MAX, _P_MIN, TRAINED_COUNT, trained_contexts
+
+    ctx = trained_contexts()
+    assert len(ctx.p) == _NUM_CTX and all(_P_MIN <= p <= _P_MAX for p in ctx.p)
+    assert set(ctx.n) == {0, TRAINED_COUNT}  # trained contexts, and the untrained ones
+    # The zero flag of a high-frequency coefficient after two zeros is mostly one.
+    from protocol.codec import _CTX_PER_CLASS, _CTX_ZERO
+    assert ctx.p[0 * _CTX_PER_CLASS + _CTX_ZERO] > 0.9 * 65536
+    values, mask = cmu_values()
+    got = {}
+    for trained in (True, False):
+        packets, frames, _, enc = code(values, mask, quant=8, trained_contexts=trained)
+        heads = [parse_header(p.data) for p in packets]
+        assert all(h.trained == trained for h in heads if h.is_intra)
+        for p, h in zip(packets, heads):
+            if h.is_intra:
+                assert bool(p.data[_quant_pos(p.data)] & 0x40) == trained
+        out = np.array([f.values for f in frames], dtype=float)
+        assert_array_equal(enc.reconstructed, out[-1])
+        got[trained] = (sum(len(p.data) for p in packets), joint_error_mm(out, values))
+    assert got[True][0] < 0.98 * got[False][0], got
+    assert got[True][1] <= 1.05 * got[False][1], got
+
+
+def test_the_trained_flag_is_refused_outside_the_block_mode():
+    """Bit 6 of the quantiser byte means trained contexts in bapcast-dct only: in the
+    predictive mode it makes the quantiser out of range."""
+    enc = BapEncoder(quant=3)
+    data = bytearray(enc.encode_values(smooth(1, seed=4)[0], body_mask(), 0)[0].data)
+    pos = _quant_pos(bytes(data))
+    assert data[pos] & 0x1F == 3
+    data[pos] |= 0x40
+    with pytest.raises(BitstreamError, match="quantiser"):
+        parse_header(refix_crc(bytes(data)))
+
+
+def _quant_pos(data: bytes) -> int:
+    """Where the quantiser byte of intra packet ``data`` is: before its (group) mask, which
+    comes before the payload and the 2-byte checksum."""
+    from protocol.codec import _group_mask_bytes
+
+    h = parse_header(data)
+    return len(data) - 2 - len(h.payload) - len(_group_mask_bytes(h.mask)) - 1
+
+
 # --- hostile input --------------------------------------------------------------------------------
 
 def test_every_prefix_and_bit_flip_raises_only_bitstream_error():
