@@ -390,8 +390,10 @@ REDETECT_SLOW_EVERY = 4
 for only in every :data:`REDETECT_SLOW_EVERY`-th frame (turned references included), until it is
 found or placed again. On the 30 studio sequences (18 tuned, 12 held out; 50 frames) the
 searches found 2 parts in 643 tries on four of them, and with the back-off 29 sequences came
-out the same to the last digit (one 0.2 mm better); the encoder path at 40 points went from a
-median 56.2 to 53.9 ms a frame (three interleaved runs each, 07_01)."""
+out the same to the last digit; the one that changed, 07_01 seed 0 (bench tracking's), went
+24.30 -> 24.07 mm fit MPJPE with its tracked points' 3-D RMS 9.26 -> 9.65 mm (same share,
+same worst). The encoder path at 40 points went from a median 56.2 to 53.9 ms a frame (three
+interleaved runs each, 07_01)."""
 SEARCH_ROTATIONS = (-60.0, -40.0, -20.0, 20.0, 40.0, 60.0)
 """Turns (degrees) of a lost point's reference patch that the search around its target also
 tries where the patch as it is finds no NCC peak (07_01's left shank, lost while the leg swung:
