@@ -1149,8 +1149,8 @@ class Tracker:
                 peaks = [(p, v, self._lin[c, k]) for p, v, _ in rotated_ncc_peaks(
                     mosaic, images[c], at[j], proj[j], half_size=self.half_size,
                     radius=self.redetect_px, min_ncc=REDETECT_NCC, n=REDETECT_PEAKS)]
-                if REDETECT_ROTATIONS and self.index % REDETECT_TURN_EVERY == 0 or \
-                        misses >= REDETECT_BACKOFF:
+                if REDETECT_ROTATIONS and (self.index % REDETECT_TURN_EVERY == 0
+                                           or misses >= REDETECT_BACKOFF):
                     turns = self._turned_reference(c, int(k), REDETECT_ROTATIONS)
                     if turns is not None:
                         peaks += turned_ncc_peaks(turns, images[c], proj[j],

@@ -907,6 +907,10 @@ class BapEncoder:
         Frame rate, for rate control (default 25).
     rate_control : protocol.ratecontrol.RateController, optional
         A controller of one's own (instead of ``rate_kbps``/``target_error_mm``).
+    trained_contexts : bool
+        ``bapcast-dct``: start each intra packet's contexts from the trained table
+        (:func:`trained_contexts`, flagged in the packet; the default) rather than at 1/2.
+        Ignored by the other modes.
 
     Attributes
     ----------
