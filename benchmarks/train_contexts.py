@@ -41,14 +41,12 @@ def clip_values(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def block_bins(block: np.ndarray, ids: np.ndarray, quant: int, ctx) -> tuple[list, list]:
-    """The contexts and bins a ``bapcast-dct`` intra block (n, m) codes, starting at ``ctx``."""
-    from protocol import codec, dct
+    """The contexts and bins a ``bapcast-dct`` intra block (n, m) codes, starting at ``ctx``
+    (the encoder's own choice of coefficients, ``codec._dct_bins``)."""
+    from protocol import codec
 
     steps = codec.quantiser_steps(quant, lever=True)[ids].astype(float)
-    q = codec._rdo_quantise(block, np.zeros(len(ids)), steps, ctx.copy(), codec.RDO_LAMBDA)
-    cls = dct.classes(q, codec._NUM_CLASSES)
-    return codec._binarise((cls.T.ravel() * codec._CTX_PER_CLASS).tolist(), [0] * q.size,
-                           q.T.ravel().tolist())
+    return codec._dct_bins(block, np.zeros(len(ids)), steps, ctx.copy())[1]
 
 
 def blocks(values: np.ndarray, mask: np.ndarray):

@@ -818,8 +818,6 @@ def far_side_segments(params: np.ndarray, offsets: np.ndarray, scale: float, pj:
     (joint frame, across the axis) of the mean line of sight, for the segments below
     :data:`FAR_SIDE_COS`.
     """
-    from shared.body import body_segments
-
     rots, trans = baps_to_pose_batch(params_to_values(params))
     centres = DEFAULT_CENTRES * scale
     pos, glob = forward_kinematics(rots, trans, centres)
@@ -827,7 +825,7 @@ def far_side_segments(params: np.ndarray, offsets: np.ndarray, scale: float, pj:
     sight = np.asarray(viewpoint, float) - pts
     sight /= np.maximum(np.linalg.norm(sight, axis=-1, keepdims=True), 1e-12)
     sight_local = np.einsum("wkba,wkb->wka", glob[:, pj], sight)  # G^T s
-    capsule = {JOINT_INDEX[sg.joint]: sg for sg in body_segments(centres)}
+    capsule = _joint_capsules(scale)
     out = {}
     for j in _LIMB_JOINTS:
         ks = np.flatnonzero((pj == j) & seen.any(axis=0))
@@ -858,13 +856,18 @@ def _mirrored_offsets(offsets: np.ndarray, scale: float, pj: np.ndarray, joint: 
                       direction: np.ndarray) -> np.ndarray:
     """The offsets (n, 3) of ``joint``'s points mirrored along ``direction`` (unit, across
     the axis of the segment's capsule) about the plane through that axis."""
+    sg = _joint_capsules(scale)[joint]
+    o = offsets[pj == joint]
+    across = (DEFAULT_CENTRES[joint] * scale + o - sg.start) @ direction
+    return o - 2 * across[:, None] * direction[None, :]
+
+
+def _joint_capsules(scale: float) -> dict:
+    """Joint index -> the capsule (``shared.body.body_segments``) of the segment it moves, on
+    the default body at ``scale``."""
     from shared.body import body_segments
 
-    centres = DEFAULT_CENTRES * scale
-    sg = next(g for g in body_segments(centres) if JOINT_INDEX[g.joint] == joint)
-    o = offsets[pj == joint]
-    across = (centres[joint] + o - sg.start) @ direction
-    return o - 2 * across[:, None] * direction[None, :]
+    return {JOINT_INDEX[sg.joint]: sg for sg in body_segments(DEFAULT_CENTRES * scale)}
 
 
 def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: float = 0.002,
