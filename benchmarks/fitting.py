@@ -127,7 +127,8 @@ def _clip(clip, frames: int, seed: int) -> dict:
     seq = load_or_render(StudioConfig(frames=frames, bvh=clip, seed=seed), default_cache_dir())
     kp, ids, parts, start = seq.keypoints()
     pipe = MotionPipeline(seq.rig, kp, parts, fps=seq.fps, window=10, start_frames=start,
-                          texture=False)  # the BDP's texture does not enter the fit
+                          texture=False,  # the BDP's texture does not enter the fit
+                          background=seq.background)
     values = {}
     placed = np.zeros((len(seq.images), len(ids)), bool)  # the tracker's 3-D points
     for i in range(len(seq.images)):

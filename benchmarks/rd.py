@@ -338,6 +338,7 @@ class EncoderRun:
     camera: object  # the centre camera
     config: object  # the StudioConfig
     fps: float
+    background_centre: np.ndarray  # (H, W) uint8, the centre view of the empty studio
 
 
 def encoder_path(clip: str | None, frames: int, seed: int) -> EncoderRun:
@@ -348,7 +349,8 @@ def encoder_path(clip: str | None, frames: int, seed: int) -> EncoderRun:
 
     seq = load_or_render(StudioConfig(frames=frames, bvh=clip, seed=seed), default_cache_dir())
     kp, _ids, parts, start = seq.keypoints()
-    pipe = MotionPipeline(seq.rig, kp, parts, fps=seq.fps, window=WINDOW, start_frames=start)
+    pipe = MotionPipeline(seq.rig, kp, parts, fps=seq.fps, window=WINDOW, start_frames=start,
+                          background=seq.background)
     values = {}
     for i in range(len(seq.images)):
         for index, v, _mask in pipe.process(i, seq.images[i]):
@@ -362,7 +364,7 @@ def encoder_path(clip: str | None, frames: int, seed: int) -> EncoderRun:
     return EncoderRun(idx, np.stack([values[i] for i in idx]), pipe.mask.copy(),
                       pipe.body.centres.copy(), pipe.bdp().to_bytes(), pipe.texture_seen,
                       seq.joint_positions[idx], seq.joint_rotations[idx], seq.images[idx, c],
-                      seq.rig.cameras[c], seq.config, seq.fps)
+                      seq.rig.cameras[c], seq.config, seq.fps, seq.background[c])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -632,7 +634,7 @@ class _Scene:
         import cv2
 
         self.enc = enc
-        bg = studio_background(enc.config, enc.camera)
+        bg = enc.background_centre
         self.background_format, self.background_quality = "AVIF", BACKGROUND_AVIF_QUALITY
         try:
             ok, still = cv2.imencode(".avif", bg, [cv2.IMWRITE_AVIF_QUALITY,
@@ -693,24 +695,6 @@ class _Scene:
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
-
-
-def studio_background(cfg, camera) -> np.ndarray:
-    """The empty studio (floor and wall, no person) seen by ``camera``, (H, W) uint8, rendered
-    as :func:`encoder.studio.render_sequence` renders its views (same textures, supersampled)."""
-    import cv2
-
-    from shared.body import noise_texture
-    from shared.render import Renderer, supersampled, to_grey
-
-    floor = noise_texture(512, seed=cfg.seed + 2, scales=(2.0, 5.0, 14.0), contrast=0.6)
-    wall = noise_texture(512, seed=cfg.seed + 3, scales=(3.0, 8.0, 20.0), contrast=0.5)
-    S = cfg.supersample
-    w, h = camera.size
-    with Renderer(w * S, h * S, None, background_textures=(floor, wall)) as r:
-        colour, _ = r.render(supersampled(camera, S), depth=False)
-    grey = to_grey(colour)
-    return cv2.resize(grey, (w, h), interpolation=cv2.INTER_AREA) if S > 1 else grey
 
 
 def psnr(a: np.ndarray, b: np.ndarray) -> float:

@@ -61,7 +61,8 @@ def evaluate(seq, *, window: int = WINDOW) -> dict:
     kp, ids, parts, start = seq.keypoints()
     T = len(seq.images)
     pipe = MotionPipeline(seq.rig, kp, parts, fps=seq.fps, window=min(window, T - 2),
-                          start_frames=start, texture=False)  # no BDP texture: the fit alone
+                          start_frames=start, texture=False,  # no BDP texture: the fit alone
+                          background=seq.background)
     values, points = {}, []
     for i in range(T):
         for index, v, _mask in pipe.process(i, seq.images[i]):

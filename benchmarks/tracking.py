@@ -74,7 +74,8 @@ def _run_pipeline(seq, kp, parts, start, fps: float, window: int):
     from encoder.service import MotionPipeline
     from protocol.codec import BapEncoder
 
-    pipe = MotionPipeline(seq.rig, kp, parts, fps=fps, window=window, start_frames=start)
+    pipe = MotionPipeline(seq.rig, kp, parts, fps=fps, window=window, start_frames=start,
+                          background=seq.background)
     coder = BapEncoder(quant=2)
     times, tracks = [], []
     for i in range(len(seq.images)):

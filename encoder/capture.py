@@ -66,6 +66,34 @@ def load_views(paths, rig: Rig) -> np.ndarray:
     return np.stack(views, axis=1)
 
 
+def load_background(paths, rig: Rig) -> np.ndarray:
+    """Each camera's plate of the empty set (C, H, W) uint8, rig order: from an image, or the
+    per-pixel median of an image folder's or a video's frames (a few seconds of the empty set
+    give a plate with little of the cameras' noise), checked against the rig."""
+    import cv2
+
+    paths = [Path(p) for p in paths]
+    if len(paths) != len(rig):
+        raise InputError(f"{len(paths)} background plates given but the rig has {len(rig)} "
+                         "cameras")
+    plates = []
+    for p, cam in zip(paths, rig.cameras):
+        if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES:
+            img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+            if img is None:
+                raise InputError(f"{p}: unreadable image")
+        else:
+            frames = _read_view(p)
+            img = frames[0] if len(frames) == 1 else np.median(frames, axis=0).round().astype(
+                np.uint8)
+        h, w = img.shape
+        if (w, h) != tuple(cam.size):
+            raise InputError(f"{p}: the background is {w}x{h} but rig camera {cam.name!r} is "
+                             f"{cam.size[0]}x{cam.size[1]}")
+        plates.append(img)
+    return np.stack(plates)
+
+
 KEYPOINTS_FORMAT = "bapcast-keypoints"
 
 

@@ -635,7 +635,7 @@ def _lsm_kernel(
     min_texture,
     max_condition,
     min_shape_extent,
-    weights,
+    weight_rows,
     weighted,
     out_affine,
     out_radio,
@@ -683,6 +683,8 @@ def _lsm_kernel(
         status[i] = -1
         iterations[i] = 0
         t = i if per_point else 0
+        # One row of weights for all points, or one per point.
+        weights = weight_rows[i if weight_rows.shape[0] > 1 else 0]
         tx = template_pts[i, 0]
         ty = template_pts[i, 1]
         x0 = initial_pts[i, 0]
@@ -1033,12 +1035,14 @@ def lsm_match(
         parameter is held at its start value (``LsmResult.shape_held``), as fitting it would
         trade a difference in blur for a scale and, with the structure off the patch centre,
         move the matched point. 0 adjusts every shape parameter.
-    weights : ndarray of shape (2 half_size + 1, 2 half_size + 1), optional
+    weights : ndarray of shape (2 half_size + 1, 2 half_size + 1) or (N, ...), optional
         Weights of the patch's observations (the diagonal weight matrix ``P`` of the
         Gauss-Markov model: ``N = A^T P A``, ``sigma0^2 = v^T P v / r``), e.g.
         :func:`gaussian_weights` to let the centre of the patch, where the point is, count
-        more than its rim, which may lie on another surface. Non-negative and finite, scaled
-        to mean 1 (so ``sigma0`` stays in grey levels per unit weight); None is unit weights.
+        more than its rim, which may lie on another surface; one patch for all points, or a
+        stack of N, one per point (e.g. a foreground mask times the Gaussian). Non-negative
+        and finite, each patch scaled to mean 1 (so ``sigma0`` stays in grey levels per unit
+        weight); None is unit weights.
 
     Returns
     -------
@@ -1137,16 +1141,18 @@ def lsm_match(
     weighted = weights is not None
     if weighted:
         w = np.asarray(weights, dtype=np.float64)
-        if w.shape != (side, side):
-            raise ValueError(f"weights must have shape ({side}, {side}) for half_size="
-                             f"{half_size}, got {w.shape}")
+        if w.shape != (side, side) and w.shape != (n, side, side):
+            raise ValueError(f"weights must have shape ({side}, {side}) or ({n}, {side}, {side}) "
+                             f"for half_size={half_size} and {n} points, got {w.shape}")
         if not np.all(np.isfinite(w)) or np.any(w < 0):
             raise ValueError("weights must be finite and non-negative")
-        if np.count_nonzero(w) <= n_par:
-            raise ValueError(f"weights: more than {n_par} pixels must have weight")
-        w = np.ascontiguousarray((w / w.mean()).ravel())
+        w = w.reshape(-1, side * side)
+        if w.size and np.count_nonzero(w, axis=1).min() <= n_par:
+            raise ValueError(f"weights: more than {n_par} pixels must have weight"
+                             + (" in every point's patch" if len(w) > 1 else ""))
+        w = np.ascontiguousarray(w / w.mean(axis=1, keepdims=True))
     else:
-        w = np.ones(side * side)
+        w = np.ones((1, side * side))
 
     linear = np.empty((n, 4))
     linear[:] = (1.0, 0.0, 0.0, 1.0)

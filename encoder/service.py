@@ -76,6 +76,10 @@ class EncoderSettings:
     fps: float = 25.0
     loop: bool = True
     views: list[str] = field(default_factory=list)  # three videos / image folders, rig order
+    # Each view's plate of the empty set (an image, or a folder / video whose median is taken),
+    # rig order; the studio renders its own. The tracker weighs the backdrop out with it.
+    background: list[str] = field(default_factory=list)
+    use_background: bool = True  # False: track without the plates (the studio's or given)
     rig: str | None = None
     keypoints: str | None = None
     window: int = 10  # frames of the body (BDP) estimate
@@ -128,6 +132,12 @@ class EncoderSettings:
         if self.views and len(self.views) != 3:
             raise ValueError(f"[encoder] views must list three videos or folders, got "
                              f"{len(self.views)}")
+        if self.background and len(self.background) != 3:
+            raise ValueError(f"[encoder] background must list three plates (images, folders "
+                             f"or videos), got {len(self.background)}")
+        if self.background and not self.views:
+            raise ValueError("[encoder] background plates go with views (the studio renders "
+                             "its own)")
 
 
 def part_joints(parts) -> list[str]:
@@ -175,6 +185,10 @@ class MotionPipeline:
     ``texture_refine_frames`` (:data:`TEXTURE_REFINE_FRAMES`; 0: none) add to it, and the BDP
     changes once more where they showed more of the body (:attr:`bdp_version`).
 
+    ``background`` (C, H, W), each camera's view of the empty set (a clean plate), goes to the
+    tracker, whose reference matches then weigh the backdrop out
+    (:class:`encoder.tracker.Tracker`).
+
     Once the body is estimated, the fitted skeleton's prediction of the next frame tells the
     tracker which views the body hides (:mod:`encoder.occlusion`; ``occlusion=False`` turns
     this off): those views are lost there, not followed onto the occluder. Only segments the
@@ -192,7 +206,8 @@ class MotionPipeline:
                  window: int = 10, occlusion: bool = True, start_frames=None,
                  smooth_lag: int = SMOOTH_LAG,
                  gait_prior_s: float | None = GAIT_HALF_PERIOD_S, texture: bool = True,
-                 texture_refine_frames: int = TEXTURE_REFINE_FRAMES) -> None:
+                 texture_refine_frames: int = TEXTURE_REFINE_FRAMES,
+                 background: np.ndarray | None = None) -> None:
         if window < 3:
             raise ValueError(f"window must be at least 3 frames, got {window}")
         self.rig = rig
@@ -205,6 +220,7 @@ class MotionPipeline:
         self.joints = part_joints(self.parts)
         self.fps = fps
         self.window = window
+        self.background = background  # (C, H, W) the empty set's plate (Tracker(background=))
         self.body: Body | None = None
         self.tracker: Tracker | None = None
         self.fitter: PoseFitter | None = None
@@ -256,7 +272,8 @@ class MotionPipeline:
             return []
         if index == self.first_frame or self.tracker is None:
             self.tracker = Tracker(self.rig, self.keypoints, self.parts, fps=self.fps,
-                                   start_frames=self.start_frames - self.first_frame)
+                                   start_frames=self.start_frames - self.first_frame,
+                                   background=self.background)
             track = self.tracker.start(images)
         else:
             pred = rel = occluded = guess = None
@@ -496,26 +513,30 @@ class MocapPipeline:
 
 
 def prepare_source(s: EncoderSettings, progress=None):
-    """Frames (T, C, H, W), the rig, key points (N, 2), their parts and their frames (N,) of
-    the configured source."""
-    from encoder.capture import load_views, read_keypoints
+    """Frames (T, C, H, W), the rig, key points (N, 2), their parts, their frames (N,) and the
+    background plates (C, H, W) or None of the configured source."""
+    from encoder.capture import load_background, load_views, read_keypoints
 
     if s.views:
         if s.rig is None:
             raise InputError("views need a rig file (--rig)")
         rig = load_rig(s.rig)
         frames = load_views(s.views, rig)
+        plates = (load_background(s.background, rig) if s.background and s.use_background
+                  else None)
         if s.keypoints is not None and not s.auto_keypoints:
-            return frames, rig, *read_keypoints(s.keypoints, rig.cameras[rig.centre].size)
-        return frames, rig, *_auto(frames, rig, s.fps)
+            return (frames, rig, *read_keypoints(s.keypoints, rig.cameras[rig.centre].size),
+                    plates)
+        return frames, rig, *_auto(frames, rig, s.fps), plates
     from encoder.studio import StudioConfig, load_or_render
 
     cfg = StudioConfig(frames=s.frames, fps=s.fps, seed=s.seed, bvh=s.bvh)
     seq = load_or_render(cfg, s.cache_dir, progress)
+    plates = seq.background if s.use_background else None
     if s.auto_keypoints:
-        return seq.images, seq.rig, *_auto(seq.images, seq.rig, s.fps)
+        return seq.images, seq.rig, *_auto(seq.images, seq.rig, s.fps), plates
     kp, _ids, parts, start_frames = seq.keypoints()
-    return seq.images, seq.rig, kp, parts, start_frames
+    return seq.images, seq.rig, kp, parts, start_frames, plates
 
 
 def _auto(frames: np.ndarray, rig: Rig, fps: float):
@@ -554,10 +575,11 @@ def _run_encoder(s: EncoderSettings, stop: threading.Event, session, progress) -
         frames = np.zeros((len(pipeline), 1, 1, 1), np.uint8)  # no images: the clip's frames
         log.info("sending %s: %d frames of motion capture as BAPs", s.mocap, len(pipeline))
     else:
-        frames, rig, kp, parts, start_frames = prepare_source(s, progress)
+        frames, rig, kp, parts, start_frames, plates = prepare_source(s, progress)
         pipeline = MotionPipeline(rig, kp, parts, fps=s.fps, window=s.window,
                                   start_frames=start_frames, smooth_lag=s.smooth_lag,
-                                  gait_prior_s=s.gait_prior_s, texture=s.texture)
+                                  gait_prior_s=s.gait_prior_s, texture=s.texture,
+                                  background=plates)
     coder = BapEncoder(quant=s.quant, intra_period=s.intra_period, fps=s.fps, mode=s.mode,
                        frames_per_packet=s.frames_per_packet, rate_kbps=s.rate_kbps,
                        target_error_mm=s.target_error_mm)

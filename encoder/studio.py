@@ -102,6 +102,8 @@ class StudioSequence:
     points : (T, K, 3) key points; point_parts : (K,) segment names; point_joints : (K,)
     projections : (T, C, K, 2); visible : (T, C, K) bool
     keypoints0 : (K,) bool, the points a person would click in frame 0 of the centre view
+    background : (C, H, W) uint8, each view of the empty studio (the clean plate a studio
+    shoots before the subject walks in; :func:`render_background`)
     """
 
     config: StudioConfig
@@ -117,6 +119,7 @@ class StudioSequence:
     projections: np.ndarray
     visible: np.ndarray
     centres: np.ndarray
+    background: np.ndarray | None = None
 
     @property
     def fps(self) -> float:
@@ -217,9 +220,8 @@ def motion_values(cfg: StudioConfig) -> np.ndarray:
 def render_sequence(cfg: StudioConfig = StudioConfig(),
                     progress: Callable[[int, int], None] | None = None) -> StudioSequence:
     """Render a studio sequence and its truth; ``progress(done, total)`` is called per frame."""
-    import cv2
 
-    from shared.render import Renderer, supersampled, to_grey
+    from shared.render import Renderer, supersampled
 
     rig = make_rig(cfg)
     centres = DEFAULT_CENTRES * cfg.subject_scale
@@ -230,8 +232,7 @@ def render_sequence(cfg: StudioConfig = StudioConfig(),
     pos, glob = forward_kinematics(rots, trans, centres)
     body = build_body(centres)
     tex = noise_texture(1280, seed=cfg.seed + 1)
-    floor = noise_texture(512, seed=cfg.seed + 2, scales=(2.0, 5.0, 14.0), contrast=0.6)
-    wall = noise_texture(512, seed=cfg.seed + 3, scales=(3.0, 8.0, 20.0), contrast=0.5)
+    floor, wall = _backdrop_textures(cfg)
     C, H, W = len(rig), cfg.height, cfg.width
     images = np.empty((T, C, H, W), np.uint8)
     depths0 = None
@@ -241,6 +242,7 @@ def render_sequence(cfg: StudioConfig = StudioConfig(),
     S = cfg.supersample
     hi_cams = [supersampled(cam, S) for cam in rig.cameras]
     with Renderer(W * S, H * S, tex, background_textures=(floor, wall)) as renderer:
+        background = np.stack([_grey_view(renderer, cam, S) for cam in hi_cams])  # no body yet
         for i in range(T):
             v = skin(body, pos[i], glob[i])
             verts[i] = v
@@ -248,11 +250,7 @@ def render_sequence(cfg: StudioConfig = StudioConfig(),
             renderer.set_body(v, body.faces, body.uv, normals)
             depths = []
             for c, cam in enumerate(hi_cams):
-                colour, depth = renderer.render(cam)
-                grey = to_grey(colour)
-                if S > 1:
-                    grey = cv2.resize(grey, (W, H), interpolation=cv2.INTER_AREA)
-                    depth = depth[S // 2::S, S // 2::S]
+                grey, depth = _grey_view(renderer, cam, S, depth=True)
                 images[i, c] = grey
                 depths.append(depth)
             if i == 0:
@@ -270,7 +268,43 @@ def render_sequence(cfg: StudioConfig = StudioConfig(),
     joints = tuple(body.segments[s].joint for s in seg_of)
     projections = np.stack([cam.project(points) for cam in rig.cameras], axis=1)
     return StudioSequence(cfg, rig, images, values, pos, rots, points, point_vertices, parts,
-                          joints, projections, np.stack(vis_all), centres)
+                          joints, projections, np.stack(vis_all), centres, background)
+
+
+def _grey_view(renderer, hi_cam, S: int, depth: bool = False):
+    """One view rendered at ``S`` times the size and averaged down: grey (H, W) uint8, and
+    with ``depth`` the depth (H, W) sampled at the pixel centres."""
+    import cv2
+
+    from shared.render import to_grey
+
+    colour, d = renderer.render(hi_cam, depth=depth)
+    grey = to_grey(colour)
+    if S > 1:
+        h, w = grey.shape[0] // S, grey.shape[1] // S
+        grey = cv2.resize(grey, (w, h), interpolation=cv2.INTER_AREA)
+        d = None if d is None else d[S // 2::S, S // 2::S]
+    return (grey, d) if depth else grey
+
+
+def render_background(cfg: StudioConfig, cameras) -> np.ndarray:
+    """The empty studio (floor and wall, no person) seen by each of ``cameras``: (C, H, W)
+    uint8, rendered as :func:`render_sequence` renders its views (same textures,
+    supersampled)."""
+    from shared.render import Renderer, supersampled
+
+    floor, wall = _backdrop_textures(cfg)
+    S = cfg.supersample
+    w, h = cameras[0].size
+    with Renderer(w * S, h * S, None, background_textures=(floor, wall)) as r:
+        return np.stack([_grey_view(r, supersampled(cam, S), S) for cam in cameras])
+
+
+def _backdrop_textures(cfg: StudioConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The floor's and the wall's textures of a studio sequence."""
+    floor = noise_texture(512, seed=cfg.seed + 2, scales=(2.0, 5.0, 14.0), contrast=0.6)
+    wall = noise_texture(512, seed=cfg.seed + 3, scales=(3.0, 8.0, 20.0), contrast=0.5)
+    return floor, wall
 
 
 def _visible(cam, points: np.ndarray, depth: np.ndarray, tol: float = 0.02) -> np.ndarray:
@@ -454,15 +488,20 @@ def load_or_render(cfg: StudioConfig, cache_dir: str | Path | None, progress=Non
                  joint_positions=seq.joint_positions, joint_rotations=seq.joint_rotations,
                  points=seq.points, point_vertices=seq.point_vertices,
                  projections=seq.projections, visible=seq.visible, centres=seq.centres,
-                 parts=np.array(seq.point_parts), joints=np.array(seq.point_joints))
+                 parts=np.array(seq.point_parts), joints=np.array(seq.point_joints),
+                 background=seq.background)
         tmp.replace(path)
     return seq
 
 
 def _load_cache(cfg: StudioConfig, path: Path) -> StudioSequence:
+    rig = make_rig(cfg)
     with np.load(path) as z:
-        return StudioSequence(cfg, make_rig(cfg), z["images"], z["bap_values"],
+        # Caches written before the studio kept its empty plate render it now (a second).
+        background = (z["background"] if "background" in z.files
+                      else render_background(cfg, rig.cameras))
+        return StudioSequence(cfg, rig, z["images"], z["bap_values"],
                               z["joint_positions"], z["joint_rotations"], z["points"],
                               z["point_vertices"], tuple(str(s) for s in z["parts"]),
                               tuple(str(s) for s in z["joints"]), z["projections"],
-                              z["visible"], z["centres"])
+                              z["visible"], z["centres"], background)

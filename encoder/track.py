@@ -80,11 +80,12 @@ class Trajectories:
 
 def track_sequence(frames: np.ndarray, rig: Rig, keypoints: np.ndarray, parts, *,
                    fps: float = 25.0, fit: bool = True, window: int = 10,
-                   start_frames=None,
+                   start_frames=None, background: np.ndarray | None = None,
                    progress: Callable[[int, int], None] | None = None) -> Trajectories:
     """Track ``frames`` (T, C, H, W); with ``fit`` the skeleton predicts lost points;
     ``start_frames`` (N,) the frame each key point's pixel belongs to (default 0): tracking
-    starts at the earliest, and the frames before it are all lost."""
+    starts at the earliest, and the frames before it are all lost; ``background`` (C, H, W)
+    each view's plate of the empty set (``Tracker(background=)``)."""
     from encoder.service import MotionPipeline
 
     T = len(frames)
@@ -98,7 +99,8 @@ def track_sequence(frames: np.ndarray, rig: Rig, keypoints: np.ndarray, parts, *
     out: list[TrackFrame] = []
     if fit:
         pipe = MotionPipeline(rig, keypoints, parts, fps=fps, window=min(window, T - first),
-                              start_frames=start, texture=False)  # trajectories: no BDP
+                              start_frames=start, texture=False,  # trajectories: no BDP
+                              background=background)
         for i in range(T):
             pipe.process(i, frames[i])
             out.append(pipe.last_track)
@@ -106,7 +108,8 @@ def track_sequence(frames: np.ndarray, rig: Rig, keypoints: np.ndarray, parts, *
                 progress(i + 1, T)
     else:
         out += [TrackFrame.lost(len(rig), len(keypoints))] * first  # before the key points
-        tracker = Tracker(rig, keypoints, parts, fps=fps, start_frames=start - first)
+        tracker = Tracker(rig, keypoints, parts, fps=fps, start_frames=start - first,
+                          background=background)
         out.append(tracker.start(frames[first]))
         if progress:
             progress(first + 1, T)
@@ -117,11 +120,20 @@ def track_sequence(frames: np.ndarray, rig: Rig, keypoints: np.ndarray, parts, *
     return Trajectories.from_frames(out, parts, rig.names, fps)
 
 
+def add_background_arguments(p) -> None:
+    p.add_argument("--background", nargs=3, metavar=("LEFT", "CENTRE", "RIGHT"),
+                   help="each view's plate of the empty set, rig order: an image, or a folder "
+                        "or video of the empty set (its median); the studio renders its own")
+    p.add_argument("--no-background", dest="use_background", action="store_const",
+                   const=False, help="track without background plates (the studio's included)")
+
+
 def add_arguments(p) -> None:
     p.add_argument("--out", "-o", required=True, help="output base name (writes OUT.csv, OUT.npz)")
     p.add_argument("--views", nargs=3, metavar=("LEFT", "CENTRE", "RIGHT"),
                    help="three videos or image folders in rig order (default: the studio)")
     p.add_argument("--rig", help="rig file (bapcast/Anipose TOML, OpenCV YAML/XML, Qualisys)")
+    add_background_arguments(p)
     p.add_argument("--keypoints", help="key-point file of the first centre-view frame "
                                        "(`bapcast pick` writes one)")
     p.add_argument("--auto-keypoints", action="store_const", const=True,
@@ -136,9 +148,11 @@ def run(args, progress_factory, encoder_settings) -> int:
     from encoder.service import prepare_source
 
     s = encoder_settings
-    frames, rig, kp, parts, start_frames = prepare_source(s, progress_factory("rendering studio"))
+    frames, rig, kp, parts, start_frames, plates = prepare_source(
+        s, progress_factory("rendering studio"))
     traj = track_sequence(frames, rig, kp, parts, start_frames=start_frames, fps=s.fps,
-                          fit=args.fit, window=args.window, progress=progress_factory("tracking"))
+                          fit=args.fit, window=args.window, background=plates,
+                          progress=progress_factory("tracking"))
     csv_path, npz = traj.save(args.out)
     tracked = np.isfinite(traj.points[..., 0])
     print(f"tracked {int(tracked.sum())} of {tracked.size} (point, frame) pairs "

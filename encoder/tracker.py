@@ -49,6 +49,14 @@ log = logging.getLogger(__name__)
 
 
 UNKNOWN_PART = "unknown"
+MIN_FOREGROUND_WEIGHT = 0.3
+"""Least share of a reference patch's Gaussian weight its foreground mask must keep for the
+mask to weigh the match (``Tracker(background=)``); a patch mostly off the body keeps its plain
+weights."""
+FOREGROUND_NOISE_FACTOR = 4.0
+"""A foreground pixel differs from the background plate by this many times the difference
+image's robust noise (its median absolute value over 0.6745), at least by
+``Tracker.foreground_threshold``."""
 REFINE_PX = 0.5
 """Farthest (px) the per-frame spatial step's refinement (``Tracker(refine_sigma=)``) may move
 an accepted side view; beyond it the first match stands."""
@@ -544,6 +552,22 @@ class Tracker:
         left shank and foot and the right arm): it is not tracked, predicted or searched for
         before that frame, and is matched into the side views there as :meth:`start` matches
         the first frame's points.
+    background : ndarray of shape (C, H, W), optional
+        Each camera's view of the empty set (a clean plate, e.g. the median of frames taken
+        before the subject walks in; rig order). Where given, each reference patch keeps the
+        foreground mask of the frame it was taken from (pixels differing from the plate by
+        more than :attr:`foreground_threshold`) and the temporal matches against it weigh the
+        backdrop by zero: a limb's patch is half backdrop, which stays where the limb leaves.
+        A patch with under :data:`MIN_FOREGROUND_WEIGHT` of its weight on the foreground
+        keeps its plain weights. On the studio (its own empty render as the plate) the fit's
+        MPJPE went 28.8 -> 27.7 mm over the 18 sequences the tracker was tuned on and
+        36.3 -> 33.1 over 12 others, the 3-D RMS 15.6 -> 13.8 and 19.5 -> 13.1 mm (the same
+        masks in the spatial matches gained under 1 mm; a background learnt from the
+        sequence's own frames did not hold the gain).
+    foreground_threshold : float
+        Least grey-level difference from the background plate of a foreground pixel (the
+        studio renders without noise; real cameras' noise raises it, see
+        :data:`FOREGROUND_NOISE_FACTOR`).
     fallback : bool
         Where the reference match fails, accept a frame-to-frame match and re-anchor there.
         Off by default: measured on the studio (07_01.bvh, 50 frames) it mostly followed
@@ -562,7 +586,9 @@ class Tracker:
                  rigid_tol: float = 0.012,
                  reacquire_m: float = 0.05, body_radius: float = 1.3,
                  epipolar_depth_m: float = 0.08, redetect_px: int = 70,
-                 start_frames=None, fallback: bool = False, reseat: bool = True) -> None:
+                 start_frames=None, fallback: bool = False, reseat: bool = True,
+                 background: np.ndarray | None = None,
+                 foreground_threshold: float = 3.0) -> None:
         keypoints = np.asarray(keypoints, dtype=float)
         if keypoints.ndim != 2 or keypoints.shape[1] != 2:
             raise ValueError(f"keypoints must have shape (N, 2), got {keypoints.shape}")
@@ -617,6 +643,12 @@ class Tracker:
         self._r = half_size + 3  # reference crops: (2r+1)^2, enough for the warped patch
         S = 2 * self._r + 1
         self._ref = np.zeros((C, N, S, S), np.float32)
+        if not foreground_threshold > 0:
+            raise ValueError(f"foreground_threshold must be positive, got {foreground_threshold!r}")
+        self.foreground_threshold = foreground_threshold
+        self.background = None if background is None else self._check_background(background)
+        self._ref_fg = np.ones((C, N, S, S), np.float32)  # each reference's foreground mask
+        self._fg_frame: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # view -> (frame, mask)
         self._ref_at = np.full((C, N, 2), np.nan)  # patch centre within the crop
         self._lin = np.tile(_IDENTITY, (C, N, 1))
         self._sigma = np.full((C, N), np.nan)  # last accepted reference-match sigma0
@@ -927,7 +959,7 @@ class Tracker:
         mosaic, at = self._mosaic(v, idx)
         res = lsm_match(mosaic, cur, at, start[idx], half_size=self.half_size, max_shift=3.0,
                         initial_affine=start_affine(self._lin[v, idx]),
-                        weights=self._weights(self.half_size))
+                        weights=self._reference_weights(v, idx))
         # sigma0 grows slowly as the appearance drifts from the reference, and jumps when
         # something covers the point: limit both.
         last = self._sigma[v, idx]
@@ -938,6 +970,50 @@ class Tracker:
         sigma0[ok] = res.sigma0[good]
         self._lin[v, ok] = _linear(res.affine[good])
         self._sigma[v, ok] = res.sigma0[good]
+
+    def _reference_weights(self, v: int, idx: np.ndarray) -> np.ndarray | None:
+        """LSM weights of the reference patches of points ``idx`` in view v: the Gaussian
+        (``lsm_sigma``), times each reference's foreground mask where a background is given
+        and the mask keeps :data:`MIN_FOREGROUND_WEIGHT` of the Gaussian's weight."""
+        base = self._weights(self.half_size)
+        if self.background is None:
+            return base
+        hs, r = self.half_size, self._r
+        side = 2 * hs + 1
+        base = np.ones((side, side)) if base is None else base
+        # The patch is centred within half a pixel of the crop's centre (see _anchor).
+        fg = self._ref_fg[v, idx, r - hs:r + hs + 1, r - hs:r + hs + 1]
+        masked = base * fg
+        keep = masked.sum(axis=(1, 2)) >= MIN_FOREGROUND_WEIGHT * base.sum()
+        # A tiny weight on the backdrop keeps every pixel an observation (LSM's count check).
+        return np.where(keep[:, None, None], masked + 1e-6, base)
+
+    def _foreground(self, images: np.ndarray, v: int) -> np.ndarray:
+        """Foreground mask (H, W) float32 of view v of ``images`` against its background
+        plate: pixels differing by more than :attr:`foreground_threshold` grey levels (and at
+        least :data:`FOREGROUND_NOISE_FACTOR` times the difference image's robust noise), gaps
+        of a pixel closed; computed once per frame."""
+        cached = self._fg_frame.get(v)
+        if cached is not None and cached[0] is images:
+            return cached[1]
+        diff = np.abs(images[v].astype(np.float32) - self.background[v])
+        # The noise of the difference, from a subsample (most of an image is backdrop).
+        noise = 1.4826 * float(np.median(diff[::4, ::4]))
+        thr = max(self.foreground_threshold, FOREGROUND_NOISE_FACTOR * noise)
+        mask = (diff > thr).astype(np.uint8)
+        mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+        self._fg_frame[v] = (images, mask.astype(np.float32))
+        return self._fg_frame[v][1]
+
+    def _check_background(self, background) -> np.ndarray:
+        bg = np.asarray(background)
+        shape = (len(self.rig),) + tuple(self.rig.cameras[0].size[::-1])
+        if bg.shape != shape or bg.dtype.kind not in "uif":
+            raise ValueError(f"background must be an array of shape {shape} (one grey image "
+                             f"per camera), got {bg.dtype} {bg.shape}")
+        if not np.all(np.isfinite(bg)):
+            raise ValueError("background must be finite")
+        return bg.astype(np.float32)
 
     def _turned_reference(self, v: int, k: int, rotations=SEARCH_ROTATIONS):
         """Point k's reference patch of view v turned by ``rotations``
@@ -998,6 +1074,9 @@ class Tracker:
                 self._ref_at[v, k] = np.nan
                 continue
             self._ref[v, k] = img[y0:y0 + 2 * r + 1, x0:x0 + 2 * r + 1]
+            if self.background is not None:
+                self._ref_fg[v, k] = self._foreground(images, v)[y0:y0 + 2 * r + 1,
+                                                                 x0:x0 + 2 * r + 1]
             self._ref_at[v, k] = (x - x0, y - y0)
             self._lin[v, k] = _IDENTITY
             self._sigma[v, k] = np.nan

@@ -139,6 +139,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="three videos or image folders in rig order")
     p.add_argument("--rig", help="rig file of the three cameras (bapcast or Anipose TOML, "
                                  "OpenCV YAML/XML, Qualisys .qca.txt)")
+    from encoder.track import add_background_arguments
+
+    add_background_arguments(p)
     p.add_argument("--keypoints", help="key-point file (JSON) of the first centre-view frame "
                                        "(`bapcast pick` writes one; without it, found "
                                        "automatically)")
@@ -286,6 +289,8 @@ def _encoder_settings(args, table):
     over["stream_id"] = getattr(args, "stream_id", None)
     over["connect_retries"] = getattr(args, "connect_retries", None)
     over["views"] = getattr(args, "views", None)
+    over["background"] = getattr(args, "background", None)
+    over["use_background"] = getattr(args, "use_background", None)
     s = build(EncoderSettings, table, over, source="[encoder]")
     if s.cache_dir is None:
         s.cache_dir = default_cache_dir()

@@ -58,8 +58,10 @@ def test_the_encoder_sends_every_frame_the_smoother_held_at_the_end():
     dec = BapDecoder()
     frames = [f for p in got for f in dec.decode(p)]
     assert [f.pts for f in frames] == [round(k * 1e4) for k in range(16)]
-    images, rig, kp, parts, start = prepare_source(settings)
-    pipe = MotionPipeline(rig, kp, parts, fps=settings.fps, window=6, start_frames=start)
+    images, rig, kp, parts, start, plates = prepare_source(settings)
+    assert plates is not None and plates.shape == images.shape[1:]  # the studio's empty set
+    pipe = MotionPipeline(rig, kp, parts, fps=settings.fps, window=6, start_frames=start,
+                          background=plates)
     want = []
     for i in range(len(images)):
         want += pipe.process(i, images[i])

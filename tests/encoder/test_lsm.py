@@ -293,6 +293,8 @@ def test_sample_bilinear_matches_linear_function():
         ({"weights": -np.ones((15, 15))}, "weights"),
         ({"weights": np.full((15, 15), np.nan)}, "weights"),
         ({"weights": np.zeros((15, 15))}, "weights"),
+        ({"weights": np.ones((2, 15, 15))}, "weights"),  # three points, two patches
+        ({"weights": np.stack([np.ones((15, 15))] * 2 + [np.zeros((15, 15))])}, "weights"),
     ],
 )
 def test_bad_arguments_raise_value_error_naming_them(kwargs, name):
@@ -574,6 +576,51 @@ def test_weights_follow_the_surface_they_favour(scene):
     assert w.status[0] == LsmStatus.CONVERGED
     assert abs(w.points[0, 0] - (pt[0, 0] + 1.5)) < 0.05
     assert abs(plain.points[0, 0] - (pt[0, 0] + 1.5)) > 0.3  # 0.98 px
+
+
+def test_per_point_weights_give_the_answers_of_separate_calls(scene):
+    """A stack of weights, one patch per point, answers as one call per point with its own
+    weights (each patch scaled to mean 1 on its own)."""
+    image, _ = scene
+    moved, matrix = warp(image, np.array([[1.03, -0.02], [0.02, 0.98]]), (0.7, -1.1))
+    pts = grid_points(5)
+    rng = np.random.default_rng(3)
+    stack = rng.uniform(0.0, 4.0, (len(pts), 15, 15))
+    stack[1] = gaussian_weights(7, 3.0)
+    stack[2, :, :7] = 0.0  # half a patch
+    together = lsm_match(image, moved, pts, apply(matrix, pts), weights=stack)
+    for k, p in enumerate(pts):
+        alone = lsm_match(image, moved, p[None], apply(matrix, p[None]), weights=stack[k] * 5)
+        assert together.status[k] == alone.status[0] == LsmStatus.CONVERGED
+        assert_allclose(together.points[k], alone.points[0], atol=1e-9)
+        assert_allclose(together.sigma0[k], alone.sigma0[0], rtol=1e-9)
+
+
+def test_foreground_weights_follow_a_limb_over_a_still_backdrop(scene):
+    """What the tracker's background plates are for: a textured limb covers the left of each
+    patch (up to half a pixel right of the point) and moves by (2, -0.7) px over a textured
+    backdrop that stays. Weights masked to the limb's pixels recover its shift (measured
+    0.02 px); the same Gaussian weights without the mask are pulled towards the still
+    backdrop (0.38-0.59 px)."""
+    image, rng = scene
+    backdrop = cv2.GaussianBlur(rng.uniform(0, 255, image.shape), (0, 0), 1.5)
+    shift = np.array([2.0, -0.7])
+    x = 200
+    moved, _ = warp(image, np.eye(2), tuple(shift))
+    frame0, frame1 = backdrop.copy(), backdrop.copy()
+    frame0[:, : x + 1] = image[:, : x + 1]
+    frame1[:, : x + 3] = moved[:, : x + 3]
+    pts = np.array([[x, 120.0], [x, 200.0], [x, 280.0]])
+    base = gaussian_weights(7, 4.0)
+    mask = np.zeros((15, 15))
+    mask[:, : 7 + 1] = 1.0  # the limb's pixels of frame 0's patch
+    start = pts + shift * 0.5
+    masked = lsm_match(frame0, frame1, pts, start, weights=np.stack([base * mask] * 3),
+                       max_shift=4.0)
+    plain = lsm_match(frame0, frame1, pts, start, weights=base, max_shift=4.0)
+    assert np.all(masked.status == LsmStatus.CONVERGED)
+    assert np.all(np.linalg.norm(masked.points - (pts + shift), axis=1) < 0.06)
+    assert np.all(np.linalg.norm(plain.points - (pts + shift), axis=1) > 0.25)
 
 
 def test_weighted_sigma0_estimates_the_noise(scene):

@@ -29,6 +29,28 @@ def test_studio_truth_is_consistent(seq):
     assert np.abs(seq.images[0].astype(int) - seq.images[8]).mean() > 1
 
 
+def test_studio_background_is_its_empty_set(seq, tmp_path):
+    """The studio's plates are its frames without the person: equal to every frame away from
+    the body (the truth's points lie where they differ), the same as rendered on their own,
+    and kept in (and restored from) the studio's cache."""
+    from encoder.studio import load_or_render, render_background
+
+    bg = seq.background
+    assert bg.shape == seq.images.shape[1:] and bg.dtype == np.uint8
+    for i in (0, 9):
+        differs = np.abs(seq.images[i].astype(int) - bg) > 3
+        assert 0.01 < differs.mean() < 0.15  # the person covers a few percent of each view
+        uv = np.round(seq.projections[i][seq.visible[i]]).astype(int)
+        views = np.nonzero(seq.visible[i])[0]
+        assert differs[views, uv[:, 1], uv[:, 0]].mean() > 0.9  # key points are on the body
+    assert np.array_equal(render_background(seq.config, seq.rig.cameras), bg)
+    cfg = seq.config.__class__(frames=3)
+    first = load_or_render(cfg, tmp_path)
+    again = load_or_render(cfg, tmp_path)  # from the cache
+    assert np.array_equal(first.background, again.background)
+    assert np.array_equal(first.background, bg)  # the same empty studio
+
+
 def test_studio_key_points_keep_off_the_image_edge():
     """The studio's picker clicks no point within 12 px of the centre view's edge, where the
     matching window and the side views' search leave the image: with the cameras at 2.6 m the

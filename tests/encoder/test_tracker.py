@@ -64,11 +64,12 @@ def test_first_frame_has_no_gross_mismatch_on_a_cmu_walk():
     assert np.nanmax(err) < 0.07  # 69 mm worst (a torso point); 399 mm before
 
 
-@pytest.mark.parametrize("lsm_sigma", [4.0, None])
-def test_tracking_follows_the_truth(studio16, lsm_sigma):
+@pytest.mark.parametrize(("lsm_sigma", "plates"), [(4.0, False), (None, False), (4.0, True)])
+def test_tracking_follows_the_truth(studio16, lsm_sigma, plates):
     seq = studio16
     kp, ids, parts = _keypoints(seq)
-    tr = Tracker(seq.rig, kp, parts, lsm_sigma=lsm_sigma)
+    tr = Tracker(seq.rig, kp, parts, lsm_sigma=lsm_sigma,
+                 background=seq.background if plates else None)
     frames = [tr.start(seq.images[0])] + [tr.step(seq.images[i]) for i in range(1, 12)]
     P = np.stack([f.points for f in frames])
     eligible = seq.visible[:12, :, ids].sum(axis=1) >= 2
@@ -625,6 +626,44 @@ def test_refined_side_views_place_the_points_nearer_the_truth(studio16):
         Tracker(seq.rig, kp, parts, refine_sigma=-1.0)
 
 
+def test_background_plates_mask_the_reference_patches(studio16):
+    """With each view's empty-set plate, a reference patch keeps the foreground mask of its
+    frame: the pixels where the frame differs from the plate. The reference matches weigh the
+    backdrop out of the patches that straddle the silhouette and keep the plain Gaussian
+    where too little of the patch is on the body."""
+    from encoder.tracker import MIN_FOREGROUND_WEIGHT
+
+    seq = studio16
+    kp, _ids, parts = _keypoints(seq)
+    tr = Tracker(seq.rig, kp, parts, background=seq.background)
+    tr.start(seq.images[0])
+    r, hs = tr._r, tr.half_size
+    base = tr._weights(hs)
+    straddling = 0
+    for v in range(len(seq.rig)):
+        idx = np.flatnonzero(np.isfinite(tr._ref_at[v, :, 0]))
+        assert idx.size > 20
+        for k in idx:
+            x0, y0 = (np.round(tr._pixels[v, k]) - r).astype(int)
+            plate = seq.background[v, y0:y0 + 2 * r + 1, x0:x0 + 2 * r + 1]
+            differs = np.abs(tr._ref[v, k] - plate) > tr.foreground_threshold
+            fg = tr._ref_fg[v, k].astype(bool)
+            # Every differing pixel is foreground; the backdrop is where the frame is the
+            # plate (body pixels of the plate's grey, a pixel wide, are closed in).
+            assert np.all(fg[differs])
+        weights = tr._reference_weights(v, idx)
+        assert weights.shape == (idx.size, 2 * hs + 1, 2 * hs + 1)
+        fg = tr._ref_fg[v, idx, r - hs:r + hs + 1, r - hs:r + hs + 1]
+        masked = (base * fg).sum(axis=(1, 2)) >= MIN_FOREGROUND_WEIGHT * base.sum()
+        assert_allclose(weights[masked], (base * fg)[masked] + 1e-6)
+        assert_allclose(weights[~masked], np.broadcast_to(base, weights[~masked].shape))
+        straddling += int(np.sum(masked & (fg.min(axis=(1, 2)) == 0)))
+    assert straddling >= 5  # limbs' patches that reach over the silhouette
+    # Without plates, the plain weights for every point.
+    plain = Tracker(seq.rig, kp, parts)
+    assert plain._reference_weights(0, np.arange(3)) is plain._weights(hs)
+
+
 def test_bad_input(studio16):
     seq = studio16
     kp, _ids, parts = _keypoints(seq)
@@ -634,6 +673,12 @@ def test_bad_input(studio16):
         Tracker(seq.rig, kp, parts[:-1])
     with pytest.raises(ValueError, match="lsm_sigma"):
         Tracker(seq.rig, kp, parts, lsm_sigma=0.0)
+    with pytest.raises(ValueError, match="background"):
+        Tracker(seq.rig, kp, parts, background=seq.background[:2])
+    with pytest.raises(ValueError, match="background"):
+        Tracker(seq.rig, kp, parts, background=seq.background[:, :100])
+    with pytest.raises(ValueError, match="foreground_threshold"):
+        Tracker(seq.rig, kp, parts, background=seq.background, foreground_threshold=0.0)
     for bad in (np.full(len(kp) - 1, 0), np.full(len(kp), -1), np.full(len(kp), 0.5)):
         with pytest.raises(ValueError, match="start_frames"):
             Tracker(seq.rig, kp, parts, start_frames=bad)
