@@ -996,7 +996,11 @@ class Tracker:
         cached = self._fg_frame.get(v)
         if cached is not None and cached[0] is images:
             return cached[1]
-        diff = np.abs(images[v].astype(np.float32) - self.background[v])
+        img, plate = images[v], self.background[v]
+        if img.dtype == plate.dtype == np.uint8:
+            diff = cv2.absdiff(img, plate)
+        else:
+            diff = np.abs(img.astype(np.float32) - plate.astype(np.float32))
         # The noise of the difference, from a subsample (most of an image is backdrop).
         noise = 1.4826 * float(np.median(diff[::4, ::4]))
         thr = max(self.foreground_threshold, FOREGROUND_NOISE_FACTOR * noise)
@@ -1013,7 +1017,7 @@ class Tracker:
                              f"per camera), got {bg.dtype} {bg.shape}")
         if not np.all(np.isfinite(bg)):
             raise ValueError("background must be finite")
-        return bg.astype(np.float32)
+        return bg if bg.dtype == np.uint8 else bg.astype(np.float32)
 
     def _turned_reference(self, v: int, k: int, rotations=SEARCH_ROTATIONS):
         """Point k's reference patch of view v turned by ``rotations``
