@@ -974,7 +974,10 @@ class Tracker:
     def _reference_weights(self, v: int, idx: np.ndarray) -> np.ndarray | None:
         """LSM weights of the reference patches of points ``idx`` in view v: the Gaussian
         (``lsm_sigma``), times each reference's foreground mask where a background is given
-        and the mask keeps :data:`MIN_FOREGROUND_WEIGHT` of the Gaussian's weight."""
+        and the mask keeps :data:`MIN_FOREGROUND_WEIGHT` of the Gaussian's weight. (The same
+        weights in the searches for lost points, :meth:`_search_references` and the part
+        re-detection, made the fit worse: 27.7 -> 28.6 / 32.4 -> 34.8 mm on the tuned and
+        held-out studio sequences.)"""
         base = self._weights(self.half_size)
         if self.background is None:
             return base
