@@ -648,7 +648,7 @@ class Tracker:
         self.foreground_threshold = foreground_threshold
         self.background = None if background is None else self._check_background(background)
         self._ref_fg = np.ones((C, N, S, S), np.float32)  # each reference's foreground mask
-        self._fg_frame: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # view -> (frame, mask)
+        self._fg_frame: dict[int, tuple[np.ndarray, float]] = {}  # view -> (frame, threshold)
         self._ref_at = np.full((C, N, 2), np.nan)  # patch centre within the crop
         self._lin = np.tile(_IDENTITY, (C, N, 1))
         self._sigma = np.full((C, N), np.nan)  # last accepted reference-match sigma0
@@ -991,26 +991,34 @@ class Tracker:
         # A tiny weight on the backdrop keeps every pixel an observation (LSM's count check).
         return np.where(keep[:, None, None], masked + 1e-6, base)
 
-    def _foreground(self, images: np.ndarray, v: int) -> np.ndarray:
-        """Foreground mask (H, W) float32 of view v of ``images`` against its background
-        plate: pixels differing by more than :attr:`foreground_threshold` grey levels (and at
-        least :data:`FOREGROUND_NOISE_FACTOR` times the difference image's robust noise), gaps
-        of a pixel closed; computed once per frame."""
-        cached = self._fg_frame.get(v)
-        if cached is not None and cached[0] is images:
-            return cached[1]
+    def _foreground(self, images: np.ndarray, v: int, x0: int, y0: int, size: int
+                    ) -> np.ndarray:
+        """Foreground mask (size, size) float32 of the crop at (x0, y0) of view v of
+        ``images`` against its background plate: pixels differing by more than
+        :attr:`foreground_threshold` grey levels (and at least :data:`FOREGROUND_NOISE_FACTOR`
+        times the difference image's robust noise, estimated once a frame), gaps of a pixel
+        closed; the same as masking the whole image (the closing reaches two pixels, so the
+        crop is taken with that margin)."""
         img, plate = images[v], self.background[v]
-        if img.dtype == plate.dtype == np.uint8:
-            diff = cv2.absdiff(img, plate)
+        cached = self._fg_frame.get(v)
+        if cached is None or cached[0] is not images:
+            # The noise of the difference, from a subsample (most of an image is backdrop).
+            sub = np.abs(img[::4, ::4].astype(np.float32) - plate[::4, ::4].astype(np.float32))
+            noise = 1.4826 * float(np.median(sub))
+            self._fg_frame[v] = (images, max(self.foreground_threshold,
+                                             FOREGROUND_NOISE_FACTOR * noise))
+        thr = self._fg_frame[v][1]
+        H, W = img.shape
+        m = 2
+        ya, yb, xa, xb = max(y0 - m, 0), min(y0 + size + m, H), max(x0 - m, 0), min(x0 + size + m, W)
+        crop, back = img[ya:yb, xa:xb], plate[ya:yb, xa:xb]
+        if crop.dtype == back.dtype == np.uint8:
+            diff = cv2.absdiff(crop, back)
         else:
-            diff = np.abs(img.astype(np.float32) - plate.astype(np.float32))
-        # The noise of the difference, from a subsample (most of an image is backdrop).
-        noise = 1.4826 * float(np.median(diff[::4, ::4]))
-        thr = max(self.foreground_threshold, FOREGROUND_NOISE_FACTOR * noise)
-        mask = (diff > thr).astype(np.uint8)
-        mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
-        self._fg_frame[v] = (images, mask.astype(np.float32))
-        return self._fg_frame[v][1]
+            diff = np.abs(crop.astype(np.float32) - back.astype(np.float32))
+        mask = cv2.morphologyEx((diff > thr).astype(np.uint8), cv2.MORPH_CLOSE,
+                                np.ones((3, 3), np.uint8))
+        return mask[y0 - ya:y0 - ya + size, x0 - xa:x0 - xa + size].astype(np.float32)
 
     def _check_background(self, background) -> np.ndarray:
         bg = np.asarray(background)
@@ -1082,8 +1090,7 @@ class Tracker:
                 continue
             self._ref[v, k] = img[y0:y0 + 2 * r + 1, x0:x0 + 2 * r + 1]
             if self.background is not None:
-                self._ref_fg[v, k] = self._foreground(images, v)[y0:y0 + 2 * r + 1,
-                                                                 x0:x0 + 2 * r + 1]
+                self._ref_fg[v, k] = self._foreground(images, v, x0, y0, 2 * r + 1)
             self._ref_at[v, k] = (x - x0, y - y0)
             self._lin[v, k] = _IDENTITY
             self._sigma[v, k] = np.nan

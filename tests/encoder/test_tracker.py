@@ -643,14 +643,18 @@ def test_background_plates_mask_the_reference_patches(studio16):
     for v in range(len(seq.rig)):
         idx = np.flatnonzero(np.isfinite(tr._ref_at[v, :, 0]))
         assert idx.size > 20
+        # The whole image's mask (the studio renders without noise: the 3 grey-level floor).
+        differs = np.abs(seq.images[0, v].astype(int) - seq.background[v]) > 3
+        whole = cv2.morphologyEx(differs.astype(np.uint8), cv2.MORPH_CLOSE,
+                                 np.ones((3, 3), np.uint8)).astype(bool)
         for k in idx:
             x0, y0 = (np.round(tr._pixels[v, k]) - r).astype(int)
-            plate = seq.background[v, y0:y0 + 2 * r + 1, x0:x0 + 2 * r + 1]
-            differs = np.abs(tr._ref[v, k] - plate) > tr.foreground_threshold
+            crop = np.s_[y0:y0 + 2 * r + 1, x0:x0 + 2 * r + 1]
             fg = tr._ref_fg[v, k].astype(bool)
+            assert np.array_equal(fg, whole[crop])  # the crop's mask is the image's
             # Every differing pixel is foreground; the backdrop is where the frame is the
             # plate (body pixels of the plate's grey, a pixel wide, are closed in).
-            assert np.all(fg[differs])
+            assert np.all(fg[differs[crop]])
         weights = tr._reference_weights(v, idx)
         assert weights.shape == (idx.size, 2 * hs + 1, 2 * hs + 1)
         fg = tr._ref_fg[v, idx, r - hs:r + hs + 1, r - hs:r + hs + 1]
