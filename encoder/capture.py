@@ -78,6 +78,8 @@ def load_background(paths, rig: Rig) -> np.ndarray:
                          "cameras")
     plates = []
     for p, cam in zip(paths, rig.cameras):
+        if not p.exists():
+            raise InputError(f"{p}: no such background image, image folder or video")
         if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES:
             img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
             if img is None:

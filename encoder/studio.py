@@ -434,11 +434,17 @@ def _choose_points(body: BodyMesh, verts: np.ndarray, normals: np.ndarray, rig: 
 
 
 def save_sequence(seq: StudioSequence, out: str | Path, *, progress=None) -> Path:
-    """Write images (one PNG folder per view), truth.npz, truth.json, rig.toml, keypoints.json."""
+    """Write images (one PNG folder per view), truth.npz, truth.json, rig.toml, keypoints.json
+    and each view's plate of the empty studio (background/VIEW.png, for ``--background``)."""
     import cv2
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    if seq.background is not None:
+        (out / "background").mkdir(exist_ok=True)
+        for name, plate in zip(seq.rig.names, seq.background):
+            if not cv2.imwrite(str(out / "background" / f"{name}.png"), plate):
+                raise InputError(f"{out / 'background'}: cannot write images")
     T = len(seq.images)
     for c, name in enumerate(seq.rig.names):
         (out / name).mkdir(exist_ok=True)

@@ -123,3 +123,33 @@ def test_port_in_use(tmp_path, capsys):
                 "tcp/127.0.0.1:0"], capsys, rf"port {port} in use on 127\.0\.0\.1", tmp_path)
     finally:
         sock.close()
+
+
+def test_background_plates_from_files(views, tmp_path, capsys):
+    """`track --background` reads each view's plate (synth writes the studio's): the
+    trajectories are those of the in-process tracker given the studio's plates; a missing or
+    wrongly sized plate is a one-line error naming it."""
+    import numpy as np
+
+    from encoder.capture import load_views, read_keypoints
+    from encoder.track import track_sequence
+    from shared.rigfiles import load_rig
+
+    plates = [str(views / "background" / f"{n}.png") for n in ("left", "centre", "right")]
+    assert main(_track(views, tmp_path, "--background", *plates)) == 0
+    capsys.readouterr()
+    got = np.load(tmp_path / "out" / "traj.npz")
+    rig = load_rig(views / "rig.toml")
+    frames = load_views([views / n for n in ("left", "centre", "right")], rig)
+    kp, parts, start = read_keypoints(views / "keypoints.json", rig.cameras[rig.centre].size)
+    bg = np.stack([cv2.imread(p, cv2.IMREAD_GRAYSCALE) for p in plates])
+    want = track_sequence(frames, rig, kp, parts, start_frames=start, background=bg)
+    np.testing.assert_array_equal(got["points"], want.points)
+    shutil.rmtree(tmp_path / "out")
+    argv = _track(views, tmp_path, "--background", plates[0], str(tmp_path / "none.png"),
+                  plates[2])
+    _fails(argv, capsys, r"none\.png: no such background image", tmp_path)
+    small = tmp_path / "small.png"
+    cv2.imwrite(str(small), cv2.imread(plates[1], cv2.IMREAD_GRAYSCALE)[:100])
+    argv = _track(views, tmp_path, "--background", plates[0], str(small), plates[2])
+    _fails(argv, capsys, r"small\.png: the background is 640x100", tmp_path)

@@ -59,7 +59,7 @@ def test_bad_plates_are_input_errors_naming_the_file(rig, tmp_path):
         load_background([ok, tmp_path / "small.png", ok], rig)
     with pytest.raises(InputError, match="bad.png"):
         load_background([ok, ok, tmp_path / "bad.png"], rig)
-    with pytest.raises(InputError, match="missing"):
+    with pytest.raises(InputError, match="missing: no such background"):
         load_background([ok, ok, tmp_path / "missing"], rig)
 
 

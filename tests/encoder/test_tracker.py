@@ -668,6 +668,34 @@ def test_background_plates_mask_the_reference_patches(studio16):
     assert plain._reference_weights(0, np.arange(3)) is plain._weights(hs)
 
 
+def test_foreground_masks_hold_under_camera_noise(studio16):
+    """Real cameras are noisy: with noise of 2 grey levels on every frame and a plate that is
+    the median of nine noisy empty frames, the threshold rises with the difference's noise
+    (measured 11.9 grey levels against the floor of 3) and the reference patches' masks agree
+    with the noise-free ones on 98 % of their pixels (the worst patch 92 %)."""
+    seq = studio16
+    kp, _ids, parts = _keypoints(seq)
+    rng = np.random.default_rng(1)
+
+    def noisy(img):
+        return np.clip(img + rng.normal(0.0, 2.0, img.shape), 0, 255).round().astype(np.uint8)
+
+    plate = np.median(np.stack([noisy(seq.background) for _ in range(9)]), axis=0)
+    tr = Tracker(seq.rig, kp, parts, background=plate.round().astype(np.uint8))
+    tr.start(noisy(seq.images[0]))
+    assert all(6 < thr < 16 for _frame, thr in tr._fg_frame.values())
+    r, agree = tr._r, []
+    for v in range(len(seq.rig)):
+        differs = np.abs(seq.images[0, v].astype(int) - seq.background[v]) > 3
+        clean = cv2.morphologyEx(differs.astype(np.uint8), cv2.MORPH_CLOSE,
+                                 np.ones((3, 3), np.uint8)).astype(bool)
+        for k in np.flatnonzero(np.isfinite(tr._ref_at[v, :, 0])):
+            x0, y0 = (np.round(tr._pixels[v, k]) - r).astype(int)
+            crop = clean[y0:y0 + 2 * r + 1, x0:x0 + 2 * r + 1]
+            agree.append(np.mean(tr._ref_fg[v, k].astype(bool) == crop))
+    assert np.mean(agree) > 0.97 and np.min(agree) > 0.85
+
+
 def test_bad_input(studio16):
     seq = studio16
     kp, _ids, parts = _keypoints(seq)
