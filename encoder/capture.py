@@ -66,6 +66,31 @@ def load_views(paths, rig: Rig) -> np.ndarray:
     return np.stack(views, axis=1)
 
 
+MEDIAN_FRAMES = 51
+"""Most frames, evenly spaced, a plate is the per-pixel median of (:func:`median_plate`)."""
+
+
+def median_plate(frames: np.ndarray, max_frames: int = MEDIAN_FRAMES) -> np.ndarray:
+    """The per-pixel median (H, W) uint8 of one view's frames (T, H, W), of at most
+    ``max_frames`` of them evenly spaced (an odd count where there are more: no two middle
+    values to average): the empty set where each pixel shows it in most frames (a person
+    walking across it), with the cameras' noise averaged down. Computed in bands of rows, so
+    a long 1080p video needs no more memory than its frames."""
+    frames = np.asarray(frames)
+    if frames.ndim != 3 or not len(frames):
+        raise ValueError(f"frames must have shape (T, H, W), got {frames.shape}")
+    T = len(frames)
+    if T > max_frames:
+        n = max_frames if max_frames % 2 else max_frames - 1
+        frames = frames[np.linspace(0, T - 1, n).round().astype(int)]
+    out = np.empty(frames.shape[1:], np.uint8)
+    band = max(1, (1 << 24) // max(1, frames.shape[0] * frames.shape[2]))
+    for y in range(0, out.shape[0], band):
+        med = np.median(frames[:, y:y + band], axis=0)
+        out[y:y + band] = np.clip(np.round(med), 0, 255)
+    return out
+
+
 def load_background(paths, rig: Rig) -> np.ndarray:
     """Each camera's plate of the empty set (C, H, W) uint8, rig order: from an image, or the
     per-pixel median of an image folder's or a video's frames (a few seconds of the empty set
@@ -85,9 +110,7 @@ def load_background(paths, rig: Rig) -> np.ndarray:
             if img is None:
                 raise InputError(f"{p}: unreadable image")
         else:
-            frames = _read_view(p)
-            img = frames[0] if len(frames) == 1 else np.median(frames, axis=0).round().astype(
-                np.uint8)
+            img = median_plate(_read_view(p))
         h, w = img.shape
         if (w, h) != tuple(cam.size):
             raise InputError(f"{p}: the background is {w}x{h} but rig camera {cam.name!r} is "

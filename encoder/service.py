@@ -80,6 +80,9 @@ class EncoderSettings:
     # rig order; the studio renders its own. The tracker weighs the backdrop out with it.
     background: list[str] = field(default_factory=list)
     use_background: bool = True  # False: track without the plates (the studio's or given)
+    # The plates from the views' own frames (their per-pixel median): recorded video of a
+    # subject who moves across the set, where no empty-set frames were shot.
+    background_median: bool = False
     rig: str | None = None
     keypoints: str | None = None
     window: int = 10  # frames of the body (BDP) estimate
@@ -135,9 +138,12 @@ class EncoderSettings:
         if self.background and len(self.background) != 3:
             raise ValueError(f"[encoder] background must list three plates (images, folders "
                              f"or videos), got {len(self.background)}")
-        if self.background and not self.views:
+        if (self.background or self.background_median) and not self.views:
             raise ValueError("[encoder] background plates go with views (the studio renders "
                              "its own)")
+        if self.background and self.background_median:
+            raise ValueError("[encoder] background and background_median: give plates or "
+                             "take them from the views, not both")
 
 
 def part_joints(parts) -> list[str]:
@@ -515,15 +521,18 @@ class MocapPipeline:
 def prepare_source(s: EncoderSettings, progress=None):
     """Frames (T, C, H, W), the rig, key points (N, 2), their parts, their frames (N,) and the
     background plates (C, H, W) or None of the configured source."""
-    from encoder.capture import load_background, load_views, read_keypoints
+    from encoder.capture import load_background, load_views, median_plate, read_keypoints
 
     if s.views:
         if s.rig is None:
             raise InputError("views need a rig file (--rig)")
         rig = load_rig(s.rig)
         frames = load_views(s.views, rig)
-        plates = (load_background(s.background, rig) if s.background and s.use_background
-                  else None)
+        plates = None
+        if s.use_background and s.background:
+            plates = load_background(s.background, rig)
+        elif s.use_background and s.background_median:
+            plates = np.stack([median_plate(frames[:, c]) for c in range(frames.shape[1])])
         if s.keypoints is not None and not s.auto_keypoints:
             return (frames, rig, *read_keypoints(s.keypoints, rig.cameras[rig.centre].size),
                     plates)

@@ -124,6 +124,9 @@ def add_background_arguments(p) -> None:
     p.add_argument("--background", nargs=3, metavar=("LEFT", "CENTRE", "RIGHT"),
                    help="each view's plate of the empty set, rig order: an image, or a folder "
                         "or video of the empty set (its median); the studio renders its own")
+    p.add_argument("--background-median", action="store_const", const=True,
+                   help="take each view's plate from the per-pixel median of its own frames "
+                        "(recorded video of a subject who moves across the set)")
     p.add_argument("--no-background", dest="use_background", action="store_const",
                    const=False, help="track without background plates (the studio's included)")
 

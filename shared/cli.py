@@ -291,6 +291,7 @@ def _encoder_settings(args, table):
     over["views"] = getattr(args, "views", None)
     over["background"] = getattr(args, "background", None)
     over["use_background"] = getattr(args, "use_background", None)
+    over["background_median"] = getattr(args, "background_median", None)
     s = build(EncoderSettings, table, over, source="[encoder]")
     if s.cache_dir is None:
         s.cache_dir = default_cache_dir()

@@ -73,3 +73,46 @@ def test_plates_go_with_views_and_the_studio_brings_its_own(tmp_path):
     assert plates is not None and plates.shape == frames.shape[1:]
     off = EncoderSettings(frames=3, cache_dir=str(tmp_path), use_background=False)
     assert prepare_source(off)[-1] is None
+
+
+def test_median_plate_takes_odd_evenly_spaced_frames_in_bands():
+    from encoder.capture import median_plate
+
+    rng = np.random.default_rng(2)
+    frames = rng.integers(0, 256, (120, 30, 20)).astype(np.uint8)
+    got = median_plate(frames, max_frames=10)  # 9 frames: no two middle values
+    pick = frames[np.linspace(0, 119, 9).round().astype(int)]
+    assert np.array_equal(got, np.median(pick, axis=0).astype(np.uint8))
+    assert np.array_equal(median_plate(frames[:5]), np.median(frames[:5], axis=0).round())
+    with pytest.raises(ValueError, match="frames"):
+        median_plate(frames[0])
+
+
+def test_plates_from_the_views_own_frames(rig, tmp_path):
+    """`--background-median`: each view's plate is the median of its own frames."""
+    import json
+
+    from encoder.capture import median_plate
+
+    rng = np.random.default_rng(4)
+    frames = rng.integers(0, 256, (7, 3, 48, 64)).astype(np.uint8)
+    views = []
+    for c, name in enumerate(rig.names):
+        (tmp_path / name).mkdir()
+        for i, f in enumerate(frames[:, c]):
+            cv2.imwrite(str(tmp_path / name / f"{i:03d}.png"), f)
+        views.append(str(tmp_path / name))
+    rig.save(tmp_path / "rig.toml")
+    kp = {"format": "bapcast-keypoints", "points": [
+        {"x": 10.0 + 5 * i, "y": 20.0, "part": "torso"} for i in range(6)]}
+    (tmp_path / "kp.json").write_text(json.dumps(kp))
+    s = EncoderSettings(views=views, rig=str(tmp_path / "rig.toml"),
+                        keypoints=str(tmp_path / "kp.json"), background_median=True)
+    got, *_rest, plates = prepare_source(s)
+    assert np.array_equal(got, frames)
+    for c in range(3):
+        assert np.array_equal(plates[c], median_plate(frames[:, c]))
+    with pytest.raises(ValueError, match="not both"):
+        EncoderSettings(views=views, background=views, background_median=True)
+    s.use_background = False
+    assert prepare_source(s)[-1] is None

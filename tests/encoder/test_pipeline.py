@@ -44,7 +44,7 @@ def test_studio_background_is_its_empty_set(seq, tmp_path):
         views = np.nonzero(seq.visible[i])[0]
         assert differs[views, uv[:, 1], uv[:, 0]].mean() > 0.9  # key points are on the body
     assert np.array_equal(render_background(seq.config, seq.rig.cameras), bg)
-    cfg = seq.config.__class__(frames=3)
+    cfg = seq.config.__class__(frames=2)
     first = load_or_render(cfg, tmp_path)
     again = load_or_render(cfg, tmp_path)  # from the cache
     assert np.array_equal(first.background, again.background)
