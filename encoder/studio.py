@@ -220,7 +220,6 @@ def motion_values(cfg: StudioConfig) -> np.ndarray:
 def render_sequence(cfg: StudioConfig = StudioConfig(),
                     progress: Callable[[int, int], None] | None = None) -> StudioSequence:
     """Render a studio sequence and its truth; ``progress(done, total)`` is called per frame."""
-
     from shared.render import Renderer, supersampled
 
     rig = make_rig(cfg)

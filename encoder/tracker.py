@@ -561,9 +561,11 @@ class Tracker:
         A patch with under :data:`MIN_FOREGROUND_WEIGHT` of its weight on the foreground
         keeps its plain weights. On the studio (its own empty render as the plate) the fit's
         MPJPE went 28.8 -> 27.7 mm over the 18 sequences the tracker was tuned on and
-        36.3 -> 33.1 over 12 others, the 3-D RMS 15.6 -> 13.8 and 19.5 -> 13.1 mm (the same
-        masks in the spatial matches gained under 1 mm; a background learnt from the
-        sequence's own frames did not hold the gain).
+        36.3 -> 32.4 over 12 others, the tracked points' 3-D RMS 15.6 -> 13.3 and 19.5 -> 13.1
+        mm, the worst 180 -> 124 and 214 -> 113 mm (17 sequences better, 13 worse: 07_01 seed 0
+        24.1 -> 25.9). The same masks in the spatial matches gained under 1 mm; a background
+        learnt online from the frames so far did not hold the gain (the median of a recording's
+        frames, :func:`encoder.capture.median_plate`, is the studio's empty set exactly).
     foreground_threshold : float
         Least grey-level difference from the background plate of a foreground pixel (the
         studio renders without noise; real cameras' noise raises it, see
