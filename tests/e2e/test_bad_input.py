@@ -136,14 +136,14 @@ def test_background_plates_from_files(views, tmp_path, capsys):
     from shared.rigfiles import load_rig
 
     plates = [str(views / "background" / f"{n}.png") for n in ("left", "centre", "right")]
-    assert main(_track(views, tmp_path, "--background", *plates)) == 0
+    assert main(_track(views, tmp_path, "--no-fit", "--background", *plates)) == 0
     capsys.readouterr()
     got = np.load(tmp_path / "out" / "traj.npz")
     rig = load_rig(views / "rig.toml")
     frames = load_views([views / n for n in ("left", "centre", "right")], rig)
     kp, parts, start = read_keypoints(views / "keypoints.json", rig.cameras[rig.centre].size)
     bg = np.stack([cv2.imread(p, cv2.IMREAD_GRAYSCALE) for p in plates])
-    want = track_sequence(frames, rig, kp, parts, start_frames=start, background=bg)
+    want = track_sequence(frames, rig, kp, parts, start_frames=start, background=bg, fit=False)
     np.testing.assert_array_equal(got["points"], want.points)
     shutil.rmtree(tmp_path / "out")
     argv = _track(views, tmp_path, "--background", plates[0], str(tmp_path / "none.png"),
