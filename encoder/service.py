@@ -521,7 +521,13 @@ class MocapPipeline:
 def prepare_source(s: EncoderSettings, progress=None):
     """Frames (T, C, H, W), the rig, key points (N, 2), their parts, their frames (N,) and the
     background plates (C, H, W) or None of the configured source."""
-    from encoder.capture import load_background, load_views, median_plate, read_keypoints
+    from encoder.capture import (
+        MEDIAN_FRAMES,
+        load_background,
+        load_views,
+        median_plate,
+        read_keypoints,
+    )
 
     if s.views:
         if s.rig is None:
@@ -531,8 +537,11 @@ def prepare_source(s: EncoderSettings, progress=None):
         plates = None
         if s.use_background and s.background:
             plates = load_background(s.background, rig)
+            log.info("background plates: %s", ", ".join(s.background))
         elif s.use_background and s.background_median:
             plates = np.stack([median_plate(frames[:, c]) for c in range(frames.shape[1])])
+            log.info("background plates: the median of each view's frames (%d of them)",
+                     min(len(frames), MEDIAN_FRAMES))
         if s.keypoints is not None and not s.auto_keypoints:
             return (frames, rig, *read_keypoints(s.keypoints, rig.cameras[rig.centre].size),
                     plates)
@@ -542,6 +551,7 @@ def prepare_source(s: EncoderSettings, progress=None):
     cfg = StudioConfig(frames=s.frames, fps=s.fps, seed=s.seed, bvh=s.bvh)
     seq = load_or_render(cfg, s.cache_dir, progress)
     plates = seq.background if s.use_background else None
+    log.info("background plates: %s", "the empty studio" if plates is not None else "none")
     if s.auto_keypoints:
         return seq.images, seq.rig, *_auto(seq.images, seq.rig, s.fps), plates
     kp, _ids, parts, start_frames = seq.keypoints()
