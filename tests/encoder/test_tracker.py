@@ -662,7 +662,7 @@ def test_background_plates_mask_the_reference_patches(studio16):
         assert_allclose(weights[masked], (base * fg)[masked] + 1e-6)
         assert_allclose(weights[~masked], np.broadcast_to(base, weights[~masked].shape))
         straddling += int(np.sum(masked & (fg.min(axis=(1, 2)) == 0)))
-    assert straddling >= 5  # limbs' patches that reach over the silhouette
+    assert straddling >= 40  # patches that reach over the silhouette: 87 of the 172 here
     # Without plates, the plain weights for every point.
     plain = Tracker(seq.rig, kp, parts)
     assert plain._reference_weights(0, np.arange(3)) is plain._weights(hs)
