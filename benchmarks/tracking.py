@@ -129,6 +129,17 @@ def _studio(rep: BenchReport, args) -> None:
                "<= 3")
     rep.target("studio_max_3d_err", float(e.max()) if e.size else None, "mm", "<= 20")
     rep.measure("studio_median_3d_err", float(np.median(e)) if e.size else None, "mm")
+    # The same over the pairs the truth sees in two or more views. The tracker follows some
+    # points the truth calls hidden: on 07_01 seed 0, 58 pairs at 30.6 mm RMS, 13 of them a
+    # foot's sole under the studio's floor (its rigid feet roll through it, while the patch
+    # around the point, on the foot, is followed: half their squared error), the rest on the
+    # right arm and the shoulders.
+    seen2 = seq.visible[:, :, ids].sum(axis=1) >= 2
+    ev = err[tracked & seen2]
+    rep.measure("studio_rms_3d_err_visible", float(np.sqrt(np.mean(ev ** 2))) if ev.size
+                else None, "mm")
+    rep.measure("studio_max_3d_err_visible", float(ev.max()) if ev.size else None, "mm")
+    rep.measure("studio_tracked_pairs_hidden", int((tracked & ~seen2).sum()), "pairs")
     # What frame-to-frame LSM could follow with an exact prediction: a ceiling on the tracked
     # share of a patch tracker with these settings (benchmarks.reachable).
     reach = lsm_reachable(seq, ids, start, **tracker_settings(pipe.tracker))
