@@ -25,6 +25,10 @@ seeds 0 and 1, and the procedural gait with seeds 0-3 (without the data: the gai
 (these ten were the tuning set of many changes, and their mean flatters: 12 other seeds of the
 same clips (07_01 and 02_01 with seeds 4-6, 08_01 with 3-5, the gait with 7-9) averaged 36.3 mm where
 these ten gave 26.5, so judge a change on a fresh ``--seed`` too);
+``--set tuned`` runs those ten and eight more seeds of the same clips (the 18 the tracker's
+changes were tuned on), ``--set held-out`` twelve others (07_01 and 02_01 seeds 4-6, 08_01
+3-5, the gait 7-9); ``--jobs 2`` runs two sequences at a time (both cores: about 6 minutes
+for both sets); ``--no-background`` tracks without the studio's empty-set plates.
 ``--quick`` runs two sequences (07_01 and the gait, seed 0) of 16 frames. There are no targets:
 the issues' targets are on single clips (``bapcast bench tracking``, ``fitting``); these are
 the measures behind their notes.
@@ -49,20 +53,28 @@ log = logging.getLogger(__name__)
 #: (clip, texture seed): None is the procedural gait.
 SEQUENCES = (("07_01", 0), ("02_01", 0), (None, 0), (None, 1), (None, 2),
              ("07_01", 1), ("02_01", 1), ("08_01", 0), ("08_01", 1), (None, 3))
+#: The sets the tracker's changes are judged on (``--set``): "tuned", the ten and eight more
+#: of the same clips that changes were tuned on; "held-out", twelve that none was tuned on.
+TUNED = SEQUENCES + (("07_01", 2), ("07_01", 3), ("02_01", 2), ("02_01", 3), ("08_01", 2),
+                     (None, 4), (None, 5), (None, 6))
+HELD_OUT = (("07_01", 4), ("07_01", 5), ("07_01", 6), ("02_01", 4), ("02_01", 5), ("02_01", 6),
+            ("08_01", 3), ("08_01", 4), ("08_01", 5), (None, 7), (None, 8), (None, 9))
+SETS = {"ten": SEQUENCES, "tuned": TUNED, "held-out": HELD_OUT}
 QUICK = (("07_01", 0), (None, 0))
 FRAMES, FRAMES_QUICK = 50, 16
 WINDOW = 10
 
 
-def evaluate(seq, *, window: int = WINDOW) -> dict:
-    """The encoder path on one studio sequence against its truth (see the module)."""
+def evaluate(seq, *, window: int = WINDOW, background: bool = True) -> dict:
+    """The encoder path on one studio sequence against its truth (see the module); with
+    ``background``, the tracker has the studio's empty-set plates (as the encoder does)."""
     from encoder.service import MotionPipeline
 
     kp, ids, parts, start = seq.keypoints()
     T = len(seq.images)
     pipe = MotionPipeline(seq.rig, kp, parts, fps=seq.fps, window=min(window, T - 2),
                           start_frames=start, texture=False,  # no BDP texture: the fit alone
-                          background=seq.background)
+                          background=seq.background if background else None)
     values, points = {}, []
     for i in range(T):
         for index, v, _mask in pipe.process(i, seq.images[i]):
@@ -97,7 +109,7 @@ def _sequences(args) -> tuple[list[tuple[str | None, int]], list[str]]:
         return [(args.bvh, 0), (args.bvh, 1)], notes
     data = data_dir()
     chosen = []
-    for clip, seed in (QUICK if args.quick else SEQUENCES):
+    for clip, seed in (QUICK if args.quick else SETS[getattr(args, "set", None) or "ten"]):
         if clip is None:
             chosen.append((None, seed))
         elif data is not None and (data / "mocap" / f"{clip}.bvh").exists():
@@ -107,24 +119,48 @@ def _sequences(args) -> tuple[list[tuple[str | None, int]], list[str]]:
     return chosen, notes
 
 
-def run(args) -> BenchReport:
+def _one(clip: str | None, seed: int, frames: int, background: bool) -> dict:
+    """One sequence rendered (or loaded from the cache) and evaluated."""
     from encoder.studio import StudioConfig, load_or_render
-    from shared.cli import Progress, default_cache_dir
+    from shared.cli import default_cache_dir
+
+    t0 = time.perf_counter()
+    seq = load_or_render(StudioConfig(frames=frames, bvh=clip, seed=seed), default_cache_dir())
+    row = evaluate(seq, background=background)
+    row["seconds"] = round(time.perf_counter() - t0, 1)
+    return row
+
+
+def run(args) -> BenchReport:
+    from shared.cli import Progress
 
     rep = BenchReport("sequences")
     chosen, notes = _sequences(args)
     rep.notes += notes
     frames = FRAMES_QUICK if args.quick else FRAMES
-    rows = {}
+    background = getattr(args, "use_background", None) is not False
+    jobs = max(1, int(getattr(args, "jobs", None) or 1))
     progress = Progress("sequences")
-    for n, (clip, seed) in enumerate(chosen):
-        name = f"{Path(clip).stem if clip else 'gait'}_s{seed + args.seed}"
-        t0 = time.perf_counter()
-        seq = load_or_render(StudioConfig(frames=frames, bvh=clip, seed=seed + args.seed),
-                             default_cache_dir())
-        rows[name] = evaluate(seq)
-        log.info("%s: %s (%.0f s)", name, rows[name], time.perf_counter() - t0)
-        progress(n + 1, len(chosen))
+    todo = [(f"{Path(clip).stem if clip else 'gait'}_s{seed + args.seed}",
+             (clip, seed + args.seed, frames, background)) for clip, seed in chosen]
+    results: dict[str, dict] = {}
+    if jobs == 1:
+        for name, job in todo:
+            results[name] = _one(*job)
+            log.info("%s: %s", name, results[name])
+            progress(len(results), len(todo))
+    else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        # Fresh interpreters (spawn): each worker opens its own OSMesa context.
+        with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = {pool.submit(_one, *job): name for name, job in todo}
+            for fut in as_completed(futures):
+                results[futures[fut]] = fut.result()
+                log.info("%s: %s", futures[fut], results[futures[fut]])
+                progress(len(results), len(todo))
+    rows = {name: results[name] for name, _job in todo}  # in the set's order
     for key, unit in (("mpjpe_mm", "mm"), ("angle_deg", "deg"), ("tracked", ""),
                       ("reachable", ""), ("tracked_of_reachable", ""), ("rms_mm", "mm"),
                       ("median_mm", "mm"), ("worst_mm", "mm")):
@@ -136,7 +172,8 @@ def run(args) -> BenchReport:
         rep.measure(f"tracked_{name}", r["tracked"], "")
     rep.extra["sequences"] = rows
     rep.notes.append(f"{len(rows)} sequences of {frames} frames at 25 fps, window {WINDOW}; "
-                     "the mean is over sequences")
+                     "the mean is over sequences"
+                     + ("" if background else "; without the studio's background plates"))
     if args.quick:
         rep.notes.append(f"--quick: {len(rows)} sequences of {frames} frames; the figures of "
                          "the notes are for the full run")

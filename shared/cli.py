@@ -272,6 +272,13 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--plot-dir",
                    help="bench rd: write its PNG plots here (default: beside --json, else "
                         "./bench-rd/)")
+    p.add_argument("--set", choices=("ten", "tuned", "held-out"),
+                   help="bench sequences: which studio sequences (default ten; tuned: the 18 "
+                        "changes were tuned on; held-out: 12 others)")
+    p.add_argument("--jobs", type=int, metavar="N",
+                   help="bench sequences: sequences run at a time (default 1)")
+    p.add_argument("--no-background", dest="use_background", action="store_const",
+                   const=False, help="bench sequences: track without the studio's plates")
     return ap
 
 

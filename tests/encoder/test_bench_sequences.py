@@ -7,7 +7,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from benchmarks import BENCHES
-from benchmarks.sequences import QUICK, SEQUENCES, _sequences, evaluate
+from benchmarks.sequences import HELD_OUT, QUICK, SEQUENCES, SETS, TUNED, _sequences, evaluate
 
 
 def test_evaluate_measures_the_encoder_path_against_the_truth(studio16):
@@ -32,3 +32,14 @@ def test_the_sequences_are_ten_clips_and_seeds_or_the_given_clip():
     assert (None, 0) in chosen  # the procedural gait needs no data
     assert all(isinstance(c, str) and c.endswith(".bvh") for c, _ in chosen if c is not None)
     assert np.all([s >= 0 for _c, s in chosen])
+
+
+def test_the_tuned_and_held_out_sets():
+    """`--set`: the 18 sequences changes were tuned on (the ten among them) and 12 others,
+    none in both."""
+    assert len(set(TUNED)) == 18 and set(SEQUENCES) <= set(TUNED)
+    assert len(set(HELD_OUT)) == 12 and not set(TUNED) & set(HELD_OUT)
+    assert SETS["ten"] == SEQUENCES
+    chosen, notes = _sequences(SimpleNamespace(bvh=None, quick=False, seed=0, set="held-out"))
+    assert len(chosen) + len(notes) == 12
+    assert [s for c, s in chosen if c is None] == [7, 8, 9]
