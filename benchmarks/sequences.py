@@ -27,7 +27,7 @@ same clips (07_01 and 02_01 with seeds 4-6, 08_01 with 3-5, the gait with 7-9) a
 these ten gave 26.5, so judge a change on a fresh ``--seed`` too);
 ``--set tuned`` runs those ten and eight more seeds of the same clips (the 18 the tracker's
 changes were tuned on), ``--set held-out`` twelve others (07_01 and 02_01 seeds 4-6, 08_01
-3-5, the gait 7-9); ``--jobs 2`` runs two sequences at a time (both cores: about 6 minutes
+3-5, the gait 7-9); ``--jobs 2`` runs two sequences at a time (both cores: about 3.5 minutes
 for both sets); ``--no-background`` tracks without the studio's empty-set plates.
 ``--quick`` runs two sequences (07_01 and the gait, seed 0) of 16 frames. There are no targets:
 the issues' targets are on single clips (``bapcast bench tracking``, ``fitting``); these are
