@@ -23,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.common import data_dir
+
 TRAIN_CLIPS = ("02_01", "02_03", "08_01", "09_01")
 CHECK_CLIP = "07_01"
 QUANTS = (4, 6, 8, 10, 12, 15)
@@ -80,13 +82,10 @@ def coded_bits(ctxs, bits, ctx) -> float:
 
     out = 0.0
     for k, b in zip(ctxs, bits, strict=True):
-        if k < 0:
-            out += 1.0
-            continue
-        p = ctx.p[k]
-        out -= float(np.log2((p if b else codec._ONE - p) / codec._ONE))
-        ctx.update(k, b)
-    return out
+        out += codec._bin_bits(ctx.p, k, b)
+        if k >= 0:
+            ctx.update(k, b)
+    return float(out)
 
 
 def main(argv=None) -> int:
@@ -95,9 +94,12 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     default = Path(codec.__file__).parent / "data" / codec.CONTEXTS_FILE
     ap.add_argument("--out", type=Path, default=default)
-    ap.add_argument("--mocap", type=Path,
-                    default=Path(__file__).resolve().parents[2] / "shared" / "data" / "mocap")
+    data = data_dir()
+    ap.add_argument("--mocap", type=Path, default=None if data is None else data / "mocap",
+                    help="the CMU clips (default ../shared/data/mocap)")
     args = ap.parse_args(argv)
+    if args.mocap is None:
+        raise SystemExit("no ../shared/data beside the checkout: give --mocap")
     paths = [args.mocap / f"{c}.bvh" for c in TRAIN_CLIPS]
     missing = [str(p) for p in paths if not p.exists()]
     if missing:

@@ -1203,6 +1203,14 @@ See :func:`_rdo_quantise`."""
 _LOG2 = np.log2(np.arange(1, _ONE + 1, dtype=np.float64) / _ONE)  # log2(k / 65536), k >= 1
 
 
+def _bin_bits(p, k: int, bit: int) -> float:
+    """Ideal code length (bits) of one bin under context probabilities ``p`` (P(1) in
+    1/65536 per context); a bypass bin (``k < 0``) costs one bit."""
+    if k < 0:
+        return 1.0
+    return -_LOG2[(p[k] if bit else _ONE - p[k]) - 1]
+
+
 def _rdo_quantise(values: np.ndarray, pred: np.ndarray, steps: np.ndarray, ctx: _Contexts,
                   lam: float) -> np.ndarray:
     """Coefficients (n, m) of a ``bapcast-dct`` block chosen for distortion plus ``lam`` times
@@ -1221,13 +1229,7 @@ def _rdo_quantise(values: np.ndarray, pred: np.ndarray, steps: np.ndarray, ctx: 
     out = np.zeros((n, m), dtype=np.int64)
 
     def bits(ctxs: list[int], bins: list[int]) -> float:
-        total = 0.0
-        for k, bit in zip(ctxs, bins, strict=True):
-            if k < 0:
-                total += 1.0  # bypass
-            else:
-                total -= _LOG2[(p[k] if bit else _ONE - p[k]) - 1]
-        return total
+        return sum(_bin_bits(p, k, bit) for k, bit in zip(ctxs, bins, strict=True))
 
     for j in range(m):
         a1 = a2 = 0
