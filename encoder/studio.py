@@ -39,8 +39,9 @@ log = logging.getLogger(__name__)
 # by segment area, only points whose window lies on the body; 7: at most two best-covered
 # points on segments too thin for a window; 8: 5 points per median segment; 9: at least 3 per
 # segment, trackable ones first; 10: the three are reached on small segments too (closer
-# spacing when 10 px leaves fewer), not on one line.
-STUDIO_VERSION = 10
+# spacing when 10 px leaves fewer), not on one line; 11: the body drawn in front of the floor
+# (its rigid feet dip below it).
+STUDIO_VERSION = 11
 VIEW_NAMES = ("left", "centre", "right")
 KEYPOINT_MARGIN_PX = 12
 """Nearest a key point of the studio's key-point file lies to the centre view's edge (px)."""
@@ -240,8 +241,8 @@ def render_sequence(cfg: StudioConfig = StudioConfig(),
     vis_all = []
     S = cfg.supersample
     hi_cams = [supersampled(cam, S) for cam in rig.cameras]
+    background = np.empty((C, H, W), np.uint8)
     with Renderer(W * S, H * S, tex, background_textures=(floor, wall)) as renderer:
-        background = np.stack([_grey_view(renderer, cam, S) for cam in hi_cams])  # no body yet
         for i in range(T):
             v = skin(body, pos[i], glob[i])
             verts[i] = v
@@ -249,9 +250,11 @@ def render_sequence(cfg: StudioConfig = StudioConfig(),
             renderer.set_body(v, body.faces, body.uv, normals)
             depths = []
             for c, cam in enumerate(hi_cams):
-                grey, depth = _grey_view(renderer, cam, S, depth=True)
+                grey, depth, plate = _body_view(renderer, cam, S)
                 images[i, c] = grey
                 depths.append(depth)
+                if i == 0:
+                    background[c] = plate
             if i == 0:
                 depths0 = depths
                 point_vertices = _choose_points(body, v, normals, rig, depths0, images[0],
@@ -270,33 +273,48 @@ def render_sequence(cfg: StudioConfig = StudioConfig(),
                           joints, projections, np.stack(vis_all), centres, background)
 
 
-def _grey_view(renderer, hi_cam, S: int, depth: bool = False):
-    """One view rendered at ``S`` times the size and averaged down: grey (H, W) uint8, and
-    with ``depth`` the depth (H, W) sampled at the pixel centres."""
+def _body_view(renderer, hi_cam, S: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One view of the body in front of the set, rendered at ``S`` times the size and averaged
+    down: the grey frame (H, W) uint8, the body's depth (H, W) in metres at the pixel centres
+    (0 off the body) and the grey plate of the empty set (H, W) uint8.
+
+    The body is drawn in front of the floor and wall wherever it is drawn. Its feet are rigid:
+    where a real foot rolls over its toes, the studio's heel or toes dip below the floor (by up
+    to 12 cm in the CMU walks), and a one-pass render would cut them off at the floor line
+    while the truth still holds their points. Drawn whole, they stay what the truth says:
+    points in front of the cameras, hidden only by the body itself.
+    """
+    from shared.render import composite, to_grey
+
+    body, body_depth, plate, plate_depth = renderer.render_layers(hi_cam)
+    colour = composite(body, body_depth, plate, plate_depth, body_in_front=True)
+    depth = renderer.linear_depth(body_depth)
+    return (_downsample(to_grey(colour), S), depth[S // 2::S, S // 2::S],
+            _downsample(to_grey(plate), S))
+
+
+def _downsample(grey: np.ndarray, S: int) -> np.ndarray:
+    """A grey image rendered at ``S`` times the size, averaged down (area interpolation)."""
     import cv2
 
-    from shared.render import to_grey
-
-    colour, d = renderer.render(hi_cam, depth=depth)
-    grey = to_grey(colour)
-    if S > 1:
-        h, w = grey.shape[0] // S, grey.shape[1] // S
-        grey = cv2.resize(grey, (w, h), interpolation=cv2.INTER_AREA)
-        d = None if d is None else d[S // 2::S, S // 2::S]
-    return (grey, d) if depth else grey
+    if S == 1:
+        return grey
+    return cv2.resize(grey, (grey.shape[1] // S, grey.shape[0] // S),
+                      interpolation=cv2.INTER_AREA)
 
 
 def render_background(cfg: StudioConfig, cameras) -> np.ndarray:
     """The empty studio (floor and wall, no person) seen by each of ``cameras``: (C, H, W)
     uint8, rendered as :func:`render_sequence` renders its views (same textures,
     supersampled)."""
-    from shared.render import Renderer, supersampled
+    from shared.render import Renderer, supersampled, to_grey
 
     floor, wall = _backdrop_textures(cfg)
     S = cfg.supersample
     w, h = cameras[0].size
     with Renderer(w * S, h * S, None, background_textures=(floor, wall)) as r:
-        return np.stack([_grey_view(r, supersampled(cam, S), S) for cam in cameras])
+        return np.stack([_downsample(to_grey(r.render(supersampled(cam, S), depth=False)[0]), S)
+                         for cam in cameras])
 
 
 def _backdrop_textures(cfg: StudioConfig) -> tuple[np.ndarray, np.ndarray]:

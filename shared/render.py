@@ -38,6 +38,8 @@ WALL_Z = -1.5
 WALL_HEIGHT = 3.0
 # Principal-point shift (px) from OpenCV's pixel convention to OpenGL's (see module docstring).
 PIXEL_SHIFT = 0.5
+# Cameras whose background layer :meth:`Renderer.render_layers` keeps.
+BACKGROUND_CACHE_SIZE = 4
 
 
 def _pyrender():
@@ -94,7 +96,10 @@ class Renderer:
         self._body_prim = None
         self._body_upload: np.ndarray | None = None  # (V, 8) float32: position, normal, uv
         self._background_nodes: list = []
-        self._background_cache: tuple[bytes, np.ndarray, np.ndarray] | None = None
+        # Per camera (key: K, R, t, size), the background layer and its window depth; the
+        # most recent BACKGROUND_CACHE_SIZE cameras are kept (a studio has three, a viewer
+        # one or two).
+        self._background_cache: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
         self._planes: dict[str, object] = {}
         if background_textures is not None:
             self._add_background(*background_textures)
@@ -236,17 +241,19 @@ class Renderer:
         """
         key = _camera_key(camera)
         body_mesh = None if self._body_node is None else self._body_node.mesh
-        cache = self._background_cache
-        if cache is None or cache[0] != key:
+        cached = self._background_cache.get(key)
+        if cached is None:
             if body_mesh is not None:
                 body_mesh.is_visible = False
             try:
                 self._set_camera(camera)
-                bg, bg_depth = self._draw(flat=False, depth=True)
+                cached = self._draw(flat=False, depth=True)
             finally:
                 if body_mesh is not None:
                     body_mesh.is_visible = True
-            cache = self._background_cache = (key, bg, bg_depth)
+            while len(self._background_cache) >= BACKGROUND_CACHE_SIZE:
+                self._background_cache.pop(next(iter(self._background_cache)))
+            self._background_cache[key] = cached
         others = [node.mesh for node in self._background_nodes]
         others += [node.mesh for node in self._planes.values()]
         for mesh in others:
@@ -257,7 +264,17 @@ class Renderer:
         finally:
             for mesh in others:
                 mesh.is_visible = True
-        return body, depth, cache[1], cache[2]
+        return body, depth, cached[0], cached[1]
+
+    def linear_depth(self, window_depth: np.ndarray) -> np.ndarray:
+        """Camera-frame depth (m, float32, 0 where empty) of a window depth in [0, 1] as
+        :meth:`render_layers` returns it (1 where empty)."""
+        z = np.zeros(window_depth.shape, np.float32)
+        hit = window_depth < 1.0
+        ndc = 2.0 * window_depth[hit] - 1.0
+        zn, zf = self._znear, self._zfar
+        z[hit] = 2.0 * zn * zf / (zf + zn - ndc * (zf - zn))
+        return z
 
     def set_plane(self, key: str, texture: np.ndarray | None = None,
                   extent: tuple[float, float, float, float] | None = None,
@@ -297,16 +314,19 @@ class Renderer:
                                 indices=np.array([[0, 2, 1], [0, 3, 2]], np.uint32),
                                 material=mat)
             mesh = pr.Mesh([prim])
+            self._background_cache.clear()  # planes are part of the background layer
             if node is None:
                 self._planes[key] = self.scene.add(mesh, pose=pose)
                 return
             node.mesh = mesh
+        self._background_cache.clear()
         self.scene.set_pose(node, pose)
 
     def remove_plane(self, key: str) -> None:
         """Remove the plane added under ``key`` (no error when there is none)."""
         node = self._planes.pop(key, None)
         if node is not None:
+            self._background_cache.clear()
             self.scene.remove_node(node)
 
     def render(self, camera: Camera, *, depth: bool = True, flat: bool = False
@@ -318,12 +338,7 @@ class Renderer:
         colour, raw = self._draw(flat=flat, depth=depth)
         if not depth:
             return colour, None
-        z = np.zeros(raw.shape, np.float32)  # linear depth as pyrender gives it, 0 where empty
-        hit = raw < 1.0
-        ndc = 2.0 * raw[hit] - 1.0
-        zn, zf = self._znear, self._zfar
-        z[hit] = 2.0 * zn * zf / (zf + zn - ndc * (zf - zn))
-        return colour, z
+        return colour, self.linear_depth(raw)
 
     def _draw(self, *, flat: bool, depth: bool) -> tuple[np.ndarray, np.ndarray | None]:
         """Draw the scene (camera already set) and read colour (H, W, 3) uint8 and, if asked,
@@ -378,7 +393,7 @@ class Renderer:
         self.scene.set_pose(self._cam_node, pose @ _CV_TO_GL)
 
     def close(self) -> None:
-        self._background_cache = None
+        self._background_cache.clear()
         if self._renderer is not None:
             self._renderer.delete()
             self._renderer = None
@@ -420,13 +435,16 @@ def _camera_key(camera: Camera) -> bytes:
 
 
 def composite(body: np.ndarray, body_depth: np.ndarray, background: np.ndarray,
-              background_depth: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+              background_depth: np.ndarray, out: np.ndarray | None = None, *,
+              body_in_front: bool = False) -> np.ndarray:
     """The body layer over the background by depth: colour (H, W, 3) uint8.
 
     A pixel shows the body where the body is drawn (``body_depth < 1``) and the background is
     empty or farther; else the background. OSMesa renders without multisampling, so this is
     the z-buffer test of a one-pass render, pixel for pixel. Only the body's bounding box is
-    tested, so the cost follows the body's size on screen.
+    tested, so the cost follows the body's size on screen. ``body_in_front`` shows the body
+    wherever it is drawn: the set never hides it (the studio's rigid feet dip below the floor
+    where a real foot would bend; see :func:`encoder.studio.render_sequence`).
 
     Parameters
     ----------
@@ -446,7 +464,9 @@ def composite(body: np.ndarray, body_depth: np.ndarray, background: np.ndarray,
         return out
     cols = np.flatnonzero(drawn[rows[0]:rows[-1] + 1].any(axis=0))
     box = (slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1))
-    front = drawn[box] & (body_depth[box] <= background_depth[box])
+    front = drawn[box]
+    if not body_in_front:
+        front &= body_depth[box] <= background_depth[box]
     out[box][front] = body[box][front]
     return out
 

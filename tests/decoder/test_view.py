@@ -328,6 +328,39 @@ def test_pipeline_takes_a_new_body_and_texture(views) -> None:
     assert abs(rows.min() - new_top) <= 3
 
 
+def test_background_layers_are_kept_per_camera_and_follow_the_planes(renderer, views) -> None:
+    """The background layer is cached per camera (the studio alternates three) and drawn again
+    when a plane is added, moved or removed: the composite stays the one-pass render."""
+    from shared.render import composite
+
+    poser = BodyPoser()
+    v, n = poser.pose(_values(r_knee_flexion=30_000))
+    renderer.set_body(v, poser.body.faces, poser.body.uv, n)
+    cams = []
+    for name in ("centre", "left", "right"):
+        views.select(name)
+        cams.append(views.camera())
+    views.select("centre")
+    plain = [renderer.render_layers(cam)[2].copy() for cam in cams]
+    for cam in cams[::-1] + cams:  # from the cache, in any order
+        assert np.array_equal(composite(*renderer.render_layers(cam)),
+                              renderer.render(cam, depth=False)[0])
+    pose = np.eye(4)
+    pose[:3, 3] = (0.4, 0.6, 0.6)  # beside the body, nearer the cameras
+    board = np.tile(np.array([[0, 255], [255, 0]], np.uint8).repeat(8, 0).repeat(8, 1), (4, 4))
+    renderer.set_plane("board", board, (0.0, 0.0, 0.4, 0.4), pose)
+    try:
+        for step in range(2):
+            layers = renderer.render_layers(cams[0])
+            assert not np.array_equal(layers[2], plain[0])  # the plane is in the background
+            assert np.array_equal(composite(*layers), renderer.render(cams[0], depth=False)[0])
+            pose[:3, 3] += (0.1, 0.0, 0.0)
+            renderer.set_plane("board", pose=pose)  # moved
+    finally:
+        renderer.remove_plane("board")
+    assert np.array_equal(renderer.render_layers(cams[0])[2], plain[0])
+
+
 def test_shader_programs_are_compiled_once(renderer, views) -> None:
     """pyrender's program cache missed on every draw on OSMesa (a program compiled and leaked
     per primitive per frame); the renderer's stable cache compiles each program once."""

@@ -509,8 +509,8 @@ def studio(pytestconfig):
 
 def test_body_estimate_starts_escape_a_local_minimum(studio, monkeypatch):
     """On the studio's first ten frames of true key points the neutral-pose start alone, with
-    exact steps, ends in a local minimum (a bent limb absorbed by the offsets, about 17 mm
-    MPJPE; 31 mm with a robust scale of 2 cm); the extra starts, explored with truncated
+    exact steps, ends in a local minimum (a bent limb absorbed by the offsets, 10.3 mm MPJPE;
+    17 mm on the key points of studio version 10); the extra starts, explored with truncated
     steps, find a body much closer to the truth (1.2 mm)."""
     from encoder import fit
     from encoder.service import part_joints
@@ -526,7 +526,7 @@ def test_body_estimate_starts_escape_a_local_minimum(studio, monkeypatch):
     default = error()
     monkeypatch.setattr(fit, "EXPLORE_LSMR_ITER", None)
     single = error(starts=())
-    assert single > 0.012
+    assert single > 0.008
     assert default < 0.3 * single
 
 

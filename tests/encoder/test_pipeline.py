@@ -51,6 +51,26 @@ def test_studio_background_is_its_empty_set(seq, tmp_path):
     assert np.array_equal(first.background, bg)  # the same empty studio
 
 
+def test_studio_draws_the_rigid_feet_whole_in_front_of_the_floor(seq):
+    """The studio's rigid foot dips up to 5 cm below the floor in this gait (frame 5; a real
+    foot rolls over its toes there). It is drawn whole, as the truth's points say it is: the
+    vertices under the floor show the body in every view, not the floor over them (measured:
+    83-94 % of them; the rest round to a pixel at the silhouette's edge. Drawn behind the floor,
+    0-6 %)."""
+    from shared.body import build_body, skin
+    from shared.skeleton import baps_to_pose_batch, forward_kinematics
+
+    rots, trans = baps_to_pose_batch(seq.bap_values)
+    pos, glob = forward_kinematics(rots, trans * seq.config.subject_scale, seq.centres)
+    verts = skin(build_body(seq.centres), pos[5], glob[5])
+    under = verts[verts[:, 1] < -0.03]
+    assert len(under) >= 5  # the premise: the foot is well below the floor
+    for c, cam in enumerate(seq.rig.cameras):
+        uv = np.round(cam.project(under)).astype(int)
+        differs = np.abs(seq.images[5, c].astype(int) - seq.background[c]) > 3
+        assert differs[uv[:, 1], uv[:, 0]].mean() > 0.75, cam.name
+
+
 def test_studio_key_points_keep_off_the_image_edge():
     """The studio's picker clicks no point within 12 px of the centre view's edge, where the
     matching window and the side views' search leave the image: with the cameras at 2.6 m the
