@@ -59,6 +59,12 @@ FOREGROUND_NOISE_FACTOR = 4.0
 image's robust noise (its median absolute value over 0.6745), at least by
 ``Tracker.foreground_threshold``."""
 REFINE_PX = 0.5
+LONE_JUMP_PX = 6.0
+"""Largest difference (px) between the frame's image motion of a point tracked in a view
+without a 3-D position and the median motion of its part's other points there
+(:meth:`Tracker._lone_jumps`). Measured on 14 studio sequences: of such views' frame-to-frame
+steps from under 3 px off the truth, 593 stayed within 5 px, of which 4 moved more than 6 px
+off their part's median motion (at most 22); 11 of the 16 that jumped beyond 5 px did."""
 """Farthest (px) the per-frame spatial step's refinement (``Tracker(refine_sigma=)``) may move
 an accepted side view; beyond it the first match stands."""
 
@@ -811,8 +817,11 @@ class Tracker:
         for v in range(C):
             temporal[v] = self._temporal(images, v, pred3)
         temporal[occluded] = np.nan  # hidden by the body: lost there, not followed
+        jumped = self._lone_jumps(temporal)
+        temporal[jumped] = np.nan
         pixels = temporal.copy()
         status[np.isfinite(temporal[..., 0])] = TrackStatus.OK
+        status[jumped] = TrackStatus.REJECTED
         # Spatial LSM in the new frame, centre as template, against the temporal results.
         cen_ok = np.isfinite(temporal[c, :, 0])
         for v in self._sides:
@@ -847,6 +856,33 @@ class Tracker:
             status[:, started] = np.where(np.isfinite(first[..., 0]), TrackStatus.OK,
                                           TrackStatus.LOST)
         return self._finish(images, pixels, status, pred3, reliable, started, guess)
+
+    def _lone_jumps(self, temporal: np.ndarray) -> np.ndarray:
+        """(C, N) bool: temporal matches of points the last frame placed in no 3-D position
+        (a view tracked alone, which no spatial match, triangulation or 3-D filter checks)
+        whose image motion differs from the median motion of their part's other points in that
+        view (at least two, tracked there in both frames) by more than :data:`LONE_JUMP_PX`.
+
+        Such a view slid onto another place of like texture: a point the first frame's
+        trinocular matching turned down, tracked in the centre view alone, that jumps 20 px
+        along its forearm in the next frame is later matched into the side views from there,
+        consistently and 10 cm off, for 44 frames (gait seed 4)."""
+        C, N = temporal.shape[:2]
+        out = np.zeros((C, N), bool)
+        lone = ~np.isfinite(self._history[-1][:, 0]) if self._history else np.ones(N, bool)
+        if not lone.any():
+            return out
+        for v in range(C):
+            moved = np.isfinite(temporal[v, :, 0]) & np.isfinite(self._pixels[v, :, 0])
+            disp = temporal[v] - self._pixels[v]
+            for k in np.flatnonzero(moved & lone):
+                mates = np.flatnonzero(moved & (self.parts == self.parts[k]))
+                mates = mates[mates != k]
+                if self.parts[k] == UNKNOWN_PART or mates.size < 2:
+                    continue
+                dev = np.linalg.norm(disp[k] - np.median(disp[mates], axis=0))
+                out[v, k] = dev > LONE_JUMP_PX
+        return out
 
     def expected_points(self) -> np.ndarray:
         """Where the points tracked in the last frame should be in the next (N, 3): their last

@@ -100,6 +100,38 @@ def test_occluded_view_is_lost_then_reacquired(studio16):
     assert np.median(err) < 0.5
 
 
+def test_a_view_tracked_alone_that_jumps_off_its_parts_motion_is_rejected(studio16):
+    """A point with no 3-D position, tracked in one view alone, is checked against its part's
+    image motion there: a step more than LONE_JUMP_PX off the part's median is rejected (it
+    slid onto a like texture), one within it is kept, and so is a point placed in 3-D (its
+    checks are in 3-D)."""
+    from encoder.tracker import LONE_JUMP_PX
+
+    seq = studio16
+    kp, ids, parts = _keypoints(seq)
+    tr = Tracker(seq.rig, kp, parts)
+    tr.start(seq.images[0])
+    parts = np.asarray(parts)
+    seen3 = np.isfinite(tr._pixels[..., 0]).all(axis=0)
+    # Two points of a part with at least four points seen in every view.
+    part = next(p for p in np.unique(parts) if (seen3 & (parts == p)).sum() >= 4)
+    lone, placed = np.flatnonzero(seen3 & (parts == part))[:2]
+    occluded = np.zeros((3, len(ids)), bool)
+    occluded[[0, 2], lone] = True  # the side views hide it: the centre tracks it alone
+    frame = tr.step(seq.images[1], occluded=occluded)
+    assert not np.isfinite(frame.points[lone, 0]) and np.isfinite(frame.pixels[1, lone, 0])
+    assert np.isfinite(frame.points[placed, 0])
+    moved = tr._pixels + np.array([3.0, -2.0])  # the body's motion in the next frame
+    for extra, rejected in ((LONE_JUMP_PX + 4, True), (LONE_JUMP_PX - 2, False)):
+        temporal = moved.copy()
+        temporal[1, lone] += (0.0, extra)
+        temporal[1, placed] += (0.0, extra)
+        jumped = tr._lone_jumps(temporal)
+        assert jumped[1, lone] == rejected
+        assert not jumped[1, placed]
+        assert jumped.sum() == int(rejected)
+
+
 def test_views_the_body_hides_are_lost_not_followed(studio16):
     """Views marked occluded (by the skeleton's prediction) are lost in that frame, are not
     re-acquired there, and come back once no longer marked."""
