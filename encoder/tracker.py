@@ -59,14 +59,17 @@ FOREGROUND_NOISE_FACTOR = 4.0
 image's robust noise (its median absolute value over 0.6745), at least by
 ``Tracker.foreground_threshold``."""
 REFINE_PX = 0.5
+"""Farthest (px) the per-frame spatial step's refinement (``Tracker(refine_sigma=)``) may move
+an accepted side view; beyond it the first match stands."""
 LONE_JUMP_PX = 6.0
 """Largest difference (px) between the frame's image motion of a point tracked in a view
 without a 3-D position and the median motion of its part's other points there
 (:meth:`Tracker._lone_jumps`). Measured on 14 studio sequences: of such views' frame-to-frame
 steps from under 3 px off the truth, 593 stayed within 5 px, of which 4 moved more than 6 px
-off their part's median motion (at most 22); 11 of the 16 that jumped beyond 5 px did."""
-"""Farthest (px) the per-frame spatial step's refinement (``Tracker(refine_sigma=)``) may move
-an accepted side view; beyond it the first match stands."""
+off their part's median motion (at most 22); 11 of the 16 that jumped beyond 5 px did. The
+fit's MPJPE on the 18 tuned / 12 held-out studio sequences 28.74 / 33.65 -> 27.79 / 33.43 mm,
+3-D RMS 14.5 / 11.9 -> 12.5 / 12.0 mm, worst 149 / 117 -> 131 / 117 mm (gait seed 4: 34.3 ->
+20.4 mm)."""
 
 
 class TrackStatus(enum.IntEnum):
