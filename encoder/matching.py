@@ -170,15 +170,27 @@ class _Candidates:
 
 
 def _template_patches(
-    template: np.ndarray, pts: np.ndarray, half_size: int
+    template: np.ndarray, pts: np.ndarray, half_size: int, masks: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Zero-mean, unit-norm template patches (N, M), and flags (N,): inside, textured."""
+    """Zero-mean, unit-norm template patches (N, M), and flags (N,): inside, textured.
+
+    With ``masks`` (N, M) (weights >= 0 per pixel, e.g. the template's foreground), mean and
+    norm are the masked ones and each patch comes out multiplied by its mask, so that its dot
+    product with a window is the masked covariance (see :meth:`_Correlator.ncc`)."""
     r = np.arange(-half_size, half_size + 1, dtype=np.float64)
     v, u = np.meshgrid(r, r, indexing="ij")
     values, inside = sample_bilinear(template, pts[:, 0, None, None] + u, pts[:, 1, None, None] + v)
     values = values.reshape(len(pts), -1)
     inside = inside.reshape(len(pts), -1).all(axis=1)
     values = np.where(inside[:, None], values, 0.0)
+    if masks is not None:
+        total = masks.sum(axis=1)
+        values = values - (masks * values).sum(axis=1, keepdims=True) / total[:, None]
+        norm = np.sqrt((masks * values * values).sum(axis=1))
+        textured = inside & (norm > _MIN_TEMPLATE_STD * np.sqrt(total))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            values = np.where(textured[:, None], masks * values / norm[:, None], 0.0)
+        return values, inside, textured
     values = values - values.mean(axis=1, keepdims=True)
     norm = np.linalg.norm(values, axis=1)
     textured = inside & (norm > _MIN_TEMPLATE_STD * np.sqrt(values.shape[1]))
@@ -209,27 +221,37 @@ class _Correlator:
         h = self.half
         return (xs >= h) & (xs <= self.width - 1 - h) & (ys >= h) & (ys <= self.height - 1 - h)
 
-    def ncc(self, patch: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+    def ncc(self, patch: np.ndarray, xs: np.ndarray, ys: np.ndarray,
+            mask: np.ndarray | None = None) -> np.ndarray:
         """NCC (K,) at integer centres (K,) that :meth:`valid` accepted.
 
         ``patch`` (M,) is zero-mean and unit-norm, so the window mean drops out of the dot product.
+        With ``mask`` (M,), the NCC over the masked pixels (weighted by it): ``patch`` is the
+        masked template of :func:`_template_patches`, and the window's masked mean and norm
+        are taken here.
         """
         h = self.half
         windows = self.windows[ys - h, xs - h].reshape(len(xs), -1)
         dots = windows @ patch.astype(np.float32)
-        norm = self._norms(windows)
+        if mask is None:
+            norm = self._norms(windows)
+        else:
+            wide = windows.astype(np.float64)
+            sums = wide @ mask
+            norm = np.sqrt(np.maximum((wide * wide) @ mask - sums * sums / mask.sum(), 0.0))
         with np.errstate(invalid="ignore", divide="ignore"):
             score = dots / norm
         return np.where(norm > 1e-6, score, 0.0)
 
-    def refine(self, patch: np.ndarray, x: int, y: int) -> tuple[float, float, float]:
+    def refine(self, patch: np.ndarray, x: int, y: int, mask: np.ndarray | None = None
+               ) -> tuple[float, float, float]:
         """Climb to the local NCC maximum near (x, y) and interpolate it to sub-pixel."""
         dy, dx = np.mgrid[-1:2, -1:2]
         for _ in range(_MAX_CLIMB + 1):
             gx, gy = x + dx, y + dy
             ok = self.valid(gx, gy)
             grid = np.full((3, 3), -np.inf)
-            grid[ok] = self.ncc(patch, gx[ok], gy[ok])
+            grid[ok] = self.ncc(patch, gx[ok], gy[ok], mask)
             row, col = np.unravel_index(np.argmax(grid), grid.shape)
             if (row, col) == (1, 1):
                 break
@@ -280,13 +302,14 @@ def _epipolar_candidates(
     search_range: np.ndarray | None,
     n_candidates: int,
     min_score: float,
+    masks: np.ndarray | None = None,
 ) -> _Candidates:
     n = len(pts)
     cand = np.full((n, n_candidates, 2), np.nan)
     scores = np.full((n, n_candidates), np.nan)
     saturated = np.zeros(n, dtype=bool)
     reasons = [""] * n
-    patches, inside, textured = _template_patches(template, pts, half_size)
+    patches, inside, textured = _template_patches(template, pts, half_size, masks)
     corr = _Correlator(search, half_size)
     offsets = np.arange(-band, band + 0.5 * step, step) if band > 0 else np.zeros(1)
     offsets = offsets[np.abs(offsets) <= band + 1e-9]
@@ -325,7 +348,9 @@ def _epipolar_candidates(
         flat = ys[valid] * corr.width + xs[valid]
         unique, inverse = np.unique(flat, return_inverse=True)
         grid = np.full(xs.shape, -np.inf)
-        grid[valid] = corr.ncc(patches[i], unique % corr.width, unique // corr.width)[inverse]
+        mask = None if masks is None else masks[i]
+        grid[valid] = corr.ncc(patches[i], unique % corr.width, unique // corr.width,
+                               mask)[inverse]
         profile_arg = np.argmax(grid, axis=1)
         profile = grid[np.arange(len(t)), profile_arg]
         padded = np.concatenate([[-np.inf], profile, [-np.inf]])
@@ -343,7 +368,7 @@ def _epipolar_candidates(
             if len(chosen) == n_candidates:
                 saturated[i] = True
                 break
-            chosen.append(corr.refine(patches[i], x0, y0))
+            chosen.append(corr.refine(patches[i], x0, y0, mask))
         # Climbing to the local maximum may merge peaks or reorder them.
         chosen.sort(key=lambda c: -c[2])
         merged: list[tuple[float, float, float]] = []
@@ -356,6 +381,20 @@ def _epipolar_candidates(
             cand[i, j] = cx, cy
             scores[i, j] = score
     return _Candidates(points=cand, scores=scores, saturated=saturated, reasons=tuple(reasons))
+
+
+def _check_masks(masks: np.ndarray | None, n: int, half_size: int) -> np.ndarray | None:
+    """Template masks (N, S, S) as (N, S*S) float64; ValueError naming what is wrong."""
+    if masks is None:
+        return None
+    side = 2 * half_size + 1
+    m = np.asarray(masks, dtype=np.float64)
+    if m.shape != (n, side, side):
+        raise ValueError(f"masks must have shape ({n}, {side}, {side}), got {m.shape}")
+    m = m.reshape(n, -1)
+    if not np.all(np.isfinite(m)) or np.any(m < 0) or np.any(m.sum(axis=1) <= 0):
+        raise ValueError("masks must be finite, non-negative, and not all zero for a point")
+    return m
 
 
 def _check_search_range(search_range: np.ndarray | None, n: int) -> np.ndarray | None:
@@ -381,6 +420,7 @@ def ncc_along_epipolar(
     min_ncc: float = 0.7,
     ambiguity: float = 0.9,
     search_range: np.ndarray | None = None,
+    masks: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Match points by normalised cross-correlation along their epipolar lines.
 
@@ -411,6 +451,11 @@ def ncc_along_epipolar(
     search_range : ndarray of shape (N, 2, 2) or (2, 2), optional
         Two endpoints ``(x, y)`` per point: only the part of the epipolar line between their
         projections onto it is searched. NaN rows search the whole line.
+    masks : ndarray of shape (N, S, S), optional
+        Per-point weights of the template patch's pixels (S = ``2 * half_size + 1``), e.g.
+        its foreground against a background plate: the NCC is taken over the masked pixels,
+        so that a patch straddling a silhouette is not compared on the backdrop, which the
+        other view sees shifted by parallax.
 
     Returns
     -------
@@ -435,6 +480,7 @@ def ncc_along_epipolar(
         raise ValueError(f"F must be a finite 3x3 matrix, got shape {F.shape}")
     _check_ncc_options(band, step, min_ncc, ambiguity)
     search_range = _check_search_range(search_range, len(pts))
+    masks = _check_masks(masks, len(pts), half_size)
     cands = _epipolar_candidates(
         template,
         search,
@@ -446,6 +492,7 @@ def ncc_along_epipolar(
         search_range=search_range,
         n_candidates=3,  # the second may merge into the best when refined
         min_score=ambiguity * min_ncc,
+        masks=masks,
     )
     score = cands.scores[:, 0]
     second = np.where(np.isnan(cands.scores[:, 1]), -np.inf, cands.scores[:, 1])
@@ -536,6 +583,7 @@ def match_three_views(
     radiometric: bool = True,
     max_iter: int = 30,
     weights: np.ndarray | None = None,
+    masks: np.ndarray | None = None,
 ) -> ThreeViewMatch:
     """Find the left and right correspondences of centre-view points (trinocular matching).
 
@@ -568,7 +616,10 @@ def match_three_views(
     max_shift : float
         Largest move (px) of LSM from the NCC candidate.
     radiometric, max_iter, weights
-        Passed to :func:`encoder.lsm.lsm_match`.
+        Passed to :func:`encoder.lsm.lsm_match` (``weights`` (S, S), or (N, S, S) per point).
+    masks : ndarray of shape (N, S, S), optional
+        Per-point weights of the centre patch's pixels for the NCC search, as in
+        :func:`ncc_along_epipolar` (the LSM refinement weighs by ``weights`` alone).
 
     Returns
     -------
@@ -613,6 +664,7 @@ def match_three_views(
         "search_range": None,
         "n_candidates": int(n_candidates),
         "min_score": min_ncc,
+        "masks": _check_masks(masks, len(pts), half_size),
     }
     cand_l = _epipolar_candidates(center, left, pts, F_cl, **options)
     cand_r = _epipolar_candidates(center, right, pts, F_cr, **options)

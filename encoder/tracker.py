@@ -711,9 +711,10 @@ class Tracker:
         c = self.rig.centre
         left, right = self._sides
         cams = self.rig.cameras
+        masks, weights = self._template_masks(images, c, centre_px)
         m = match_three_views(images[c], images[left], images[right], centre_px,
                               cams[c].P, cams[left].P, cams[right].P, half_size=self.half_size,
-                              weights=self._weights(self.half_size))
+                              weights=weights, masks=masks)
         ok = (np.asarray(m.ok) & (m.lsm_left.sigma0 < self.initial_sigma0)
               & (m.lsm_right.sigma0 < self.initial_sigma0))
         return m.left, m.right, ok
@@ -735,16 +736,18 @@ class Tracker:
         # Two-view fallback for the rest, one side at a time.
         rest = np.flatnonzero(~ok3 & np.all(np.isfinite(kp), axis=1))
         if rest.size:
+            masks, weights = self._template_masks(images, c, kp[rest])
             for v in (left, right):
                 best, _score, ok = ncc_along_epipolar(images[c], images[v], kp[rest],
                                                       self._F[(c, v)], half_size=self.half_size,
-                                                      min_ncc=0.8, ambiguity=0.85)
+                                                      min_ncc=0.8, ambiguity=0.85, masks=masks)
                 if not ok.any():
                     continue
                 idx = rest[ok]
                 res = lsm_match(images[c], images[v], kp[idx], best[ok],
                                 half_size=self.half_size, max_shift=3.0,
-                                weights=self._weights(self.half_size))
+                                weights=weights if weights is None or weights.ndim == 2
+                                else weights[ok])
                 good = res.ok & (res.sigma0 < self.initial_sigma0)
                 pixels[v, idx[good]] = res.points[good]
             # Matched in both side views one at a time, a point the trinocular matching turned
@@ -1012,6 +1015,45 @@ class Tracker:
         sigma0[ok] = res.sigma0[good]
         self._lin[v, ok] = _linear(res.affine[good])
         self._sigma[v, ok] = res.sigma0[good]
+
+    def _template_masks(self, images: np.ndarray, v: int, pts: np.ndarray
+                        ) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """For matching the patches of view v around ``pts`` (N, 2) into other views (the
+        key points' first matches): their foreground masks (N, S, S) for the NCC searches and
+        LSM weights (N, S, S), the Gaussian times the mask, as :meth:`_reference_weights`
+        weighs a reference (plain where the mask keeps under :data:`MIN_FOREGROUND_WEIGHT` of
+        the Gaussian's weight, or the patch leaves the image); (None, the Gaussian) without a
+        background.
+
+        A key point's patch near a silhouette is partly backdrop, which each side view sees
+        shifted by parallax: on 12 studio sequences the points the first frame could not
+        match while all three views saw them had a median of 36 % backdrop in their centre
+        patch, the matched ones 7 %. Compared on the foreground alone, 85 more of the 770
+        start-frame matches came through, all within 0.4 px but one (7 px, a hand the right
+        view does not see); the tuned / held-out studio sets went from 27.79 / 33.43 to 28.09
+        / 29.11 mm fit MPJPE, tracked 0.713 / 0.685 -> 0.746 / 0.732, 3-D RMS 12.5 / 12.0 ->
+        15.1 / 11.9 mm, worst 131 / 117 -> 222 / 155 mm (21 of 29 sequences better)."""
+        hs = self.half_size
+        base = self._weights(hs)
+        if self.background is None:
+            return None, base
+        side = 2 * hs + 1
+        base = np.ones((side, side)) if base is None else base
+        H, W = images[v].shape
+        masks = np.ones((len(pts), side, side))
+        keep = np.zeros(len(pts), bool)
+        for j, (x, y) in enumerate(pts):
+            if not (np.isfinite(x) and np.isfinite(y)):
+                continue
+            x0, y0 = round(x) - hs, round(y) - hs
+            if x0 < 0 or y0 < 0 or x0 + side > W or y0 + side > H:
+                continue
+            fg = self._foreground(images, v, x0, y0, side)
+            keep[j] = (base * fg).sum() >= MIN_FOREGROUND_WEIGHT * base.sum()
+            if keep[j]:
+                masks[j] = fg
+        weights = np.where(keep[:, None, None], base * masks + 1e-6, base)
+        return masks, weights
 
     def _reference_weights(self, v: int, idx: np.ndarray) -> np.ndarray | None:
         """LSM weights of the reference patches of points ``idx`` in view v: the Gaussian

@@ -190,6 +190,63 @@ def test_ncc_rejects_periodic_texture_as_ambiguous():
     assert_allclose(best, pts - [disparity, 0.0], atol=0.3)
 
 
+def _silhouette_pair(rng, fg_shift: int, bg_shift: int, edge: int = 326):
+    """A rectified pair: a textured body (columns left of ``edge``) over a textured backdrop,
+    the body ``fg_shift`` px further left in the search image than the backdrop's
+    ``bg_shift`` (parallax); and each image's body mask."""
+    body = texture(rng, shape=(HEIGHT, WIDTH + 40))
+    back = texture(np.random.default_rng(77), shape=(HEIGHT, WIDTH + 40))
+    cols = np.arange(WIDTH)
+    images, masks = [], []
+    for fs, bs in ((0, 0), (fg_shift, bg_shift)):
+        on = (cols + fs) < edge
+        img = np.where(on[None, :], body[:, 20 + fs:20 + fs + WIDTH], back[:, 20 + bs:20 + bs + WIDTH])
+        images.append(img)
+        masks.append(np.broadcast_to(on, (HEIGHT, WIDTH)))
+    P_a = K @ np.hstack([np.eye(3), np.zeros((3, 1))])
+    P_b = K @ np.hstack([np.eye(3), [[-0.1], [0.0], [0.0]]])
+    return images, masks, fundamental_from_projections(P_a, P_b)
+
+
+def test_masked_ncc_matches_a_patch_on_a_silhouette_by_its_foreground_alone():
+    """A patch a third of which is backdrop, which the other view sees shifted by parallax:
+    the plain NCC scores under 0.9 and loses three of four points (ambiguous or too low), the
+    NCC over the template's foreground finds every one (1.0); all-ones masks give the plain
+    NCC."""
+    rng = np.random.default_rng(8)
+    (a, b), (mask_a, _), F = _silhouette_pair(rng, fg_shift=6, bg_shift=-3)
+    hs = 7
+    pts = np.array([[323.0, y] for y in (120.0, 200.0, 280.0, 360.0)])  # columns 316-330
+    masks = np.stack([mask_a[int(y) - hs:int(y) + hs + 1, int(x) - hs:int(x) + hs + 1]
+                      for x, y in pts]).astype(float)
+    assert np.allclose(masks.mean(axis=(1, 2)), 10 / 15)  # 5 of 15 columns are backdrop
+    truth = pts - [6.0, 0.0]
+    best, score, ok = ncc_along_epipolar(a, b, pts, F, masks=masks)
+    assert ok.all() and np.all(score > 0.99)
+    assert_allclose(best, truth, atol=0.25)  # whole pixels and a parabola (LSM refines)
+    _, plain_score, plain_ok = ncc_along_epipolar(a, b, pts, F)
+    assert np.all(plain_score < 0.9) and plain_ok.sum() <= 1  # measured 0.65-0.89, 1 of 4
+    _, ones_score, ones_ok = ncc_along_epipolar(a, b, pts, F, masks=np.ones_like(masks))
+    assert_allclose(ones_score, plain_score, atol=1e-9)
+    assert np.array_equal(ones_ok, plain_ok)
+
+
+@pytest.mark.parametrize("masks, message", [
+    (np.ones((2, 15, 15)), "shape"),
+    (-np.ones((3, 15, 15)), "non-negative"),
+    (np.zeros((3, 15, 15)), "not all zero"),
+    (np.full((3, 15, 15), np.nan), "finite"),
+])
+def test_ncc_masks_are_checked(rig, views, masks, message):
+    F = fundamental_from_projections(rig["center"], rig["left"])
+    pts = np.array([[320.0, 240.0], [200.0, 100.0], [450.0, 400.0]])
+    with pytest.raises(ValueError, match=message):
+        ncc_along_epipolar(views["center"], views["left"], pts, F, masks=masks)
+    with pytest.raises(ValueError, match=message):
+        match_three_views(views["center"], views["left"], views["right"], pts, rig["center"],
+                          rig["left"], rig["right"], masks=masks)
+
+
 def test_ncc_rejects_low_scores(rig, views):
     rng = np.random.default_rng(6)
     unrelated = texture(np.random.default_rng(99), shape=(HEIGHT, WIDTH))

@@ -700,6 +700,44 @@ def test_background_plates_mask_the_reference_patches(studio16):
     assert plain._reference_weights(0, np.arange(3)) is plain._weights(hs)
 
 
+def test_background_plates_match_the_first_frame_on_the_foreground(studio16):
+    """With plates, the first frame's matching compares each key point's patch on its
+    foreground alone (the backdrop behind a silhouette moves with parallax between views):
+    it places more of the points in 3-D, and as close to the truth. The masks and weights are
+    the crop's foreground and the Gaussian times it (plain where the body holds too little)."""
+    from encoder.tracker import MIN_FOREGROUND_WEIGHT
+
+    seq = studio16
+    kp, ids, parts = _keypoints(seq)
+    placed = {}
+    for plates in (None, seq.background):
+        frame = Tracker(seq.rig, kp, parts, background=plates).start(seq.images[0])
+        ok = np.isfinite(frame.points[:, 0])
+        err = np.linalg.norm(frame.points[ok] - seq.points[0, ids[ok]], axis=1)
+        assert np.max(err) < 0.05
+        placed[plates is None] = ok
+    assert placed[False].sum() >= placed[True].sum() + 3  # measured 56 -> 60 of 63
+    tr = Tracker(seq.rig, kp, parts, background=seq.background)
+    hs = tr.half_size
+    masks, weights = tr._template_masks(seq.images[0], 1, kp)
+    base = tr._weights(hs)
+    differs = np.abs(seq.images[0, 1].astype(int) - seq.background[1]) > 3
+    whole = cv2.morphologyEx(differs.astype(np.uint8), cv2.MORPH_CLOSE,
+                             np.ones((3, 3), np.uint8))
+    kept = 0
+    for j, (x, y) in enumerate(np.round(kp).astype(int)):
+        fg = whole[y - hs:y + hs + 1, x - hs:x + hs + 1]
+        if (base * fg).sum() >= MIN_FOREGROUND_WEIGHT * base.sum():
+            kept += 1
+            assert np.array_equal(masks[j], fg)
+            assert_allclose(weights[j], base * fg + 1e-6)
+        else:
+            assert np.all(masks[j] == 1) and np.allclose(weights[j], base)
+    assert kept == len(kp)
+    masks, weights = Tracker(seq.rig, kp, parts)._template_masks(seq.images[0], 1, kp)
+    assert masks is None and np.array_equal(weights, base)  # no plates: the plain Gaussian
+
+
 def test_foreground_masks_hold_under_camera_noise(studio16):
     """Real cameras are noisy: with noise of 2 grey levels on every frame and a plate that is
     the median of nine noisy empty frames, the threshold rises with the difference's noise
