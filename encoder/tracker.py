@@ -1591,6 +1591,18 @@ class Tracker:
                 far = back[~(np.linalg.norm(points[back] - target[back], axis=1)
                              < tol[back])]
                 _reject(far, pixels, status, points)
+                # A point lost everywhere that its reference patches found in one view alone
+                # is not triangulated, so nothing above judged it: it stays lost (kept, that
+                # view went on alone, unchecked: 07_01 seed 0's foot slid 150 px in the left
+                # view over four frames and was then matched into the others 0.8 m off).
+                alone = found[~np.isfinite(points[found, 0])]
+                st = status[:, alone]
+                px = pixels[:, alone]
+                unverified = st == TrackStatus.REACQUIRED
+                px[unverified] = np.nan
+                st[unverified] = TrackStatus.LOST
+                pixels[:, alone] = px
+                status[:, alone] = st
         # One body: a point far from the others' median is a mismatch (a person fits in a
         # sphere of ``body_radius`` around it).
         ok = np.isfinite(points[:, 0])

@@ -132,6 +132,35 @@ def test_a_view_tracked_alone_that_jumps_off_its_parts_motion_is_rejected(studio
         assert jumped.sum() == int(rejected)
 
 
+def test_a_point_found_again_in_one_view_alone_stays_lost_until_two_see_it(studio16):
+    """A point lost in every view is searched for with its reference patches where a
+    prediction puts it; found in one view only, it has no 3-D position to check against the
+    prediction, so it stays lost (a view kept so goes on unchecked: 07_01 seed 0's foot slid
+    150 px that way). Found in two views, it is triangulated and kept."""
+    seq = studio16
+    kp, ids, parts = _keypoints(seq)
+    tr = Tracker(seq.rig, kp, parts, coast_frames=0)  # no coasting: the reference search only
+    tr.start(seq.images[0])
+    for i in (1, 2, 3):
+        tr.step(seq.images[i])
+    blind = np.full_like(seq.images[4], 128)
+    lost = tr.step(blind)
+    assert not np.isfinite(lost.pixels).any()
+    one = seq.images[5].copy()
+    one[[0, 2]] = 128  # the side views stay blind: the centre view alone sees the body
+    frame = tr.step(one, predicted_points=seq.points[5, ids])
+    assert not np.isfinite(frame.points).any()
+    assert not np.isfinite(frame.pixels).any()
+    assert not np.any(frame.status == TrackStatus.REACQUIRED)
+    back = tr.step(seq.images[6], predicted_points=seq.points[6, ids])
+    found = np.isfinite(back.points[:, 0])
+    assert found.mean() > 0.5
+    assert np.all(back.status[:, found][np.isfinite(back.pixels[:, found, 0])]
+                  == TrackStatus.REACQUIRED)
+    err = np.linalg.norm(back.points[found] - seq.points[6, ids[found]], axis=1)
+    assert np.median(err) < 0.01
+
+
 def test_views_the_body_hides_are_lost_not_followed(studio16):
     """Views marked occluded (by the skeleton's prediction) are lost in that frame, are not
     re-acquired there, and come back once no longer marked."""
