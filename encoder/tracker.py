@@ -440,6 +440,16 @@ def _kabsch(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nd
     return vt.T @ np.diag([1.0, 1.0, d]) @ u.T, ca, cb
 
 
+def _masked_weights(base: np.ndarray, fg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """LSM weights (N, S, S) of patches with foreground masks ``fg`` (N, S, S): ``base`` (the
+    Gaussian) times the mask where it keeps :data:`MIN_FOREGROUND_WEIGHT` of the Gaussian's
+    weight, else ``base``; and those flags (N,)."""
+    masked = base * fg
+    keep = masked.sum(axis=(1, 2)) >= MIN_FOREGROUND_WEIGHT * base.sum()
+    # A tiny weight on the backdrop keeps every pixel an observation (LSM's count check).
+    return np.where(keep[:, None, None], masked + 1e-6, base), keep
+
+
 def _reject(idx: np.ndarray, pixels: np.ndarray, status: np.ndarray,
             points: np.ndarray) -> None:
     """Points ``idx`` rejected (in place): REJECTED in every view that saw them, no pixels and
@@ -1040,20 +1050,15 @@ class Tracker:
         side = 2 * hs + 1
         base = np.ones((side, side)) if base is None else base
         H, W = images[v].shape
-        masks = np.ones((len(pts), side, side))
-        keep = np.zeros(len(pts), bool)
+        fg = np.zeros((len(pts), side, side))
         for j, (x, y) in enumerate(pts):
             if not (np.isfinite(x) and np.isfinite(y)):
                 continue
             x0, y0 = round(x) - hs, round(y) - hs
-            if x0 < 0 or y0 < 0 or x0 + side > W or y0 + side > H:
-                continue
-            fg = self._foreground(images, v, x0, y0, side)
-            keep[j] = (base * fg).sum() >= MIN_FOREGROUND_WEIGHT * base.sum()
-            if keep[j]:
-                masks[j] = fg
-        weights = np.where(keep[:, None, None], base * masks + 1e-6, base)
-        return masks, weights
+            if 0 <= x0 and 0 <= y0 and x0 + side <= W and y0 + side <= H:
+                fg[j] = self._foreground(images, v, x0, y0, side)
+        weights, keep = _masked_weights(base, fg)
+        return np.where(keep[:, None, None], fg, 1.0), weights
 
     def _reference_weights(self, v: int, idx: np.ndarray) -> np.ndarray | None:
         """LSM weights of the reference patches of points ``idx`` in view v: the Gaussian
@@ -1069,11 +1074,7 @@ class Tracker:
         side = 2 * hs + 1
         base = np.ones((side, side)) if base is None else base
         # The patch is centred within half a pixel of the crop's centre (see _anchor).
-        fg = self._ref_fg[v, idx, r - hs:r + hs + 1, r - hs:r + hs + 1]
-        masked = base * fg
-        keep = masked.sum(axis=(1, 2)) >= MIN_FOREGROUND_WEIGHT * base.sum()
-        # A tiny weight on the backdrop keeps every pixel an observation (LSM's count check).
-        return np.where(keep[:, None, None], masked + 1e-6, base)
+        return _masked_weights(base, self._ref_fg[v, idx, r - hs:r + hs + 1, r - hs:r + hs + 1])[0]
 
     def _foreground(self, images: np.ndarray, v: int, x0: int, y0: int, size: int
                     ) -> np.ndarray:
