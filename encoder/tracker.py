@@ -583,7 +583,9 @@ class Tracker:
         MPJPE went 28.8 -> 27.7 mm over the 18 sequences the tracker was tuned on and
         36.3 -> 32.4 over 12 others, the tracked points' 3-D RMS 15.6 -> 13.3 and 19.5 -> 13.1
         mm, the worst 180 -> 124 and 214 -> 113 mm (17 sequences better, 13 worse: 07_01 seed 0
-        24.1 -> 25.9). The same masks in the spatial matches gained under 1 mm; a background
+        24.1 -> 25.9). The first matches of the key points between the views compare their
+        centre patches on the foreground too (:meth:`_template_masks`); the same masks in each
+        frame's spatial matches gained under 1 mm; a background
         learnt online from the frames so far did not hold the gain (the median of a recording's
         frames, :func:`encoder.capture.median_plate`, is the studio's empty set exactly).
     foreground_threshold : float
@@ -756,8 +758,7 @@ class Tracker:
                 idx = rest[ok]
                 res = lsm_match(images[c], images[v], kp[idx], best[ok],
                                 half_size=self.half_size, max_shift=3.0,
-                                weights=weights if weights is None or weights.ndim == 2
-                                else weights[ok])
+                                weights=weights if masks is None else weights[ok])
                 good = res.ok & (res.sigma0 < self.initial_sigma0)
                 pixels[v, idx[good]] = res.points[good]
             # Matched in both side views one at a time, a point the trinocular matching turned
