@@ -692,7 +692,8 @@ class Tracker:
         self._ever3d = np.zeros(N, bool)  # placed in 3-D in some frame
         self._redetect_misses: dict[str, int] = {}  # part -> re-detections failed in a row
         # Each point's place in its part's rigid frame as the caller knows it (the body
-        # estimate's offsets); where set, the part re-detection checks shapes against it.
+        # estimate's offsets); where set, the part re-detection checks shapes against it and
+        # the rigid-shape filter takes its members' places from it.
         self.part_shape: np.ndarray | None = None
         self.history_frames = 50
         self.index = -1
@@ -1376,11 +1377,13 @@ class Tracker:
         ``where`` (N, 3), each one's place in the shape fitted to the others goes there.
 
         Each point's position in its part's shape (``self._shape``) is fixed the first time
-        the part's motion is known with the point in it; per frame the shape is fitted to the
-        tracked members by Kabsch, the worst member dropped while it is off, and members
-        without a shape position get one from the fit."""
+        the part's motion is known with the point in it, and moved to its place in
+        ``part_shape`` once the caller sets one (:meth:`_shape_from_body`); per frame the
+        shape is fitted to the tracked members by Kabsch, the worst member dropped while it
+        is off, and members without a shape position get one from the fit."""
         out: list[int] = []
         ok = np.isfinite(points[:, 0])
+        self._shape_from_body()
         for part in self._rigid_parts:
             members = np.flatnonzero((self.parts == part) & ok)
             known = members[np.isfinite(self._shape[members, 0])]
@@ -1408,6 +1411,29 @@ class Tracker:
             if new.size:
                 self._shape[new] = (points[new] - cb) @ R + ca
         return np.array(sorted(out), int)
+
+    def _shape_from_body(self) -> None:
+        """The rigid shapes' members with a place in ``part_shape`` (the body estimate's
+        offsets, a robust fit over its window) moved there, in the shape's own frame (Kabsch
+        of those places onto the shape's, three or more members a part); the others keep
+        their first sight.
+
+        A shape taken from one frame's triangulation carries that frame's error: of the points
+        the rigid check rejected within 10 mm of the truth, the true point itself lay a
+        median 8-12 mm off the first-sight shape (fitted to the truth of the part's other
+        members), a third to a half of them beyond the 12-mm tolerance. With the estimate's
+        offsets, on the 30 studio sequences of ``bapcast bench sequences`` (tuned and
+        held-out sets), the fit's MPJPE 26.47 / 28.93 -> 26.82 / 27.27 mm, 15 sequences
+        better and 5 worse by more than 0.3 mm (a running mean of each member's fitted places
+        instead: 27.68 / 28.38, 10 better, 14 worse)."""
+        if self.part_shape is None:
+            return
+        for part in self._rigid_parts:
+            m = np.flatnonzero((self.parts == part) & np.isfinite(self._shape[:, 0])
+                               & np.isfinite(self.part_shape[:, 0]))
+            if m.size >= 3:
+                R, ca, cb = _kabsch(self.part_shape[m], self._shape[m])
+                self._shape[m] = (self.part_shape[m] - ca) @ R.T + cb
 
     def _cluster_targets(self, points: np.ndarray) -> np.ndarray:
         """Where points without a 3-D position now should be (N, 3), NaN where unknown: the

@@ -12,7 +12,7 @@ import pytest
 from numpy.testing import assert_allclose
 
 from encoder.track import Trajectories, track_sequence
-from encoder.tracker import Tracker, TrackStatus
+from encoder.tracker import Tracker, TrackStatus, _kabsch
 
 WALK_02_01 = Path(__file__).resolve().parents[3] / "shared" / "data" / "mocap" / "02_01.bvh"
 
@@ -897,6 +897,49 @@ def test_a_point_off_its_parts_shape_is_found_again_where_the_shape_puts_it(stud
     else:
         assert not f6.tracked[k]
         assert (f6.status[:, k] == TrackStatus.REJECTED).all()
+
+
+def test_the_rigid_shape_takes_its_members_places_from_the_body_estimate(studio16):
+    """A part's rigid shape learned from one frame's triangulation keeps that frame's error:
+    a member first placed 25 mm off is turned down where it is later tracked exactly. Given
+    the members' places in their part's own frame (``part_shape``, the body estimate's
+    offsets; here the truth of another frame, turned and moved), the shape takes them, the
+    exact point is kept and a slid one still rejected; a member without a place keeps its
+    first sight."""
+    seq = studio16
+    kp, ids, parts = _keypoints(seq)
+    probe = Tracker(seq.rig, kp, parts)
+    counts = {p: int((probe.parts == p).sum()) for p in probe._rigid_parts}
+    part = max(counts, key=counts.get)
+    members = np.flatnonzero(probe.parts == part)
+    assert members.size >= 6
+    k, unplaced = int(members[0]), int(members[-1])
+    truth = seq.points[:, ids]
+    # The part is rigid in the studio (skinned by its one joint): the premise of the test.
+    R0, c0, c8 = _kabsch(truth[0, members], truth[8, members])
+    assert np.abs((truth[0, members] - c0) @ R0.T + c8 - truth[8, members]).max() < 1e-3
+    first = np.full_like(truth[0], np.nan)
+    first[members] = truth[0, members]
+    first[k] += [0.025, 0.0, 0.0]
+    now = np.full_like(truth[8], np.nan)
+    now[members] = truth[8, members]
+    turn = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    places = np.full_like(truth[3], np.nan)
+    places[members] = (truth[3, members] - truth[3, members].mean(0)) @ turn.T + [1.0, 2.0, 3.0]
+    places[unplaced] = np.nan
+    for given in (None, places):
+        tr = Tracker(seq.rig, kp, parts)
+        assert tr._rigid_outliers(first.copy()).size == 0  # the shape starts here
+        tr.part_shape = given
+        out = tr._rigid_outliers(now.copy())
+        if given is None:
+            assert k in out
+        else:
+            assert out.size == 0
+            assert_allclose(tr._shape[unplaced], first[unplaced])  # its first sight
+            slid = now.copy()
+            slid[k] += [0.0, 0.02, 0.0]
+            assert tr._rigid_outliers(slid).tolist() == [k]
 
 
 def test_keypoint_subset_takes_every_part_in_turn():
