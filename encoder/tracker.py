@@ -562,6 +562,11 @@ class Tracker:
     rigid_tol : float
         Metres a point may be off its body part's rigid shape (fitted to the part's other
         tracked points) before it is rejected; parts need four tracked points to be judged.
+        With the shapes taken from the body estimate (:meth:`_shape_from_body`), on the 18
+        tuned / 12 held-out studio sequences: 8 mm 26.31 / 29.71 mm fit MPJPE, 10 mm 26.07 /
+        26.85 (13 sequences better than 12 mm, 5 worse; tracked share 0.753 / 0.740 ->
+        0.743 / 0.727, 3-D RMS 14.4 / 12.2 -> 12.7 / 12.0 mm), 12 mm 26.82 / 27.27, 15 mm
+        27.67 / 31.19. (With first-sight shapes 12 mm had been the best; 20 mm was mixed.)
     reseat : bool
         Search a point rejected off its part's rigid shape for again where the shape puts
         it (its reference patches, LSM), and keep it where it lands within ``rigid_tol``.
@@ -607,7 +612,7 @@ class Tracker:
                  refine_sigma: float | None = 2.0,
                  reanchor_scale: float = 0.15, max_sigma0: float = 24.0,
                  reanchor_sigma0: float = 12.0, initial_sigma0: float = 23.0,
-                 rigid_tol: float = 0.012,
+                 rigid_tol: float = 0.010,
                  reacquire_m: float = 0.05, body_radius: float = 1.3,
                  epipolar_depth_m: float = 0.08, redetect_px: int = 70,
                  start_frames=None, fallback: bool = False, reseat: bool = True,
@@ -1421,11 +1426,12 @@ class Tracker:
         A shape taken from one frame's triangulation carries that frame's error: of the points
         the rigid check rejected within 10 mm of the truth, the true point itself lay a
         median 8-12 mm off the first-sight shape (fitted to the truth of the part's other
-        members), a third to a half of them beyond the 12-mm tolerance. With the estimate's
-        offsets, on the 30 studio sequences of ``bapcast bench sequences`` (tuned and
-        held-out sets), the fit's MPJPE 26.47 / 28.93 -> 26.82 / 27.27 mm, 15 sequences
+        members), a third to a half of them beyond the 12-mm tolerance of then. With the
+        estimate's offsets, on the 30 studio sequences of ``bapcast bench sequences`` (tuned
+        and held-out sets), the fit's MPJPE 26.47 / 28.93 -> 26.82 / 27.27 mm, 15 sequences
         better and 5 worse by more than 0.3 mm (a running mean of each member's fitted places
-        instead: 27.68 / 28.38, 10 better, 14 worse)."""
+        instead: 27.68 / 28.38, 10 better, 14 worse); the tolerance then went to 10 mm
+        (``rigid_tol``)."""
         if self.part_shape is None:
             return
         for part in self._rigid_parts:
