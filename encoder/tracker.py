@@ -7,9 +7,11 @@ Per frame i -> i+1, for every key point and view:
    the previous frame's patch around the prediction (LSM's pull-in range is a few pixels);
 2. temporal LSM against the point's *reference patch* in that view (the patch where the view
    acquired the point), started from the accumulated affine shape, so positions do not drift
-   frame by frame; where it fails, frame-to-frame LSM (previous frame as template) and the
-   reference is re-anchored there. The reference is also re-anchored when its accumulated
-   shape has changed too much (foreshortening of a turning limb);
+   frame by frame; where it fails, from the prediction itself, from the reference's NCC peak
+   near it, and from the best NCC peak of the reference turned by a few angles over a wider
+   window (a hand that swung and turned); optionally frame-to-frame LSM (previous frame as
+   template) with the reference re-anchored there. The reference is also re-anchored when
+   its accumulated shape has changed too much (foreshortening of a turning limb);
 3. spatial LSM in frame i+1, centre view as template, into left and right, started at the
    temporal results; a side view is accepted when spatial and temporal agree (``agree_px``),
    else retried once with a larger patch, else rejected in that view;
@@ -416,6 +418,21 @@ SEARCH_ROTATIONS = (-60.0, -40.0, -20.0, 20.0, 40.0, 60.0)
 """Turns (degrees) of a lost point's reference patch that the search around its target also
 tries where the patch as it is finds no NCC peak (07_01's left shank, lost while the leg swung:
 0.3 at the truth as it is, 0.8-0.9 turned by 50-70 degrees, its prediction 2-5 px off)."""
+
+TEMPORAL_ROTATIONS = (-40.0, -20.0, 0.0, 20.0, 40.0)
+"""Turns (degrees) of the reference patch tried, over twice ``search_radius`` around the
+prediction, where every other temporal start of a point tracked in the last frame led nowhere
+(:meth:`Tracker._turned_temporal`). A key point's first step has no velocity to predict by,
+and a swinging hand moves 25-35 px and turns between frames at 25 fps: on 08_01 the hands were
+matched to 3-5 mm in their first frame, then lost in most views in the next and never found
+again (tracked in 2 % of the pairs that two or more views see, against 80-90 % that LSM from
+the true place follows), as NCC with the unturned patch scores 0.2-0.6 at the truth. On the
+18 tuned / 12 held-out studio sequences the fit's MPJPE went 26.07 / 26.85 -> 23.94 / 25.62 mm
+(20 sequences better, 4 worse), tracked share 0.743 / 0.727 -> 0.771 / 0.752, 3-D RMS 12.7 /
+12.0 -> 12.6 / 11.3 mm, worst 172 / 162 -> 162 / 142 mm, for about 6 % more time a frame. The
+empty tuple turns it off."""
+TEMPORAL_TURN_NCC = 0.6
+"""Least NCC of a turned reference's peak that :data:`TEMPORAL_ROTATIONS` starts LSM from."""
 
 _IDENTITY = np.array([1.0, 0.0, 0.0, 1.0])  # (a1, a2, b1, b2)
 
@@ -994,6 +1011,8 @@ class Tracker:
                                         radius=self.retry_radius, min_ncc=0.7)
                 rest = rest[np.isfinite(wide[rest, 0])]
                 self._reference_match(v, cur, rest, wide, out, sigma0)
+        if TEMPORAL_ROTATIONS:
+            self._turned_temporal(v, cur, idx_t, predicted, out, sigma0)
         ok_idx = np.flatnonzero(np.isfinite(out[:, 0]))
         # Frame to frame where the reference failed (appearance changed): re-anchor there.
         fail = todo[~np.isfinite(out[todo, 0]) & tracked[todo]] if self.fallback else todo[:0]
@@ -1010,6 +1029,36 @@ class Tracker:
             sigma0[ok_idx] > self.reanchor_sigma0)
         self._reanchor_next.setdefault(v, set()).update(ok_idx[far].tolist())
         return out
+
+    def _turned_temporal(self, v: int, cur: np.ndarray, idx: np.ndarray,
+                         predicted: np.ndarray, out: np.ndarray, sigma0: np.ndarray) -> None:
+        """Points ``idx`` tracked in view v in the last frame whose temporal starts all led
+        nowhere (``out`` NaN; not occluded): each one's reference patch turned by
+        :data:`TEMPORAL_ROTATIONS`, its best NCC peak (at least :data:`TEMPORAL_TURN_NCC`)
+        within twice ``search_radius`` of the ``predicted`` pixel, and the reference LSM
+        started there with that turn as its shape (in place, as :meth:`_reference_match`;
+        a point whose LSM fails keeps its shape)."""
+        lost = idx[~np.isfinite(out[idx, 0]) & ~self._occluded[v, idx]
+                   & np.isfinite(self._ref_at[v, idx, 0])]
+        starts = np.full_like(out, np.nan)
+        lins = self._lin[v].copy()
+        found = []
+        for k in lost:
+            turns = self._turned_reference(v, int(k), TEMPORAL_ROTATIONS)
+            peaks = [] if turns is None else turned_ncc_peaks(
+                turns, cur, predicted[k], radius=2 * self.search_radius,
+                min_ncc=TEMPORAL_TURN_NCC, n=1)
+            if peaks:
+                starts[k], _ncc, lins[k] = peaks[0]
+                found.append(int(k))
+        if not found:
+            return
+        found = np.array(found)
+        before = self._lin[v, found].copy()
+        self._lin[v, found] = lins[found]
+        self._reference_match(v, cur, found, starts, out, sigma0)
+        failed = ~np.isfinite(out[found, 0])
+        self._lin[v, found[failed]] = before[failed]
 
     def _reference_match(self, v: int, cur: np.ndarray, idx: np.ndarray, start: np.ndarray,
                          out: np.ndarray, sigma0: np.ndarray) -> None:

@@ -132,6 +132,41 @@ def test_a_view_tracked_alone_that_jumps_off_its_parts_motion_is_rejected(studio
         assert jumped.sum() == int(rejected)
 
 
+@pytest.mark.parametrize("turns", [True, False])
+def test_a_patch_that_turned_and_moved_far_is_followed_from_its_turned_reference(studio16,
+                                                                                 monkeypatch,
+                                                                                 turns):
+    """A swinging hand moves 25-35 px and turns between frames, and its first step has no
+    velocity to predict by: the next image here is the first turned by 40 degrees about a key
+    point and moved 18 px. The pyramid's flow and the plain NCC lose it; the reference turned
+    by TEMPORAL_ROTATIONS finds it, and LSM from that turn puts it within 0.2 px (without
+    the turns it is lost)."""
+    import encoder.tracker as tracker_mod
+
+    if not turns:
+        monkeypatch.setattr(tracker_mod, "TEMPORAL_ROTATIONS", ())
+    seq = studio16
+    kp, _ids, parts = _keypoints(seq)
+    tr = Tracker(seq.rig, kp, parts)
+    tr.start(seq.images[0])
+    v = seq.rig.centre
+    k = int(np.flatnonzero(np.isfinite(tr._pixels[v, :, 0]))[0])
+    at = tr._pixels[v, k]
+    M = cv2.getRotationMatrix2D((float(at[0]), float(at[1])), 40.0, 1.0)
+    M[:, 2] += (18.0, 0.0)
+    img = seq.images[0, v]
+    moved = cv2.warpAffine(img, M, img.shape[::-1], flags=cv2.INTER_LINEAR,
+                           borderMode=cv2.BORDER_REFLECT)
+    images = seq.images[0].copy()
+    images[v] = moved
+    out = tr._temporal(images, v, None)
+    truth = M @ np.r_[at, 1.0]
+    if turns:
+        assert np.linalg.norm(out[k] - truth) < 0.2
+    else:
+        assert not np.linalg.norm(out[k] - truth) < 1.0
+
+
 def test_a_point_found_again_in_one_view_alone_stays_lost_until_two_see_it(studio16):
     """A point lost in every view is searched for with its reference patches where a
     prediction puts it; found in one view only, it has no 3-D position to check against the
