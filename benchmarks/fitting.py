@@ -22,7 +22,7 @@ against the truth.
 the *true* 3-D key points at exactly the (point, frame) pairs the tracker placed, and nothing
 where it lost them. What separates it from the tracked line is the tracker's precision (and
 its gross errors); what separates it from ``true_keypoints`` is its coverage, the pairs it
-lost. On 07_01 (seed 0) the tracked fit is 24.3 mm, the true points where tracked 18.7 mm, the
+lost. On 07_01 (seed 0) the tracked fit is 23.3 mm, the true points where tracked 16.6 mm, the
 true key points 2.6 mm: most of the error is coverage, mostly the far-side (left) arm, which
 the tracker keeps in 3-5 of the 12-21 frames it could be matched in (given exactly there too,
 11.7 mm).
