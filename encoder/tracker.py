@@ -1040,6 +1040,8 @@ class Tracker:
         a point whose LSM fails keeps its shape)."""
         lost = idx[~np.isfinite(out[idx, 0]) & ~self._occluded[v, idx]
                    & np.isfinite(self._ref_at[v, idx, 0])]
+        if not lost.size:
+            return
         starts = np.full_like(out, np.nan)
         lins = self._lin[v].copy()
         found = []
