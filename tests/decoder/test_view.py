@@ -253,14 +253,19 @@ def test_pipeline_renders_off_thread_and_follows_the_view(views) -> None:
 
 def test_pipeline_drops_frames_a_slow_stage_cannot_take(views) -> None:
     """While the JPEG stage is blocked, poses are dropped (only the newest is kept), never
-    queued; once it is free again the newest pose is the one published."""
+    queued; once it is free again the newest pose is the one published. (Of the poses sent
+    while it was blocked, at most the two in flight, one rendered and one rendering, are
+    published; how many copies of the last pose the loop below sends before the hub shows it
+    depends on the machine's speed, so those are not counted.)"""
     hub = FrameHub()
     gate = threading.Event()
     entered = threading.Event()
+    published: list[int] = []
 
     def publish(jpeg, **kw):
         entered.set()
         gate.wait(TIMEOUT)
+        published.append(kw["frame_index"])
         return hub.publish(jpeg, **kw)
 
     with FramePipeline(publish, views) as pipe:
@@ -279,7 +284,9 @@ def test_pipeline_drops_frames_a_slow_stage_cannot_take(views) -> None:
     # Read after close has joined the threads: the JPEG thread counts a frame only after the
     # hub has it, so a read inside the block can fall between the two.
     counters = pipe.counters()
-    assert counters["published"] <= 5  # of 31+ poses submitted
+    assert published[0] == 0 and published.count(30) >= 1
+    assert len([i for i in published if 0 < i < 30]) <= 2  # of the 29 sent while blocked
+    assert counters["published"] == len(published)
     assert counters["dropped_before_render"] + counters["dropped_before_jpeg"] >= 25
     assert hub.stats.snapshot()["frames_published"] == counters["published"]
 
