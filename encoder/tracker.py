@@ -3,8 +3,9 @@ time (frame i against i+1), accepted when both agree, then triangulation and tra
 
 Per frame i -> i+1, for every key point and view:
 
-1. prediction: the view's position moved by its last image velocity; a coarse start by NCC of
-   the previous frame's patch around the prediction (LSM's pull-in range is a few pixels);
+1. prediction: the view's position moved by its last image velocity; a coarse start by
+   pyramidal Lucas-Kanade from the prediction, NCC of the previous frame's patch around it
+   where that fails (LSM's pull-in range is a few pixels);
 2. temporal LSM against the point's *reference patch* in that view (the patch where the view
    acquired the point), started from the accumulated affine shape, so positions do not drift
    frame by frame; where it fails, from the prediction itself, from the reference's NCC peak
@@ -1043,21 +1044,21 @@ class Tracker:
         if not lost.size:
             return
         starts = np.full_like(out, np.nan)
-        lins = self._lin[v].copy()
-        found = []
+        found, lins = [], []
         for k in lost:
             turns = self._turned_reference(v, int(k), TEMPORAL_ROTATIONS)
             peaks = [] if turns is None else turned_ncc_peaks(
                 turns, cur, predicted[k], radius=2 * self.search_radius,
                 min_ncc=TEMPORAL_TURN_NCC, n=1)
             if peaks:
-                starts[k], _ncc, lins[k] = peaks[0]
+                starts[k], _ncc, lin = peaks[0]
                 found.append(int(k))
+                lins.append(lin)
         if not found:
             return
         found = np.array(found)
         before = self._lin[v, found].copy()
-        self._lin[v, found] = lins[found]
+        self._lin[v, found] = lins
         self._reference_match(v, cur, found, starts, out, sigma0)
         failed = ~np.isfinite(out[found, 0])
         self._lin[v, found[failed]] = before[failed]
@@ -1681,13 +1682,10 @@ class Tracker:
                 # view went on alone, unchecked: 07_01 seed 0's foot slid 150 px in the left
                 # view over four frames and was then matched into the others 0.8 m off).
                 alone = found[~np.isfinite(points[found, 0])]
-                st = status[:, alone]
-                px = pixels[:, alone]
-                unverified = st == TrackStatus.REACQUIRED
-                px[unverified] = np.nan
-                st[unverified] = TrackStatus.LOST
-                pixels[:, alone] = px
-                status[:, alone] = st
+                unverified = np.zeros_like(status, bool)
+                unverified[:, alone] = status[:, alone] == TrackStatus.REACQUIRED
+                pixels[unverified] = np.nan
+                status[unverified] = TrackStatus.LOST
         # One body: a point far from the others' median is a mismatch (a person fits in a
         # sphere of ``body_radius`` around it).
         ok = np.isfinite(points[:, 0])
