@@ -1174,6 +1174,9 @@ class PoseFitter:
         self._prev: np.ndarray | None = None
         self._prev2: np.ndarray | None = None
         self._learning: dict[int, list[np.ndarray]] = {}  # unknown point -> offsets seen
+        # Unknown points with a provisional offset (place_provisional): predicted, not fitted.
+        self._provisional = np.zeros(len(self._pj), bool)
+        self._prov_off = np.full((len(self._pj), 3), np.nan)
         self.last_learned = np.zeros(0, dtype=np.int64)  # points the last fit learned
         self.last_rms = np.nan
         self.last_nfev = 0
@@ -1218,7 +1221,11 @@ class PoseFitter:
         if pred is None:
             return None
         pts, pos, glob, _ = _kinematics(pred, self._centres, self._pj, self._off)
-        pts[~self._known] = np.nan  # no offset known: no place to predict
+        prov = np.flatnonzero(self.provisional)
+        if prov.size:
+            j = self._pj[prov]
+            pts[prov] = pos[j] + np.einsum("kab,kb->ka", glob[j], self._prov_off[prov])
+        pts[~(self._known | self.provisional)] = np.nan  # no offset: no place to predict
         return pts, pos, glob
 
     def guessed_points(self) -> np.ndarray | None:
@@ -1230,8 +1237,46 @@ class PoseFitter:
         if pred is None:
             return None
         pts = _kinematics(pred, self._centres, self._pj, self._off)[0]
-        pts[self._known] = np.nan
+        pts[self._known | self.provisional] = np.nan
         return pts
+
+    @property
+    def provisional(self) -> np.ndarray:
+        """Which key points (K,) bool have a provisional offset (:meth:`place_provisional`)
+        and no learned one yet."""
+        return self._provisional & ~self._known
+
+    def place_provisional(self, poses: np.ndarray, points: np.ndarray, which) -> np.ndarray:
+        """Provisional offsets for the unknown points ``which`` (K,) bool: each the median, over
+        the frames of ``poses`` (W, P) and ``points`` (W, K, 3) that placed it, of its place in
+        its joint's frame. Such a point was seen too seldom for the body estimate (a hand
+        matched in the frame it was picked in and lost in the next: 08_01's hands were then
+        never predicted, so never searched for): :meth:`predicted_body` predicts it from
+        then on, and the fit still leaves it out until it has learned its offset
+        (:data:`LEARN_FRAMES`). Returns the indices placed."""
+        poses = np.asarray(poses, float)
+        points = np.asarray(points, float)
+        if poses.ndim != 2 or poses.shape[1] != P or points.shape != (len(poses), len(self._pj), 3):
+            raise ValueError(f"poses must be (W, {P}) and points (W, {len(self._pj)}, 3), got "
+                             f"{poses.shape} and {points.shape}")
+        which = np.asarray(which, bool) & ~self._known
+        seen = np.all(np.isfinite(points), axis=-1)  # (W, K)
+        idx = np.flatnonzero(which & seen.any(axis=0))
+        if not idx.size:
+            return idx
+        rots, trans = baps_to_pose_batch(params_to_values(poses))
+        pos, glob = forward_kinematics(rots, trans, self._centres)
+        j = self._pj[idx]
+        offs = np.einsum("wkba,wkb->wka", glob[:, j], points[:, idx] - pos[:, j])  # G^T (X - p)
+        offs[~seen[:, idx]] = np.nan
+        self._prov_off[idx] = np.nanmedian(offs, axis=0)
+        self._provisional[idx] = True
+        return idx
+
+    @property
+    def provisional_offsets(self) -> np.ndarray:
+        """The provisional offsets (K, 3) of :attr:`provisional` points (NaN elsewhere)."""
+        return np.where(self.provisional[:, None], self._prov_off, np.nan)
 
     def prediction_reliable(self) -> np.ndarray:
         """Which key points' predictions (K,) bool rest on a seen skeleton: every degree of

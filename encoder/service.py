@@ -39,6 +39,13 @@ log = logging.getLogger(__name__)
 LATE_POINT_FRAMES = 3
 """Frames a key point picked after the first frame is tracked before the body estimate (which
 then covers every frame since the window's start) places it."""
+PROVISIONAL_OFFSETS = True
+"""Key points the body estimate's window placed in too few frames to take part (fewer than
+:func:`_min_window_frames`) get provisional offsets from the frames that did place them
+(:meth:`encoder.fit.PoseFitter.place_provisional`): the skeleton predicts them, so lost ones
+are searched for (and their part re-detected) where it puts them; the fit uses them once it
+has learned their offsets. 08_01's hands, matched in the frame they were picked in and lost
+in the next, were otherwise never predicted again."""
 SURFACE_GATE_M: float | None = 0.04
 """A tracked point whose offset the body estimate did not learn (the fit neither uses nor
 checks it) is rejected where it lies farther than this from the surface of its segment's
@@ -332,11 +339,15 @@ class MotionPipeline:
             # two of ten, one of them 26 mm off: the BDP went from 0.6 to 1.3 %) is left to
             # the fit to learn, as the points it never saw are.
             least = _min_window_frames(self.window)
-            pts[:, np.isfinite(pts[..., 0]).sum(axis=0) < least] = np.nan
+            few = np.isfinite(pts[..., 0]).sum(axis=0) < least
+            placed = pts.copy()
+            pts[:, few] = np.nan
             self.body, params = estimate_body(pts, self.joints, self.parts,
                                               viewpoint=self.rig.viewpoint)
             self.fitter = PoseFitter(self.body, fps=self.fps,
                                      gait_half_period=self.gait_prior_s)
+            if PROVISIONAL_OFFSETS:
+                self.fitter.place_provisional(params, placed, few)
             self._spheres = BodySpheres.build(self.body.centres, self.body.girths)
             self._capsules = {sg.name: sg for sg in body_segments(self.body.centres,
                                                                   self.body.girths)}
@@ -344,7 +355,8 @@ class MotionPipeline:
             # for the tracker's whole-part re-detection.
             known = np.ones(len(self.body.offsets), bool) if self.body.known is None \
                 else self.body.known
-            self._part_shape = np.where(known[:, None], self.body.offsets, np.nan)
+            self._part_shape = np.where(known[:, None], self.body.offsets,
+                                        self.fitter.provisional_offsets)
             self.fitter.reset(params[-1], history=(params, pts))
             self._first_pose = params[0]
             if self.texture:

@@ -435,6 +435,15 @@ empty tuple turns it off."""
 TEMPORAL_TURN_NCC = 0.6
 """Least NCC of a turned reference's peak that :data:`TEMPORAL_ROTATIONS` starts LSM from."""
 
+COASTED_REACH_M = 0.15
+"""How far (m) a point that comes back in 3-D from views that coasted while it was lost may be
+from where the skeleton (or a guess) places it. Within ``reacquire_m`` (5 cm), as is asked of
+one found again by the searches, turned away more good returns than bad (fit MPJPE on the
+tuned / held-out studio sets 23.84 / 25.46 -> 27.82 / 30.54 mm): the prediction of a limb lost
+for a while is that far off. At 15 cm it turns away the blunders (a forearm point of the
+procedural gait, seed 3, back 276 mm off; the sets' mean worst error 175.9 -> 163.5 mm
+tuned) and little else (MPJPE 23.84 / 25.46 -> 23.83 / 25.35 mm)."""
+
 _IDENTITY = np.array([1.0, 0.0, 0.0, 1.0])  # (a1, a2, b1, b2)
 
 
@@ -1644,6 +1653,17 @@ class Tracker:
                 rough = ~np.isfinite(target[:, 0]) & np.isfinite(guess[:, 0])
                 target[rough] = guess[rough]
                 tol[rough] = GUESS_DEPTH_M
+            # A point back in 3-D from views that coasted while it was lost (no 3-D position
+            # last frame) must land within COASTED_REACH_M of where the skeleton or a guess
+            # places it.
+            if self._points is not None:
+                new = np.zeros(N, bool) if started is None else np.isin(np.arange(N), started)
+                coasted = np.flatnonzero(had3d & (self._point_age > 0) & ~new
+                                         & np.isfinite(target[:, 0]))
+                far = coasted[~(np.linalg.norm(points[coasted] - target[coasted], axis=1)
+                                < np.maximum(tol[coasted], COASTED_REACH_M))]
+                _reject(far, pixels, status, points)
+                had3d[far] = False
             # A view that alone follows a point (no 3-D position) is unverified: where the
             # part's motion, the skeleton or a guess places the point, the view's ray must pass
             # within the tolerance of that place, else the track slid onto the background or

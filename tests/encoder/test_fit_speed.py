@@ -800,6 +800,53 @@ def test_points_the_body_estimate_missed_are_learned_once_seen_consistently():
     assert np.isfinite(guess[other]).all() and np.isnan(np.delete(guess, other, axis=0)).all()
 
 
+def test_a_point_the_window_placed_once_is_predicted_from_then_on_but_not_fitted():
+    """place_provisional: an unknown point the body estimate's window placed in one frame only
+    is predicted where its offset from that frame puts it (near its true place, the window's
+    poses being exact), not guessed at its joint; the fit leaves it out (a point on it 0.2 m off
+    moves nothing) and learns its offset from the frames it is tracked in, as before."""
+    from dataclasses import replace
+
+    from encoder.fit import LEARN_FRAMES
+
+    body = synthetic_body()
+    poses = walk(LEARN_FRAMES + 6)
+    points, _ = model_points(poses, body.centres, body.point_joint, body.offsets)
+    ankle = JOINT_NAMES.index("l_ankle")
+    k = np.flatnonzero(body.point_joint == ankle)[0]  # its foot placed by the others
+    known = np.ones(len(body.point_joint), bool)
+    known[k] = False
+    where = body.offsets.copy()
+    where[k] = 0.0  # the body estimate left it at its joint
+    window = points[:4].copy()
+    window[[0, 2, 3], k] = np.nan  # placed in the window's second frame alone
+    fitter = PoseFitter(replace(body, offsets=where, known=known))
+    guessed = PoseFitter(replace(body, offsets=where, known=known))
+    assert_array_equal(fitter.place_provisional(poses[:4], window, ~known), [k])
+    assert_array_equal(fitter.provisional, ~known)
+    assert_allclose(fitter.provisional_offsets[k], body.offsets[k], atol=1e-9)
+    assert not fitter.body.known[k]
+    for f in (fitter, guessed):
+        f.reset(poses[3])
+    for t in (4, 5):
+        p = points[t].copy()
+        off = p.copy()
+        off[k] += 0.2
+        a, b = fitter.fit(off), guessed.fit(p)
+        assert_allclose(a, b, atol=1e-12)  # the provisional point is not fitted
+        pred, true_next = fitter.predicted_points(), points[t + 1]
+        assert np.linalg.norm(pred[k] - true_next[k]) < 0.01
+        assert np.isnan(fitter.guessed_points()[k]).all()
+        assert np.isnan(guessed.predicted_points()[k]).all()
+        assert np.isfinite(guessed.guessed_points()[k]).all()
+    for t in range(6, 6 + LEARN_FRAMES):
+        fitter.fit(points[t])
+    assert fitter.body.known[k] and not fitter.provisional[k]
+    assert_allclose(fitter.body.offsets[k], body.offsets[k], atol=1e-3)
+    with pytest.raises(ValueError, match="poses must be"):
+        fitter.place_provisional(poses[:4], window[:3], ~known)
+
+
 def test_a_segment_seen_by_one_point_is_located_but_not_placed_by_two():
     """joints_located(min_points): a foot whose ankle angles one foot point observes is
     located (every degree of freedom observed), but not with two of its own points asked for

@@ -1069,3 +1069,33 @@ def test_a_lost_point_whose_patch_turned_is_found_by_its_turned_reference(studio
     tr._turned.clear()
     found, px, _ = search()
     assert not found.size and np.isnan(px[:, k]).all()
+
+
+@pytest.mark.parametrize("pred_off_m, kept", [(0.1, True), (0.3, False)])
+def test_a_point_back_from_coasting_views_must_land_near_its_prediction(studio16, pred_off_m,
+                                                                        kept):
+    # A point lost in every view for a frame comes back by its views coasting on: kept where
+    # the skeleton's prediction lies within COASTED_REACH_M (15 cm) of it, rejected where the
+    # prediction is farther (a forearm point of the procedural gait came back 276 mm off).
+    seq = studio16
+    kp, ids, parts = _keypoints(seq)
+    tr = Tracker(seq.rig, kp, parts)
+    tr.start(seq.images[0])
+    for i in (1, 2):
+        tr.step(seq.images[i])
+    C, N = len(seq.rig), len(kp)
+    tracked = tr.step(seq.images[3]).tracked
+    k = int(np.flatnonzero(tracked & (np.array(parts) == "torso"))[0])
+    hidden = np.zeros((C, N), bool)
+    hidden[:, k] = True
+    pred = seq.points[4, ids].copy()
+    frame = tr.step(seq.images[4], predicted_points=pred, occluded=hidden)
+    assert not np.isfinite(frame.points[k]).any()
+    pred = seq.points[5, ids].copy()
+    pred[k, 1] += pred_off_m
+    frame = tr.step(seq.images[5], predicted_points=pred)
+    if kept:
+        assert np.linalg.norm(frame.points[k] - seq.points[5, ids[k]]) < 0.01
+    else:
+        assert not np.isfinite(frame.points[k]).any()
+        assert (frame.status[:, k] == TrackStatus.REJECTED).any()
