@@ -1661,7 +1661,7 @@ class Tracker:
                 coasted = np.flatnonzero(had3d & (self._point_age > 0) & ~new
                                          & np.isfinite(target[:, 0]))
                 far = coasted[~(np.linalg.norm(points[coasted] - target[coasted], axis=1)
-                                < np.maximum(tol[coasted], COASTED_REACH_M))]
+                                < COASTED_REACH_M)]
                 _reject(far, pixels, status, points)
                 had3d[far] = False
             # A view that alone follows a point (no 3-D position) is unverified: where the
