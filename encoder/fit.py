@@ -1174,8 +1174,8 @@ class PoseFitter:
         self._prev: np.ndarray | None = None
         self._prev2: np.ndarray | None = None
         self._learning: dict[int, list[np.ndarray]] = {}  # unknown point -> offsets seen
-        # Unknown points with a provisional offset (place_provisional): predicted, not fitted.
-        self._provisional = np.zeros(len(self._pj), bool)
+        # Provisional offsets of unknown points (place_provisional; NaN: none): predicted,
+        # not fitted.
         self._prov_off = np.full((len(self._pj), 3), np.nan)
         self.last_learned = np.zeros(0, dtype=np.int64)  # points the last fit learned
         self.last_rms = np.nan
@@ -1244,7 +1244,7 @@ class PoseFitter:
     def provisional(self) -> np.ndarray:
         """Which key points (K,) bool have a provisional offset (:meth:`place_provisional`)
         and no learned one yet."""
-        return self._provisional & ~self._known
+        return np.isfinite(self._prov_off[:, 0]) & ~self._known
 
     def place_provisional(self, poses: np.ndarray, points: np.ndarray, which) -> np.ndarray:
         """Provisional offsets for the unknown points ``which`` (K,) bool: each the median, over
@@ -1270,7 +1270,6 @@ class PoseFitter:
         offs = np.einsum("wkba,wkb->wka", glob[:, j], points[:, idx] - pos[:, j])  # G^T (X - p)
         offs[~seen[:, idx]] = np.nan
         self._prov_off[idx] = np.nanmedian(offs, axis=0)
-        self._provisional[idx] = True
         return idx
 
     @property

@@ -29,7 +29,9 @@ prediction), or, where the prediction is further off, NCC along the stretch of t
 epipolar line near the prediction finds it (``epipolar_depth_m``). A point lost in all views
 but one, or in all, coasts on its last velocity for up to ``coast_frames`` frames and is
 searched for with its reference patches where the fitted skeleton (``predicted_points``) or
-the coasting predicts it; a body part lost in every view is searched for as a whole, wider,
+the coasting predicts it (a point back in 3-D from coasting views must land within
+``COASTED_REACH_M`` of the skeleton's prediction); a body part lost in every view is searched
+for as a whole, wider,
 and accepted only where three views and the part's rigid shape agree (``redetect_px``).
 Views the caller marks ``occluded`` (the body hides them, by the fitted skeleton:
 :mod:`encoder.occlusion`) are lost and not searched.
