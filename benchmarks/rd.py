@@ -6,8 +6,10 @@ studio driven by ``07_01.bvh`` (25 fps, the whole clip up to 250 frames; ``--bvh
 Its fitted BAP frames are then coded at each quantiser by ``protocol.codec.BapEncoder`` in the
 own predictive mode (``bapcast``: a packet a frame, and ``bapcast-1s``: a packet a second), the
 own block mode (``bapcast-dct``: a DCT along time over each second's packet) and the
-standard's (``mpeg4``, reported missing while the codec lacks it), published through a real Zenoh session pair on loopback and decoded from the bytes the
-subscriber received.
+standard's (``mpeg4``: every intra frame after the first sends each BAP's predicted-symbol
+range, sized from the second before; ``mpeg4-ref``: the reference software's default range
+throughout, as it encodes unless told otherwise), published through a real Zenoh session
+pair on loopback and decoded from the bytes the subscriber received.
 
 What is counted
 ---------------
@@ -40,8 +42,9 @@ targets log-spaced from the BAP stream's bitrate to 1 Mbit/s; bitrate = the elem
 packets' bytes, PSNR/SSIM on the decoded Y plane. Each codec's bitrate at the render's PSNR is
 interpolated in log-rate.
 
-Targets: full body (the 37 fitted BAPs) <= 1.0 kbit/s at codec MPJPE <= 5 mm; the own mode at
-most half the bits of ``mpeg4`` at equal codec MPJPE over 2..20 mm; the best video codec needs
+Targets: full body (the fitted BAPs) <= 1.0 kbit/s at codec MPJPE <= 5 mm; the own mode at
+most half the bits of ``mpeg4`` (the stronger of the two standard encoders) at equal codec
+MPJPE over 2..20 mm; the best video codec needs
 at least 50x the BAP stream's (image) bitrate to reach the decoded render's PSNR.
 """
 
@@ -71,7 +74,7 @@ STREAM = "rd"
 # one arithmetic code per second, a second more latency); "bapcast-dct": the own block mode,
 # a DCT along time over each second (one packet a second, as bapcast-1s); the others one
 # frame per packet.
-MODES = ("bapcast", "bapcast-1s", "bapcast-dct", "mpeg4")
+MODES = ("bapcast", "bapcast-1s", "bapcast-dct", "mpeg4", "mpeg4-ref")
 OWN_MODES = ("bapcast", "bapcast-1s", "bapcast-dct")
 QUANTS = (1, 2, 3, 4, 5, 6, 8, 10, 12, 15, 18, 22, 26, 31)
 QUANTS_QUICK = (2, 8, 24)
@@ -95,6 +98,7 @@ VIDEO_CODECS = (  # (name, encoder, decoder, options, options of its lowest qual
 VIDEO_RATES, VIDEO_RATES_QUICK = 7, 2
 VIDEO_MAX_BPS = 1e6
 MPJPE_RANGE_MM = (2.0, 20.0)
+STEADY_FROM = 25  # frames: the steady-state measures start after the first intra period
 
 
 class RdReport(BenchReport):
@@ -219,6 +223,22 @@ def run(args) -> BenchReport:
                                  for m in (own, mpeg4)))
     rep.target("own_vs_mpeg4_bits_at_equal_mpjpe_max", ratio, "ratio", "<= 0.5")
     with_bdp_ratio, _ = _mode_ratio(own, mpeg4)
+    ref_ranges = [p for p in points if p["mode"] == "mpeg4-ref"]
+    ratio_ref, _ = _mode_ratio(*([{**p, "bitrate_bps": p["payload_bitrate_bps"]} for p in m]
+                                 for m in (own, ref_ranges)))
+    rep.measure("own_vs_mpeg4_default_ranges_bits_at_equal_mpjpe_max", ratio_ref, "ratio")
+    ranges_ratio, _ = _mode_ratio(*([{**p, "bitrate_bps": p["payload_bitrate_bps"]} for p in m]
+                                    for m in (mpeg4, ref_ranges)))
+    rep.measure("mpeg4_sent_ranges_vs_default_bits_at_equal_mpjpe_max", ranges_ratio, "ratio")
+
+    def steady(pts):
+        return [{**p, "bitrate_bps": p["steady_payload_bitrate_bps"],
+                 "mpjpe_codec_mm": p["steady_mpjpe_codec_mm"]} for p in pts
+                if p.get("steady_payload_bitrate_bps")]
+
+    for name, other in (("mpeg4", mpeg4), ("mpeg4_default_ranges", ref_ranges)):
+        r, _ = _mode_ratio(steady(own), steady(other))
+        rep.measure(f"own_vs_{name}_bits_at_equal_mpjpe_max_after_first_second", r, "ratio")
     for mode in MODES:
         pts = [p for p in points if p["mode"] == mode]
         if ratio is None and pts:
@@ -546,6 +566,8 @@ def _encoder(mode: str, quant: int):
         return BapEncoder(quant=quant)
     if mode == "bapcast-1s":
         return BapEncoder(quant=quant, frames_per_packet=25)
+    if mode == "mpeg4-ref":  # the standard's coding with the reference's default ranges
+        return BapEncoder(quant=quant, mode="mpeg4", mpeg4_ranges=False)
     # bapcast-dct: one block per intra period (25 frames), its default
     return BapEncoder(quant=quant, mode=mode)
 
@@ -584,8 +606,17 @@ def _point(mode: str, quant: int, coder, enc: EncoderRun, link: _Link, scene) ->
     bits = 8 * (payload + len(bdp_got))
     wire_ok = wire >= payload + len(bdp_got)  # else the samples did not go through the relay
     psnr, ssim = scene.compare(decoded, bdp)
+    # After the first intra period (a packet a frame only): a long stream's steady state,
+    # where mpeg4's sent ranges are in force.
+    steady_rate = steady_mpjpe = None
+    if len(got) == len(frames) > STEADY_FROM:
+        steady_rate = 8 * sum(len(p) for p in got[STEADY_FROM:]) * enc.fps / (
+            len(frames) - STEADY_FROM)
+        steady_mpjpe = 1000 * float(np.mean(np.linalg.norm(
+            pos_d[STEADY_FROM:] - pos_f[STEADY_FROM:], axis=-1)))
     return {
         "mode": mode, "quant": quant, "frames": len(frames), "packets": len(got),
+        "steady_payload_bitrate_bps": steady_rate, "steady_mpjpe_codec_mm": steady_mpjpe,
         "payload_bytes": payload, "bdp_bytes": len(bdp_got),
         "wire_bytes": wire if wire_ok else None,
         "payload_bitrate_bps": 8 * payload / seconds,
@@ -862,7 +893,8 @@ def _plots(args, points: list[dict], video: list[dict], ref: dict | None) -> lis
                             "rate-distortion: BAP render vs video codecs"))
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for mode, style, colour in (("bapcast", "-", "C0"), ("bapcast-1s", ":", "C2"),
-                                ("bapcast-dct", "-.", "C3"), ("mpeg4", "--", "C1")):
+                                ("bapcast-dct", "-.", "C3"), ("mpeg4", "--", "C1"),
+                                ("mpeg4-ref", ":", "C5")):
         pts = sorted((p for p in points if p["mode"] == mode),
                      key=lambda p: p["payload_bitrate_bps"])
         if pts:

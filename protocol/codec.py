@@ -911,6 +911,12 @@ class BapEncoder:
         ``bapcast-dct``: start each intra packet's contexts from the trained table
         (:func:`trained_contexts`, flagged in the packet; the default) rather than at 1/2.
         Ignored by the other modes.
+    mpeg4_ranges : bool
+        ``mpeg4``: send each BAP's predicted-symbol range at every intra frame after the
+        first, sized from the intra period before (:func:`protocol.mpeg4.encode_plane`; the
+        default), rather than keep the reference software's default range (1860 //
+        SCALE[quant] symbols a side, the alphabet every predicted model starts uniform over).
+        Ignored by the other modes.
 
     Attributes
     ----------
@@ -925,7 +931,8 @@ class BapEncoder:
                  prediction: str = "adaptive", mode: str = "bapcast",
                  frames_per_packet: int | None = None, steps: str = "lever",
                  rate_kbps: float | None = None, target_error_mm: float | None = None,
-                 fps: float = 25.0, rate_control=None, trained_contexts: bool = True) -> None:
+                 fps: float = 25.0, rate_control=None, trained_contexts: bool = True,
+                 mpeg4_ranges: bool = True) -> None:
         self.quant = _check_quant(quant)
         self.intra_period = _check_int("intra_period", intra_period, 1)
         self.stream_id = _check_int("stream_id", stream_id, 0, 255)
@@ -949,6 +956,7 @@ class BapEncoder:
         self.mode = mode
         self.steps = steps
         self.trained_contexts = bool(trained_contexts)
+        self.mpeg4_ranges = bool(mpeg4_ranges)
         self._lever = steps == "lever" and mode != "mpeg4"
         self._dct = mode == "bapcast-dct"
         if rate_control is None and (rate_kbps is not None or target_error_mm is not None):
@@ -1093,7 +1101,7 @@ class BapEncoder:
         if self.mode == "mpeg4":
             iv = np.rint(np.clip(v, -_INT32_MAX, _INT32_MAX)).astype(np.int64)
             self._state, p.payload = mpeg4.encode_plane(self._state, iv, self._mask, self.quant,
-                                                        intra)
+                                                        intra, ranges=self.mpeg4_ranges)
             rebuilt[self._state.ids] = self._state.prev
         else:
             state = self._state

@@ -18,11 +18,16 @@ Symbols and ranges
 ------------------
 Each coded integer ``q`` becomes the symbol ``q - min`` of a per-BAP alphabet ``min..max``. The
 ranges are sent in units of ``RANGE_DELTA`` = 60 (5 bits each, 0..31) and divided by
-``SCALE[Q]``: ``max = m * 60 // SCALE[Q]``, ``min = -(m * 60 // SCALE[Q])``. This encoder sends
-no ranges (the four ``is_*_new_*`` flags are 0) and both sides use the reference's default
-1859, i.e. ``m = 31``, ``max = 1860 // SCALE[Q]``; values outside the range are clamped
-(project choice: the reference encoder stops with an error), and the closed loop catches up
-over the following frames. A decoder also accepts ranges sent in the stream.
+``SCALE[Q]``: ``max = m * 60 // SCALE[Q]``, ``min = -(m * 60 // SCALE[Q])``. Unsent, both
+sides use the reference's default 1859, i.e. ``m = 31``, ``max = 1860 // SCALE[Q]``. The first
+intra frame of a stream sends none (nothing is known yet); every later one sends the predicted
+frames' max and min (``is_p_new_max``, ``is_p_new_min``; the intra ranges stay the default):
+for each BAP the least ``m`` that covers :data:`RANGE_HEADROOM` times the largest |symbol| its
+predicted frames wanted since the intra frame before, plus one (:func:`range_units`; project
+choice: the reference software sends its defaults, and the standard leaves the choice to the
+encoder). A predicted model then starts uniform over tens of symbols instead of thousands.
+Values outside the range are clamped (project choice: the reference encoder stops with an
+error), and the closed loop catches up over the following frames.
 
 Adaptive arithmetic coder
 -------------------------
@@ -88,6 +93,9 @@ Q1, Q2, Q3, TOP = 16384, 32768, 49152, 65535
 MAX_FREQUENCY = 16383
 RANGE_DELTA = 60
 DEFAULT_RANGE = 31  # the reference's 1859, rounded up to RANGE_DELTA units: 1860
+RANGE_HEADROOM = 1.25
+"""Predicted-symbol ranges sent at an intra frame cover this many times the largest
+|symbol| of the intra period before (:func:`range_units`)."""
 STUFF_RUN = 22
 PARAMSET_BAP = 2
 _INT32_MAX = 2**31 - 1
@@ -350,8 +358,8 @@ class Mpeg4State:
     """What both sides hold after an intra frame: mask, quantiser, ranges, rebuilt values and
     the per-BAP predicted-frame models (the intra models are built when used)."""
 
-    __slots__ = ("ids", "imax", "imin", "mask", "models", "pmax", "pmin", "prev", "quant",
-                 "steps")
+    __slots__ = ("ids", "imax", "imin", "mask", "models", "peak", "pmax", "pmin", "prev",
+                 "quant", "steps")
 
     def __init__(self, quant_: int, mask: np.ndarray, imax: np.ndarray | None = None,
                  imin: np.ndarray | None = None, pmax: np.ndarray | None = None,
@@ -369,6 +377,9 @@ class Mpeg4State:
         self.steps = steps(quant_)[self.ids]
         self.prev = np.zeros(n, dtype=np.int64)
         self.models = [FrequencyModel(int(hi - lo + 1)) for hi, lo in zip(self.pmax, self.pmin)]
+        # Encoder only: each BAP's largest |predicted symbol| wanted since the intra frame
+        # (before clamping to the range), for the next intra frame's ranges.
+        self.peak = np.zeros(n, dtype=np.int64)
 
 
 def _put_header(w: BitWriter, intra: bool) -> None:
@@ -380,7 +391,31 @@ def _put_header(w: BitWriter, intra: bool) -> None:
     w.put(1, 0)  # skip_frames
 
 
-def _put_intra_fields(w: BitWriter, quant_: int, mask: np.ndarray) -> None:
+def range_units(peak: np.ndarray, quant_: int) -> np.ndarray:
+    """Range values (5-bit units of :data:`RANGE_DELTA`, 1..31) whose predicted-symbol range
+    ``m * 60 // SCALE[quant]`` covers :data:`RANGE_HEADROOM` times ``peak`` (the largest
+    |symbol| per BAP of the last intra period) plus one."""
+    scaler = SCALE[quant_] if quant_ else 1
+    need = np.ceil(RANGE_HEADROOM * np.asarray(peak, float)) + 1
+    m = np.ceil(need * scaler / RANGE_DELTA)
+    # m * 60 // scaler must reach need: ceil above can fall a unit short after the floor.
+    m = np.where((m * RANGE_DELTA) // scaler < need, m + 1, m)
+    return np.clip(m, 1, DEFAULT_RANGE).astype(np.int64)
+
+
+def _put_ranges(w: BitWriter, mask: np.ndarray, units: np.ndarray) -> None:
+    """One range field (``units`` (296,), read where ``mask``): per group, a marker bit before
+    every 4th member and 5 bits per masked member."""
+    for members in _groups():
+        for j, idx in enumerate(members.tolist()):
+            if not j & 3:
+                w.put(1, 1)
+            if mask[idx]:
+                w.put(5, int(units[idx]))
+
+
+def _put_intra_fields(w: BitWriter, quant_: int, mask: np.ndarray,
+                      p_units: np.ndarray | None = None) -> None:
     w.put(5, quant_)
     for members in _groups():
         w.put(1, 1)  # marker
@@ -395,11 +430,17 @@ def _put_intra_fields(w: BitWriter, quant_: int, mask: np.ndarray) -> None:
                 w.put(1, int(b))
     w.put(1, 0)  # suggested_gender
     w.put(1, 0)  # coding_type: predictive
-    w.put(4, 0)  # no new min/max: the defaults
+    if p_units is None:
+        w.put(4, 0)  # no new min/max: the defaults
+        return
+    w.put(2, 0)  # is_i_new_max, is_i_new_min: the defaults
+    w.put(2, 3)  # is_p_new_max, is_p_new_min: sent
+    _put_ranges(w, mask, p_units)  # p max
+    _put_ranges(w, mask, p_units)  # p min (its magnitude)
 
 
 def encode_plane(state: Mpeg4State | None, values: np.ndarray, mask: np.ndarray, quant_: int,
-                 intra: bool) -> tuple[Mpeg4State, bytes]:
+                 intra: bool, *, ranges: bool = True) -> tuple[Mpeg4State, bytes]:
     """Code one frame; returns the state after it and the payload.
 
     Parameters
@@ -412,12 +453,28 @@ def encode_plane(state: Mpeg4State | None, values: np.ndarray, mask: np.ndarray,
     quant_ : int
         ``bap_quant``, 0..31.
     intra : bool
+    ranges : bool
+        At an intra frame, send each BAP's predicted-symbol range (:func:`range_units`) from
+        the peaks of the intra period before it (``state``, with the same mask; peaks at
+        another quantiser are scaled by the ratio of the two scales), rather than leave the
+        default (1860 // SCALE[quant]) in force; the first intra frame, one whose mask changed
+        and the lossless quantiser 0 keep the default.
     """
     w = BitWriter()
     _put_header(w, intra)
     if intra:
+        p_units = None
+        if (ranges and state is not None and quant_ and state.quant
+                and np.array_equal(state.mask, mask)):
+            peak = -(-state.peak * SCALE[state.quant] // SCALE[quant_])  # ceil
+            p_units = np.zeros(NUM_BAPS, dtype=np.int64)
+            p_units[state.ids] = range_units(peak, quant_)
         state = Mpeg4State(quant_, mask.copy())
-        _put_intra_fields(w, quant_, mask)
+        if p_units is not None:
+            r = p_units[state.ids] * RANGE_DELTA // SCALE[quant_]
+            state.pmax, state.pmin = r, -r
+            state.models = [FrequencyModel(int(2 * x + 1)) for x in r.tolist()]
+        _put_intra_fields(w, quant_, mask, p_units)
     sac = SacEncoder(w)
     v = values[state.ids].astype(np.int64)
     st = state.steps
@@ -431,7 +488,9 @@ def encode_plane(state: Mpeg4State | None, values: np.ndarray, mask: np.ndarray,
         state.prev = q * st
     else:
         prev = state.prev
-        q = np.clip(quant(v - prev, st), state.pmin, state.pmax)
+        wanted = quant(v - prev, st)
+        np.maximum(state.peak, np.abs(wanted), out=state.peak)
+        q = np.clip(wanted, state.pmin, state.pmax)
         # keep the rebuilt value in int32
         q = np.clip(q, -((_INT32_MAX + prev) // st), (_INT32_MAX - prev) // st)
         sym = (q - state.pmin).tolist()

@@ -60,6 +60,7 @@ def test_rd_bench_quick_json(tmp_path, monkeypatch):
         assert set(t) == {"name", "value", "unit", "target", "holds"}
     own = [p for p in doc["points"] if p["mode"] == "bapcast"]
     assert len(own) == len(rd.QUANTS_QUICK)
+    assert {p["mode"] for p in doc["points"]} == set(rd.MODES)  # mpeg4-ref included
     for p in doc["points"]:
         if p["mode"] in ("bapcast-1s", "bapcast-dct"):  # up to 25 frames a packet (an intra
             # frame starts one)

@@ -285,6 +285,92 @@ def test_out_of_range_values_saturate_then_catch_up():
     assert got == [1860 * 64, 150_016, 150_016]
 
 
+def test_range_units_cover_the_peak_with_headroom():
+    # Quant 8 (SCALE 14): a unit is 60 // 14 = 4 symbols. Peak 7 -> ceil(1.25 * 7) + 1 = 10
+    # symbols -> 3 units (42 // ... 180 // 14 = 12 >= 10); peak 0 -> 1 unit (4 symbols);
+    # a peak past the standard's largest range -> 31 units (1860 // 14 = 132).
+    assert mpeg4.range_units(np.array([0, 7, 1000]), 8).tolist() == [1, 3, 31]
+    for q in (1, 2, 8, 31):
+        peak = np.arange(0, 400)
+        units = mpeg4.range_units(peak, q)
+        reach = units * mpeg4.RANGE_DELTA // mpeg4.SCALE[q]
+        need = np.ceil(mpeg4.RANGE_HEADROOM * peak) + 1
+        fits = units < mpeg4.DEFAULT_RANGE
+        assert np.all(reach[fits] >= need[fits])
+        assert np.all(((units[fits] - 1) * mpeg4.RANGE_DELTA // mpeg4.SCALE[q] < need[fits])
+                      | (units[fits] == 1))  # the least that covers it
+
+
+def _payload_flags(payload: bytes, mask: np.ndarray) -> str:
+    """The four is_*_new_* flags of an intra plane (after quant, group masks, gender, type)."""
+    bits = bits_of(payload)
+    pos = 6 + 5
+    for members in mpeg4._groups():
+        kind = int(bits[pos + 1:pos + 3], 2)
+        pos += 3 + (len(members) if kind == 1 else 0)
+    return bits[pos + 2:pos + 6]
+
+
+def test_later_intra_frames_send_predicted_ranges_and_save_bits():
+    values = smooth(75, seed=3) * 0.05  # slow: deltas far inside the default range
+    mask = body_mask()
+    rebuilt, decoded, packets = encode_decode(values, mask, quant=8, intra_period=25)
+    assert_array_equal(decoded, rebuilt)
+    payloads = [parse_header(p.data).payload for p in packets]
+    assert _payload_flags(payloads[0], mask) == "0000"  # nothing seen yet: the defaults
+    assert _payload_flags(payloads[25], mask) == "0011"  # predicted max and min sent
+    # The decoder holds the ranges the encoder chose from the first second's deltas.
+    dec = BapDecoder()
+    for p in packets[:26]:
+        dec.decode(p.data)
+    enc = BapEncoder(mode="mpeg4", quant=8, intra_period=25)
+    for i, v in enumerate(values[:26]):
+        enc.encode_values(v, mask, i * FRAME_US)
+    assert_array_equal(dec._state.pmax, enc._state.pmax)
+    assert_array_equal(dec._state.pmin, -enc._state.pmax)
+    assert enc._state.pmax.max() < default_range(8)
+    _, plain_decoded, plain = encode_decode(values, mask, quant=8, intra_period=25,
+                                            mpeg4_ranges=False)
+    assert _payload_flags(parse_header(plain[25].data).payload, mask) == "0000"
+    assert_array_equal(plain_decoded, decoded)  # same values: no delta reached a range
+    inter = slice(26, 50)
+    assert (sum(len(p.data) for p in packets[inter])
+            < 0.8 * sum(len(p.data) for p in plain[inter]))
+
+
+def test_a_delta_past_the_sent_range_saturates_and_catches_up():
+    # One BAP still for a second (its range shrinks to 4 symbols), then a jump of 40 steps.
+    mask = body_mask([4])
+    step = int(mpeg4.steps(8)[3])
+    values = np.zeros((32, NUM_BAPS))
+    values[28:, 3] = 40 * step
+    rebuilt, decoded, _ = encode_decode(values, mask, quant=8, intra_period=25)
+    assert_array_equal(decoded, rebuilt)
+    reach = int(mpeg4.range_units(np.array([0]), 8)[0]) * mpeg4.RANGE_DELTA // 14
+    assert decoded[28, 3] == reach * step  # clamped to the range
+    assert decoded[31, 3] == min(4 * reach, 40) * step  # the closed loop catches up
+
+
+def test_ranges_carry_over_a_change_of_quantiser():
+    # An intra plane at quant 4 after a period at quant 8: the peaks scale by 14 / 5 (the
+    # SCALE entries), and the stream decodes bit-exactly.
+    mask = body_mask()
+    values = np.rint(smooth(30, seed=5) * 0.05).astype(np.int64)
+    state = dstate = None
+    for i, v in enumerate(values):
+        q = 8 if i < 20 else 4
+        state, payload = mpeg4.encode_plane(state, v, mask, q, i in (0, 20))
+        dstate, got, _ = mpeg4.decode_plane(dstate, payload, i in (0, 20), q)
+        assert_array_equal(got[state.ids], state.prev)
+        if i == 19:
+            peak = state.peak.copy()
+        if i == 20:
+            assert _payload_flags(payload, mask) == "0011"
+            scaled = -(-peak * mpeg4.SCALE[8] // mpeg4.SCALE[4])
+            units = mpeg4.range_units(scaled, 4)
+            assert_array_equal(dstate.pmax, units * mpeg4.RANGE_DELTA // mpeg4.SCALE[4])
+
+
 # --- hostile input ---------------------------------------------------------------------------------
 
 def real_packets(mode: str) -> list[bytes]:
