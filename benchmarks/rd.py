@@ -218,24 +218,24 @@ def run(args) -> BenchReport:
                                        for m in OWN_MODES) if r is not None), default=None)),
                 "kbit/s")
     mpeg4 = [p for p in points if p["mode"] == "mpeg4"]
-    # Both at one frame per packet, on the packets alone (the same BDP would add to both).
-    ratio, cover = _mode_ratio(*([{**p, "bitrate_bps": p["payload_bitrate_bps"]} for p in m]
-                                 for m in (own, mpeg4)))
-    rep.target("own_vs_mpeg4_bits_at_equal_mpjpe_max", ratio, "ratio", "<= 0.5")
-    with_bdp_ratio, _ = _mode_ratio(own, mpeg4)
-    ref_ranges = [p for p in points if p["mode"] == "mpeg4-ref"]
-    ratio_ref, _ = _mode_ratio(*([{**p, "bitrate_bps": p["payload_bitrate_bps"]} for p in m]
-                                 for m in (own, ref_ranges)))
-    rep.measure("own_vs_mpeg4_default_ranges_bits_at_equal_mpjpe_max", ratio_ref, "ratio")
-    ranges_ratio, _ = _mode_ratio(*([{**p, "bitrate_bps": p["payload_bitrate_bps"]} for p in m]
-                                    for m in (mpeg4, ref_ranges)))
-    rep.measure("mpeg4_sent_ranges_vs_default_bits_at_equal_mpjpe_max", ranges_ratio, "ratio")
 
-    def steady(pts):
+    def packets(pts):  # rated by the packets alone (the same BDP would add to both)
+        return [{**p, "bitrate_bps": p["payload_bitrate_bps"]} for p in pts]
+
+    def steady(pts):  # after the first intra period (see _point)
         return [{**p, "bitrate_bps": p["steady_payload_bitrate_bps"],
                  "mpjpe_codec_mm": p["steady_mpjpe_codec_mm"]} for p in pts
                 if p.get("steady_payload_bitrate_bps")]
 
+    # Both at one frame per packet.
+    ratio, cover = _mode_ratio(packets(own), packets(mpeg4))
+    rep.target("own_vs_mpeg4_bits_at_equal_mpjpe_max", ratio, "ratio", "<= 0.5")
+    with_bdp_ratio, _ = _mode_ratio(own, mpeg4)
+    ref_ranges = [p for p in points if p["mode"] == "mpeg4-ref"]
+    rep.measure("own_vs_mpeg4_default_ranges_bits_at_equal_mpjpe_max",
+                _mode_ratio(packets(own), packets(ref_ranges))[0], "ratio")
+    rep.measure("mpeg4_sent_ranges_vs_default_bits_at_equal_mpjpe_max",
+                _mode_ratio(packets(mpeg4), packets(ref_ranges))[0], "ratio")
     for name, other in (("mpeg4", mpeg4), ("mpeg4_default_ranges", ref_ranges)):
         r, _ = _mode_ratio(steady(own), steady(other))
         rep.measure(f"own_vs_{name}_bits_at_equal_mpjpe_max_after_first_second", r, "ratio")

@@ -287,7 +287,7 @@ def test_out_of_range_values_saturate_then_catch_up():
 
 def test_range_units_cover_the_peak_with_headroom():
     # Quant 8 (SCALE 14): a unit is 60 // 14 = 4 symbols. Peak 7 -> ceil(1.25 * 7) + 1 = 10
-    # symbols -> 3 units (42 // ... 180 // 14 = 12 >= 10); peak 0 -> 1 unit (4 symbols);
+    # symbols -> 3 units (3 * 60 // 14 = 12 >= 10); peak 0 -> 1 unit (4 symbols);
     # a peak past the standard's largest range -> 31 units (1860 // 14 = 132).
     assert mpeg4.range_units(np.array([0, 7, 1000]), 8).tolist() == [1, 3, 31]
     for q in (1, 2, 8, 31):
