@@ -467,13 +467,13 @@ def encode_plane(state: Mpeg4State | None, values: np.ndarray, mask: np.ndarray,
         if (ranges and state is not None and quant_ and state.quant
                 and np.array_equal(state.mask, mask)):
             peak = -(-state.peak * SCALE[state.quant] // SCALE[quant_])  # ceil
+            units = range_units(peak, quant_)  # coding order: the mask is the same
+            r = units * RANGE_DELTA // SCALE[quant_]
+            state = Mpeg4State(quant_, mask.copy(), pmax=r, pmin=-r)
             p_units = np.zeros(NUM_BAPS, dtype=np.int64)
-            p_units[state.ids] = range_units(peak, quant_)
-        state = Mpeg4State(quant_, mask.copy())
-        if p_units is not None:
-            r = p_units[state.ids] * RANGE_DELTA // SCALE[quant_]
-            state.pmax, state.pmin = r, -r
-            state.models = [FrequencyModel(int(2 * x + 1)) for x in r.tolist()]
+            p_units[state.ids] = units
+        else:
+            state = Mpeg4State(quant_, mask.copy())
         _put_intra_fields(w, quant_, mask, p_units)
     sac = SacEncoder(w)
     v = values[state.ids].astype(np.int64)
