@@ -83,8 +83,11 @@ def _motion(bvh: str | None, seed: int) -> tuple[np.ndarray, np.ndarray]:
     return values, mask
 
 
-def real_streams(values: np.ndarray, mask: np.ndarray) -> dict[str, list[tuple[bytes, bytes]]]:
-    """Per mode, pairs (intra packet before, packet): what a decoder sees in order."""
+def real_streams(values: np.ndarray, mask: np.ndarray
+                 ) -> dict[str, list[tuple[bytes, bytes, tuple[int, int, int]]]]:
+    """Per mode, triples (intra packet before, packet, its context): what a decoder sees in
+    order; the context is (stream id, the stream's flags byte, sequence number), what a short
+    inter packet's checksum covers beside its bytes."""
     from protocol.codec import BapEncoder
 
     streams: dict[str, list[tuple[bytes, bytes]]] = {"mpeg4": [], "bapcast": [],
@@ -101,18 +104,29 @@ def real_streams(values: np.ndarray, mask: np.ndarray) -> dict[str, list[tuple[b
             for p in packets:
                 if p.is_keyframe:
                     intra = p.data
-                streams[mode].append((intra if not p.is_keyframe else b"", p.data))
+                context = (enc.stream_id, enc._stream_flags(), p.seq)
+                streams[mode].append((intra if not p.is_keyframe else b"", p.data, context))
     return streams
 
 
-def _fix_crc(data: bytes) -> bytes:
+def _fix_crc(data: bytes, context: tuple[int, int, int] | None = None) -> bytes:
+    """``data`` with its checksum made to hold: over the bytes, and for a short inter packet
+    also over its ``context`` (stream id, flags, sequence number) where given."""
+    from protocol.codec import MAGIC_SHORT, _short_crc
+
     if len(data) < 3:
         return data
-    return data[:-2] + binascii.crc_hqx(data[:-2], 0xFFFF).to_bytes(2, "big")
+    crc = binascii.crc_hqx(data[:-2], 0xFFFF)
+    if context is not None and data[0] == MAGIC_SHORT:
+        stream_id, flags, seq = context
+        crc = _short_crc(crc, stream_id, flags, seq >> 8)
+    return data[:-2] + crc.to_bytes(2, "big")
 
 
-def mutate(rng: np.random.Generator, packet: bytes, other: bytes) -> tuple[str, bytes]:
-    """One seeded mutation of ``packet`` (``other``: a second real packet, for splices)."""
+def mutate(rng: np.random.Generator, packet: bytes, other: bytes,
+           context: tuple[int, int, int] | None = None) -> tuple[str, bytes]:
+    """One seeded mutation of ``packet`` (``other``: a second real packet, for splices;
+    ``context``: the packet's, for the checksum of a short inter packet)."""
     kind = MUTATIONS[int(rng.integers(len(MUTATIONS)))]
     data = bytearray(packet)
     if kind == "flip":
@@ -136,10 +150,11 @@ def mutate(rng: np.random.Generator, packet: bytes, other: bytes) -> tuple[str, 
     elif kind == "random":
         return kind, rng.bytes(int(rng.integers(0, 201)))
     else:  # random_payload
-        return kind, _fix_crc(bytes(data[:8]) + rng.bytes(int(rng.integers(0, 120))) + b"\0\0")
+        return kind, _fix_crc(bytes(data[:8]) + rng.bytes(int(rng.integers(0, 120))) + b"\0\0",
+                              context)
     if rng.random() < 0.5:
         kind += "+crc"
-        data = bytearray(_fix_crc(bytes(data)))
+        data = bytearray(_fix_crc(bytes(data), context))
     return kind, bytes(data)
 
 
@@ -160,13 +175,15 @@ def fuzz(streams: dict[str, list[tuple[bytes, bytes]]], trials: int, seed: int) 
             rss0 = _rss_mb()
         mode = modes[k % len(modes)]
         pairs = streams[mode]
-        before, packet = pairs[int(rng.integers(len(pairs)))]
+        before, packet, context = pairs[int(rng.integers(len(pairs)))]
         other = pairs[int(rng.integers(len(pairs)))][1]
-        kind, data = mutate(rng, packet, other)
+        kind, data = mutate(rng, packet, other, context)
         dec = decoders[mode]
         if before and not dec.synchronised:
             dec.decode(before)  # synchronised again (on the intra packet before this one)
-        dec._last_seq = None  # harness: every trial is "the next packet", whatever its seq
+        # Harness: every trial is "the next packet", whatever its seq (the packet before it
+        # was the last seen, for a short packet's sequence number).
+        dec._last_seq = (context[2] - 1) & 0xFFFF
         t0, c0 = time.perf_counter(), time.thread_time()
         try:
             frames = dec.decode(data)

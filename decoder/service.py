@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from protocol.bdp import Bdp
-from protocol.codec import BapDecoder, parse_header
+from protocol.codec import BapDecoder
 from protocol.keys import bap_key, bdp_key, keyframe_key
 from shared.errors import BitstreamError
 from shared.transport import CAPTURE_TIME
@@ -217,10 +217,15 @@ class LossAwareDecoder:
         Raises ``BitstreamError`` for a corrupt packet (counted; the last pose stays).
         """
         try:
-            header = parse_header(data)
+            header = self.decoder.header(data)  # a short packet: read in the stream's context
         except BitstreamError:
-            self._corrupt_before += 1
+            # Raises the same again: the decoder counts it (and, for a short packet, stops
+            # following the stream, whose context it no longer matches).
+            self.decoder.decode(data)
             raise
+        if header is None:  # a short inter packet before any full one: nothing to show yet
+            self.decoder.decode(data)  # counted as a dropped frame
+            return []
         if self.stream_id is not None and header.stream_id != self.stream_id:
             log.info("new stream id %d (was %d): the encoder restarted; following it",
                      header.stream_id, self.stream_id)

@@ -47,8 +47,8 @@ decoder given hostile bytes stops there.
 Several frames per packet (``bapcast``)
 ---------------------------------------
 ``frames_per_packet = n`` puts up to ``n`` frames (2..64) behind one header and one checksum, at
-``n - 1`` frames of latency: at 25 fps the 8 bytes of overhead cost 1.6 kbit/s with one frame a
-packet, 0.32 with five, 0.064 with 25. Only a packet's first frame may be intra (an intra frame
+``n - 1`` frames of latency: at 25 fps the 4 bytes of a short inter packet's overhead cost
+0.8 kbit/s with one frame a packet; 9 bytes a packet cost 0.36 with five, 0.072 with 25. Only a packet's first frame may be intra (an intra frame
 that falls due closes the packet being filled). Timing: the first frame's field as below; then,
 at a steady rate, nothing more for an inter packet (every further frame keeps the step) and
 one varint, the pts step of the further frames, for an intra packet (a decoder that joins there
@@ -93,11 +93,39 @@ bapcast    37 or 3..43   intra only (both own modes): mask. Full: 296 bits, MSB 
 last 2     2             CRC-16/CCITT (``binascii.crc_hqx``, initial 0xFFFF) of all bytes before
 =========  ============  =====================================================================
 
-A steady-rate one-frame inter packet costs 8 bytes of overhead (header 6, checksum 2); an
-``n``-frame inter packet 9 (header 6, count 1, checksum 2) for all ``n`` (an intra one 3 more
-for the step, then quantiser and mask). A packet
+A one-frame inter packet whose pts step changed costs 8 bytes of overhead or more (header 6,
+checksum 2); an ``n``-frame inter packet 9 (header 6, count 1, checksum 2) for all ``n`` (an
+intra one 3 more for the step, then quantiser and mask). A packet
 holds at most :data:`MAX_PACKET_BYTES` bytes. :attr:`BapEncoder.header_bytes_sent` counts the
 header and checksum bytes apart from the payload.
+
+Short inter packets (all modes)
+-------------------------------
+A one-frame inter packet at a steady rate (its pts step unchanged: the timestamp field 0) is
+sent with a 2-byte header instead (``BapEncoder(short_headers=False)`` keeps the full one):
+
+=========  ============  =====================================================================
+offset     size          field
+=========  ============  =====================================================================
+0          1             ``0xB2`` (:data:`MAGIC_SHORT`: magic nibble ``0xB``, kind 2)
+1          1             the sequence number's low byte
+2          rest          payload, as in a full packet of the stream's mode
+last 2     2             CRC-16/CCITT of all bytes before, continued over three bytes the
+                         header leaves out: the stream id, the flags byte's mode and
+                         prediction bits (bits 0-2 and 5, as the stream's packets have them)
+                         and the sequence number's high byte
+=========  ============  =====================================================================
+
+Everything else the full header says is the stream's already: an inter frame decodes only
+after the intra frame before it, whose packet has the stream id, mode, quantiser and mask. The
+decoder reads a short packet against the last full-header packet it accepted and the last
+sequence number it saw: of the numbers after that one with the packet's low byte, the first
+(1 to 65536 packets on, wrapping) whose high byte makes the checksum hold is the packet's,
+as ROHC (RFC 3095) checks its compressed sequence numbers by a CRC over the header they stand
+for. So a loss of any length is seen as the gap it is, and a packet of another stream or a
+corrupt one fails its checksum. A short packet that arrives before any full one of its
+stream cannot be read and is dropped (:attr:`BapDecoder.frames_dropped`). The overhead of a
+steady stream's frame falls from 8 bytes to 4 (1.6 to 0.8 kbit/s at 25 fps).
 """
 
 from __future__ import annotations
@@ -120,6 +148,8 @@ SCALE: tuple[int, ...] = mpeg4.SCALE
 """MPEG-4's BAP quantiser scale table (``fba_cooondef_bap_pred_scale``), indexed by quant."""
 
 MAGIC_VERSION = 0xB1
+MAGIC_SHORT = 0xB2
+"""First byte of a short inter packet (magic nibble ``0xB``, kind 2; see the module)."""
 MODE_MPEG4 = 0
 MODE_BAPCAST = 1
 MODE_DCT = 2
@@ -137,6 +167,7 @@ _QUANT_TRAINED = 0x40
 _FLAG_IRREGULAR = 0x80
 _FIXED_HEADER = 5
 _CRC_BYTES = 2
+_SHORT_HEADER = 2  # MAGIC_SHORT, the sequence number's low byte
 _MASK_BYTES = (NUM_BAPS + 7) // 8
 _INT32_MAX = 2**31 - 1
 _INT64_MIN = -(2**63)
@@ -769,15 +800,82 @@ class PacketHeader:
     trained: bool = False
 
 
-def parse_header(data: bytes) -> PacketHeader:
-    """Check a packet's size and checksum and read its header; raises ``BitstreamError``."""
+def _packet_bytes(data, least: int) -> bytes:
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise BitstreamError(f"packet must be bytes, got {type(data).__name__}")
     data = bytes(data)
     if len(data) > MAX_PACKET_BYTES:
         raise BitstreamError(f"packet of {len(data)} bytes exceeds {MAX_PACKET_BYTES}")
-    if len(data) < _FIXED_HEADER + 1 + _CRC_BYTES:
+    if len(data) < least:
         raise BitstreamError(f"packet of {len(data)} bytes is too short")
+    return data
+
+
+def is_short_packet(data) -> bool:
+    """Whether ``data`` starts as a short inter packet (:data:`MAGIC_SHORT`), whose header
+    only :func:`parse_short_header` (given its stream's context) can read."""
+    return isinstance(data, (bytes, bytearray, memoryview)) and len(data) > 0 \
+        and data[0] == MAGIC_SHORT
+
+
+def _short_crc(crc: int, stream_id: int, flags: int, seq_high: int) -> int:
+    """A short packet's checksum: the CRC of its bytes continued over the header fields it
+    leaves out (stream id, the stream's flags byte, the sequence number's high byte)."""
+    return binascii.crc_hqx(bytes((stream_id, flags, seq_high)), crc)
+
+
+def parse_short_header(data: bytes, stream_id: int, flags: int, last_seq: int) -> PacketHeader:
+    """Read a short inter packet against its stream's context: ``stream_id`` and ``flags``
+    (mode and prediction bits) of the stream's last full-header packet, ``last_seq`` the
+    last sequence number seen. The sequence number is the first after ``last_seq`` (any
+    number of packets later, wrapping) with the packet's low byte whose high byte makes the
+    checksum hold; raises ``BitstreamError`` where none does (a corrupt packet, or one of
+    another stream)."""
+    data = _packet_bytes(data, _SHORT_HEADER + _CRC_BYTES)
+    if data[0] != MAGIC_SHORT:
+        raise BitstreamError(f"not a short bapcast packet (first byte 0x{data[0]:02x})")
+    end = len(data) - _CRC_BYTES
+    stored = int.from_bytes(data[end:], "big")
+    base = binascii.crc_hqx(data[:end], 0xFFFF)
+    ahead = ((data[1] - last_seq - 1) & 0xFF) + 1  # 1..256 packets on, then whole wraps
+    for wraps in range(256):
+        seq = (last_seq + ahead + 256 * wraps) & 0xFFFF
+        if _short_crc(base, stream_id, flags, seq >> 8) == stored:
+            break
+    else:
+        raise BitstreamError("short packet checksum mismatch (corrupt, or not of this stream)")
+    return PacketHeader(MAGIC_SHORT & 0x0F, flags & _FLAG_MODE, False,
+                        bool(flags & _FLAG_ADAPTIVE), stream_id, seq, 0, None, None,
+                        data[_SHORT_HEADER:end])
+
+
+def parse_stream_headers(packets) -> list[PacketHeader]:
+    """The headers of one stream's packets (bytes or :class:`BapPacket`), in order, as a
+    decoder reads them: each short inter packet against the full-header packet before it
+    and the last sequence number; raises ``BitstreamError`` (also for a short packet before
+    any full one)."""
+    out: list[PacketHeader] = []
+    context = None
+    for packet in packets:
+        data = packet.data if isinstance(packet, BapPacket) else packet
+        if is_short_packet(data):
+            if context is None:
+                raise BitstreamError("a short inter packet before any full-header packet")
+            h = parse_short_header(data, *context, out[-1].seq)
+        else:
+            h = parse_header(data)
+            context = (h.stream_id, h.mode | (_FLAG_ADAPTIVE if h.adaptive else 0))
+        out.append(h)
+    return out
+
+
+def parse_header(data: bytes) -> PacketHeader:
+    """Check a packet's size and checksum and read its header; raises ``BitstreamError``
+    (also for a short inter packet, which only :func:`parse_short_header` can read)."""
+    if is_short_packet(data):
+        raise BitstreamError("a short inter packet: its header is read against its stream's "
+                             "context (BapDecoder)")
+    data = _packet_bytes(data, _FIXED_HEADER + 1 + _CRC_BYTES)
     end = len(data) - _CRC_BYTES
     if binascii.crc_hqx(data[:end], 0xFFFF) != int.from_bytes(data[end:], "big"):
         raise BitstreamError("packet checksum mismatch")
@@ -932,7 +1030,7 @@ class BapEncoder:
                  frames_per_packet: int | None = None, steps: str = "lever",
                  rate_kbps: float | None = None, target_error_mm: float | None = None,
                  fps: float = 25.0, rate_control=None, trained_contexts: bool = True,
-                 mpeg4_ranges: bool = True) -> None:
+                 mpeg4_ranges: bool = True, short_headers: bool = True) -> None:
         self.quant = _check_quant(quant)
         self.intra_period = _check_int("intra_period", intra_period, 1)
         self.stream_id = _check_int("stream_id", stream_id, 0, 255)
@@ -957,6 +1055,7 @@ class BapEncoder:
         self.steps = steps
         self.trained_contexts = bool(trained_contexts)
         self.mpeg4_ranges = bool(mpeg4_ranges)
+        self.short_headers = bool(short_headers)
         self._lever = steps == "lever" and mode != "mpeg4"
         self._dct = mode == "bapcast-dct"
         if rate_control is None and (rate_kbps is not None or target_error_mm is not None):
@@ -1122,10 +1221,16 @@ class BapEncoder:
         return [self._send(p, self._header(p), p.payload if self.mode == "mpeg4"
                            else p.coder.finish())]
 
+    def _stream_flags(self) -> int:
+        """The flags byte's mode and prediction bits, as every packet of the stream has them."""
+        return _MODES[self.mode] | (_FLAG_ADAPTIVE if self.mode == "bapcast"
+                                    and self.prediction == "adaptive" else 0)
+
     def _header(self, p: _Pending) -> bytearray:
         mpeg = self.mode == "mpeg4"
-        flags = _MODES[self.mode] | (_FLAG_ADAPTIVE if self.mode == "bapcast"
-                                     and self.prediction == "adaptive" else 0)
+        flags = self._stream_flags()
+        if self.short_headers and not p.intra and p.count == 1 and p.pts_field == 0:
+            return bytearray((MAGIC_SHORT, self._seq & 0xFF))
         out = bytearray((MAGIC_VERSION, 0, self.stream_id)) + self._seq.to_bytes(2, "big")
         _put_varint(out, p.pts_field)
         if p.count > 1:
@@ -1157,7 +1262,10 @@ class BapEncoder:
     def _send(self, p: _Pending, head: bytearray, payload: bytes) -> BapPacket:
         header = len(head) + _CRC_BYTES
         out = head + payload
-        out += binascii.crc_hqx(bytes(out), 0xFFFF).to_bytes(2, "big")
+        crc = binascii.crc_hqx(bytes(out), 0xFFFF)
+        if head[0] == MAGIC_SHORT:  # the header's context goes into its checksum
+            crc = _short_crc(crc, self.stream_id, self._stream_flags(), self._seq >> 8)
+        out += crc.to_bytes(2, "big")
         if len(out) > MAX_PACKET_BYTES:  # cannot happen: see _EARLY_FINISH_BYTES
             raise RuntimeError(f"packet of {len(out)} bytes exceeds {MAX_PACKET_BYTES}")
         packet = BapPacket(bytes(out), p.pts, self._seq, p.intra)
@@ -1393,6 +1501,7 @@ class BapDecoder:
         self._pts1 = 0
         self._pts_step = 0
         self._last_seq: int | None = None
+        self._context: tuple[int, int] | None = None  # stream id, flags: for short packets
         self.frames_decoded = 0
         self.packets_lost = 0
         self.corrupt_packets = 0
@@ -1405,6 +1514,17 @@ class BapDecoder:
         """True when the next inter frame can be decoded (an intra frame was seen, no gap)."""
         return self._state is not None
 
+    def header(self, packet: bytes | BapPacket) -> PacketHeader | None:
+        """The header of ``packet`` as this decoder reads it, without decoding or counting
+        anything: a short inter packet against the stream's last full-header packet and the
+        last sequence number seen (None where there is none yet); raises ``BitstreamError``."""
+        data = packet.data if isinstance(packet, BapPacket) else packet
+        if is_short_packet(data):
+            if self._context is None or self._last_seq is None:
+                return None
+            return parse_short_header(data, *self._context, self._last_seq)
+        return parse_header(data)
+
     def decode(self, packet: bytes | BapPacket | None) -> list[BapFrame]:
         """Decode one packet into its frames (zero or more); raises only ``BitstreamError`` on
         bad input. ``None`` flushes and gives ``[]``.
@@ -1415,11 +1535,22 @@ class BapDecoder:
         if isinstance(data, (bytes, bytearray, memoryview)):
             self.bytes_received += len(data)
         try:
-            header = parse_header(data)
-            if self.stream_id is not None and header.stream_id != self.stream_id:
-                raise BitstreamError(f"stream id {header.stream_id}, expected {self.stream_id}")
+            header = self.header(data)
+            if header is None:  # a short packet before any full one of its stream
+                self.frames_dropped += 1
+                return []
+            if header.version != MAGIC_SHORT & 0x0F:
+                if self.stream_id is not None and header.stream_id != self.stream_id:
+                    raise BitstreamError(f"stream id {header.stream_id}, expected "
+                                         f"{self.stream_id}")
+                self._context = (header.stream_id, header.mode
+                                 | (_FLAG_ADAPTIVE if header.adaptive else 0))
         except BitstreamError:
             self.corrupt_packets += 1
+            if is_short_packet(data):
+                # Corrupt, or of a stream this decoder has no full packet of (an encoder
+                # restarted, its first packets lost): either way the frames stop here.
+                self._state = None
             raise
         seq = header.seq
         if self._last_seq is not None:

@@ -114,9 +114,15 @@ def test_a_restarted_encoder_whose_first_packets_are_lost_is_followed_at_its_int
     dec = LossAwareDecoder()
     for data in old:
         dec.push(data)
-    out = [dec.push(d) for d in new[3:]]
-    assert out[:7] == [None] * 7  # no pose of the new stream to conceal with
-    assert_array_equal(out[7].values, new_lossless[10])
+    # Its short inter packets fail their checksum under the old stream's context (they
+    # leave the stream id out): counted corrupt, and the old stream is followed no more.
+    for d in new[3:10]:
+        with pytest.raises(BitstreamError, match="short packet checksum"):
+            dec.push(d)
+    assert dec.packets_corrupt == 7 and not dec.synchronised  # keyframe requests go out
+    out = [dec.push(d) for d in new[10:]]
+    assert_array_equal(out[0].values, new_lossless[10])
+    assert dec.restarts == 1
 
 
 def test_a_corrupt_packet_raises_is_counted_and_decoding_recovers():

@@ -10,7 +10,7 @@ import numpy as np
 
 from encoder.service import EncoderSettings, MotionPipeline, prepare_source, run_encoder
 from encoder.smoothing import SMOOTH_LAG
-from protocol.codec import BapDecoder, parse_header
+from protocol.codec import BapDecoder, parse_stream_headers
 from protocol.keys import bap_key
 from shared.cli import default_cache_dir
 from shared.transport import open_session
@@ -76,7 +76,7 @@ def test_a_loop_restart_is_intra_and_max_frames_is_exact():
     """Played twice, 20 frames: the restart's first frame (seq 16, emitted late by the
     smoother) is intra, and no frame beyond the 20th is sent."""
     got = _receive(_settings(loop=True, max_frames=20, stream="smooth-loop"), 20)
-    headers = [parse_header(p) for p in got]
+    headers = parse_stream_headers(got)
     assert [h.seq for h in headers] == list(range(20))
     assert [h.seq for h in headers if h.is_intra] == [0, 16]
 

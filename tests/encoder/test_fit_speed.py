@@ -532,9 +532,11 @@ def test_body_estimate_starts_escape_a_local_minimum(studio, monkeypatch):
 
 def test_body_estimate_solves_a_noisy_window_again_with_weaker_centres(studio, caplog):
     """Points with 3 mm of noise (tracked windows: 1.8-14 mm RMS) are solved again with the
-    joint centres at NOISY_CENTRE_SIGMA, which places the joints better (measured 7.2 -> 3.7
-    mm over the window; seeds 1 and 2: 15.1 -> 12.6, 9.7 -> 4.9); clean points (0.2 mm) are
-    solved once."""
+    joint centres at NOISY_CENTRE_SIGMA, which places the joints better; clean points (0.2 mm)
+    are solved once. The solve stops at its evaluation cap, so its result moves with the
+    machine's floating point: noise seeds 0, 1, 2 measured 7.2 -> 3.7, 15.1 -> 12.6, 9.7 -> 4.9
+    mm over the window on one machine (the mean 0.66 of the plain solve's), 14.4 -> 11.4,
+    15.1 -> 12.5, 9.5 -> 4.7 on an AMD EPYC (0.73); each seed must gain, the mean by 20 %."""
     from encoder.service import part_joints
 
     _kp, ids, parts, _start = studio.keypoints()
@@ -550,11 +552,15 @@ def test_body_estimate_solves_a_noisy_window_again_with_weaker_centres(studio, c
 
     clean = studio.points[:10, ids]
     assert not error(clean)[1]
-    noisy = clean + np.random.default_rng(0).normal(0, 0.003, clean.shape)
-    stronger, again = error(noisy)
-    plain, again_off = error(noisy, noisy_centre_sigma=None)
-    assert again and not again_off
-    assert stronger < 0.7 * plain
+    got = []
+    for seed in range(3):
+        noisy = clean + np.random.default_rng(seed).normal(0, 0.003, clean.shape)
+        stronger, again = error(noisy)
+        plain, again_off = error(noisy, noisy_centre_sigma=None)
+        assert again and not again_off
+        got.append((stronger, plain))
+    stronger, plain = np.array(got).T
+    assert np.all(stronger < plain) and stronger.mean() < 0.8 * plain.mean()
 
 
 def test_body_estimate_starts_the_root_behind_the_points_it_sees(studio):

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from encoder.service import EncoderSettings, run_encoder
-from protocol.codec import parse_header
+from protocol.codec import parse_stream_headers
 from protocol.keys import bap_key, keyframe_key
 from shared.transport import open_session
 
@@ -25,32 +25,33 @@ def test_keyframe_requests_force_intra_frames_at_most_every_five_frames():
     settings = EncoderSettings(connect=[endpoint], mocap=str(CLIP), max_frames=70, loop=True,
                                stream="kf", intra_period=25, keyframe_min_interval=5,
                                stream_id=9)
-    headers = []
+    packets = []
     stop = threading.Event()
     with open_session(listen=[endpoint]) as session:
         sub = session.declare_subscriber(
-            bap_key("kf"), lambda sample: headers.append(parse_header(bytes(sample.payload))))
+            bap_key("kf"), lambda sample: packets.append(bytes(sample.payload)))
         worker = threading.Thread(target=run_encoder, args=(settings, stop), daemon=True)
         worker.start()
 
         def wait_for(n):
             deadline = time.monotonic() + 20
-            while len(headers) < n and time.monotonic() < deadline:
+            while len(packets) < n and time.monotonic() < deadline:
                 time.sleep(0.005)
 
         wait_for(8)
-        asked = [len(headers)]
+        asked = [len(packets)]
         session.put(keyframe_key("kf"), b"k")
         wait_for(asked[0] + 2)  # one request answered at once...
-        asked.append(len(headers))
+        asked.append(len(packets))
         for _ in range(3):  # ...a burst of requests right after it: one more intra, 5 later
             session.put(keyframe_key("kf"), b"k")
         worker.join(timeout=30)
         deadline = time.monotonic() + 3
-        while len(headers) < 70 and time.monotonic() < deadline:
+        while len(packets) < 70 and time.monotonic() < deadline:
             time.sleep(0.05)
         sub.undeclare()
     stop.set()
+    headers = parse_stream_headers(packets)  # short inter packets read in their context
     assert len(headers) == 70 and [h.seq for h in headers] == list(range(70))
     assert {h.stream_id for h in headers} == {9}
     intra = [h.seq for h in headers if h.is_intra]

@@ -22,24 +22,33 @@ def body_mask(ids=BODY_IDS) -> np.ndarray:
     return mask
 
 
-def refix_crc(data: bytes) -> bytes:
-    """``data`` with its last two bytes set to the CRC of the rest (a packet's checksum)."""
-    return data[:-2] + binascii.crc_hqx(data[:-2], 0xFFFF).to_bytes(2, "big")
+def refix_crc(data: bytes, context: tuple[int, int, int] | None = None) -> bytes:
+    """``data`` with its last two bytes set to the CRC of the rest (a packet's checksum); for
+    a short inter packet, continued over its ``context`` (stream id, flags, sequence number)
+    where given."""
+    from protocol.codec import MAGIC_SHORT, _short_crc
+
+    crc = binascii.crc_hqx(data[:-2], 0xFFFF)
+    if context is not None and data[:1] == bytes([MAGIC_SHORT]):
+        crc = _short_crc(crc, context[0], context[1], context[2] >> 8)
+    return data[:-2] + crc.to_bytes(2, "big")
 
 
 def assert_only_bitstream_errors(packets: list[bytes], header_bytes: int) -> None:
     """Every prefix, every single-bit flip (with the checksum as sent and refixed) and random
-    tails and bytes of the intra packet ``packets[0]`` and the inter packet ``packets[1]``
-    either decode or raise ``BitstreamError``, nothing else; both outcomes occur."""
-    from protocol.codec import BapDecoder
+    tails and bytes of the intra packet ``packets[0]``, the inter packet ``packets[1]`` and
+    the first short inter packet (if any; each after the packets before it) either decode or
+    raise ``BitstreamError``, nothing else; both outcomes occur."""
+    from protocol.codec import BapDecoder, is_short_packet, parse_stream_headers
     from shared.errors import BitstreamError
 
     outcomes = {"raised": 0, "decoded": 0}
+    targets = [0, 1] + [k for k, p in enumerate(packets) if is_short_packet(p)][:1]
 
-    def attempt(data: bytes, prime: bool) -> None:
+    def attempt(data: bytes, prime: int) -> None:
         dec = BapDecoder()
-        if prime:
-            dec.decode(packets[0])
+        for before in packets[:prime]:
+            dec.decode(before)
         try:
             frames = dec.decode(data)
         except BitstreamError:
@@ -48,19 +57,21 @@ def assert_only_bitstream_errors(packets: list[bytes], header_bytes: int) -> Non
             outcomes["decoded"] += 1
             assert all(f.values.shape == (NUM_BAPS,) for f in frames)
 
-    for k, p in enumerate(packets[:2]):
-        prime = k == 1
+    for k in targets:
+        p, prime = packets[k], k
+        h = parse_stream_headers(packets[:k + 1])[-1]
+        context = (h.stream_id, h.mode | (0x20 if h.adaptive else 0), h.seq)
         for n in range(len(p)):
             attempt(p[:n], prime)
-            attempt(refix_crc(p[:n] + b"\0\0") if n >= 1 else p[:n], prime)
+            attempt(refix_crc(p[:n] + b"\0\0", context) if n >= 1 else p[:n], prime)
         for bit in range(len(p) * 8):
             flipped = bytearray(p)
             flipped[bit // 8] ^= 0x80 >> (bit % 8)
             attempt(bytes(flipped), prime)  # the checksum catches every single flip
-            attempt(refix_crc(bytes(flipped)), prime)  # the parser itself must hold
+            attempt(refix_crc(bytes(flipped), context), prime)  # the parser itself must hold
     rng = np.random.default_rng(7)
     for _ in range(300):
         attempt(refix_crc(packets[0][:header_bytes] + rng.bytes(int(rng.integers(0, 60)))
-                          + b"\0\0"), True)
-        attempt(rng.bytes(int(rng.integers(0, 80))), True)
+                          + b"\0\0"), 1)
+        attempt(rng.bytes(int(rng.integers(0, 80))), 1)
     assert outcomes["raised"] > 0 and outcomes["decoded"] > 0

@@ -10,12 +10,16 @@ from numpy.testing import assert_allclose, assert_array_equal
 
 from protocol.bap_table import BAPS, NUM_BAPS
 from protocol.codec import (
+    MAGIC_SHORT,
     MAGIC_VERSION,
     SCALE,
     BapDecoder,
     BapEncoder,
     dequantise,
+    is_short_packet,
     parse_header,
+    parse_short_header,
+    parse_stream_headers,
     quantise,
     quantiser_step,
     quantiser_steps,
@@ -207,21 +211,106 @@ def test_header_layout_known_answer():
     assert intra.data[0] == MAGIC_VERSION == 0xB1
     assert intra.data[1] == 0x01 | 0x08 | 0x20  # bapcast, intra, adaptive prediction
     assert intra.data[2] == 7
-    assert intra.data[3:5] == b"\x00\x00" and steady.data[3:5] == b"\x00\x02"
+    assert intra.data[3:5] == b"\x00\x00" and inter.data[3:5] == b"\x00\x01"
     assert intra.data[5:7] == bytes([0xD0, 0x0F])  # zigzag varint of 1000
     assert intra.data[7] == 2 | 0x20  # quantiser 2, lever steps
     assert inter.data[1] == 0x01 | 0x20
+    assert inter.data[5:8] == bytes([0x80, 0xF1, 0x04])  # the first step, 40000, zigzag
+    assert parse_header(inter.data).pts_field == 40000
     assert int.from_bytes(intra.data[-2:], "big") == binascii.crc_hqx(intra.data[:-2], 0xFFFF)
-    assert steady.data[5] == 0  # the pts step did not change
     header = parse_header(intra.data)
     assert header.is_intra and header.quant == 2 and header.seq == 0 and header.pts_field == 1000
     assert_array_equal(header.mask, mask)
-    # An inter frame with nothing to code is the bare 8-byte overhead.
+    # The steady inter frame: the short header, MAGIC_SHORT and the sequence number's low
+    # byte, its checksum continued over the stream id, the flags byte and the high byte.
+    assert steady.data[:2] == bytes([MAGIC_SHORT, 2]) and MAGIC_SHORT == 0xB2
+    crc = binascii.crc_hqx(bytes([7, 0x01 | 0x20, 0]), binascii.crc_hqx(steady.data[:-2], 0xFFFF))
+    assert int.from_bytes(steady.data[-2:], "big") == crc
+    with pytest.raises(BitstreamError, match="short inter packet"):
+        parse_header(steady.data)
+    short = parse_short_header(steady.data, 7, 0x01 | 0x20, 1)
+    assert (short.seq, short.mode, short.adaptive, short.is_intra) == (2, 1, True, False)
+    # An inter frame with nothing to code is the bare overhead: 8 bytes with the full header
+    # (a change of step), 4 with the short one.
     empty = np.zeros(NUM_BAPS, dtype=bool)
     encoder.encode_values(values, empty, 0)
-    encoder.encode_values(values, empty, 40000)
+    (stepped,) = encoder.encode_values(values, empty, 40000)
+    before = encoder.header_bytes_sent
     (bare,) = encoder.encode_values(values, empty, 80000)
-    assert len(bare) == 8
+    assert (len(stepped), len(bare), encoder.header_bytes_sent - before) == (10, 4, 4)
+
+
+# --- short inter packets --------------------------------------------------------------------
+
+@pytest.mark.parametrize("mode", ["bapcast", "mpeg4"])
+def test_short_headers_decode_as_full_ones_four_bytes_fewer(mode):
+    values = smooth_trajectories(60, seed=31, noise=10.0)
+    mask = body_mask()
+    short = encode_stream(BapEncoder(mode=mode, quant=4), values, mask)
+    full = encode_stream(BapEncoder(mode=mode, quant=4, short_headers=False), values, mask)
+    kinds = [p.data[0] for p in short]
+    # Intra frames (0, 25, 50) and the first step after each are full; the rest short.
+    assert [k == MAGIC_SHORT for k in kinds] == [i % 25 > 1 for i in range(60)]
+    assert [len(a.data) + (4 if a.data[0] == MAGIC_SHORT else 0) for a in short] \
+        == [len(b.data) for b in full]
+    dec_short, dec_full = BapDecoder(stream_id=0), BapDecoder()
+    got = [f for p in short for f in dec_short.decode(p)]
+    assert got == [f for p in full for f in dec_full.decode(p)] and len(got) == 60
+    assert [h.seq for h in parse_stream_headers(short)] == list(range(60))
+
+
+def test_short_packets_find_their_sequence_number_across_long_gaps_and_wraps():
+    values = smooth_trajectories(700, seed=32)
+    mask = body_mask()
+    enc = BapEncoder(quant=4, intra_period=1000)
+    enc._seq = 0xFF00  # the 16-bit sequence number wraps inside the stream
+    packets = encode_stream(enc, values, mask)
+    assert all(is_short_packet(p.data) for p in packets[2:])
+    for gap in (1, 127, 255, 256, 300, 511):
+        dec = BapDecoder()
+        for p in packets[:3]:
+            dec.decode(p)
+        late = packets[3 + gap]
+        assert dec.decode(late) == []  # a gap: inter frames wait for an intra frame
+        assert dec.packets_lost == gap and not dec.synchronised
+        assert dec._last_seq == (0xFF00 + 3 + gap) & 0xFFFF
+        assert dec.corrupt_packets == 0
+    # In order again after the loss: the numbers keep counting through the wrap.
+    assert [h.seq for h in parse_stream_headers(packets)][250:260] == [
+        (0xFF00 + i) & 0xFFFF for i in range(250, 260)]
+
+
+def test_short_packets_late_foreign_unprimed_and_flipped():
+    values = smooth_trajectories(8, seed=33)
+    mask = body_mask()
+    packets = [p.data for p in encode_stream(BapEncoder(quant=4, stream_id=3), values, mask)]
+    other = [p.data for p in encode_stream(BapEncoder(quant=4, stream_id=4), values, mask)]
+    assert is_short_packet(packets[4]) and is_short_packet(other[4])
+    # Before any full-header packet a short one cannot be read: dropped, not an error.
+    dec = BapDecoder()
+    assert dec.decode(packets[4]) == [] and dec.frames_dropped == 1
+    # A late (repeated) one is ignored; one of another stream fails its checksum.
+    dec = BapDecoder()
+    for p in packets[:5]:
+        dec.decode(p)
+    assert dec.decode(packets[3]) == [] and dec.packets_late == 1
+    with pytest.raises(BitstreamError, match="short packet checksum"):
+        dec.decode(other[5])
+    assert dec.corrupt_packets == 1
+    # Every single-bit flip of a short packet raises or (a flip in the sequence byte that
+    # still checks out under another high byte) is taken for a gap: never a wrong frame.
+    for bit in range(len(packets[5]) * 8):
+        flipped = bytearray(packets[5])
+        flipped[bit // 8] ^= 0x80 >> (bit % 8)
+        dec = BapDecoder()
+        for p in packets[:5]:
+            dec.decode(p)
+        try:
+            assert dec.decode(bytes(flipped)) == []
+        except BitstreamError:
+            pass
+    with pytest.raises(BitstreamError, match="before any full-header"):
+        parse_stream_headers(packets[4:])
 
 
 def test_full_mask_used_when_smaller():
@@ -432,7 +521,7 @@ def test_frames_per_packet_round_trip_matches_one_frame_packets():
     ref = [f for p in encode_stream(one, values, mask) for f in d1.decode(p)]
     packets = encode_stream(many, values, mask)
     # intra every 25 frames: 0-7, 8-15, 16-23, 24 (cut: 25 is intra), 25-32, ..., 50-57, 58-59
-    counts = [parse_header(p.data).frames for p in packets]
+    counts = [h.frames for h in parse_stream_headers(packets)]
     assert counts == [8, 8, 8, 1, 8, 8, 8, 1, 8, 2]
     assert [p.is_keyframe for p in packets] == [c in (0, 4, 8) for c in range(10)]
     got = [f for p in packets for f in d8.decode(p)]

@@ -9,7 +9,7 @@ from numpy.testing import assert_array_equal
 
 from protocol import mpeg4
 from protocol.bap_table import BAPS, NUM_BAPS
-from protocol.codec import MODE_MPEG4, BapDecoder, BapEncoder, parse_header
+from protocol.codec import MODE_MPEG4, BapDecoder, BapEncoder, parse_header, parse_stream_headers
 from protocol.mpeg4 import (
     BitReader,
     BitWriter,
@@ -316,7 +316,7 @@ def test_later_intra_frames_send_predicted_ranges_and_save_bits():
     mask = body_mask()
     rebuilt, decoded, packets = encode_decode(values, mask, quant=8, intra_period=25)
     assert_array_equal(decoded, rebuilt)
-    payloads = [parse_header(p.data).payload for p in packets]
+    payloads = [h.payload for h in parse_stream_headers(packets)]
     assert _payload_flags(payloads[0], mask) == "0000"  # nothing seen yet: the defaults
     assert _payload_flags(payloads[25], mask) == "0011"  # predicted max and min sent
     # The decoder holds the ranges the encoder chose from the first second's deltas.
