@@ -446,6 +446,28 @@ for a while is that far off. At 15 cm it turns away the blunders (a forearm poin
 procedural gait, seed 3, back 276 mm off; the sets' mean worst error 175.9 -> 163.5 mm
 tuned) and little else (MPJPE 23.84 / 25.46 -> 23.83 / 25.35 mm)."""
 
+CORE_HALF_SIZE = 4
+"""Half size (px) of the core patch that checks each start-frame match (:data:`CORE_AGREE_PX`)."""
+CORE_AGREE_PX = 3.0
+"""How far (px) the core of a key point's patch (its 9x9 centre, :data:`CORE_HALF_SIZE`) may
+put a start-frame side-view match, by NCC along the epipolar line within 12 px of it, from
+where the whole patch put it, where the core matches there at all (NCC at least
+:data:`CORE_MIN_NCC`); farther, the patch spans two depths and the point's start matches are
+dropped (ambiguous: rejected, not guessed). A hand passing over the body shows the body behind
+it around it: on 02_01 the one left-hand key point's whole patch matched the hip behind the
+hand in both side views, 7 px off, 0.39 m behind the truth, and the body estimate bent the arm
+to reach it; its core disagreed by 9.4 px (NCC 0.84). Of the 533 trinocular start matches of
+12 studio sequences (02_01, 07_01, 08_01, seeds 0-3), no match within 10 mm of the truth
+disagreed by over 2 px, one of the 60 at 10-50 mm did. On the tuned / held-out studio sets
+the fit's MPJPE went 23.38 / 26.01 -> 23.26 / 26.01 mm (02_01 seed 0 20.12 -> 17.46), 3-D RMS
+12.68 -> 12.02 mm tuned, worst 158 -> 141 mm; without the core's NCC bar, cores that matched
+poorly (NCC 0.75-0.80) also dropped a forearm point 7 mm off and an upper arm point 38 mm off
+started in frame 2 of 07_01 seeds 1 and 3, and those sequences' fits moved 22.45 -> 27.35 and
+28.10 -> 30.56 mm (tuned 23.67). ``None`` turns the check off."""
+CORE_MIN_NCC = 0.8
+"""Least NCC of a patch core's match for it to overrule the whole patch's (:data:`CORE_AGREE_PX`;
+the two-view fallback's bar)."""
+
 _IDENTITY = np.array([1.0, 0.0, 0.0, 1.0])  # (a1, a2, b1, b2)
 
 
@@ -736,7 +758,8 @@ class Tracker:
     def start(self, images: np.ndarray) -> TrackFrame:
         """Initial correspondences in the first frame: NCC along epipolar lines, checked against
         the third view, refined by LSM; points the third view cannot confirm (occluded there)
-        are matched in the one side view where NCC is unambiguous."""
+        are matched in the one side view where NCC is unambiguous; a match the patch's core
+        puts elsewhere (:data:`CORE_AGREE_PX`: the patch spans two depths) is dropped."""
         images = self._check(images)
         C, N = len(self.rig), len(self.keypoints)
         pixels = np.full((C, N, 2), np.nan)
@@ -808,7 +831,36 @@ class Tracker:
                 off = both[~(worst <= self.max_residual_px)]
                 pixels[left, off] = np.nan
                 pixels[right, off] = np.nan
+        if CORE_AGREE_PX is not None:
+            self._check_cores(images, kp, pixels)
         return pixels
+
+    def _check_cores(self, images: np.ndarray, kp: np.ndarray, pixels: np.ndarray) -> None:
+        """Drop (in place, NaN) the side-view matches ``pixels`` (C, N, 2) of centre-view
+        points ``kp`` (N, 2) whose patch core disagrees with them (:data:`CORE_AGREE_PX`)."""
+        c = self.rig.centre
+        hs, core = self.half_size, CORE_HALF_SIZE
+        masks, _weights = self._template_masks(images, c, kp)
+        bad = np.zeros(len(kp), bool)
+        for v in self._sides:
+            idx = np.flatnonzero(np.isfinite(pixels[v, :, 0]))
+            if not idx.size:
+                continue
+            at = pixels[v, idx]
+            sub = None if masks is None else masks[idx][:, hs - core:hs + core + 1,
+                                                        hs - core:hs + core + 1]
+            best, _score, _ok = ncc_along_epipolar(
+                images[c], images[v], kp[idx], self._F[(c, v)], half_size=core,
+                min_ncc=CORE_MIN_NCC,
+                ambiguity=1.0, search_range=np.stack([at - 12.0, at + 12.0], axis=1),
+                masks=sub)
+            far = ~(np.linalg.norm(best - at, axis=1) <= CORE_AGREE_PX)
+            bad[idx[far & np.isfinite(best[:, 0])]] = True
+        if bad.any():
+            log.info("%d key point(s) whose patch core disagrees with its start matches "
+                     "(two depths in the patch): not started", int(bad.sum()))
+            for v in self._sides:
+                pixels[v, bad] = np.nan
 
     # -- every later frame ---------------------------------------------------------------------
     def step(self, images: np.ndarray, predicted_points: np.ndarray | None = None,

@@ -49,19 +49,50 @@ def test_first_frame_correspondences_match_the_truth(studio16):
     assert np.nanmax(err) < 0.05  # and no gross mismatch
 
 
-@pytest.mark.skipif(not WALK_02_01.exists(), reason="../shared/data/mocap/02_01.bvh missing")
-def test_first_frame_has_no_gross_mismatch_on_a_cmu_walk():
+@pytest.fixture(scope="module")
+def walk_02_01():
+    from encoder.studio import StudioConfig, render_sequence
+
+    if not WALK_02_01.exists():
+        pytest.skip("../shared/data/mocap/02_01.bvh missing")
+    return render_sequence(StudioConfig(frames=50, bvh=str(WALK_02_01)))
+
+
+def test_first_frame_has_no_gross_mismatch_on_a_cmu_walk(walk_02_01):
     """02_01's first frame has a hand point whose two side views, each matched alone (NCC
     0.8), fail the third-view test by 1.45 px: 0.4 m behind the hand. The two-view fallback
     must not accept it; every point the first frame gives is within 7 cm of the truth."""
-    from encoder.studio import StudioConfig, render_sequence
-
-    seq = render_sequence(StudioConfig(frames=50, bvh=str(WALK_02_01)))
+    seq = walk_02_01
     kp, ids, parts = _keypoints(seq)
     frame = Tracker(seq.rig, kp, parts).start(seq.images[0])
     err = np.linalg.norm(frame.points - seq.points[0, ids], axis=1)
     assert np.isfinite(err).sum() >= 45
     assert np.nanmax(err) < 0.07  # 69 mm worst (a torso point); 399 mm before
+
+
+def test_a_start_match_whose_patch_core_disagrees_is_not_started(walk_02_01, monkeypatch):
+    """With the plates (as the encoder matches), 02_01's one left-hand key point, over the
+    hip as the centre view sees it, matches the hip behind it in both side views (7 px off,
+    0.39 m from the truth) and passes the third-view test; the patch's 9x9 core puts it 9 px
+    away. The core check leaves that point unstarted, and every other start as it was."""
+    import encoder.tracker as tracker_module
+
+    seq = walk_02_01
+    kp, ids, parts = _keypoints(seq)
+
+    def start(core):
+        monkeypatch.setattr(tracker_module, "CORE_AGREE_PX", core)
+        tr = Tracker(seq.rig, kp, parts, background=seq.background)
+        f = tr.start(seq.images[0])
+        return np.linalg.norm(f.points - seq.points[0, ids], axis=1)
+
+    plain, checked = start(None), start(3.0)
+    hand = [k for k, p in enumerate(parts) if p == "l_hand"]
+    assert len(hand) == 1 and plain[hand[0]] > 0.3
+    assert np.isnan(checked[hand[0]])
+    others = np.arange(len(ids)) != hand[0]
+    assert_allclose(checked[others], plain[others])  # NaN where both are
+    assert np.nanmax(checked) < 0.07
 
 
 @pytest.mark.parametrize(("lsm_sigma", "plates"), [(4.0, False), (None, False), (4.0, True)])
