@@ -90,7 +90,8 @@ def real_streams(values: np.ndarray, mask: np.ndarray
     inter packet's checksum covers beside its bytes."""
     from protocol.codec import BapEncoder
 
-    streams: dict[str, list[tuple[bytes, bytes]]] = {"mpeg4": [], "bapcast": [],
+    streams: dict[str, list[tuple[bytes, bytes, tuple[int, int, int]]]] = {
+        "mpeg4": [], "bapcast": [],
                                                      "bapcast-dct": []}
     for mode, fpp in (("mpeg4", 1), ("bapcast", 1), ("bapcast", 5), ("bapcast-dct", 5),
                       ("bapcast-dct", 10)):
@@ -109,7 +110,7 @@ def real_streams(values: np.ndarray, mask: np.ndarray
     return streams
 
 
-def _fix_crc(data: bytes, context: tuple[int, int, int] | None = None) -> bytes:
+def fix_crc(data: bytes, context: tuple[int, int, int] | None = None) -> bytes:
     """``data`` with its checksum made to hold: over the bytes, and for a short inter packet
     also over its ``context`` (stream id, flags, sequence number) where given."""
     from protocol.codec import MAGIC_SHORT, _short_crc
@@ -150,15 +151,16 @@ def mutate(rng: np.random.Generator, packet: bytes, other: bytes,
     elif kind == "random":
         return kind, rng.bytes(int(rng.integers(0, 201)))
     else:  # random_payload
-        return kind, _fix_crc(bytes(data[:8]) + rng.bytes(int(rng.integers(0, 120))) + b"\0\0",
+        return kind, fix_crc(bytes(data[:8]) + rng.bytes(int(rng.integers(0, 120))) + b"\0\0",
                               context)
     if rng.random() < 0.5:
         kind += "+crc"
-        data = bytearray(_fix_crc(bytes(data), context))
+        data = bytearray(fix_crc(bytes(data), context))
     return kind, bytes(data)
 
 
-def fuzz(streams: dict[str, list[tuple[bytes, bytes]]], trials: int, seed: int) -> dict:
+def fuzz(streams: dict[str, list[tuple[bytes, bytes, tuple[int, int, int]]]], trials: int,
+         seed: int) -> dict:
     """Decode ``trials`` mutated packets, split evenly between the modes; the tallies."""
     from protocol.codec import BapDecoder
     from shared.errors import BitstreamError

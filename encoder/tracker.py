@@ -851,9 +851,8 @@ class Tracker:
                                                         hs - core:hs + core + 1]
             best, _score, _ok = ncc_along_epipolar(
                 images[c], images[v], kp[idx], self._F[(c, v)], half_size=core,
-                min_ncc=CORE_MIN_NCC,
-                ambiguity=1.0, search_range=np.stack([at - 12.0, at + 12.0], axis=1),
-                masks=sub)
+                min_ncc=CORE_MIN_NCC, ambiguity=1.0,
+                search_range=np.stack([at - 12.0, at + 12.0], axis=1), masks=sub)
             far = ~(np.linalg.norm(best - at, axis=1) <= CORE_AGREE_PX)
             bad[idx[far & np.isfinite(best[:, 0])]] = True
         if bad.any():

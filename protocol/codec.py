@@ -48,8 +48,9 @@ Several frames per packet (``bapcast``)
 ---------------------------------------
 ``frames_per_packet = n`` puts up to ``n`` frames (2..64) behind one header and one checksum, at
 ``n - 1`` frames of latency: at 25 fps the 4 bytes of a short inter packet's overhead cost
-0.8 kbit/s with one frame a packet; 9 bytes a packet cost 0.36 with five, 0.072 with 25. Only a packet's first frame may be intra (an intra frame
-that falls due closes the packet being filled). Timing: the first frame's field as below; then,
+0.8 kbit/s with one frame a packet; 9 bytes a packet cost 0.36 with five, 0.072 with 25. Only
+a packet's first frame may be intra (an intra frame that falls due closes the packet being
+filled). Timing: the first frame's field as below; then,
 at a steady rate, nothing more for an inter packet (every further frame keeps the step) and
 one varint, the pts step of the further frames, for an intra packet (a decoder that joins there
 knows no step yet); with the irregular timing flag, one varint per further frame, its change of
@@ -799,6 +800,12 @@ class PacketHeader:
     pts_step: int | None = None
     trained: bool = False
 
+    @property
+    def context(self) -> tuple[int, int]:
+        """What a short inter packet of the stream leaves out: (stream id, the flags byte's
+        mode and prediction bits)."""
+        return self.stream_id, self.mode | (_FLAG_ADAPTIVE if self.adaptive else 0)
+
 
 def _packet_bytes(data, least: int) -> bytes:
     if not isinstance(data, (bytes, bytearray, memoryview)):
@@ -864,7 +871,7 @@ def parse_stream_headers(packets) -> list[PacketHeader]:
             h = parse_short_header(data, *context, out[-1].seq)
         else:
             h = parse_header(data)
-            context = (h.stream_id, h.mode | (_FLAG_ADAPTIVE if h.adaptive else 0))
+            context = h.context
         out.append(h)
     return out
 
@@ -1227,10 +1234,10 @@ class BapEncoder:
                                     and self.prediction == "adaptive" else 0)
 
     def _header(self, p: _Pending) -> bytearray:
-        mpeg = self.mode == "mpeg4"
-        flags = self._stream_flags()
         if self.short_headers and not p.intra and p.count == 1 and p.pts_field == 0:
             return bytearray((MAGIC_SHORT, self._seq & 0xFF))
+        mpeg = self.mode == "mpeg4"
+        flags = self._stream_flags()
         out = bytearray((MAGIC_VERSION, 0, self.stream_id)) + self._seq.to_bytes(2, "big")
         _put_varint(out, p.pts_field)
         if p.count > 1:
@@ -1539,12 +1546,11 @@ class BapDecoder:
             if header is None:  # a short packet before any full one of its stream
                 self.frames_dropped += 1
                 return []
-            if header.version != MAGIC_SHORT & 0x0F:
+            if not is_short_packet(data):
                 if self.stream_id is not None and header.stream_id != self.stream_id:
                     raise BitstreamError(f"stream id {header.stream_id}, expected "
                                          f"{self.stream_id}")
-                self._context = (header.stream_id, header.mode
-                                 | (_FLAG_ADAPTIVE if header.adaptive else 0))
+                self._context = header.context
         except BitstreamError:
             self.corrupt_packets += 1
             if is_short_packet(data):

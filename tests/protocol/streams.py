@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import binascii
 from pathlib import Path
 
 import numpy as np
@@ -25,13 +24,10 @@ def body_mask(ids=BODY_IDS) -> np.ndarray:
 def refix_crc(data: bytes, context: tuple[int, int, int] | None = None) -> bytes:
     """``data`` with its last two bytes set to the CRC of the rest (a packet's checksum); for
     a short inter packet, continued over its ``context`` (stream id, flags, sequence number)
-    where given."""
-    from protocol.codec import MAGIC_SHORT, _short_crc
+    where given (:func:`benchmarks.fuzz.fix_crc`)."""
+    from benchmarks.fuzz import fix_crc
 
-    crc = binascii.crc_hqx(data[:-2], 0xFFFF)
-    if context is not None and data[:1] == bytes([MAGIC_SHORT]):
-        crc = _short_crc(crc, context[0], context[1], context[2] >> 8)
-    return data[:-2] + crc.to_bytes(2, "big")
+    return fix_crc(data, context)
 
 
 def assert_only_bitstream_errors(packets: list[bytes], header_bytes: int) -> None:
@@ -60,7 +56,7 @@ def assert_only_bitstream_errors(packets: list[bytes], header_bytes: int) -> Non
     for k in targets:
         p, prime = packets[k], k
         h = parse_stream_headers(packets[:k + 1])[-1]
-        context = (h.stream_id, h.mode | (0x20 if h.adaptive else 0), h.seq)
+        context = (*h.context, h.seq)
         for n in range(len(p)):
             attempt(p[:n], prime)
             attempt(refix_crc(p[:n] + b"\0\0", context) if n >= 1 else p[:n], prime)

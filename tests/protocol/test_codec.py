@@ -230,8 +230,8 @@ def test_header_layout_known_answer():
         parse_header(steady.data)
     short = parse_short_header(steady.data, 7, 0x01 | 0x20, 1)
     assert (short.seq, short.mode, short.adaptive, short.is_intra) == (2, 1, True, False)
-    # An inter frame with nothing to code is the bare overhead: 8 bytes with the full header
-    # (a change of step), 4 with the short one.
+    # An inter frame with nothing to code is the bare overhead: 10 bytes with the full header
+    # (a change of step, a 3-byte varint), 4 with the short one.
     empty = np.zeros(NUM_BAPS, dtype=bool)
     encoder.encode_values(values, empty, 0)
     (stepped,) = encoder.encode_values(values, empty, 40000)
