@@ -463,7 +463,9 @@ the fit's MPJPE went 23.38 / 26.01 -> 23.26 / 26.01 mm (02_01 seed 0 20.12 -> 17
 12.68 -> 12.02 mm tuned, worst 158 -> 141 mm; without the core's NCC bar, cores that matched
 poorly (NCC 0.75-0.80) also dropped a forearm point 7 mm off and an upper arm point 38 mm off
 started in frame 2 of 07_01 seeds 1 and 3, and those sequences' fits moved 22.45 -> 27.35 and
-28.10 -> 30.56 mm (tuned 23.67). ``None`` turns the check off."""
+28.10 -> 30.56 mm (tuned 23.67). The trinocular re-match of points tracked in the centre
+view alone (:meth:`Tracker._match_again`) is checked the same way: tuned 23.26 -> 23.21 mm
+(the gait seed 1 16.62 -> 15.70), held-out unchanged. ``None`` turns the check off."""
 CORE_MIN_NCC = 0.8
 """Least NCC of a patch core's match for it to overrule the whole patch's (:data:`CORE_AGREE_PX`;
 the two-view fallback's bar)."""
@@ -856,8 +858,8 @@ class Tracker:
             far = ~(np.linalg.norm(best - at, axis=1) <= CORE_AGREE_PX)
             bad[idx[far & np.isfinite(best[:, 0])]] = True
         if bad.any():
-            log.info("%d key point(s) whose patch core disagrees with its start matches "
-                     "(two depths in the patch): not started", int(bad.sum()))
+            log.info("%d point(s) whose patch core disagrees with its side-view matches "
+                     "(two depths in the patch): not matched", int(bad.sum()))
             for v in self._sides:
                 pixels[v, bad] = np.nan
 
@@ -1364,7 +1366,8 @@ class Tracker:
         body turns, a side view sees the patch better (on five studio sequences most such
         points match within a few frames, from the true centre pixel none wrongly). Only
         trinocular matches count: the two-view fallback, tried here, put a third of them
-        30-300 mm off. Returns the indices matched."""
+        30-300 mm off; and each is checked by its patch's core as a start match is
+        (:data:`CORE_AGREE_PX`). Returns the indices matched."""
         c = self.rig.centre
         left, right = self._sides
         idx = np.flatnonzero(candidates & np.isfinite(pixels[c, :, 0])
@@ -1373,6 +1376,11 @@ class Tracker:
         if not idx.size:
             return idx
         m_left, m_right, ok = self._trinocular(images, pixels[c, idx])
+        if CORE_AGREE_PX is not None and ok.any():
+            trial = np.full((len(self.rig), idx.size, 2), np.nan)
+            trial[left, ok], trial[right, ok] = m_left[ok], m_right[ok]
+            self._check_cores(images, pixels[c, idx], trial)
+            ok = ok & np.isfinite(trial[left, :, 0]) & np.isfinite(trial[right, :, 0])
         for v, px in ((left, m_left), (right, m_right)):
             pixels[v, idx[ok]] = px[ok]
             status[v, idx[ok]] = TrackStatus.REACQUIRED

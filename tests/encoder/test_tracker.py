@@ -93,6 +93,18 @@ def test_a_start_match_whose_patch_core_disagrees_is_not_started(walk_02_01, mon
     others = np.arange(len(ids)) != hand[0]
     assert_allclose(checked[others], plain[others])  # NaN where both are
     assert np.nanmax(checked) < 0.07
+    # Matched again later from its centre pixel alone (_match_again), it is refused as well.
+    for core, matched in ((None, True), (3.0, False)):
+        monkeypatch.setattr(tracker_module, "CORE_AGREE_PX", core)
+        tr = Tracker(seq.rig, kp, parts, background=seq.background)
+        tr.start(seq.images[0])
+        pixels = np.full((3, len(ids), 2), np.nan)
+        pixels[seq.rig.centre, hand[0]] = kp[hand[0]]
+        status = np.zeros((3, len(ids)), int)
+        only = np.zeros(len(ids), bool)
+        only[hand[0]] = True
+        got = tr._match_again(tr._check(seq.images[0]), pixels, status, only)
+        assert (hand[0] in got) == matched
 
 
 @pytest.mark.parametrize(("lsm_sigma", "plates"), [(4.0, False), (None, False), (4.0, True)])
