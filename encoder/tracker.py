@@ -777,13 +777,13 @@ class Tracker:
             self._anchor(images, v, np.flatnonzero(np.isfinite(pixels[v, :, 0])), pixels[v])
         return self._finish(images, pixels, status, None)
 
-    def _trinocular(self, images: np.ndarray, centre_px: np.ndarray):
+    def _trinocular(self, images: np.ndarray, centre_px: np.ndarray, masks, weights):
         """Trinocular matches (left (n, 2), right (n, 2), ok (n,)) of centre-view pixels,
-        refined by LSM within ``initial_sigma0``."""
+        refined by LSM within ``initial_sigma0``; ``masks, weights`` those of
+        :meth:`_template_masks` for ``centre_px``."""
         c = self.rig.centre
         left, right = self._sides
         cams = self.rig.cameras
-        masks, weights = self._template_masks(images, c, centre_px)
         m = match_three_views(images[c], images[left], images[right], centre_px,
                               cams[c].P, cams[left].P, cams[right].P, half_size=self.half_size,
                               weights=weights, masks=masks)
@@ -801,14 +801,16 @@ class Tracker:
         pixels = np.full((C, N, 2), np.nan)
         if not N:
             return pixels
-        m_left, m_right, ok3 = self._trinocular(images, kp)
+        all_masks, all_weights = self._template_masks(images, c, kp)
+        m_left, m_right, ok3 = self._trinocular(images, kp, all_masks, all_weights)
         pixels[c] = kp
         pixels[left, ok3] = m_left[ok3]
         pixels[right, ok3] = m_right[ok3]
         # Two-view fallback for the rest, one side at a time.
         rest = np.flatnonzero(~ok3 & np.all(np.isfinite(kp), axis=1))
         if rest.size:
-            masks, weights = self._template_masks(images, c, kp[rest])
+            masks = None if all_masks is None else all_masks[rest]
+            weights = all_weights if all_masks is None else all_weights[rest]
             for v in (left, right):
                 best, _score, ok = ncc_along_epipolar(images[c], images[v], kp[rest],
                                                       self._F[(c, v)], half_size=self.half_size,
@@ -834,15 +836,16 @@ class Tracker:
                 pixels[left, off] = np.nan
                 pixels[right, off] = np.nan
         if CORE_AGREE_PX is not None:
-            self._check_cores(images, kp, pixels)
+            self._check_cores(images, kp, pixels, all_masks)
         return pixels
 
-    def _check_cores(self, images: np.ndarray, kp: np.ndarray, pixels: np.ndarray) -> None:
+    def _check_cores(self, images: np.ndarray, kp: np.ndarray, pixels: np.ndarray,
+                     masks: np.ndarray | None) -> None:
         """Drop (in place, NaN) the side-view matches ``pixels`` (C, N, 2) of centre-view
-        points ``kp`` (N, 2) whose patch core disagrees with them (:data:`CORE_AGREE_PX`)."""
+        points ``kp`` (N, 2) whose patch core disagrees with them (:data:`CORE_AGREE_PX`);
+        ``masks`` the patches' foreground masks (:meth:`_template_masks`)."""
         c = self.rig.centre
         hs, core = self.half_size, CORE_HALF_SIZE
-        masks, _weights = self._template_masks(images, c, kp)
         bad = np.zeros(len(kp), bool)
         for v in self._sides:
             idx = np.flatnonzero(np.isfinite(pixels[v, :, 0]))
@@ -1375,11 +1378,12 @@ class Tracker:
                              & ~self._occluded[[left, right]].any(axis=0))
         if not idx.size:
             return idx
-        m_left, m_right, ok = self._trinocular(images, pixels[c, idx])
+        masks, weights = self._template_masks(images, c, pixels[c, idx])
+        m_left, m_right, ok = self._trinocular(images, pixels[c, idx], masks, weights)
         if CORE_AGREE_PX is not None and ok.any():
             trial = np.full((len(self.rig), idx.size, 2), np.nan)
             trial[left, ok], trial[right, ok] = m_left[ok], m_right[ok]
-            self._check_cores(images, pixels[c, idx], trial)
+            self._check_cores(images, pixels[c, idx], trial, masks)
             ok = ok & np.isfinite(trial[left, :, 0]) & np.isfinite(trial[right, :, 0])
         for v, px in ((left, m_left), (right, m_right)):
             pixels[v, idx[ok]] = px[ok]
