@@ -1158,8 +1158,12 @@ class BapEncoder:
             state = self._state
             qm = quantise(v, self.quant, lever=self._lever)[state.ids]
             pred, cls, sign = state.predict(self.prediction == "adaptive")
-            pre = (qm, pred, *_binarise((cls * _CTX_PER_CLASS).tolist(), sign.tolist(),
-                                        (qm - pred).tolist()))
+            bases = (cls * _CTX_PER_CLASS).tolist()
+            if PRED_RDO_LAMBDA > 0:
+                x = v[state.ids] / _steps(self.quant, self._lever)[state.ids]
+                qm = pred + _rdo_residuals(x, pred, qm - pred, bases, sign.tolist(),
+                                           state.ctx, PRED_RDO_LAMBDA)
+            pre = (qm, pred, *_binarise(bases, sign.tolist(), (qm - pred).tolist()))
             if self._pending is not None and \
                     self._pending.coder.coded + len(pre[3]) > MAX_PACKET_BINS:
                 out += self._finish()
@@ -1373,6 +1377,45 @@ def _rdo_quantise(values: np.ndarray, pred: np.ndarray, steps: np.ndarray, ctx: 
                 if kk >= 0:
                     sim.update(kk, bit)
             a2, a1 = a1, abs(v)
+    return out
+
+
+PRED_RDO_LAMBDA = 0.05
+"""``bapcast`` (predictive): the rate-distortion trade of the encoder's choice of each inter
+residual, in squared quantiser steps per bit (0: every value rounded to its nearest index).
+See :func:`_rdo_residuals`."""
+
+
+def _rdo_residuals(x: np.ndarray, pred: np.ndarray, r: np.ndarray, bases: list[int],
+                   sign_ctxs: list[int], ctx: _Contexts, lam: float) -> np.ndarray:
+    """Residuals (n,) int64 of one ``bapcast`` inter frame chosen for distortion plus ``lam``
+    times their estimated bits, in coding order.
+
+    ``x`` (n,) are the frame's values in quantiser steps, ``pred`` (n,) their predictions and
+    ``r`` (n,) the residuals of the rounded values (``rint(x) - pred``). Each BAP's candidates
+    are ``r``, one step nearer zero and zero, each priced at ``(x - pred - c)^2 + lam * bits``,
+    the bits those of its bins (:func:`_binarise`, contexts ``bases`` and ``sign_ctxs``) under
+    the coder's probabilities as they will stand there (copied from ``ctx`` and updated with
+    every bin chosen). The rebuilt index ``pred + c`` lies between the prediction and the
+    rounded value, so it stays within the clamp; the decoder is not involved."""
+    sim = ctx.copy()
+    p = sim.p
+    out = np.empty(len(r), dtype=np.int64)
+    for j, (xj, pj, rj, base, sc) in enumerate(zip(x.tolist(), pred.tolist(), r.tolist(),
+                                                    bases, sign_ctxs, strict=True)):
+        best = None
+        # Ties keep the candidate first in this order (the rounded residual first).
+        for c in dict.fromkeys((rj, rj - 1 if rj > 0 else rj + 1 if rj < 0 else 0, 0)):
+            ctxs, bins = _binarise([base], [sc], [c])
+            cost = (xj - pj - c) ** 2 + lam * sum(_bin_bits(p, k, b) for k, b in
+                                                  zip(ctxs, bins, strict=True))
+            if best is None or cost < best[0]:
+                best = (cost, c, ctxs, bins)
+        _, c, ctxs, bins = best
+        out[j] = c
+        for k, b in zip(ctxs, bins, strict=True):
+            if k >= 0:
+                sim.update(k, b)
     return out
 
 

@@ -142,7 +142,12 @@ def test_encoder_rejects_bad_arguments():
 
 @pytest.mark.parametrize(("quant", "prediction"), [(1, "adaptive"), (2, "adaptive"),
                                                    (8, "adaptive"), (2, "previous")])
-def test_round_trip_within_half_step(quant, prediction):
+def test_round_trip_within_half_step(quant, prediction, monkeypatch):
+    """Without the encoder's rate-distortion choice every value rounds to its nearest index:
+    the decoded values lie within half a step of the input."""
+    from protocol import codec
+
+    monkeypatch.setattr(codec, "PRED_RDO_LAMBDA", 0.0)
     values = smooth_trajectories(100, seed=quant, noise=50.0)
     mask = body_mask()
     encoder = BapEncoder(quant=quant, intra_period=25, stream_id=3, prediction=prediction)
@@ -165,6 +170,65 @@ def test_round_trip_within_half_step(quant, prediction):
     assert decoder.bytes_received == encoder.bytes_sent == sum(len(p) for p in packets)
 
 
+def test_rate_distortion_choice_of_residuals():
+    """``_rdo_residuals`` keeps to its three candidates (the rounded residual, one step nearer
+    zero, zero), is plain rounding without a rate weight, zeroes a residual whose value lies
+    barely past half a step once bits weigh enough, and keeps a large one."""
+    from protocol.codec import _CTX_PER_CLASS, _NUM_CTX, _Contexts, _rdo_residuals
+
+    rng = np.random.default_rng(4)
+    n = 200
+    pred = rng.integers(-50, 50, n)
+    x = pred + rng.normal(0.0, 2.0, n)
+    r = np.rint(x).astype(np.int64) - pred
+    bases = [3 * _CTX_PER_CLASS] * n
+    signs = [0] * n
+    assert_array_equal(_rdo_residuals(x, pred, r, bases, signs, _Contexts(_NUM_CTX), 0.0), r)
+    got = _rdo_residuals(x, pred, r, bases, signs, _Contexts(_NUM_CTX), 0.05)
+    assert np.all((got == r) | (got == r - np.sign(r)) | (got == 0))
+    assert (got == 0).sum() > (r == 0).sum()
+    assert np.all(np.abs(x - pred - got) <= 1.0)
+    # Worked by hand: a value 0.52 steps past its prediction rounds to a residual of 1 (bins:
+    # zero flag, sign, exponent stop: 3 bits at probability 1/2, 0.2304 of squared error);
+    # zero costs one bin (1 bit) and 0.2704. With lam = 0.05: 0.2304 + 0.15 > 0.2704 + 0.05,
+    # with lam = 0.01 0.2604 < 0.2804. At 0.55 the two tie (0.3525) and rounding is kept.
+    for x, lam, want in ((0.52, 0.05, 0), (0.52, 0.01, 1), (0.55, 0.05, 1)):
+        one = _rdo_residuals(np.array([x]), np.array([0]), np.array([1]), [0], [0],
+                             _Contexts(_NUM_CTX), lam)
+        assert one.tolist() == [want], (x, lam)
+    far = _rdo_residuals(np.array([3.2]), np.array([0]), np.array([3]), [0], [0],
+                         _Contexts(_NUM_CTX), 0.05)
+    assert far.tolist() == [3]
+
+
+def test_rate_distortion_choice_needs_fewer_bits_at_equal_error_on_a_cmu_walk(monkeypatch):
+    """On 07_01 (retargeted), the predictive mode's bytes at 5 mm of codec MPJPE (interpolated
+    in log-rate over quantisers 2-18) are lower with the residuals' rate-distortion choice
+    than with every value rounded (1.2 % here; 3-5 % at the coarse end on the studio's fitted
+    07_01 and 02_01), and the decoder rebuilds exactly what the encoder says it sent."""
+    from protocol import codec
+    from tests.protocol.test_dct import cmu_values, joint_error_mm
+
+    values, mask = cmu_values()
+
+    def rate_at_5mm(lam: float) -> float:
+        monkeypatch.setattr(codec, "PRED_RDO_LAMBDA", lam)
+        err, rate = [], []
+        for quant in (2, 4, 6, 8, 10, 12, 15, 18):
+            encoder, decoder = BapEncoder(quant=quant), BapDecoder()
+            packets = encode_all(encoder, values, mask)
+            frames = [f for p in packets for f in decoder.decode(p.data)]
+            got = np.array([f.values for f in frames], dtype=float)
+            assert_array_equal(got[-1], encoder.reconstructed)
+            err.append(joint_error_mm(got, values))
+            rate.append(np.log(sum(len(p.data) for p in packets)))
+        order = np.argsort(err)
+        return float(np.exp(np.interp(5.0, np.array(err)[order], np.array(rate)[order])))
+
+    with_rdo, plain = rate_at_5mm(codec.PRED_RDO_LAMBDA), rate_at_5mm(0.0)
+    assert with_rdo < 0.995 * plain, (with_rdo, plain)
+
+
 def test_encode_int_frames_matches_encode_values():
     values = smooth_trajectories(30, seed=9)
     mask = body_mask()
@@ -176,8 +240,12 @@ def test_encode_int_frames_matches_encode_values():
         (pb,) = b.encode_values(np.rint(v), mask, i * FRAME_US)
         assert pa == pb
         (out,) = decoder.decode(pa)  # a BapPacket is accepted as well as bytes
+        assert_array_equal(out.values, a.reconstructed)
+        # Within half a step at intra frames (rounded), a step at inter frames (the residuals'
+        # rate-distortion choice).
         assert_allclose(out.values[mask], frame.values[mask], rtol=0,
-                        atol=float(quantiser_steps(3, lever=True)[mask].max()) / 2)
+                        atol=float(quantiser_steps(3, lever=True)[mask].max())
+                        * (0.5 if pa.is_keyframe else 1.0))
     assert a.encode(None) == [] and decoder.decode(None) == []
 
 
@@ -391,7 +459,10 @@ def test_mask_change_forces_intra():
         assert packet.is_keyframe == (i in (0, 10, 20))
         (frame,) = decoder.decode(packet)
         assert_array_equal(frame.mask, mask)
-        assert np.all(np.abs(frame.values[mask] - v[mask]) <= steps[mask] / 2 + 1e-9)
+        assert_array_equal(frame.values, encoder.reconstructed)
+        # Intra frames round; inter frames' rate-distortion choice stays within a step.
+        bound = 0.5 if packet.is_keyframe else 1.0
+        assert np.all(np.abs(frame.values[mask] - v[mask]) <= bound * steps[mask] + 1e-9)
 
 
 def test_keyframe_on_request():
