@@ -107,6 +107,9 @@ knee angle trade: with -20 there, 07_01's late-picked left shank settled hyperex
 fit through tracking went 43 -> 61 mm (left ankle 57 -> 225 mm)."""
 _WINDOW_LOWER = np.where(_KNEES, WINDOW_KNEE_MIN_DEG * _DEG, _LOWER)
 _TURN = FIT_BAPS.index(BAP_BY_NAME["HumanoidRoot_rt_body_turn"].id)
+_PARAM_JOINT = [BAP_BY_NAME[n].joint for n, _, _ in _FIT]
+_HELD_LIMB_JOINTS = ("l_shoulder", "l_elbow", "r_shoulder", "r_elbow", "l_hip", "l_knee",
+                     "r_hip", "r_knee")
 P = len(FIT_BAPS)
 _SPINE = np.array([n.startswith(("vl5", "vt1")) for n, _, _ in _FIT])
 _PELVIS_JOINTS = np.array([JOINT_INDEX["HumanoidRoot"], JOINT_INDEX["sacroiliac"]])
@@ -1297,6 +1300,41 @@ class PoseFitter:
         cols, ncols = _TABLES[9], _TABLES[10]
         located = np.array([self._observed[cols[j, :ncols[j]]].all() for j in range(len(cols))])
         return located & (self._joint_points >= min_points)
+
+    @property
+    def centres(self) -> np.ndarray:
+        """The body's joint centres (J, 3) the fit poses."""
+        return self._centres
+
+    @property
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The joint limits (P,) each: lower and upper bounds of the pose parameters."""
+        return _LOWER, _UPPER
+
+    def held_limbs(self) -> tuple[np.ndarray, set[str]]:
+        """The last fit's held limbs: the indices (n,) into the pose parameters of every limb
+        rotation no seen point moved, and the names of the shoulders, elbows, hips and knees
+        among their joints whose own segment carries key points with known offsets; none
+        (empty, empty) where no such joint is held."""
+        none = np.zeros(0, np.int64), set()
+        if self._observed is None:
+            return none
+        held = np.flatnonzero(~self._observed & ~_IS_TRANSLATION & (_MIRROR >= 0))
+        keyed = {JOINT_NAMES[j] for j in np.unique(self._pj[self._known])}
+        joints = {_PARAM_JOINT[i] for i in held} & keyed & set(_HELD_LIMB_JOINTS)
+        return (held, joints) if joints else none
+
+    def amend(self, params: np.ndarray) -> None:
+        """Replace the last fit's result by ``params`` (P,): what the next frame starts from,
+        its smoothness anchor and the gait prior's history."""
+        if self._prev is None:
+            raise RuntimeError("PoseFitter.amend needs a fit first")
+        params = np.asarray(params, dtype=float)
+        if params.shape != (P,) or not np.all(np.isfinite(params)):
+            raise ValueError(f"params must be {P} finite values")
+        self._prev = params.copy()
+        if self._half and self._hist:
+            self._hist[-1] = (params.copy(), self._hist[-1][1])
 
     def fit(self, points: np.ndarray) -> np.ndarray:
         """Pose parameters (P,) for one frame of key points (K, 3), NaN = missing."""

@@ -21,6 +21,7 @@ from encoder.fit import (
     surface_distance,
 )
 from encoder.occlusion import BodySpheres, occluded_views, segment_index
+from encoder.silhouette import HeldLimbRefiner
 from encoder.smoothing import SMOOTH_LAG, FixedLagSmoother
 from encoder.tracker import Tracker, TrackFrame, check_start_frames, first_start_frame
 from protocol.bap_table import ROTATION_UNIT
@@ -220,7 +221,7 @@ class MotionPipeline:
                  smooth_lag: int = SMOOTH_LAG,
                  gait_prior_s: float | None = GAIT_HALF_PERIOD_S, texture: bool = True,
                  texture_refine_frames: int = TEXTURE_REFINE_FRAMES,
-                 background: np.ndarray | None = None) -> None:
+                 background: np.ndarray | None = None, silhouettes: bool = True) -> None:
         if window < 3:
             raise ValueError(f"window must be at least 3 frames, got {window}")
         self.rig = rig
@@ -234,6 +235,9 @@ class MotionPipeline:
         self.fps = fps
         self.window = window
         self.background = background  # (C, H, W) the empty set's plate (Tracker(background=))
+        # Lost limbs moved into the foreground the placed body leaves (needs the plates).
+        self.limbs = HeldLimbRefiner(rig, background) if silhouettes and background is not None \
+            else None
         self.body: Body | None = None
         self.tracker: Tracker | None = None
         self.fitter: PoseFitter | None = None
@@ -367,6 +371,8 @@ class MotionPipeline:
         if index == self.first_frame:
             self.fitter.reset(self._first_pose)
         params = self.fitter.fit(track.points)
+        if self.limbs is not None:
+            params = self.limbs.refine(self.fitter, params, images)
         if self._texture_acc is not None:
             self._refine_texture(index, params, images)
         if self.fitter.last_learned.size:  # points the body estimate missed, placed now
