@@ -94,13 +94,8 @@ def signed_distance(mask: np.ndarray) -> np.ndarray:
 
 
 def _bilinear(img: np.ndarray, u: np.ndarray) -> np.ndarray:
-    H, W = img.shape
-    x = np.clip(u[:, 0], 0.0, W - 1.001)
-    y = np.clip(u[:, 1], 0.0, H - 1.001)
-    x0, y0 = x.astype(np.int64), y.astype(np.int64)
-    fx, fy = x - x0, y - y0
-    return ((1 - fy) * ((1 - fx) * img[y0, x0] + fx * img[y0, x0 + 1])
-            + fy * ((1 - fx) * img[y0 + 1, x0] + fx * img[y0 + 1, x0 + 1]))
+    """The bilinear interpolant of ``img`` at pixels ``u`` (N, 2)."""
+    return _bilinear_grad(img, u)[0]
 
 
 def _outside(cam, sdf: np.ndarray, at: np.ndarray, X: np.ndarray
