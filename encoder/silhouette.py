@@ -172,13 +172,11 @@ class HeldLimbRefiner:
         limbs = {_LIMB[j] for j in joints}
         moved = [sg for sg in segs if sg.joint in joints]
         placed = [sg for sg in segs if _LIMB.get(sg.joint) not in limbs]
-        empty = np.zeros(0, np.int64)
-        _pts, pos, glob, _ = _kinematics(params, fitter.centres, empty, np.zeros((0, 3)))
         centres = fitter.centres
         pj = np.array([JOINT_INDEX[sg.joint] for sg in moved for _ in SAMPLES], np.int64)
         off = np.array([sg.start + t * (sg.end - sg.start) - centres[JOINT_INDEX[sg.joint]]
                         for sg in moved for t in SAMPLES])
-        samples = _kinematics(params, centres, pj, off)[0]
+        samples, pos, glob, _ = _kinematics(params, centres, pj, off)
         views = []
         for cam, img, plate in zip(self.rig.cameras, images, self.background, strict=True):
             H, W = img.shape
