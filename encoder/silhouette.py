@@ -24,7 +24,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from encoder.fit import PoseFitter, _kinematics
-from encoder.tracker import FOREGROUND_NOISE_FACTOR
+from encoder.tracker import foreground_threshold
 from shared.body import body_segments
 from shared.camera import Rig
 from shared.skeleton import JOINT_INDEX
@@ -63,18 +63,17 @@ _LIMB = {"l_shoulder": "l_arm", "l_elbow": "l_arm", "l_wrist": "l_arm",
 def foreground(image: np.ndarray, plate: np.ndarray, threshold: float = 3.0,
                box: tuple[int, int, int, int] | None = None) -> np.ndarray:
     """The body's silhouette (H, W) uint8 0/1 against a background plate: pixels differing by
-    more than ``threshold`` grey levels and :data:`encoder.tracker.FOREGROUND_NOISE_FACTOR`
-    times the difference's robust noise over the whole image (as the tracker's patch masks),
+    more than :func:`encoder.tracker.foreground_threshold` of the whole image (at least
+    ``threshold`` grey levels; the tracker's patch masks use the same),
     gaps of a pixel closed, specks opened away, blobs of :data:`MIN_BLOB_PX` or more kept;
     with ``box`` (x0, y0, x1, y1), of that crop only."""
-    image = np.asarray(image, np.float32)
-    plate = np.asarray(plate, np.float32)
-    noise = 1.4826 * float(np.median(np.abs(image[::4, ::4] - plate[::4, ::4])))
+    image, plate = np.asarray(image), np.asarray(plate)
+    least = foreground_threshold(image, plate, threshold)
     if box is not None:
         x0, y0, x1, y1 = box
         image, plate = image[y0:y1, x0:x1], plate[y0:y1, x0:x1]
-    diff = cv2.absdiff(image, plate)
-    fg = (diff > max(threshold, FOREGROUND_NOISE_FACTOR * noise)).astype(np.uint8)
+    diff = cv2.absdiff(image.astype(np.float32), plate.astype(np.float32))
+    fg = (diff > least).astype(np.uint8)
     fg = cv2.morphologyEx(fg, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
     fg = cv2.morphologyEx(fg, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
     _n, labels, stats, _ = cv2.connectedComponentsWithStats(fg, connectivity=8)

@@ -63,6 +63,17 @@ FOREGROUND_NOISE_FACTOR = 4.0
 """A foreground pixel differs from the background plate by this many times the difference
 image's robust noise (its median absolute value over 0.6745), at least by
 ``Tracker.foreground_threshold``."""
+
+
+def foreground_threshold(image: np.ndarray, plate: np.ndarray, least: float) -> float:
+    """Grey levels by which a foreground pixel of ``image`` differs from its background
+    ``plate``: :data:`FOREGROUND_NOISE_FACTOR` times the difference's robust noise (its median
+    absolute value over 0.6745, from a subsample: most of an image is backdrop), at least
+    ``least``."""
+    sub = np.abs(image[::4, ::4].astype(np.float32) - plate[::4, ::4].astype(np.float32))
+    return max(least, FOREGROUND_NOISE_FACTOR * 1.4826 * float(np.median(sub)))
+
+
 REFINE_PX = 0.5
 """Farthest (px) the per-frame spatial step's refinement (``Tracker(refine_sigma=)``) may move
 an accepted side view; beyond it the first match stands."""
@@ -1213,11 +1224,8 @@ class Tracker:
         img, plate = images[v], self.background[v]
         cached = self._fg_frame.get(v)
         if cached is None or cached[0] is not images:
-            # The noise of the difference, from a subsample (most of an image is backdrop).
-            sub = np.abs(img[::4, ::4].astype(np.float32) - plate[::4, ::4].astype(np.float32))
-            noise = 1.4826 * float(np.median(sub))
-            self._fg_frame[v] = (images, max(self.foreground_threshold,
-                                             FOREGROUND_NOISE_FACTOR * noise))
+            self._fg_frame[v] = (images, foreground_threshold(img, plate,
+                                                              self.foreground_threshold))
         thr = self._fg_frame[v][1]
         H, W = img.shape
         m = 2
