@@ -1314,27 +1314,13 @@ class PoseFitter:
     def held_limbs(self) -> tuple[np.ndarray, set[str]]:
         """The last fit's held limbs: the indices (n,) into the pose parameters of every limb
         rotation no seen point moved, and the names of the shoulders, elbows, hips and knees
-        among their joints whose own segment carries key points with known offsets; none
-        (empty, empty) where no such joint is held."""
+        among their joints; none (empty, empty) where no such joint is held."""
         none = np.zeros(0, np.int64), set()
         if self._observed is None:
             return none
         held = np.flatnonzero(~self._observed & ~_IS_TRANSLATION & (_MIRROR >= 0))
-        keyed = {JOINT_NAMES[j] for j in np.unique(self._pj[self._known])}
-        joints = {_PARAM_JOINT[i] for i in held} & keyed & set(_HELD_LIMB_JOINTS)
+        joints = {_PARAM_JOINT[i] for i in held} & set(_HELD_LIMB_JOINTS)
         return (held, joints) if joints else none
-
-    def amend(self, params: np.ndarray) -> None:
-        """Replace the last fit's result by ``params`` (P,): what the next frame starts from,
-        its smoothness anchor and the gait prior's history."""
-        if self._prev is None:
-            raise RuntimeError("PoseFitter.amend needs a fit first")
-        params = np.asarray(params, dtype=float)
-        if params.shape != (P,) or not np.all(np.isfinite(params)):
-            raise ValueError(f"params must be {P} finite values")
-        self._prev = params.copy()
-        if self._half and self._hist:
-            self._hist[-1] = (params.copy(), self._hist[-1][1])
 
     def fit(self, points: np.ndarray) -> np.ndarray:
         """Pose parameters (P,) for one frame of key points (K, 3), NaN = missing."""

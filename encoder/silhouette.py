@@ -1,5 +1,5 @@
-"""Silhouettes for the per-frame fit: a lost limb pulled into the foreground the rest of the
-body does not explain.
+"""Silhouettes for the per-frame fit: a lost limb moved to explain the foreground the rest of
+the body leaves unexplained.
 
 A limb none of whose key points the tracker places this frame is the fit's guess (held, or
 its counterpart's pose half a stride before: :data:`encoder.fit.GAIT_HALF_PERIOD_S`), and a
@@ -7,11 +7,13 @@ far-side arm lost for a while is guessed 10-45 cm off. The cameras still see it 
 swings clear of the torso, and against a static background (the studio's plates, or
 ``encode --background``) that is foreground no placed segment covers.
 :class:`HeldLimbRefiner` draws the body's placed segments into each view (capsules as thick
-lines), takes what foreground they leave, and moves the lost limb's rotations, from the fit's
-pose and held near it by a prior, so that samples along its bones fall inside that
-remainder in every view where some of it lies near them. Only limbs whose segments carry key
-points are moved: one the key-point file gives no points (02_01's left upper arm and
-forearm) is the gait prior's alone.
+lines), takes what foreground they leave near the limb, and moves the lost limb's rotations,
+from the fit's pose and held near it by a prior, so that its capsules (upper and lower limb,
+hand or foot) cover that remainder while samples along its bones stay inside the silhouette.
+A sample over the placed body is not held against the limb (it may be hidden behind it); one
+over the backdrop is. A limb hidden behind the torso in every view leaves no remainder and is
+left alone. The moved pose is the frame's output only: fed back to the fitter, the moved
+limb's predictions let the tracker find lost points again on wrong places.
 
 Measured on the sets of ``bapcast bench sequences`` (50 frames, through tracking): see
 :data:`ANCHOR` and docs/ARCHITECTURE.md.
@@ -39,13 +41,21 @@ ANCHOR = 0.2
 moved by 0.1 rad costs as much as a bone sample 2 cm outside the remainder. On the sets (fit
 MPJPE, tuned / held-out, from 23.21 / 26.01 mm): 0.2 22.74 / 24.33, 0.5 22.82 / 24.53."""
 NEAR_PX = 40.0
-"""A view counts only where some bone sample lies within this many pixels of unexplained
-foreground (else the limb is hidden there, or the remainder is something else)."""
+"""Unexplained foreground within this many pixels of the limb's capsules (as the fit placed
+it) is the limb's to explain; farther, it is something else (another limb's leftover)."""
+COVER_STRIDE_PX = 2
+"""The remainder is taken on a grid of this pitch (px)."""
+COVER_PIXELS = 150
+"""Most remainder pixels a view contributes (evenly thinned beyond)."""
+COVER_WEIGHT = 1.0
+"""Weight of the remainder's cover against the bone samples' (each view's remainder pixels
+together weigh as much as the samples, whatever their number)."""
 DILATE_PX = 3
 """Pixels each placed segment's drawn outline is widened by (the model's girths and the
 segments' places are not exact)."""
 SAMPLES = (0.3, 0.6, 0.9)
-"""Where along each moved segment's axis (start 0, end 1) its bone is sampled."""
+"""Where along each moved segment's axis (start 0, end 1) its bone is sampled (kept inside
+the silhouette)."""
 ROI_MARGIN_PX = 120
 """Pixels around the limb's projected samples each view's silhouette is worked out in (a
 limb the prior lets move that far is not there)."""
@@ -92,9 +102,19 @@ def signed_distance(mask: np.ndarray) -> np.ndarray:
     return (inside - outside).astype(np.float32)
 
 
-def _bilinear(img: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """The bilinear interpolant of ``img`` at pixels ``u`` (N, 2)."""
-    return _bilinear_grad(img, u)[0]
+def _projection_jacobian(cam, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Depths (N,) of world points ``X`` (N, 3) in camera ``cam`` (1 where behind it) and the
+    derivatives (N, 2, 3) of their pixels with respect to ``X``: the pinhole's, through the
+    camera's rotation (the rig's cameras have no distortion to speak of at a limb's scale)."""
+    Xc = cam.to_camera(X)
+    z = np.where(Xc[:, 2] > 1e-6, Xc[:, 2], 1.0)
+    fx, fy = cam.K[0, 0], cam.K[1, 1]
+    J = np.zeros((len(X), 2, 3))
+    J[:, 0, 0] = fx / z
+    J[:, 0, 2] = -fx * Xc[:, 0] / z ** 2
+    J[:, 1, 1] = fy / z
+    J[:, 1, 2] = -fy * Xc[:, 1] / z ** 2
+    return z, J @ cam.R
 
 
 def _outside(cam, sdf: np.ndarray, at: np.ndarray, X: np.ndarray
@@ -103,29 +123,58 @@ def _outside(cam, sdf: np.ndarray, at: np.ndarray, X: np.ndarray
     (px) is ``sdf``, a crop of camera ``cam``'s image whose top-left pixel is ``at`` (2,), at
     their depth (zero inside, behind the camera or off the crop), and their derivatives
     (S, 3) with respect to ``X``."""
-    Xc = cam.to_camera(X)
-    z = Xc[:, 2]
-    zs = np.where(z > 1e-6, z, 1.0)
+    front = cam.to_camera(X)[:, 2] > 1e-6
+    z, du = _projection_jacobian(cam, X)
     u = cam.project(X) - at
     H, W = sdf.shape
-    ok = ((z > 1e-6) & np.all(np.isfinite(u), axis=1) & (u[:, 0] >= 0) & (u[:, 0] <= W - 1)
+    ok = (front & np.all(np.isfinite(u), axis=1) & (u[:, 0] >= 0) & (u[:, 0] <= W - 1)
           & (u[:, 1] >= 0) & (u[:, 1] <= H - 1))
     res = np.zeros(len(X))
     jac = np.zeros((len(X), 3))
     if not ok.any():
         return res, jac
     d, gx, gy = _bilinear_grad(sdf, np.where(ok[:, None], u, 0.0))
-    fx, fy = cam.K[0, 0], cam.K[1, 1]
+    fx = cam.K[0, 0]
     on = ok & (d < 0)
-    res[on] = -d[on] * zs[on] / fx
-    # d u / d Xc of the pinhole (the rig's cameras here have no distortion to speak of at a
-    # limb's scale), then through the camera's rotation.
-    du_x = np.stack([fx / zs, np.zeros_like(zs), -fx * Xc[:, 0] / zs ** 2], axis=1)
-    du_y = np.stack([np.zeros_like(zs), fy / zs, -fy * Xc[:, 1] / zs ** 2], axis=1)
-    grad_c = -(zs / fx)[:, None] * (gx[:, None] * du_x + gy[:, None] * du_y)
-    grad_c[:, 2] -= d / fx
-    jac[on] = (grad_c @ cam.R)[on]
+    res[on] = -d[on] * z[on] / fx
+    # -d z / fx: the distance's image gradient through the projection, and the depth's own
+    # derivative (the camera's optical axis, the third row of its rotation).
+    grad = -(z / fx)[:, None] * np.einsum("sb,sba->sa", np.stack([gx, gy], axis=1), du)
+    grad -= (d / fx)[:, None] * cam.R[2]
+    jac[on] = grad[on]
     return res, jac
+
+
+def _to_segments(P: np.ndarray, A: np.ndarray, B: np.ndarray, R: np.ndarray):
+    """Pixels ``P`` (N, 2) against capsules drawn from ``A`` to ``B`` (K, 2) with radii ``R``
+    (K,) px: each pixel's distance outside its nearest capsule (N,; negative inside), that
+    capsule's index (N,), where along it the pixel's foot lies (N,; 0 at A, 1 at B) and the
+    unit direction (N, 2) from the pixel to the foot (the distance's derivative with respect
+    to the foot's place)."""
+    AB = B - A
+    t = np.einsum("nka,ka->nk", P[:, None, :] - A[None], AB)
+    t = np.clip(t / np.maximum(np.einsum("ka,ka->k", AB, AB), 1e-9), 0.0, 1.0)
+    E = A[None] + t[..., None] * AB[None] - P[:, None, :]
+    dist = np.linalg.norm(E, axis=2) - R[None]
+    k = np.argmin(dist, axis=1)
+    n = np.arange(len(P))
+    e = E[n, k]
+    return dist[n, k], k, t[n, k], e / np.maximum(np.linalg.norm(e, axis=1), 1e-9)[:, None]
+
+
+def _cover(cam, at: np.ndarray, near: np.ndarray, r_px: np.ndarray, ends: np.ndarray,
+           d_ends: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels (N,) by which the pixels ``near`` (N, 2) of a crop of camera ``cam``'s image whose
+    top-left pixel is ``at`` lie outside the nearest of the capsules between consecutive pairs
+    of ``ends`` (2K, 3), world points, with radii ``r_px`` (K,) px (zero inside), and their
+    derivatives (N, n) given the ends' derivatives ``d_ends`` (2K, 3, n)."""
+    _z, du = _projection_jacobian(cam, ends)
+    du = np.einsum("eba,ean->ebn", du, d_ends)  # the ends' pixels by the parameters
+    e = cam.project(ends) - at
+    d, k, t, toward = _to_segments(near, e[0::2], e[1::2], r_px)
+    out = d > 0
+    foot = (1 - t)[:, None, None] * du[0::2][k] + t[:, None, None] * du[1::2][k]
+    return np.where(out, d, 0.0), out[:, None] * np.einsum("nb,nbm->nm", toward, foot)
 
 
 def _bilinear_grad(img: np.ndarray, u: np.ndarray):
@@ -160,23 +209,28 @@ class HeldLimbRefiner:
 
     def refine(self, fitter: PoseFitter, params: np.ndarray, images: np.ndarray
                ) -> np.ndarray:
-        """The fit's pose ``params`` (P,) of this frame with its held, keypointed limbs moved
-        into the unexplained foreground of ``images`` (C, H, W); ``params`` where nothing is
-        held, no view shows such foreground near the limb, or the move does not lower the
-        cost. A moved pose replaces the fitter's last result (:meth:`PoseFitter.amend`)."""
+        """The fit's pose ``params`` (P,) of this frame with its held limbs moved to explain
+        the unexplained foreground of ``images`` (C, H, W); ``params`` where nothing is held,
+        no view shows such foreground near the limb, or the move does not lower the cost. The
+        moved pose is the frame's output only: ``fitter`` goes on from its own fit."""
         dofs, joints = fitter.held_limbs()
         if not dofs.size:
             return params
-        segs = body_segments(fitter.centres, fitter.body.girths)
-        limbs = {_LIMB[j] for j in joints}
-        moved = [sg for sg in segs if sg.joint in joints]
-        placed = [sg for sg in segs if _LIMB.get(sg.joint) not in limbs]
         centres = fitter.centres
-        pj = np.array([JOINT_INDEX[sg.joint] for sg in moved for _ in SAMPLES], np.int64)
-        off = np.array([sg.start + t * (sg.end - sg.start) - centres[JOINT_INDEX[sg.joint]]
-                        for sg in moved for t in SAMPLES])
-        samples, pos, glob, _ = _kinematics(params, centres, pj, off)
-        views = []
+        segs = body_segments(centres, fitter.body.girths)
+        limbs = {_LIMB[j] for j in joints}
+        moved = [sg for sg in segs if _LIMB.get(sg.joint) in limbs]
+        placed = [sg for sg in segs if _LIMB.get(sg.joint) not in limbs]
+        # The kinematic points: the bone samples (S), then each moved segment's two ends.
+        S = len(moved) * len(SAMPLES)
+        pj = np.array([JOINT_INDEX[sg.joint] for sg in moved for _ in SAMPLES]
+                      + [JOINT_INDEX[sg.joint] for sg in moved for _ in range(2)], np.int64)
+        off = np.array([sg.start + t * (sg.end - sg.start) for sg in moved for t in SAMPLES]
+                       + [p for sg in moved for p in (sg.start, sg.end)]) - centres[pj]
+        radius = np.array([max(sg.r_start, sg.r_end) for sg in moved])
+        pts, pos, glob, _ = _kinematics(params, centres, pj, off)
+        samples, ends = pts[:S], pts[S:]
+        views, covered = [], False
         for cam, img, plate in zip(self.rig.cameras, images, self.background, strict=True):
             H, W = img.shape
             u = cam.project(samples)
@@ -188,15 +242,25 @@ class HeldLimbRefiner:
             lo = np.floor(u[on].min(axis=0) - ROI_MARGIN_PX).astype(int)
             hi = np.ceil(u[on].max(axis=0) + ROI_MARGIN_PX).astype(int)
             box = (max(lo[0], 0), max(lo[1], 0), min(hi[0], W), min(hi[1], H))
+            at = np.array(box[:2], float)
             fg = foreground(img, plate, box=box)
             remainder = fg & (1 - self._drawn(cam, placed, pos, glob, centres, fg.shape,
                                               box[:2]))
             remainder = cv2.morphologyEx(remainder, cv2.MORPH_OPEN, np.ones((5, 5), np.uint8))
-            sdf = cv2.GaussianBlur(signed_distance(remainder), (0, 0), 2.0)
-            at = np.array(box[:2], float)
-            if _bilinear(sdf, u[on] - at).max() > -self.near_px:
-                views.append((cam, sdf, at))
-        if not views:
+            # The remainder near the limb, in pixels of the crop, and the limb's radii there.
+            m_px = float(np.median(cam.to_camera(samples)[:, 2])) / cam.K[0, 0]
+            r_px = radius / m_px
+            ys, xs = np.nonzero(remainder[::COVER_STRIDE_PX, ::COVER_STRIDE_PX])
+            near = np.stack([xs, ys], axis=1).astype(float) * COVER_STRIDE_PX
+            if len(near):
+                e = cam.project(ends) - at
+                near = near[_to_segments(near, e[0::2], e[1::2], r_px)[0] < self.near_px]
+            if len(near) > COVER_PIXELS:
+                near = near[np.linspace(0, len(near) - 1, COVER_PIXELS).astype(int)]
+            covered |= len(near) > 0
+            sdf = cv2.GaussianBlur(signed_distance(fg), (0, 0), 2.0)
+            views.append((cam, sdf, at, near, r_px, m_px))
+        if not covered:
             return params
         start = params[dofs].copy()
         n = dofs.size
@@ -209,12 +273,18 @@ class HeldLimbRefiner:
             x = params.copy()
             x[dofs] = z
             X, _pos, _glob, dX = _kinematics(x, centres, pj, off, True)
-            dX = dX[:, :, dofs]  # (S, 3, n)
+            dX = dX[:, :, dofs]  # (S + 2 segments, 3, n)
             res, jac = [self.anchor * (z - start)], [self.anchor * np.eye(n)]
-            for cam, sdf, at in views:
-                r, dr = _outside(cam, sdf, at, X)
+            for cam, sdf, at, near, r_px, m_px in views:
+                r, dr = _outside(cam, sdf, at, X[:S])
                 res.append(r)
-                jac.append(np.einsum("sa,san->sn", dr, dX))
+                jac.append(np.einsum("sa,san->sn", dr, dX[:S]))
+                if not len(near):
+                    continue
+                d, dd = _cover(cam, at, near, r_px, X[S:], dX[S:])
+                w = COVER_WEIGHT * np.sqrt(S / len(near)) * m_px
+                res.append(w * d)
+                jac.append(w * dd)
             cache.clear()
             cache[key] = (np.concatenate(res), np.concatenate(jac))
             return cache[key]
@@ -229,7 +299,6 @@ class HeldLimbRefiner:
             return params
         out = params.copy()
         out[dofs] = sol.x
-        fitter.amend(out)
         self.frames_moved += 1
         return out
 

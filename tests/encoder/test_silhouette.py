@@ -6,11 +6,20 @@ import numpy as np
 import pytest
 
 from encoder.fit import FIT_BAPS, Body, PoseFitter
-from encoder.silhouette import HeldLimbRefiner, foreground, signed_distance
+from encoder.silhouette import (
+    HeldLimbRefiner,
+    _cover,
+    _outside,
+    _to_segments,
+    foreground,
+    signed_distance,
+)
+from shared.camera import Camera
 from shared.skeleton import JOINT_INDEX, baps_to_pose_batch, forward_kinematics
 
 LEFT_ARM = ("l_upper_arm", "l_forearm", "l_hand")
 LEFT_LEG = ("l_thigh", "l_shank", "l_foot")
+RIGHT_ARM = ("r_upper_arm", "r_forearm", "r_hand")
 
 
 def test_foreground_finds_a_disc_and_drops_specks():
@@ -36,13 +45,73 @@ def test_signed_distance_of_a_square():
     assert np.all(signed_distance(np.zeros((4, 4))) < 0)
 
 
-def _truth_fitter(seq, f: int):
-    """A fitter whose body is the studio's truth (centres, every point's true offset)."""
+def test_pixels_against_capsules_worked_by_hand():
+    # Two capsules: (0, 0)-(10, 0) of radius 1 and (20, 0)-(20, 10) of radius 2.
+    A = np.array([[0.0, 0.0], [20.0, 0.0]])
+    B = np.array([[10.0, 0.0], [20.0, 10.0]])
+    R = np.array([1.0, 2.0])
+    P = np.array([[5.0, 3.0],     # above the first's middle: 3 - 1
+                  [-3.0, 4.0],    # beyond its start: a 3-4-5 triangle, 5 - 1
+                  [23.0, 8.0],    # beside the second, near its end: 3 - 2
+                  [5.0, 0.5]])    # inside the first
+    d, k, t, toward = _to_segments(P, A, B, R)
+    assert d == pytest.approx([2.0, 4.0, 1.0, -0.5])
+    assert k.tolist() == [0, 0, 1, 0]
+    assert t == pytest.approx([0.5, 0.0, 0.8, 0.5])
+    assert toward[0] == pytest.approx([0.0, -1.0])
+    assert toward[1] == pytest.approx([0.6, -0.8])
+    assert toward[2] == pytest.approx([-1.0, 0.0])
+
+
+def _camera():
+    K = np.array([[500.0, 0, 160], [0, 500.0, 120], [0, 0, 1]])
+    a = 0.2  # turned about y, so that depth and image axes mix
+    R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    return Camera("c", K, np.zeros(5), R, np.array([0.1, -0.05, 3.0]), (320, 240))
+
+
+def test_cover_and_outside_derivatives_match_finite_differences():
+    """The two image residuals' derivatives with respect to the world points behind them, as
+    the refinement's Jacobian uses them, against central differences."""
+    cam = _camera()
+    rng = np.random.default_rng(3)
+    n = 4
+    ends0 = np.array([[0.0, -0.2, 0.0], [0.05, 0.2, 0.1], [0.05, 0.2, 0.1], [0.3, 0.3, 0.0]])
+    M = rng.normal(0, 0.05, (4, 3, n))  # d ends / d parameters
+
+    def ends(z):
+        return ends0 + M @ z
+
+    near = np.array([[150.0, 60.0], [230.0, 200.0], [120.0, 150.0], [260.0, 120.0]])
+    r_px = np.array([6.0, 4.0])
+    z0 = rng.normal(0, 0.5, n)
+    d, dd = _cover(cam, np.zeros(2), near, r_px, ends(z0), M)
+    assert np.all(d > 0)
+    num = np.stack([(_cover(cam, np.zeros(2), near, r_px, ends(z0 + e), M)[0]
+                     - _cover(cam, np.zeros(2), near, r_px, ends(z0 - e), M)[0]) / 2e-6
+                    for e in 1e-6 * np.eye(n)], axis=1)
+    assert dd == pytest.approx(num, rel=1e-4, abs=1e-6)
+    # A smooth signed distance (a disc of 15 px about the image centre); the points outside.
+    yy, xx = np.mgrid[:240, :320].astype(np.float32)
+    sdf = 15.0 - np.hypot(xx - 160, yy - 120)
+    X = ends(z0)
+    r, dr = _outside(cam, sdf, np.zeros(2), X)
+    assert np.all(r > 0)
+    num = np.stack([(_outside(cam, sdf, np.zeros(2), X + e)[0]
+                     - _outside(cam, sdf, np.zeros(2), X - e)[0]) / 2e-6
+                    for e in 1e-6 * np.eye(3)], axis=1)  # every point moved alike
+    assert dr == pytest.approx(num, rel=1e-3, abs=1e-6)
+
+
+def _truth_fitter(seq, f: int, known=None):
+    """A fitter whose body is the studio's truth (centres, every point's true offset; only
+    the points ``known`` (K,) bool where given)."""
     rots, trans = baps_to_pose_batch(seq.bap_values[f:f + 1])
     pos, glob = forward_kinematics(rots, trans, seq.centres)
     pj = np.array([JOINT_INDEX[j] for j in seq.point_joints])
     off = np.einsum("kba,kb->ka", glob[0, pj], seq.points[f] - pos[0, pj])
-    body = Body(seq.centres, pj, off, 1.0, None, np.ones(len(pj), bool))
+    body = Body(seq.centres, pj, off, 1.0, None,
+                np.ones(len(pj), bool) if known is None else known)
     fitter = PoseFitter(body, fps=seq.fps, gait_half_period=None)
     fitter.reset(seq.bap_values[f - 1, np.array(FIT_BAPS) - 1])
     return fitter
@@ -66,16 +135,16 @@ def _held(seq, f: int, parts, bap_id: int, turn: float):
     fitted = fitter.fit(points)
     turned = fitted.copy()
     turned[FIT_BAPS.index(bap_id)] += turn
-    fitter.amend(turned)
     return fitter, fitted, turned
 
 
-@pytest.mark.parametrize(("f", "turn"), [(8, -0.4), (12, 0.4)])
+@pytest.mark.parametrize(("f", "turn"), [(8, -0.25), (12, 0.4)])
 def test_a_held_leg_turned_away_is_pulled_back_into_its_outline(studio16, f, turn):
-    """The left leg's points hidden from the fit, which holds the leg, then turned 0.4 rad at
-    the hip: in the images the leg's outline is foreground the rest of the (true) body does
-    not explain, and the refinement brings knee and ankle most of the way back (frame 8:
-    322 -> 48 mm; frame 12: 246 -> 44; the fit itself 74 and 20)."""
+    """The left leg's points hidden from the fit, which holds the leg, then turned at the hip:
+    in the images the leg's outline is foreground the rest of the (true) body does not
+    explain, and the refinement brings knee and ankle back over it (frame 8, 0.25 rad: 230 ->
+    30 mm; frame 12, 0.4 rad: 246 -> 35; the fit itself 74 and 20). A leg turned so far that
+    none of its outline lies within NEAR_PX of it (frame 8, 0.4 rad: 322 mm) is out of reach."""
     seq = studio16
     fitter, _fitted, turned = _held(seq, f, LEFT_LEG, 4, turn)  # BAP 4: l_hip_flexion
     dofs, joints = fitter.held_limbs()
@@ -87,9 +156,24 @@ def test_a_held_leg_turned_away_is_pulled_back_into_its_outline(studio16, f, tur
     assert before > 200
     assert after < 0.3 * before, (before, after)
     assert refiner.frames_moved == 1
-    # Only held limb rotations moved, and the fitter goes on from the refined pose.
+    # Only held limb rotations moved; the fitter goes on from its own fit.
     assert set(np.flatnonzero(out != turned)) <= set(dofs)
-    assert np.array_equal(fitter._prev, out)
+    assert np.array_equal(fitter._prev, _fitted)
+
+
+@pytest.mark.parametrize("turn", [-0.25, 0.4])
+def test_a_held_near_arm_turned_away_is_brought_back(studio16, turn):
+    """The right (near) arm's points hidden from the fit, which holds it, then turned at the
+    shoulder: its capsules are moved back over the arm the cameras see beside the body (elbow
+    and wrist 147 -> 26 mm at -0.25 rad, 126 -> 34 at 0.4, frame 8; the fit itself 43)."""
+    seq = studio16
+    fitter, _fitted, turned = _held(seq, 8, RIGHT_ARM, 33, turn)  # BAP 33: r_shoulder_flexion
+    assert {"r_shoulder", "r_elbow"} <= fitter.held_limbs()[1]
+    out = HeldLimbRefiner(seq.rig, seq.background).refine(fitter, turned, seq.images[8])
+    before = _joint_error_mm(seq, 8, turned, ("r_elbow", "r_wrist"))
+    after = _joint_error_mm(seq, 8, out, ("r_elbow", "r_wrist"))
+    assert before > 100
+    assert after < 0.3 * before, (before, after)
 
 
 def test_a_held_arm_inside_the_body_outline_is_left_alone(studio16):
@@ -121,11 +205,13 @@ def test_refiner_checks_its_plates(studio16):
         HeldLimbRefiner(studio16.rig, studio16.background[:2])
 
 
-def test_amend_replaces_the_last_result(studio16):
+def test_held_limbs_include_limbs_without_key_points(studio16):
+    """A limb the key-point file gives no points (its offsets unknown) is held like one whose
+    points are lost, and offered to the refinement all the same."""
     seq = studio16
-    fitter = _truth_fitter(seq, 8)
-    with pytest.raises(ValueError):
-        fitter.amend(np.zeros(3))
-    fitted = fitter.fit(seq.points[8])
-    fitter.amend(fitted + 0.01)
-    assert np.allclose(fitter._prev, fitted + 0.01)
+    arm = np.isin(np.asarray(seq.point_parts), LEFT_ARM)
+    fitter = _truth_fitter(seq, 8, known=~arm)
+    fitter.fit(np.where(arm[:, None], np.nan, seq.points[8]))
+    dofs, joints = fitter.held_limbs()
+    assert joints == {"l_shoulder", "l_elbow"}
+    assert dofs.size >= 4  # the shoulder's three turns and the elbow's flexion at least
