@@ -23,9 +23,8 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
-from scipy.optimize import least_squares
 
-from encoder.fit import PoseFitter, _kinematics
+from encoder.fit import PoseFitter, _jit, _kinematics
 from encoder.tracker import foreground_threshold
 from shared.body import body_segments
 from shared.camera import Rig
@@ -38,8 +37,10 @@ MIN_BLOB_PX = 40
 off the body is a blob of its own)."""
 ANCHOR = 0.2
 """Weight (metres per radian) holding each moved rotation near the fit's value: a rotation
-moved by 0.1 rad costs as much as a bone sample 2 cm outside the remainder. On the sets (fit
-MPJPE, tuned / held-out, from 23.21 / 26.01 mm): 0.2 22.74 / 24.33, 0.5 22.82 / 24.53."""
+moved by 0.1 rad costs as much as a bone sample 2 cm outside the silhouette. On the sets (fit
+MPJPE, tuned / held-out): 0.2 21.36 / 23.15 mm, 0.1 21.29 / 23.13 (the cover's weight 1,
+SciPy's solver); with the remainder itself as the samples' target and the pose fed back,
+0.2 22.74 / 24.33, 0.5 22.82 / 24.53."""
 NEAR_PX = 40.0
 """Unexplained foreground within this many pixels of the limb's capsules (as the fit placed
 it) is the limb's to explain; farther, it is something else (another limb's leftover)."""
@@ -47,9 +48,10 @@ COVER_STRIDE_PX = 2
 """The remainder is taken on a grid of this pitch (px)."""
 COVER_PIXELS = 150
 """Most remainder pixels a view contributes (evenly thinned beyond)."""
-COVER_WEIGHT = 1.0
-"""Weight of the remainder's cover against the bone samples' (each view's remainder pixels
-together weigh as much as the samples, whatever their number)."""
+COVER_WEIGHT = 2.0
+"""Weight of the remainder's cover against the bone samples': each view's remainder pixels
+together weigh twice the samples, whatever their number. On the sets (fit MPJPE, tuned /
+held-out): 1 21.35 / 23.14 mm, 2 21.29 / 23.01, 0.5 21.60 / 23.36 (the solver before)."""
 DILATE_PX = 3
 """Pixels each placed segment's drawn outline is widened by (the model's girths and the
 segments' places are not exact)."""
@@ -60,10 +62,11 @@ ROI_MARGIN_PX = 120
 """Pixels around the limb's projected samples each view's silhouette is worked out in (a
 limb the prior lets move that far is not there)."""
 MAX_NFEV = 12
-"""Most residual evaluations of a frame's refinement."""
+"""Most residual evaluations of a frame's refinement (sets: 6 21.38 / 23.19 mm, 12 21.36 /
+23.15, 24 21.36 / 23.14, with SciPy's solver)."""
 
-# Each moved joint's limb; the limb's segments (those of the joints named) are left out of
-# the explained foreground.
+# Each moved joint's limb; the limb's segments (those of the joints named) are moved, and
+# left out of the explained foreground.
 _LIMB = {"l_shoulder": "l_arm", "l_elbow": "l_arm", "l_wrist": "l_arm",
          "r_shoulder": "r_arm", "r_elbow": "r_arm", "r_wrist": "r_arm",
          "l_hip": "l_leg", "l_knee": "l_leg", "l_ankle": "l_leg",
@@ -87,8 +90,9 @@ def foreground(image: np.ndarray, plate: np.ndarray, threshold: float = 3.0,
     fg = cv2.morphologyEx(fg, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
     fg = cv2.morphologyEx(fg, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
     _n, labels, stats, _ = cv2.connectedComponentsWithStats(fg, connectivity=8)
-    keep = np.flatnonzero(stats[:, cv2.CC_STAT_AREA] >= MIN_BLOB_PX)
-    return np.isin(labels, keep[keep > 0]).astype(np.uint8)
+    keep = (stats[:, cv2.CC_STAT_AREA] >= MIN_BLOB_PX).astype(np.uint8)
+    keep[0] = 0  # the background label
+    return keep[labels]
 
 
 def signed_distance(mask: np.ndarray) -> np.ndarray:
@@ -102,92 +106,145 @@ def signed_distance(mask: np.ndarray) -> np.ndarray:
     return (inside - outside).astype(np.float32)
 
 
-def _projection_jacobian(cam, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Depths (N,) of world points ``X`` (N, 3) in camera ``cam`` (1 where behind it) and the
-    derivatives (N, 2, 3) of their pixels with respect to ``X``: the pinhole's, through the
-    camera's rotation (the rig's cameras have no distortion to speak of at a limb's scale)."""
-    Xc = cam.to_camera(X)
-    z = np.where(Xc[:, 2] > 1e-6, Xc[:, 2], 1.0)
-    fx, fy = cam.K[0, 0], cam.K[1, 1]
-    J = np.zeros((len(X), 2, 3))
-    J[:, 0, 0] = fx / z
-    J[:, 0, 2] = -fx * Xc[:, 0] / z ** 2
-    J[:, 1, 1] = fy / z
-    J[:, 1, 2] = -fy * Xc[:, 1] / z ** 2
-    return z, J @ cam.R
-
-
-def _outside(cam, sdf: np.ndarray, at: np.ndarray, X: np.ndarray
-             ) -> tuple[np.ndarray, np.ndarray]:
-    """Metres (S,) by which points ``X`` (S, 3) lie outside the mask whose signed distance
-    (px) is ``sdf``, a crop of camera ``cam``'s image whose top-left pixel is ``at`` (2,), at
-    their depth (zero inside, behind the camera or off the crop), and their derivatives
-    (S, 3) with respect to ``X``."""
-    front = cam.to_camera(X)[:, 2] > 1e-6
-    z, du = _projection_jacobian(cam, X)
-    u = cam.project(X) - at
-    H, W = sdf.shape
-    ok = (front & np.all(np.isfinite(u), axis=1) & (u[:, 0] >= 0) & (u[:, 0] <= W - 1)
-          & (u[:, 1] >= 0) & (u[:, 1] <= H - 1))
-    res = np.zeros(len(X))
-    jac = np.zeros((len(X), 3))
-    if not ok.any():
-        return res, jac
-    d, gx, gy = _bilinear_grad(sdf, np.where(ok[:, None], u, 0.0))
-    fx = cam.K[0, 0]
-    on = ok & (d < 0)
-    res[on] = -d[on] * z[on] / fx
-    # -d z / fx: the distance's image gradient through the projection, and the depth's own
-    # derivative (the camera's optical axis, the third row of its rotation).
-    grad = -(z / fx)[:, None] * np.einsum("sb,sba->sa", np.stack([gx, gy], axis=1), du)
-    grad -= (d / fx)[:, None] * cam.R[2]
-    jac[on] = grad[on]
-    return res, jac
-
-
-def _to_segments(P: np.ndarray, A: np.ndarray, B: np.ndarray, R: np.ndarray):
-    """Pixels ``P`` (N, 2) against capsules drawn from ``A`` to ``B`` (K, 2) with radii ``R``
-    (K,) px: each pixel's distance outside its nearest capsule (N,; negative inside), that
-    capsule's index (N,), where along it the pixel's foot lies (N,; 0 at A, 1 at B) and the
-    unit direction (N, 2) from the pixel to the foot (the distance's derivative with respect
-    to the foot's place)."""
+def _to_segments(P: np.ndarray, A: np.ndarray, B: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """Each pixel's distance (N,) px outside the nearest of the capsules drawn from ``A`` to
+    ``B`` (K, 2) with radii ``R`` (K,) px (negative inside), for pixels ``P`` (N, 2)."""
     AB = B - A
     t = np.einsum("nka,ka->nk", P[:, None, :] - A[None], AB)
     t = np.clip(t / np.maximum(np.einsum("ka,ka->k", AB, AB), 1e-9), 0.0, 1.0)
     E = A[None] + t[..., None] * AB[None] - P[:, None, :]
-    dist = np.linalg.norm(E, axis=2) - R[None]
-    k = np.argmin(dist, axis=1)
-    n = np.arange(len(P))
-    e = E[n, k]
-    return dist[n, k], k, t[n, k], e / np.maximum(np.linalg.norm(e, axis=1), 1e-9)[:, None]
+    return (np.linalg.norm(E, axis=2) - R[None]).min(axis=1)
 
 
-def _cover(cam, at: np.ndarray, near: np.ndarray, r_px: np.ndarray, ends: np.ndarray,
-           d_ends: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Pixels (N,) by which the pixels ``near`` (N, 2) of a crop of camera ``cam``'s image whose
-    top-left pixel is ``at`` lie outside the nearest of the capsules between consecutive pairs
-    of ``ends`` (2K, 3), world points, with radii ``r_px`` (K,) px (zero inside), and their
-    derivatives (N, n) given the ends' derivatives ``d_ends`` (2K, 3, n)."""
-    _z, du = _projection_jacobian(cam, ends)
-    du = np.einsum("eba,ean->ebn", du, d_ends)  # the ends' pixels by the parameters
-    e = cam.project(ends) - at
-    d, k, t, toward = _to_segments(near, e[0::2], e[1::2], r_px)
-    out = d > 0
-    foot = (1 - t)[:, None, None] * du[0::2][k] + t[:, None, None] * du[1::2][k]
-    return np.where(out, d, 0.0), out[:, None] * np.einsum("nb,nbm->nm", toward, foot)
+@_jit
+def _view_kernel(u, Xc, fx, fy, R, dX, S, sdf, at, near, r_px, w_cover, res, jac):
+    """The residuals of one view (see :func:`_view_residuals`) into ``res`` (S + N,) and
+    ``jac`` (S + N, n): ``u`` (M, 2) the points' pixels, ``Xc`` (M, 3) their camera
+    coordinates, ``dX`` (M, 3, n) their derivatives."""
+    M, n = dX.shape[0], dX.shape[2]
+    H, W = sdf.shape
+    # Each point's pixel derivatives by the parameters (pinhole through the rotation).
+    dU = np.zeros((M, 2, n))
+    for j in range(M):
+        z = Xc[j, 2] if Xc[j, 2] > 1e-6 else 1.0
+        for a in range(3):
+            px = (fx / z) * R[0, a] - fx * Xc[j, 0] / (z * z) * R[2, a]
+            py = (fy / z) * R[1, a] - fy * Xc[j, 1] / (z * z) * R[2, a]
+            for m in range(n):
+                dU[j, 0, m] += px * dX[j, a, m]
+                dU[j, 1, m] += py * dX[j, a, m]
+    # Bone samples outside the silhouette, metres at their depth.
+    for s in range(S):
+        res[s] = 0.0
+        for m in range(n):
+            jac[s, m] = 0.0
+        z = Xc[s, 2]
+        x, y = u[s, 0] - at[0], u[s, 1] - at[1]
+        if not (z > 1e-6 and 0.0 <= x <= W - 1 and 0.0 <= y <= H - 1):
+            continue
+        x = min(x, W - 1.001)
+        y = min(y, H - 1.001)
+        x0, y0 = int(x), int(y)
+        fx_, fy_ = x - x0, y - y0
+        a, b = sdf[y0, x0], sdf[y0, x0 + 1]
+        c, d_ = sdf[y0 + 1, x0], sdf[y0 + 1, x0 + 1]
+        d = (1 - fy_) * ((1 - fx_) * a + fx_ * b) + fy_ * ((1 - fx_) * c + fx_ * d_)
+        if d >= 0:
+            continue
+        gx = (1 - fy_) * (b - a) + fy_ * (d_ - c)
+        gy = (1 - fx_) * (c - a) + fx_ * (d_ - b)
+        res[s] = -d * z / fx
+        for m in range(n):
+            dz = R[2, 0] * dX[s, 0, m] + R[2, 1] * dX[s, 1, m] + R[2, 2] * dX[s, 2, m]
+            jac[s, m] = -(z / fx) * (gx * dU[s, 0, m] + gy * dU[s, 1, m]) - (d / fx) * dz
+    # Remainder pixels outside the limb's nearest capsule.
+    K = (M - S) // 2
+    for i in range(near.shape[0]):
+        r = S + i
+        res[r] = 0.0
+        for m in range(n):
+            jac[r, m] = 0.0
+        best, bk, bt, ex, ey = 1e300, 0, 0.0, 0.0, 0.0
+        for k in range(K):
+            ia, ib = S + 2 * k, S + 2 * k + 1
+            ax, ay = u[ia, 0] - at[0], u[ia, 1] - at[1]
+            abx, aby = u[ib, 0] - u[ia, 0], u[ib, 1] - u[ia, 1]
+            t = ((near[i, 0] - ax) * abx + (near[i, 1] - ay) * aby) / max(abx * abx + aby * aby,
+                                                                        1e-9)
+            t = min(max(t, 0.0), 1.0)
+            qx, qy = ax + t * abx - near[i, 0], ay + t * aby - near[i, 1]
+            dist = np.sqrt(qx * qx + qy * qy) - r_px[k]
+            if dist < best:
+                best, bk, bt, ex, ey = dist, k, t, qx, qy
+        if best <= 0:
+            continue
+        norm = max(np.sqrt(ex * ex + ey * ey), 1e-9)
+        ex, ey = ex / norm, ey / norm
+        ia, ib = S + 2 * bk, S + 2 * bk + 1
+        res[r] = w_cover * best
+        for m in range(n):
+            jac[r, m] = w_cover * (ex * ((1 - bt) * dU[ia, 0, m] + bt * dU[ib, 0, m])
+                                   + ey * ((1 - bt) * dU[ia, 1, m] + bt * dU[ib, 1, m]))
 
 
-def _bilinear_grad(img: np.ndarray, u: np.ndarray):
-    """The bilinear interpolant of ``img`` at pixels ``u`` (N, 2) and its x and y derivatives."""
-    H, W = img.shape
-    x = np.clip(u[:, 0], 0.0, W - 1.001)
-    y = np.clip(u[:, 1], 0.0, H - 1.001)
-    x0, y0 = x.astype(np.int64), y.astype(np.int64)
-    fx, fy = x - x0, y - y0
-    a, b = img[y0, x0], img[y0, x0 + 1]
-    c, d = img[y0 + 1, x0], img[y0 + 1, x0 + 1]
-    value = (1 - fy) * ((1 - fx) * a + fx * b) + fy * ((1 - fx) * c + fx * d)
-    return value, (1 - fy) * (b - a) + fy * (d - c), (1 - fx) * (c - a) + fx * (d - b)
+def _view_residuals(cam, sdf: np.ndarray, at: np.ndarray, near: np.ndarray, r_px: np.ndarray,
+                    X: np.ndarray, dX: np.ndarray, S: int, w_cover: float
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """One view's residuals (S + N,) and their derivatives (S + N, n), for world points ``X``
+    (M, 3), the first ``S`` bone samples and then each moved segment's two ends, whose
+    derivatives by the parameters are ``dX`` (M, 3, n); the view a crop of camera ``cam``'s
+    image whose top-left pixel is ``at`` (2,):
+
+    - each sample's distance outside the silhouette whose signed distance (px) is ``sdf``,
+      in metres at its depth (zero inside, behind the camera or off the crop);
+    - each remainder pixel of ``near`` (N, 2) its distance (px) outside the nearest of the
+      segments' capsules (radii ``r_px``, K), times ``w_cover`` (zero inside).
+
+    The derivatives take the pinhole's (the rig's cameras have no distortion to speak of at
+    a limb's scale); the pixels are the camera's own projection."""
+    X = np.ascontiguousarray(X, dtype=float)
+    u = np.ascontiguousarray(cam.project(X), dtype=float)
+    Xc = np.ascontiguousarray(cam.to_camera(X), dtype=float)
+    res = np.empty(S + len(near))
+    jac = np.empty((S + len(near), dX.shape[2]))
+    _view_kernel(u, Xc, float(cam.K[0, 0]), float(cam.K[1, 1]),
+                 np.ascontiguousarray(cam.R, dtype=float), np.ascontiguousarray(dX, dtype=float),
+                 int(S), np.ascontiguousarray(sdf, dtype=np.float32),
+                 np.ascontiguousarray(at, dtype=float),
+                 np.ascontiguousarray(near, dtype=float).reshape(-1, 2),
+                 np.ascontiguousarray(r_px, dtype=float), float(w_cover), res, jac)
+    return res, jac
+
+
+def _levenberg_marquardt(evaluate, start: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                         evaluations: int) -> tuple[np.ndarray, float, float]:
+    """A bounded Levenberg-Marquardt of ``evaluate(z) -> (residuals, Jacobian)`` from
+    ``start`` (clipped into [lo, hi]), each step clipped into the bounds and kept where it
+    lowers the cost, within ``evaluations`` evaluations: (solution, start cost, cost), costs
+    as sums of squares. (SciPy's trust-region solver took three quarters of the refinement's
+    solve in its own overhead at this size: 6-26 parameters, 12 evaluations.)"""
+    z = np.clip(start, lo, hi)
+    r, J = evaluate(z)
+    cost0 = cost = float(r @ r)
+    damping = 1e-3
+    for _ in range(evaluations - 1):
+        H = J.T @ J
+        diag = np.maximum(np.diag(H), 1e-12)
+        try:
+            step = np.linalg.solve(H + damping * np.diag(diag), -(J.T @ r))
+        except np.linalg.LinAlgError:
+            break
+        trial = np.clip(z + step, lo, hi)
+        r_t, J_t = evaluate(trial)
+        c_t = float(r_t @ r_t)
+        if c_t < cost:
+            z, r, J, cost = trial, r_t, J_t, c_t
+            damping = max(damping * 0.3, 1e-9)
+        else:
+            damping *= 10.0
+            if damping > 1e8:
+                break
+    return z, cost0, cost
 
 
 class HeldLimbRefiner:
@@ -254,7 +311,7 @@ class HeldLimbRefiner:
             near = np.stack([xs, ys], axis=1).astype(float) * COVER_STRIDE_PX
             if len(near):
                 e = cam.project(ends) - at
-                near = near[_to_segments(near, e[0::2], e[1::2], r_px)[0] < self.near_px]
+                near = near[_to_segments(near, e[0::2], e[1::2], r_px) < self.near_px]
             if len(near) > COVER_PIXELS:
                 near = near[np.linspace(0, len(near) - 1, COVER_PIXELS).astype(int)]
             covered |= len(near) > 0
@@ -264,41 +321,26 @@ class HeldLimbRefiner:
             return params
         start = params[dofs].copy()
         n = dofs.size
-        cache: dict = {}
 
         def evaluate(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            key = z.tobytes()
-            if key in cache:
-                return cache[key]
             x = params.copy()
             x[dofs] = z
             X, _pos, _glob, dX = _kinematics(x, centres, pj, off, True)
             dX = dX[:, :, dofs]  # (S + 2 segments, 3, n)
             res, jac = [self.anchor * (z - start)], [self.anchor * np.eye(n)]
             for cam, sdf, at, near, r_px, m_px in views:
-                r, dr = _outside(cam, sdf, at, X[:S])
+                w = COVER_WEIGHT * np.sqrt(S / len(near)) * m_px if len(near) else 0.0
+                r, dr = _view_residuals(cam, sdf, at, near, r_px, X, dX, S, w)
                 res.append(r)
-                jac.append(np.einsum("sa,san->sn", dr, dX[:S]))
-                if not len(near):
-                    continue
-                d, dd = _cover(cam, at, near, r_px, X[S:], dX[S:])
-                w = COVER_WEIGHT * np.sqrt(S / len(near)) * m_px
-                res.append(w * d)
-                jac.append(w * dd)
-            cache.clear()
-            cache[key] = (np.concatenate(res), np.concatenate(jac))
-            return cache[key]
+                jac.append(dr)
+            return np.concatenate(res), np.concatenate(jac)
 
         lo, hi = fitter.bounds
-        lo, hi = lo[dofs], hi[dofs]
-        z0 = np.clip(start, lo + 1e-9, hi - 1e-9)
-        r0 = evaluate(z0)[0]
-        sol = least_squares(lambda z: evaluate(z)[0], z0, jac=lambda z: evaluate(z)[1],
-                            bounds=(lo, hi), method="trf", max_nfev=self.max_nfev)
-        if not sol.cost < 0.5 * float(r0 @ r0) - 1e-12:
+        z, cost0, cost = _levenberg_marquardt(evaluate, start, lo[dofs], hi[dofs], self.max_nfev)
+        if not cost < cost0 - 1e-12:
             return params
         out = params.copy()
-        out[dofs] = sol.x
+        out[dofs] = z
         self.frames_moved += 1
         return out
 
@@ -308,18 +350,19 @@ class HeldLimbRefiner:
         ``at`` as capsules: lines as thick as their larger diameter plus :data:`DILATE_PX`
         either side, round at the ends."""
         out = np.zeros(shape, np.uint8)
-        for sg in segs:
-            j = JOINT_INDEX[sg.joint]
-            ends = pos[j] + (np.stack([sg.start, sg.end]) - centres[j]) @ glob[j].T
-            depth = cam.to_camera(ends)[:, 2]
-            if not np.all(depth > 0.1):
+        if not segs:
+            return out
+        j = np.array([JOINT_INDEX[sg.joint] for sg in segs])
+        local = np.stack([np.stack([sg.start, sg.end]) for sg in segs]) - centres[j][:, None]
+        ends = pos[j][:, None] + np.einsum("sab,seb->sea", glob[j], local)  # (segments, 2, 3)
+        depth = cam.to_camera(ends)[..., 2]
+        u = cam.project(ends) - np.asarray(at, float)
+        for sg, z, uv in zip(segs, depth, u, strict=True):
+            if not (np.all(z > 0.1) and np.all(np.isfinite(uv))):
                 continue
-            u = cam.project(ends) - np.asarray(at, float)
-            if not np.all(np.isfinite(u)):
-                continue
-            r_px = max(sg.r_start, sg.r_end) * cam.K[0, 0] / float(depth.mean())
+            r_px = max(sg.r_start, sg.r_end) * cam.K[0, 0] / float(z.mean())
             width = max(1, round(2 * r_px) + 2 * self.dilate_px)
-            a, b = (tuple(int(c) for c in np.rint(p)) for p in u)
+            a, b = (tuple(int(c) for c in np.rint(p)) for p in uv)
             cv2.line(out, a, b, 1, width)
             cv2.circle(out, a, width // 2, 1, -1)
             cv2.circle(out, b, width // 2, 1, -1)

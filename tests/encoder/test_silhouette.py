@@ -8,9 +8,8 @@ import pytest
 from encoder.fit import FIT_BAPS, Body, PoseFitter
 from encoder.silhouette import (
     HeldLimbRefiner,
-    _cover,
-    _outside,
     _to_segments,
+    _view_residuals,
     foreground,
     signed_distance,
 )
@@ -54,13 +53,7 @@ def test_pixels_against_capsules_worked_by_hand():
                   [-3.0, 4.0],    # beyond its start: a 3-4-5 triangle, 5 - 1
                   [23.0, 8.0],    # beside the second, near its end: 3 - 2
                   [5.0, 0.5]])    # inside the first
-    d, k, t, toward = _to_segments(P, A, B, R)
-    assert d == pytest.approx([2.0, 4.0, 1.0, -0.5])
-    assert k.tolist() == [0, 0, 1, 0]
-    assert t == pytest.approx([0.5, 0.0, 0.8, 0.5])
-    assert toward[0] == pytest.approx([0.0, -1.0])
-    assert toward[1] == pytest.approx([0.6, -0.8])
-    assert toward[2] == pytest.approx([-1.0, 0.0])
+    assert _to_segments(P, A, B, R) == pytest.approx([2.0, 4.0, 1.0, -0.5])
 
 
 def _camera():
@@ -70,36 +63,39 @@ def _camera():
     return Camera("c", K, np.zeros(5), R, np.array([0.1, -0.05, 3.0]), (320, 240))
 
 
-def test_cover_and_outside_derivatives_match_finite_differences():
-    """The two image residuals' derivatives with respect to the world points behind them, as
-    the refinement's Jacobian uses them, against central differences."""
+def test_view_residuals_worked_by_hand_and_their_derivatives():
+    """One view's two residuals: a bone sample outside the silhouette costs its distance in
+    metres at its depth, a remainder pixel its distance outside the limb's nearest capsule;
+    their derivatives by the parameters (through the points') against central differences."""
     cam = _camera()
+    yy, xx = np.mgrid[:240, :320].astype(np.float32)
+    sdf = 15.0 - np.hypot(xx - 160, yy - 120)  # a disc of 15 px about the image centre
+    # By hand, on a camera looking straight on: a sample 25 px right of the centre at 3 m
+    # depth lies 10 px outside, 10 * 3 / 500 = 0.06 m; a pixel 9 px from a capsule of
+    # radius 4 between two points 2 m deep is 5 px outside it.
+    straight = Camera("s", np.array([[500.0, 0, 160], [0, 500.0, 120], [0, 0, 1]]),
+                      np.zeros(5), np.eye(3), np.zeros(3), (320, 240))
+    X = np.array([[25 * 3 / 500, 0.0, 3.0], [0.0, -0.1, 2.0], [0.0, 0.1, 2.0]])
+    r, _ = _view_residuals(straight, sdf, np.zeros(2), np.array([[169.0, 120.0]]),
+                           np.array([4.0]), X, np.zeros((3, 3, 1)), 1, 2.0)
+    assert r == pytest.approx([0.06, 10.0])
+    # Derivatives: points moved by parameters, off-axis and turned.
     rng = np.random.default_rng(3)
     n = 4
-    ends0 = np.array([[0.0, -0.2, 0.0], [0.05, 0.2, 0.1], [0.05, 0.2, 0.1], [0.3, 0.3, 0.0]])
-    M = rng.normal(0, 0.05, (4, 3, n))  # d ends / d parameters
-
-    def ends(z):
-        return ends0 + M @ z
-
+    X0 = np.array([[0.2, 0.1, 0.0], [0.0, -0.2, 0.0], [0.05, 0.2, 0.1], [0.05, 0.2, 0.1],
+                   [0.3, 0.3, 0.0]])
+    M = rng.normal(0, 0.05, (5, 3, n))  # d points / d parameters
     near = np.array([[150.0, 60.0], [230.0, 200.0], [120.0, 150.0], [260.0, 120.0]])
     r_px = np.array([6.0, 4.0])
     z0 = rng.normal(0, 0.5, n)
-    d, dd = _cover(cam, np.zeros(2), near, r_px, ends(z0), M)
-    assert np.all(d > 0)
-    num = np.stack([(_cover(cam, np.zeros(2), near, r_px, ends(z0 + e), M)[0]
-                     - _cover(cam, np.zeros(2), near, r_px, ends(z0 - e), M)[0]) / 2e-6
+
+    def residuals(z):
+        return _view_residuals(cam, sdf, np.zeros(2), near, r_px, X0 + M @ z, M, 1, 0.3)
+
+    r, dr = residuals(z0)
+    assert np.all(r > 0)  # every term active
+    num = np.stack([(residuals(z0 + e)[0] - residuals(z0 - e)[0]) / 2e-6
                     for e in 1e-6 * np.eye(n)], axis=1)
-    assert dd == pytest.approx(num, rel=1e-4, abs=1e-6)
-    # A smooth signed distance (a disc of 15 px about the image centre); the points outside.
-    yy, xx = np.mgrid[:240, :320].astype(np.float32)
-    sdf = 15.0 - np.hypot(xx - 160, yy - 120)
-    X = ends(z0)
-    r, dr = _outside(cam, sdf, np.zeros(2), X)
-    assert np.all(r > 0)
-    num = np.stack([(_outside(cam, sdf, np.zeros(2), X + e)[0]
-                     - _outside(cam, sdf, np.zeros(2), X - e)[0]) / 2e-6
-                    for e in 1e-6 * np.eye(3)], axis=1)  # every point moved alike
     assert dr == pytest.approx(num, rel=1e-3, abs=1e-6)
 
 
