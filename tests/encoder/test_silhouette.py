@@ -124,7 +124,7 @@ def _joint_error_mm(seq, f: int, params: np.ndarray, joints) -> float:
 
 def _held(seq, f: int, parts, bap_id: int, turn: float):
     """A truth fitter of frame f with the points of ``parts`` hidden, its result turned by
-    ``turn`` rad at BAP ``bap_id`` (and amended so): (fitter, fitted, turned)."""
+    ``turn`` rad at BAP ``bap_id``: (fitter, fitted, turned)."""
     fitter = _truth_fitter(seq, f)
     points = seq.points[f].copy()
     points[np.isin(np.asarray(seq.point_parts), parts)] = np.nan
