@@ -1112,6 +1112,16 @@ def observed_dofs(point_joint: np.ndarray) -> np.ndarray:
     return observed
 
 
+def held_limbs(observed: np.ndarray) -> tuple[np.ndarray, set[str]]:
+    """A pose's held limbs given its observed degrees of freedom (P,) bool
+    (:func:`observed_dofs`): the indices (n,) into the pose parameters of every limb rotation
+    no seen point moves, and the names of the shoulders, elbows, hips and knees among their
+    joints; none (empty, empty) where no such joint is held."""
+    held = np.flatnonzero(~observed & ~_IS_TRANSLATION & (_MIRROR >= 0))
+    joints = {_PARAM_JOINT[i] for i in held} & set(_HELD_LIMB_JOINTS)
+    return (held, joints) if joints else (np.zeros(0, np.int64), set())
+
+
 LEARN_FRAMES = 3
 LEARN_SPREAD_M = 0.01
 LEARN_REACH_M = 0.15
@@ -1312,15 +1322,10 @@ class PoseFitter:
         return _LOWER, _UPPER
 
     def held_limbs(self) -> tuple[np.ndarray, set[str]]:
-        """The last fit's held limbs: the indices (n,) into the pose parameters of every limb
-        rotation no seen point moved, and the names of the shoulders, elbows, hips and knees
-        among their joints; none (empty, empty) where no such joint is held."""
-        none = np.zeros(0, np.int64), set()
+        """The last fit's held limbs (:func:`held_limbs`); none before the first fit."""
         if self._observed is None:
-            return none
-        held = np.flatnonzero(~self._observed & ~_IS_TRANSLATION & (_MIRROR >= 0))
-        joints = {_PARAM_JOINT[i] for i in held} & set(_HELD_LIMB_JOINTS)
-        return (held, joints) if joints else none
+            return np.zeros(0, np.int64), set()
+        return held_limbs(self._observed)
 
     def fit(self, points: np.ndarray) -> np.ndarray:
         """Pose parameters (P,) for one frame of key points (K, 3), NaN = missing."""

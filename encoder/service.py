@@ -17,6 +17,8 @@ from encoder.fit import (
     PoseFitter,
     estimate_body,
     fit_mask,
+    held_limbs,
+    observed_dofs,
     params_to_values,
     surface_distance,
 )
@@ -243,6 +245,7 @@ class MotionPipeline:
         self.fitter: PoseFitter | None = None
         # (index, track, images or None) of the frames waiting for the body estimate.
         self._buffer: list[tuple[int, TrackFrame, np.ndarray | None]] = []
+        self._window_images: dict[int, np.ndarray] = {}  # theirs, for the limbs' refinement
         self.texture = texture
         self._texture_bytes: bytes | None = None
         self.texture_seen: float | None = None
@@ -325,6 +328,8 @@ class MotionPipeline:
         self.last_track = track
         if self.body is None:
             self._buffer.append((index, track, np.array(images) if self.texture else None))
+            if self.limbs is not None:
+                self._window_images[index] = np.array(images)
             if len(self._buffer) > TEXTURE_FRAMES:  # only the latest frames give the texture
                 i_old, t_old, _ = self._buffer[-TEXTURE_FRAMES - 1]
                 self._buffer[-TEXTURE_FRAMES - 1] = (i_old, t_old, None)
@@ -332,6 +337,7 @@ class MotionPipeline:
             # the window slides on; those frames get no BAPs rather than stopping the encoder).
             while self._buffer and np.isfinite(self._buffer[0][1].points[:, 0]).sum() < 6:
                 dropped, *_ = self._buffer.pop(0)
+                self._window_images.pop(dropped, None)
                 log.warning("frame %d: too few key points tracked for the body estimate; "
                             "skipped", dropped)
             last = int(self.start_frames.max(initial=0)) - self.first_frame + \
@@ -365,8 +371,10 @@ class MotionPipeline:
             self._first_pose = params[0]
             if self.texture:
                 self._capture_texture(params)
+            if self.limbs is not None:  # the window's output only, as every later frame's
+                params = self._refine_window(params, pts)
             out = [(i, self._values(p), self.mask) for (i, *_), p in zip(self._buffer, params)]
-            self._buffer = []
+            self._buffer, self._window_images = [], {}
             return out
         if index == self.first_frame:
             self.fitter.reset(self._first_pose)
@@ -389,6 +397,21 @@ class MotionPipeline:
         if off.size:
             self.tracker.reject(off, track)
         return [(index, self._values(params), self.mask)]
+
+    def _refine_window(self, params: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """The body estimate's poses (W, P) of the buffered frames, each frame's held limbs
+        (those no point of ``points`` (W, K, 3) the estimate used moves) refined as a fitted
+        frame's are (:class:`HeldLimbRefiner`)."""
+        known = np.ones(len(self.body.offsets), bool) if self.body.known is None \
+            else self.body.known
+        out = params.copy()
+        for k, (i, *_) in enumerate(self._buffer):
+            seen = np.isfinite(points[k][:, 0]) & known
+            dofs, joints = held_limbs(observed_dofs(self.body.point_joint[seen]))
+            out[k] = self.limbs.refine_limbs(params[k], self._window_images[i], dofs, joints,
+                                             self.body.centres, self.body.girths,
+                                             self.fitter.bounds)
+        return out
 
     def _off_surface(self, points: np.ndarray, params: np.ndarray) -> np.ndarray:
         """Points without a known offset (the fit does not use them) whose tracked place lies

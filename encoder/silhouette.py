@@ -271,10 +271,19 @@ class HeldLimbRefiner:
         no view shows such foreground near the limb, or the move does not lower the cost. The
         moved pose is the frame's output only: ``fitter`` goes on from its own fit."""
         dofs, joints = fitter.held_limbs()
+        return self.refine_limbs(params, images, dofs, joints, fitter.centres,
+                                 fitter.body.girths, fitter.bounds)
+
+    def refine_limbs(self, params: np.ndarray, images: np.ndarray, dofs: np.ndarray,
+                     joints: set[str], centres: np.ndarray, girths: dict | None,
+                     bounds: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+        """:meth:`refine` of a pose ``params`` whose held limb rotations are ``dofs`` (n,),
+        with its held shoulders, elbows, hips and knees ``joints`` (:func:`encoder.fit.
+        held_limbs`), on the body of joint ``centres`` (J, 3) and ``girths``, within the
+        pose parameters' ``bounds`` (lower, upper)."""
         if not dofs.size:
             return params
-        centres = fitter.centres
-        segs = body_segments(centres, fitter.body.girths)
+        segs = body_segments(centres, girths)
         limbs = {_LIMB[j] for j in joints}
         moved = [sg for sg in segs if _LIMB.get(sg.joint) in limbs]
         placed = [sg for sg in segs if _LIMB.get(sg.joint) not in limbs]
@@ -335,7 +344,7 @@ class HeldLimbRefiner:
                 jac.append(dr)
             return np.concatenate(res), np.concatenate(jac)
 
-        lo, hi = fitter.bounds
+        lo, hi = bounds
         z, cost0, cost = _levenberg_marquardt(evaluate, start, lo[dofs], hi[dofs], self.max_nfev)
         if not cost < cost0 - 1e-12:
             return params

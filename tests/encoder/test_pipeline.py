@@ -366,3 +366,47 @@ def test_points_without_an_offset_are_rejected_off_their_segments_surface(seq):
     assert set(pipe._off_surface(moved, params).tolist()) == set(on.tolist())
     pipe.fitter.body.known[on] = True  # known: the fit's own outlier test, not this one
     assert pipe._off_surface(moved, params).size == 0
+
+
+def test_the_windows_frames_have_their_held_limbs_refined(seq, monkeypatch):
+    """The body estimate's own frames come out with their held limbs refined as every later
+    frame's are (the studio's plates known): with no key point on the right arm the window's
+    poses guess it, and what comes out moves only limb rotations, bringing the arm nearer
+    the truth (elbow and wrist 93 -> 49 mm in the first frame, 93 -> 77 over the six)."""
+    from encoder import service
+    from encoder.fit import params_to_values
+    from protocol.bap_table import BAPS, ROTATION_UNIT
+    from shared.skeleton import JOINT_INDEX, bap_units_to_si, baps_to_pose_batch, forward_kinematics
+
+    estimated = {}
+    estimate = service.estimate_body
+
+    def recording(*args, **kwargs):
+        body, params = estimate(*args, **kwargs)
+        estimated["params"] = params.copy()
+        return body, params
+
+    monkeypatch.setattr(service, "estimate_body", recording)
+    kp, _ids, parts, start = seq.keypoints()
+    keep = np.array([p not in ("r_upper_arm", "r_forearm", "r_hand") for p in parts])
+    pipe = MotionPipeline(seq.rig, kp[keep], [p for p, k in zip(parts, keep) if k], window=6,
+                          start_frames=start[keep], smooth_lag=0, texture=False,
+                          background=seq.background)
+    out = []
+    for i in range(6):
+        out += pipe.process(i, seq.images[i])
+    assert [o[0] for o in out] == list(range(6))
+    guessed = np.array([params_to_values(p) / ROTATION_UNIT for p in estimated["params"]])
+    refined = np.array([v for _, v, _ in out])
+    changed = np.flatnonzero(np.any(np.abs(refined - guessed) > 1e-6, axis=0))
+    assert changed.size
+    assert {BAPS[i].joint for i in changed} <= {f"{side}_{j}" for side in "lr"
+                                                 for j in ("shoulder", "elbow", "wrist")}
+    arm = [JOINT_INDEX["r_elbow"], JOINT_INDEX["r_wrist"]]
+
+    def error_mm(values):
+        pos, _ = forward_kinematics(*baps_to_pose_batch(bap_units_to_si(values)),
+                                    pipe.body.centres)
+        return 1000 * np.linalg.norm(pos[:, arm] - seq.joint_positions[:6, arm], axis=-1).mean()
+
+    assert error_mm(refined) < 0.9 * error_mm(guessed)
