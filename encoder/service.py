@@ -327,9 +327,10 @@ class MotionPipeline:
             self.last_occluded = occluded
         self.last_track = track
         if self.body is None:
-            self._buffer.append((index, track, np.array(images) if self.texture else None))
+            kept = np.array(images) if self.texture or self.limbs is not None else None
+            self._buffer.append((index, track, kept if self.texture else None))
             if self.limbs is not None:
-                self._window_images[index] = np.array(images)
+                self._window_images[index] = kept
             if len(self._buffer) > TEXTURE_FRAMES:  # only the latest frames give the texture
                 i_old, t_old, _ = self._buffer[-TEXTURE_FRAMES - 1]
                 self._buffer[-TEXTURE_FRAMES - 1] = (i_old, t_old, None)
