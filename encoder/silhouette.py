@@ -58,9 +58,10 @@ segments' places are not exact)."""
 SAMPLES = (0.3, 0.6, 0.9)
 """Where along each moved segment's axis (start 0, end 1) its bone is sampled (kept inside
 the silhouette)."""
-ROI_MARGIN_PX = 120
-"""Pixels around the limb's projected samples each view's silhouette is worked out in (a
-limb the prior lets move that far is not there)."""
+ROI_MARGIN_PX = 80
+"""Pixels around the limb's projected samples each view's silhouette is worked out in (the
+remainder it may cover lies within NEAR_PX of it). Sets (fit MPJPE, tuned / held-out): 80
+21.02 / 22.67 mm, 120 21.03 / 22.66, the crop's area and cost about 0.6 times."""
 MAX_NFEV = 12
 """Most residual evaluations of a frame's refinement (sets: 6 21.38 / 23.19 mm, 12 21.36 /
 23.15, 24 21.36 / 23.14, with SciPy's solver)."""

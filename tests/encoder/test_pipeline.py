@@ -372,7 +372,7 @@ def test_the_windows_frames_have_their_held_limbs_refined(seq, monkeypatch):
     """The body estimate's own frames come out with their held limbs refined as every later
     frame's are (the studio's plates known): with no key point on the right arm the window's
     poses guess it, and what comes out moves only limb rotations, bringing the arm nearer
-    the truth (elbow and wrist 93 -> 49 mm in the first frame, 93 -> 77 over the six)."""
+    the truth (elbow and wrist 93 -> 45 mm in the first frame, 93 -> 77 over the six)."""
     from encoder import service
     from encoder.fit import params_to_values
     from protocol.bap_table import BAPS, ROTATION_UNIT

@@ -139,8 +139,9 @@ def test_a_held_leg_turned_away_is_pulled_back_into_its_outline(studio16, f, tur
     """The left leg's points hidden from the fit, which holds the leg, then turned at the hip:
     in the images the leg's outline is foreground the rest of the (true) body does not
     explain, and the refinement brings knee and ankle back over it (frame 8, 0.25 rad: 230 ->
-    30 mm; frame 12, 0.4 rad: 246 -> 35; the fit itself 74 and 20). A leg turned so far that
-    none of its outline lies within NEAR_PX of it (frame 8, 0.4 rad: 322 mm) is out of reach."""
+    20 mm; frame 12, 0.4 rad: 246 -> 29; the fit itself 74 and 20). A leg turned so far that
+    little of its outline lies within NEAR_PX of it (frame 8, 0.4 rad: 322 mm) comes back only
+    part of the way (233 mm)."""
     seq = studio16
     fitter, _fitted, turned = _held(seq, f, LEFT_LEG, 4, turn)  # BAP 4: l_hip_flexion
     dofs, joints = fitter.held_limbs()
@@ -161,7 +162,7 @@ def test_a_held_leg_turned_away_is_pulled_back_into_its_outline(studio16, f, tur
 def test_a_held_near_arm_turned_away_is_brought_back(studio16, turn):
     """The right (near) arm's points hidden from the fit, which holds it, then turned at the
     shoulder: its capsules are moved back over the arm the cameras see beside the body (elbow
-    and wrist 147 -> 26 mm at -0.25 rad, 126 -> 34 at 0.4, frame 8; the fit itself 43)."""
+    and wrist 147 -> 23 mm at -0.25 rad, 126 -> 30 at 0.4, frame 8; the fit itself 43)."""
     seq = studio16
     fitter, _fitted, turned = _held(seq, 8, RIGHT_ARM, 33, turn)  # BAP 33: r_shoulder_flexion
     assert {"r_shoulder", "r_elbow"} <= fitter.held_limbs()[1]
