@@ -108,8 +108,10 @@ fit through tracking went 43 -> 61 mm (left ankle 57 -> 225 mm)."""
 _WINDOW_LOWER = np.where(_KNEES, WINDOW_KNEE_MIN_DEG * _DEG, _LOWER)
 _TURN = FIT_BAPS.index(BAP_BY_NAME["HumanoidRoot_rt_body_turn"].id)
 _PARAM_JOINT = [BAP_BY_NAME[n].joint for n, _, _ in _FIT]
-_HELD_LIMB_JOINTS = ("l_shoulder", "l_elbow", "r_shoulder", "r_elbow", "l_hip", "l_knee",
-                     "r_hip", "r_knee")
+# The limb joints whose held rotations the silhouettes refine (encoder/silhouette.py; the
+# wrists and ankles too: sets 21.02 / 22.67 -> 20.87 / 22.41 mm).
+_HELD_LIMB_JOINTS = ("l_shoulder", "l_elbow", "l_wrist", "r_shoulder", "r_elbow", "r_wrist",
+                     "l_hip", "l_knee", "l_ankle", "r_hip", "r_knee", "r_ankle")
 P = len(FIT_BAPS)
 _SPINE = np.array([n.startswith(("vl5", "vt1")) for n, _, _ in _FIT])
 _PELVIS_JOINTS = np.array([JOINT_INDEX["HumanoidRoot"], JOINT_INDEX["sacroiliac"]])
@@ -1115,8 +1117,8 @@ def observed_dofs(point_joint: np.ndarray) -> np.ndarray:
 def held_limbs(observed: np.ndarray) -> tuple[np.ndarray, set[str]]:
     """A pose's held limbs given its observed degrees of freedom (P,) bool
     (:func:`observed_dofs`): the indices (n,) into the pose parameters of every limb rotation
-    no seen point moves, and the names of the shoulders, elbows, hips and knees among their
-    joints; none (empty, empty) where no such joint is held."""
+    no seen point moves, and the names of the limb joints (shoulders to wrists, hips to ankles)
+    among their joints; none (empty, empty) where no such joint is held."""
     held = np.flatnonzero(~observed & ~_IS_TRANSLATION & (_MIRROR >= 0))
     joints = {_PARAM_JOINT[i] for i in held} & set(_HELD_LIMB_JOINTS)
     return (held, joints) if joints else (np.zeros(0, np.int64), set())

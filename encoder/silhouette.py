@@ -279,7 +279,7 @@ class HeldLimbRefiner:
                      joints: set[str], centres: np.ndarray, girths: dict | None,
                      bounds: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
         """:meth:`refine` of a pose ``params`` whose held limb rotations are ``dofs`` (n,),
-        with its held shoulders, elbows, hips and knees ``joints`` (:func:`encoder.fit.
+        with its held limb joints ``joints`` (:func:`encoder.fit.
         held_limbs`), on the body of joint ``centres`` (J, 3) and ``girths``, within the
         pose parameters' ``bounds`` (lower, upper)."""
         if not dofs.size:

@@ -210,5 +210,5 @@ def test_held_limbs_include_limbs_without_key_points(studio16):
     fitter = _truth_fitter(seq, 8, known=~arm)
     fitter.fit(np.where(arm[:, None], np.nan, seq.points[8]))
     dofs, joints = fitter.held_limbs()
-    assert joints == {"l_shoulder", "l_elbow"}
+    assert joints == {"l_shoulder", "l_elbow", "l_wrist"}
     assert dofs.size >= 4  # the shoulder's three turns and the elbow's flexion at least
