@@ -108,10 +108,12 @@ fit through tracking went 43 -> 61 mm (left ankle 57 -> 225 mm)."""
 _WINDOW_LOWER = np.where(_KNEES, WINDOW_KNEE_MIN_DEG * _DEG, _LOWER)
 _TURN = FIT_BAPS.index(BAP_BY_NAME["HumanoidRoot_rt_body_turn"].id)
 _PARAM_JOINT = [BAP_BY_NAME[n].joint for n, _, _ in _FIT]
-# The limb joints whose held rotations the silhouettes refine (encoder/silhouette.py; the
-# wrists and ankles too: sets 21.02 / 22.67 -> 20.87 / 22.41 mm).
-_HELD_LIMB_JOINTS = ("l_shoulder", "l_elbow", "l_wrist", "r_shoulder", "r_elbow", "r_wrist",
-                     "l_hip", "l_knee", "l_ankle", "r_hip", "r_knee", "r_ankle")
+# The limb joints whose held rotations the silhouettes refine, each with its limb
+# (encoder/silhouette.py; the wrists and ankles too: sets 21.02 / 22.67 -> 20.87 / 22.41 mm).
+LIMB_OF_JOINT = {f"{side}_{joint}": f"{side}_{limb}" for side in "lr"
+                 for limb, joints in (("arm", ("shoulder", "elbow", "wrist")),
+                                      ("leg", ("hip", "knee", "ankle")))
+                 for joint in joints}
 P = len(FIT_BAPS)
 _SPINE = np.array([n.startswith(("vl5", "vt1")) for n, _, _ in _FIT])
 _PELVIS_JOINTS = np.array([JOINT_INDEX["HumanoidRoot"], JOINT_INDEX["sacroiliac"]])
@@ -159,6 +161,12 @@ class Body:
     scale: float
     girths: dict | None = None  # segment -> multiplier of the generic radii (>= 3 points)
     known: np.ndarray | None = None  # (K,) bool: offsets estimated from data (None: all)
+
+    @property
+    def known_mask(self) -> np.ndarray:
+        """(K,) bool: which points' offsets are known (:attr:`known`, or all)."""
+        return np.ones(len(self.offsets), bool) if self.known is None \
+            else np.asarray(self.known, bool)
 
     def bdp(self, name: str = "bapcast subject", *, texture: bytes | None = None) -> Bdp:
         """The BDP message of this body (its joint centres, standing height and girths, and
@@ -1120,7 +1128,7 @@ def held_limbs(observed: np.ndarray) -> tuple[np.ndarray, set[str]]:
     no seen point moves, and the names of the limb joints (shoulders to wrists, hips to ankles)
     among their joints; none (empty, empty) where no such joint is held."""
     held = np.flatnonzero(~observed & ~_IS_TRANSLATION & (_MIRROR >= 0))
-    joints = {_PARAM_JOINT[i] for i in held} & set(_HELD_LIMB_JOINTS)
+    joints = {_PARAM_JOINT[i] for i in held} & LIMB_OF_JOINT.keys()
     return (held, joints) if joints else (np.zeros(0, np.int64), set())
 
 
@@ -1184,8 +1192,7 @@ class PoseFitter:
         self._centres = np.ascontiguousarray(body.centres, dtype=float)
         self._pj = np.ascontiguousarray(body.point_joint, dtype=np.int64)
         self._off = np.array(body.offsets, dtype=float)  # own copies: learned points change them
-        self._known = (np.ones(len(self._pj), bool) if body.known is None
-                       else np.array(body.known, bool))
+        self._known = body.known_mask.copy()
         self._prev: np.ndarray | None = None
         self._prev2: np.ndarray | None = None
         self._learning: dict[int, list[np.ndarray]] = {}  # unknown point -> offsets seen

@@ -364,9 +364,7 @@ class MotionPipeline:
                                                                   self.body.girths)}
             # The points' places in their parts' rigid frames (their offsets; NaN unknown),
             # for the tracker's whole-part re-detection.
-            known = np.ones(len(self.body.offsets), bool) if self.body.known is None \
-                else self.body.known
-            self._part_shape = np.where(known[:, None], self.body.offsets,
+            self._part_shape = np.where(self.body.known_mask[:, None], self.body.offsets,
                                         self.fitter.provisional_offsets)
             self.fitter.reset(params[-1], history=(params, pts))
             self._first_pose = params[0]
@@ -403,8 +401,7 @@ class MotionPipeline:
         """The body estimate's poses (W, P) of the buffered frames, each frame's held limbs
         (those no point of ``points`` (W, K, 3) the estimate used moves) refined as a fitted
         frame's are (:class:`HeldLimbRefiner`)."""
-        known = np.ones(len(self.body.offsets), bool) if self.body.known is None \
-            else self.body.known
+        known = self.body.known_mask
         out = params.copy()
         for k, (i, *_) in enumerate(self._buffer):
             seen = np.isfinite(points[k][:, 0]) & known

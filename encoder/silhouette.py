@@ -24,7 +24,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from encoder.fit import PoseFitter, _jit, _kinematics
+from encoder.fit import LIMB_OF_JOINT, PoseFitter, _jit, _kinematics
 from encoder.tracker import foreground_threshold
 from shared.body import body_segments
 from shared.camera import Rig
@@ -66,12 +66,9 @@ MAX_NFEV = 12
 """Most residual evaluations of a frame's refinement (sets: 6 21.38 / 23.19 mm, 12 21.36 /
 23.15, 24 21.36 / 23.14, with SciPy's solver)."""
 
-# Each moved joint's limb; the limb's segments (those of the joints named) are moved, and
-# left out of the explained foreground.
-_LIMB = {"l_shoulder": "l_arm", "l_elbow": "l_arm", "l_wrist": "l_arm",
-         "r_shoulder": "r_arm", "r_elbow": "r_arm", "r_wrist": "r_arm",
-         "l_hip": "l_leg", "l_knee": "l_leg", "l_ankle": "l_leg",
-         "r_hip": "r_leg", "r_knee": "r_leg", "r_ankle": "r_leg"}
+# Each moved joint's limb (the fit's): the limb's segments are moved, and left out of the
+# explained foreground.
+_LIMB = LIMB_OF_JOINT
 
 
 def foreground(image: np.ndarray, plate: np.ndarray, threshold: float = 3.0,
