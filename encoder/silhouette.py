@@ -10,6 +10,9 @@ swings clear of the torso, and against a static background (the studio's plates,
 lines), takes what foreground they leave near the limb, and moves the lost limb's rotations,
 from the fit's pose and held near it by a prior, so that its capsules (upper and lower limb,
 hand or foot) cover that remainder while samples along its bones stay inside the silhouette.
+Its joints stay near the fit's place along the body's left-right axis (:data:`LATERAL_WEIGHT`):
+a walker's limbs swing in the sagittal plane, and seen from the side the outline hardly tells
+a limb's place across it.
 A sample over the placed body is not held against the limb (it may be hidden behind it); one
 over the backdrop is. A limb hidden behind the torso in every view leaves no remainder and is
 left alone. The moved pose is the frame's output only: fed back to the fitter, the moved
@@ -62,6 +65,18 @@ ROI_MARGIN_PX = 80
 """Pixels around the limb's projected samples each view's silhouette is worked out in (the
 remainder it may cover lies within NEAR_PX of it). Sets (fit MPJPE, tuned / held-out): 80
 21.02 / 22.67 mm, 120 21.03 / 22.66, the crop's area and cost about 0.6 times."""
+LATERAL_WEIGHT = 0.5
+"""Weight (per metre) holding each moved segment's ends at their place along the body's
+left-right axis (the root's) as the fit put them. A walker's limbs swing in the sagittal
+plane, so their lateral place is what the fit's guess knows best (the points, the gait
+prior's mirrored counterpart), and seen from the side, as the studio's row of cameras sees a
+walker crossing the view, it is their depth, which the outlines hardly tell (one pixel of
+disparity between the outer cameras is 26 mm): without it the cover moved 07_01's far wrist
+40 -> 61 mm RMS in depth. On the sets (fit MPJPE, tuned / held-out): none 20.87 / 22.41 mm;
+0.5 20.48 / 22.22; held along the centre camera's axis instead (here nearly the same
+direction), 0.25 20.63 / 22.18, 0.5 20.59 / 22.23, 1 20.61 / 22.34, 2 20.63 / 22.39; along
+the mean of the cameras' rays to the limb (14 degrees off it where the walker is), 0.5 20.79 /
+22.36."""
 MAX_NFEV = 12
 """Most residual evaluations of a frame's refinement (sets: 6 21.38 / 23.19 mm, 12 21.36 /
 23.15, 24 21.36 / 23.14, with SciPy's solver)."""
@@ -252,7 +267,7 @@ class HeldLimbRefiner:
 
     def __init__(self, rig: Rig, background: np.ndarray, *, anchor: float = ANCHOR,
                  near_px: float = NEAR_PX, dilate_px: int = DILATE_PX,
-                 max_nfev: int = MAX_NFEV) -> None:
+                 max_nfev: int = MAX_NFEV, lateral_weight: float = LATERAL_WEIGHT) -> None:
         self.rig = rig
         self.background = np.asarray(background)
         if self.background.shape[0] != len(rig):
@@ -260,6 +275,7 @@ class HeldLimbRefiner:
                              f"{self.background.shape}")
         self.anchor, self.near_px, self.dilate_px = float(anchor), float(near_px), int(dilate_px)
         self.max_nfev = int(max_nfev)
+        self.lateral_weight = float(lateral_weight)
         self.frames_moved = 0  # frames whose held limbs the refinement moved
 
     def refine(self, fitter: PoseFitter, params: np.ndarray, images: np.ndarray
@@ -328,13 +344,18 @@ class HeldLimbRefiner:
             return params
         start = params[dofs].copy()
         n = dofs.size
+        # The body's left-right axis, and the ends' places along it as the fit put them.
+        axis = glob[JOINT_INDEX["HumanoidRoot"]][:, 0]
+        lateral0 = ends @ axis
 
         def evaluate(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             x = params.copy()
             x[dofs] = z
             X, _pos, _glob, dX = _kinematics(x, centres, pj, off, True)
             dX = dX[:, :, dofs]  # (S + 2 segments, 3, n)
-            res, jac = [self.anchor * (z - start)], [self.anchor * np.eye(n)]
+            wl = self.lateral_weight
+            res = [self.anchor * (z - start), wl * (X[S:] @ axis - lateral0)]
+            jac = [self.anchor * np.eye(n), wl * np.einsum("a,man->mn", axis, dX[S:])]
             for cam, sdf, at, near, r_px, m_px in views:
                 w = COVER_WEIGHT * np.sqrt(S / len(near)) * m_px if len(near) else 0.0
                 r, dr = _view_residuals(cam, sdf, at, near, r_px, X, dX, S, w)

@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from encoder.fit import FIT_BAPS, Body, PoseFitter
+from encoder.fit import FIT_BAPS, Body, PoseFitter, params_to_values
 from encoder.silhouette import (
+    LATERAL_WEIGHT,
     HeldLimbRefiner,
     _to_segments,
     _view_residuals,
@@ -114,8 +115,6 @@ def _truth_fitter(seq, f: int, known=None):
 
 
 def _joint_error_mm(seq, f: int, params: np.ndarray, joints) -> float:
-    from encoder.fit import params_to_values
-
     rots, trans = baps_to_pose_batch(params_to_values(params)[None])
     pos, _ = forward_kinematics(rots, trans, seq.centres)
     j = [JOINT_INDEX[n] for n in joints]
@@ -139,9 +138,9 @@ def test_a_held_leg_turned_away_is_pulled_back_into_its_outline(studio16, f, tur
     """The left leg's points hidden from the fit, which holds the leg, then turned at the hip:
     in the images the leg's outline is foreground the rest of the (true) body does not
     explain, and the refinement brings knee and ankle back over it (frame 8, 0.25 rad: 230 ->
-    20 mm; frame 12, 0.4 rad: 246 -> 29; the fit itself 74 and 20). A leg turned so far that
-    little of its outline lies within NEAR_PX of it (frame 8, 0.4 rad: 322 mm) comes back only
-    part of the way (233 mm)."""
+    22 mm; frame 12, 0.4 rad: 246 -> 29; the fit itself 74 and 20). A leg turned so far that
+    little of its outline lies within NEAR_PX of it (frame 8, 0.4 rad: 322 mm) comes back
+    most of the way (63 mm; 233 without the hold along the body's left-right axis)."""
     seq = studio16
     fitter, _fitted, turned = _held(seq, f, LEFT_LEG, 4, turn)  # BAP 4: l_hip_flexion
     dofs, joints = fitter.held_limbs()
@@ -162,7 +161,7 @@ def test_a_held_leg_turned_away_is_pulled_back_into_its_outline(studio16, f, tur
 def test_a_held_near_arm_turned_away_is_brought_back(studio16, turn):
     """The right (near) arm's points hidden from the fit, which holds it, then turned at the
     shoulder: its capsules are moved back over the arm the cameras see beside the body (elbow
-    and wrist 147 -> 23 mm at -0.25 rad, 126 -> 30 at 0.4, frame 8; the fit itself 43)."""
+    and wrist 147 -> 26 mm at -0.25 rad, 126 -> 30 at 0.4, frame 8; the fit itself 43)."""
     seq = studio16
     fitter, _fitted, turned = _held(seq, 8, RIGHT_ARM, 33, turn)  # BAP 33: r_shoulder_flexion
     assert {"r_shoulder", "r_elbow"} <= fitter.held_limbs()[1]
@@ -171,6 +170,31 @@ def test_a_held_near_arm_turned_away_is_brought_back(studio16, turn):
     after = _joint_error_mm(seq, 8, out, ("r_elbow", "r_wrist"))
     assert before > 100
     assert after < 0.3 * before, (before, after)
+
+
+def test_a_held_arm_keeps_its_place_along_the_body_left_right_axis(studio16):
+    """The right arm hidden and turned at the shoulder, as above: the refinement brings it
+    back (elbow and wrist moved 82 and 182 mm) while holding its ends at their place along
+    the body's left-right axis, which a row of cameras seeing the walker from the side hardly
+    tells (moved 0 and 1 mm; 3 and 5 mm without the hold)."""
+    seq = studio16
+    fitter, _fitted, turned = _held(seq, 8, RIGHT_ARM, 33, -0.25)
+
+    def ends(params):
+        rots, trans = baps_to_pose_batch(params_to_values(params)[None])
+        pos, glob = forward_kinematics(rots, trans, seq.centres)
+        return pos[0, [JOINT_INDEX["r_elbow"], JOINT_INDEX["r_wrist"]]], glob[0, 0][:, 0]
+
+    start, lateral = ends(turned)
+    moves = {}
+    for weight in (0.0, LATERAL_WEIGHT):
+        out = HeldLimbRefiner(seq.rig, seq.background, lateral_weight=weight).refine(
+            fitter, turned, seq.images[8])
+        moved = ends(out)[0] - start
+        assert np.all(np.linalg.norm(moved, axis=1) > 0.05)
+        moves[weight] = np.abs(moved @ lateral)
+    assert np.all(moves[LATERAL_WEIGHT] < 0.002), moves
+    assert np.all(moves[LATERAL_WEIGHT] < moves[0.0]), moves
 
 
 def test_a_held_arm_inside_the_body_outline_is_left_alone(studio16):
