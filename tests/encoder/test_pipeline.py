@@ -372,7 +372,9 @@ def test_the_windows_frames_have_their_held_limbs_refined(seq, monkeypatch):
     """The body estimate's own frames come out with their held limbs refined as every later
     frame's are (the studio's plates known): with no key point on the right arm the window's
     poses guess it, and what comes out moves only limb rotations, bringing the arm nearer
-    the truth (elbow and wrist 93 -> 45 mm in the first frame, 93 -> 77 over the six)."""
+    the truth (elbow and wrist 93 -> 74 mm in the first frame, 93 -> 86 over the six; 45 and
+    77 without the hold along the body's left-right axis, which keeps the guess's lateral
+    place: see ``encoder.silhouette.LATERAL_WEIGHT``)."""
     from encoder import service
     from encoder.fit import params_to_values
     from protocol.bap_table import BAPS, ROTATION_UNIT
@@ -407,6 +409,8 @@ def test_the_windows_frames_have_their_held_limbs_refined(seq, monkeypatch):
     def error_mm(values):
         pos, _ = forward_kinematics(*baps_to_pose_batch(bap_units_to_si(values)),
                                     pipe.body.centres)
-        return 1000 * np.linalg.norm(pos[:, arm] - seq.joint_positions[:6, arm], axis=-1).mean()
+        return 1000 * np.linalg.norm(pos[:, arm] - seq.joint_positions[:6, arm], axis=-1
+                                     ).mean(axis=1)
 
-    assert error_mm(refined) < 0.9 * error_mm(guessed)
+    assert error_mm(refined)[0] < 0.85 * error_mm(guessed)[0]
+    assert error_mm(refined).mean() < 0.95 * error_mm(guessed).mean()
