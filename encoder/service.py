@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from encoder.fit import (
+    FIT_BAPS,
     GAIT_HALF_PERIOD_S,
     Body,
     PoseFitter,
@@ -26,7 +27,7 @@ from encoder.occlusion import BodySpheres, occluded_views, segment_index
 from encoder.silhouette import HeldLimbRefiner
 from encoder.smoothing import SMOOTH_LAG, FixedLagSmoother
 from encoder.tracker import Tracker, TrackFrame, check_start_frames, first_start_frame
-from protocol.bap_table import ROTATION_UNIT
+from protocol.bap_table import NUM_BAPS, ROTATION_UNIT
 from protocol.bdp import Bdp
 from protocol.codec import MODES, BapEncoder
 from protocol.keys import bap_key, bdp_key, keyframe_key
@@ -156,6 +157,9 @@ class EncoderSettings:
                              "take them from the views, not both")
 
 
+_FIT_INDEX = np.array(FIT_BAPS) - 1  # each pose parameter's place among the 296 BAPs
+
+
 def part_joints(parts) -> list[str]:
     """The joint each body part (segment name) hangs from; InputError for unknown parts."""
     owner = {s.name: s.joint for s in body_segments()}
@@ -275,6 +279,15 @@ class MotionPipeline:
     def _values(self, params: np.ndarray) -> np.ndarray:
         return params_to_values(params) / ROTATION_UNIT  # SI -> BAP units (both 1e-5)
 
+    def _guessed(self) -> np.ndarray | None:
+        """The BAPs (296,) bool of the last refinement's limbs no view showed (the smoother
+        weighs them down: :data:`encoder.smoothing.GUESSED_WEIGHT`); None without one."""
+        if self.limbs is None:
+            return None
+        out = np.zeros(NUM_BAPS, bool)
+        out[_FIT_INDEX[self.limbs.last_unseen]] = True
+        return out
+
     def process(self, index: int, images: np.ndarray) -> list[tuple[int, np.ndarray, np.ndarray]]:
         out = []
         for frame in self._process(index, images):
@@ -370,16 +383,20 @@ class MotionPipeline:
             self._first_pose = params[0]
             if self.texture:
                 self._capture_texture(params)
+            guessed = [None] * len(params)
             if self.limbs is not None:  # the window's output only, as every later frame's
-                params = self._refine_window(params, pts)
-            out = [(i, self._values(p), self.mask) for (i, *_), p in zip(self._buffer, params)]
+                params, guessed = self._refine_window(params, pts)
+            out = [(i, self._values(p), self.mask, g)
+                   for (i, *_), p, g in zip(self._buffer, params, guessed, strict=True)]
             self._buffer, self._window_images = [], {}
             return out
         if index == self.first_frame:
             self.fitter.reset(self._first_pose)
         params = self.fitter.fit(track.points)
+        guessed = None
         if self.limbs is not None:
             params = self.limbs.refine(self.fitter, params, images)
+            guessed = self._guessed()
         if self._texture_acc is not None:
             self._refine_texture(index, params, images)
         if self.fitter.last_learned.size:  # points the body estimate missed, placed now
@@ -395,21 +412,23 @@ class MotionPipeline:
             off = np.union1d(off, self._off_surface(track.points, params))
         if off.size:
             self.tracker.reject(off, track)
-        return [(index, self._values(params), self.mask)]
+        return [(index, self._values(params), self.mask, guessed)]
 
-    def _refine_window(self, params: np.ndarray, points: np.ndarray) -> np.ndarray:
+    def _refine_window(self, params: np.ndarray, points: np.ndarray
+                       ) -> tuple[np.ndarray, list[np.ndarray]]:
         """The body estimate's poses (W, P) of the buffered frames, each frame's held limbs
         (those no point of ``points`` (W, K, 3) the estimate used moves) refined as a fitted
-        frame's are (:class:`HeldLimbRefiner`)."""
+        frame's are (:class:`HeldLimbRefiner`), and each frame's BAPs no view showed."""
         known = self.body.known_mask
-        out = params.copy()
+        out, guessed = params.copy(), []
         for k, (i, *_) in enumerate(self._buffer):
             seen = np.isfinite(points[k][:, 0]) & known
             dofs, joints = held_limbs(observed_dofs(self.body.point_joint[seen]))
             out[k] = self.limbs.refine_limbs(params[k], self._window_images[i], dofs, joints,
                                              self.body.centres, self.body.girths,
                                              self.fitter.bounds)
-        return out
+            guessed.append(self._guessed())
+        return out, guessed
 
     def _off_surface(self, points: np.ndarray, params: np.ndarray) -> np.ndarray:
         """Points without a known offset (the fit does not use them) whose tracked place lies

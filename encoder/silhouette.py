@@ -27,7 +27,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from encoder.fit import LIMB_OF_JOINT, PoseFitter, _jit, _kinematics
+from encoder.fit import _PARAM_JOINT, LIMB_OF_JOINT, PoseFitter, _jit, _kinematics
 from encoder.tracker import foreground_threshold
 from shared.body import body_segments
 from shared.camera import Rig
@@ -277,6 +277,9 @@ class HeldLimbRefiner:
         self.max_nfev = int(max_nfev)
         self.lateral_weight = float(lateral_weight)
         self.frames_moved = 0  # frames whose held limbs the refinement moved
+        # The last call's held rotations (indices into the pose) of limbs no view showed
+        # apart from the body: nothing in the images placed them.
+        self.last_unseen = np.zeros(0, np.int64)
 
     def refine(self, fitter: PoseFitter, params: np.ndarray, images: np.ndarray
                ) -> np.ndarray:
@@ -295,6 +298,7 @@ class HeldLimbRefiner:
         with its held limb joints ``joints`` (:func:`encoder.fit.
         held_limbs`), on the body of joint ``centres`` (J, 3) and ``girths``, within the
         pose parameters' ``bounds`` (lower, upper)."""
+        self.last_unseen = np.zeros(0, np.int64)
         if not dofs.size:
             return params
         segs = body_segments(centres, girths)
@@ -310,7 +314,8 @@ class HeldLimbRefiner:
         radius = np.array([max(sg.r_start, sg.r_end) for sg in moved])
         pts, pos, glob, _ = _kinematics(params, centres, pj, off)
         samples, ends = pts[:S], pts[S:]
-        views, covered = [], False
+        of_limb = {limb: np.array([_LIMB[sg.joint] == limb for sg in moved]) for limb in limbs}
+        views, seen = [], set()
         for cam, img, plate in zip(self.rig.cameras, images, self.background, strict=True):
             H, W = img.shape
             u = cam.project(samples)
@@ -334,13 +339,17 @@ class HeldLimbRefiner:
             near = np.stack([xs, ys], axis=1).astype(float) * COVER_STRIDE_PX
             if len(near):
                 e = cam.project(ends) - at
-                near = near[_to_segments(near, e[0::2], e[1::2], r_px) < self.near_px]
+                gap = np.stack([_to_segments(near, e[0::2][k], e[1::2][k], r_px[k])
+                                for k in of_limb.values()])  # (limbs, N)
+                seen |= {limb for limb, g in zip(of_limb, gap) if g.min() < self.near_px}
+                near = near[gap.min(axis=0) < self.near_px]
             if len(near) > COVER_PIXELS:
                 near = near[np.linspace(0, len(near) - 1, COVER_PIXELS).astype(int)]
-            covered |= len(near) > 0
             sdf = cv2.GaussianBlur(signed_distance(fg), (0, 0), 2.0)
             views.append((cam, sdf, at, near, r_px, m_px))
-        if not covered:
+        self.last_unseen = np.array([d for d in dofs if _LIMB[_PARAM_JOINT[d]] not in seen],
+                                    np.int64)
+        if not seen:
             return params
         start = params[dofs].copy()
         n = dofs.size

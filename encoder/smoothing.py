@@ -38,7 +38,8 @@ import numpy as np
 
 from protocol.bap_table import BAPS, NUM_BAPS, ROTATION_UNIT
 
-__all__ = ["SMOOTH_LAG", "SMOOTH_ORDER", "SMOOTH_SIGMA", "FixedLagSmoother", "smooth_values"]
+__all__ = ["GUESSED_WEIGHT", "SMOOTH_LAG", "SMOOTH_ORDER", "SMOOTH_SIGMA", "FixedLagSmoother",
+           "smooth_values"]
 
 SMOOTH_LAG = 3
 """Frames each frame is held back (and the reach of the kernel either side): 120 ms at 25 fps."""
@@ -46,6 +47,10 @@ SMOOTH_SIGMA = 1.5
 """Standard deviation (frames) of the Gaussian weights of the local fit."""
 SMOOTH_ORDER = 2
 """Degree of the local polynomial: 2 keeps accelerations (0 would be the kernel's mean)."""
+GUESSED_WEIGHT = 0.1
+"""Weight, against 1, of a frame's BAP that nothing in its images placed (a limb the fit holds
+and whose outline no view shows apart from the body: :class:`encoder.silhouette.
+HeldLimbRefiner`'s ``last_unseen``): the frames around it that saw the limb decide its value."""
 
 _HALF_TURN = np.pi / ROTATION_UNIT  # pi in BAP units
 _ROTATION = np.array([b.kind == "rotation" for b in BAPS])
@@ -77,20 +82,26 @@ class FixedLagSmoother:
         self._frames: deque[Frame] = deque()
         self._pending = 0  # frames at the end of _frames not yet emitted
 
-    def push(self, index: int, values: np.ndarray, mask: np.ndarray) -> list[Frame]:
+    def push(self, index: int, values: np.ndarray, mask: np.ndarray,
+             guessed: np.ndarray | None = None) -> list[Frame]:
         """Take frame ``index``; returns the frames now due (a run's frame ``lag`` back, and
-        the rest of the previous run where ``index`` does not follow the last frame)."""
+        the rest of the previous run where ``index`` does not follow the last frame).
+        ``guessed`` (296,) bool marks the BAPs nothing in the frame's images placed: they
+        weigh :data:`GUESSED_WEIGHT` in every fit they enter, their own frame's included."""
         values = np.asarray(values, dtype=float)
         mask = np.asarray(mask, dtype=bool)
-        if values.shape != (NUM_BAPS,) or mask.shape != (NUM_BAPS,):
-            raise ValueError(f"values and mask must have shape ({NUM_BAPS},), got "
-                             f"{values.shape} and {mask.shape}")
+        guessed = (np.zeros(NUM_BAPS, bool) if guessed is None
+                   else np.asarray(guessed, dtype=bool))
+        if values.shape != (NUM_BAPS,) or mask.shape != (NUM_BAPS,) \
+                or guessed.shape != (NUM_BAPS,):
+            raise ValueError(f"values, mask and guessed must have shape ({NUM_BAPS},), got "
+                             f"{values.shape}, {mask.shape} and {guessed.shape}")
         if self.lag == 0:
             return [(index, values, mask)]
         out = []
         if self._frames and index != self._frames[-1][0] + 1:
             out = self.flush()
-        self._frames.append((int(index), values, mask))
+        self._frames.append((int(index), values, mask, guessed))
         self._pending += 1
         if self._pending > self.lag:
             out.append(self._emit())
@@ -108,11 +119,12 @@ class FixedLagSmoother:
         n = len(self._frames)
         at = n - self._pending  # its place in _frames
         self._pending -= 1
-        index, centre, mask = self._frames[at]
+        index, centre, mask, _ = self._frames[at]
         lo, hi = max(0, at - self.lag), min(n, at + self.lag + 1)
         window = [self._frames[k] for k in range(lo, hi)]
-        vals = np.stack([v for _, v, _ in window])
-        carried = np.stack([m for _, _, m in window]) & mask
+        vals = np.stack([f[1] for f in window])
+        carried = np.stack([f[2] for f in window]) & mask
+        guessed = np.stack([f[3] for f in window])
         diff = vals - centre
         diff[:, _ROTATION] = (diff[:, _ROTATION] + _HALF_TURN) % (2 * _HALF_TURN) - _HALF_TURN
         # A parabola fitted by weighted least squares to the frames around it that carry the
@@ -122,11 +134,14 @@ class FixedLagSmoother:
         d = np.arange(lo - at, hi - at, dtype=float)
         kern = self._kernel[lo - at + self.lag:hi - at + self.lag]
         shift = np.zeros(NUM_BAPS)
-        code = (carried * (1 << np.arange(len(window)))[:, None]).sum(axis=0)
+        bits = 1 << np.arange(len(window))[:, None]
+        code = (carried * bits).sum(axis=0) + ((guessed & carried) * bits).sum(axis=0) \
+            * (1 << len(window))
         for pattern in np.unique(code[mask]):
             cols = np.flatnonzero(mask & (code == pattern))
             rows = np.flatnonzero(carried[:, cols[0]])  # the frame itself always among them
-            root = np.sqrt(kern[rows])[:, None]
+            weight = kern[rows] * np.where(guessed[rows, cols[0]], GUESSED_WEIGHT, 1.0)
+            root = np.sqrt(weight)[:, None]
             A = np.vander(d[rows], min(self.order, rows.size - 1) + 1, increasing=True)
             coef = np.linalg.lstsq(A * root, diff[np.ix_(rows, cols)] * root, rcond=None)[0]
             shift[cols] = coef[0]

@@ -14,12 +14,14 @@ from encoder.silhouette import (
     foreground,
     signed_distance,
 )
+from protocol.bap_table import BAPS
 from shared.camera import Camera
 from shared.skeleton import JOINT_INDEX, baps_to_pose_batch, forward_kinematics
 
 LEFT_ARM = ("l_upper_arm", "l_forearm", "l_hand")
 LEFT_LEG = ("l_thigh", "l_shank", "l_foot")
 RIGHT_ARM = ("r_upper_arm", "r_forearm", "r_hand")
+FIT_BAP_JOINT = [BAPS[i - 1].joint for i in FIT_BAPS]  # each pose parameter's joint
 
 
 def test_foreground_finds_a_disc_and_drops_specks():
@@ -152,6 +154,8 @@ def test_a_held_leg_turned_away_is_pulled_back_into_its_outline(studio16, f, tur
     assert before > 200
     assert after < 0.3 * before, (before, after)
     assert refiner.frames_moved == 1
+    leg = [d for d in dofs if FIT_BAP_JOINT[d] in ("l_hip", "l_knee", "l_ankle")]
+    assert leg and not set(leg) & set(refiner.last_unseen)  # the images placed it
     # Only held limb rotations moved; the fitter goes on from its own fit.
     assert set(np.flatnonzero(out != turned)) <= set(dofs)
     assert np.array_equal(fitter._prev, _fitted)
@@ -208,6 +212,12 @@ def test_a_held_arm_inside_the_body_outline_is_left_alone(studio16):
     refiner = HeldLimbRefiner(seq.rig, seq.background)
     assert np.array_equal(refiner.refine(fitter, turned, seq.images[8]), turned)
     assert refiner.frames_moved == 0
+    # Nothing in the images placed the arm: its held rotations are reported unseen (the
+    # smoother weighs them down).
+    dofs, _joints = fitter.held_limbs()
+    arm = [d for d in dofs if FIT_BAP_JOINT[d].startswith("l_") and FIT_BAP_JOINT[d][2:] in
+           ("shoulder", "elbow", "wrist")]
+    assert arm and set(arm) <= set(refiner.last_unseen)
 
 
 def test_nothing_held_nothing_moved(studio16):

@@ -151,3 +151,45 @@ def test_frames_of_the_wrong_shape_are_refused():
     sm = FixedLagSmoother()
     with pytest.raises(ValueError, match="shape"):
         sm.push(0, np.zeros(10), np.zeros(10, bool))
+
+
+def test_guessed_values_give_way_to_the_frames_that_saw_the_limb():
+    """A knee at a steady rate whose frames 5-7 were guessed (nothing in their images placed
+    it) far off the motion: those frames come out near the motion their neighbours show, as
+    a weighted fit with the guesses at GUESSED_WEIGHT gives it (worked out here by hand),
+    and a BAP the guess does not mark (the lateral translation, guessed wrong the same way)
+    is smoothed as before. All frames guessed alike is no guess at all."""
+    from encoder.smoothing import GUESSED_WEIGHT
+
+    lag, sigma = 3, 1.5
+    mask = _mask(KNEE, LATERAL)
+    hidden = _mask(KNEE)
+    frames, plain = [], []
+    for k in range(13):
+        v = np.zeros(NUM_BAPS)
+        v[KNEE] = v[LATERAL] = 1000.0 * k + (20000.0 if 5 <= k <= 7 else 0.0)
+        frames.append((k, v, mask, hidden if 5 <= k <= 7 else None))
+        plain.append((k, v, mask))
+    out = _run(FixedLagSmoother(lag, sigma), frames)
+    ref = _run(FixedLagSmoother(lag, sigma), plain)
+    for k in range(13):
+        d = np.arange(max(0, k - lag), min(13, k + lag + 1))
+        w = np.exp(-0.5 * ((d - k) / sigma) ** 2) * np.where((d >= 5) & (d <= 7),
+                                                              GUESSED_WEIGHT, 1.0)
+        y = 1000.0 * d + np.where((d >= 5) & (d <= 7), 20000.0, 0.0)
+        A = np.vander(d - k, 3, increasing=True) * np.sqrt(w)[:, None]
+        expect = np.linalg.lstsq(A, y * np.sqrt(w), rcond=None)[0][0]
+        assert out[k][1][KNEE] == pytest.approx(expect, abs=1e-6)
+        assert out[k][1][LATERAL] == pytest.approx(ref[k][1][LATERAL], abs=1e-6)
+    # The guesses give way: frames 5 and 7 come out 6278 units off the motion (15450
+    # unweighted), frame 6, which the parabola bends to, 12608 (20453).
+    for k in (5, 6, 7):
+        assert abs(out[k][1][KNEE] - 1000.0 * k) < 0.7 * abs(ref[k][1][KNEE] - 1000.0 * k)
+    everything = [(k, v, m, hidden) for k, v, m in plain]
+    same = _run(FixedLagSmoother(lag, sigma), everything)
+    assert np.allclose([f[1] for f in same], [f[1] for f in ref], atol=1e-6)
+
+
+def test_guessed_mask_of_the_wrong_shape_is_refused():
+    with pytest.raises(ValueError, match="guessed"):
+        FixedLagSmoother(2).push(0, np.zeros(NUM_BAPS), _mask(KNEE), np.zeros(3, bool))
