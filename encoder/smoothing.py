@@ -5,7 +5,8 @@ tracker's frame-to-frame jitter (on the studio's walks the second difference of 
 BAPs is as large as their first difference: noise, not motion), which costs the coder bits and
 carries no information. :class:`FixedLagSmoother` holds each frame back ``lag`` frames and
 emits, for each BAP, the value at that frame of a parabola fitted by weighted least squares
-to the frames up to ``lag`` either side (Gaussian weights of ``sigma`` frames): local
+to the frames up to ``lag`` either side (Gaussian weights of ``sigma`` frames, by default
+half the lag): local
 polynomial regression, a Savitzky-Golay filter with Gaussian weights. It is zero-phase, keeps
 a steady acceleration exactly (a plain weighted mean flattens the peaks of a swing and the
 turns of a foot), and at the ends of a run, where the window is one-sided, it neither leads
@@ -21,7 +22,13 @@ mode's bitrate at 5 mm codec MPJPE fell 3.20 -> 2.60 kbit/s with a packet a seco
 more: on clean points (the fitting bench's fit of every studio point) it took the MPJPE 0.90
 -> 2.69 mm, the parabola 0.90 -> 1.85. Trained initial probabilities for the coder's contexts
 (H.264's init tables) were the other way to save bits tried: even trained on the clip itself
-they saved only 2-3 % of its bits.
+they saved only 2-3 % of its bits. Later, on the 30 sequences of ``bapcast bench
+sequences`` (fit MPJPE, tuned / held-out) and the rd bench (07_01's full body at 5 mm codec
+MPJPE, the block mode): ``lag=3, sigma=1.5`` 20.30 / 22.17 mm and 2.06 kbit/s (a packet a
+second 2.88, system MPJPE 17.56 mm); ``lag=4, sigma=2`` (the default now, 40 ms more latency)
+20.30 / 22.13 mm, joint angles 9.94 / 9.69 -> 9.87 / 9.64 degrees, and 1.87 kbit/s (2.67;
+17.38 mm); ``lag=6, sigma=3`` 1.71 kbit/s but 21.07 / 22.85 mm, every tuned sequence worse:
+it flattens real motion.
 
 Rotations are fitted as differences from the emitted frame's value wrapped into
 (-pi, pi], so a root turn crossing +-pi is not averaged through zero. A BAP is smoothed over
@@ -38,13 +45,11 @@ import numpy as np
 
 from protocol.bap_table import BAPS, NUM_BAPS, ROTATION_UNIT
 
-__all__ = ["GUESSED_WEIGHT", "SMOOTH_LAG", "SMOOTH_ORDER", "SMOOTH_SIGMA", "FixedLagSmoother",
-           "smooth_values"]
+__all__ = ["GUESSED_WEIGHT", "SMOOTH_LAG", "SMOOTH_ORDER", "FixedLagSmoother", "smooth_values"]
 
-SMOOTH_LAG = 3
-"""Frames each frame is held back (and the reach of the kernel either side): 120 ms at 25 fps."""
-SMOOTH_SIGMA = 1.5
-"""Standard deviation (frames) of the Gaussian weights of the local fit."""
+SMOOTH_LAG = 4
+"""Frames each frame is held back (and the reach of the kernel either side): 160 ms at 25 fps.
+The Gaussian weights' standard deviation is half of it (2 frames) unless given."""
 SMOOTH_ORDER = 2
 """Degree of the local polynomial: 2 keeps accelerations (0 would be the kernel's mean)."""
 GUESSED_WEIGHT = 0.1
@@ -62,12 +67,15 @@ class FixedLagSmoother:
     """Frames ``(index, values (296,), mask (296,) bool)`` in, the same frames out ``lag``
     frames later, each the value at its own frame of a polynomial of degree ``order`` fitted
     to the frames up to ``lag`` either side by weighted least squares (Gaussian weights of
-    ``sigma`` frames). ``lag=0`` passes frames through unchanged."""
+    ``sigma`` frames, half the lag where not given). ``lag=0`` passes frames through
+    unchanged."""
 
-    def __init__(self, lag: int = SMOOTH_LAG, sigma: float = SMOOTH_SIGMA,
+    def __init__(self, lag: int = SMOOTH_LAG, sigma: float | None = None,
                  order: int = SMOOTH_ORDER) -> None:
         if isinstance(lag, bool) or not isinstance(lag, (int, np.integer)) or lag < 0:
             raise ValueError(f"lag must be an int >= 0, got {lag!r}")
+        if sigma is None:
+            sigma = max(lag, 1) / 2
         if not (np.isfinite(sigma) and sigma > 0):
             raise ValueError(f"sigma must be a positive number, got {sigma!r}")
         if order not in (0, 1, 2):
@@ -153,7 +161,7 @@ class FixedLagSmoother:
 
 
 def smooth_values(values: np.ndarray, mask: np.ndarray, lag: int = SMOOTH_LAG,
-                  sigma: float = SMOOTH_SIGMA, order: int = SMOOTH_ORDER) -> np.ndarray:
+                  sigma: float | None = None, order: int = SMOOTH_ORDER) -> np.ndarray:
     """A whole run of frames (T, 296) at once, as :class:`FixedLagSmoother` emits them;
     ``mask`` (296,) or (T, 296) the BAPs each frame carries."""
     values = np.asarray(values, dtype=float)

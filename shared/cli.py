@@ -123,7 +123,7 @@ def _parser() -> argparse.ArgumentParser:
                         "within this (mm)")
     p.add_argument("--smooth-lag", type=int, metavar="FRAMES",
                    help="smooth the fitted BAPs over this many frames either side, at as many "
-                        "frames of latency (default 3; 0 sends the per-frame fit)")
+                        "frames of latency (default 4; 0 sends the per-frame fit)")
     p.add_argument("--gait-prior", type=float, metavar="SECONDS", dest="gait_prior_s",
                    help="a limb no tracked point moves takes the other side's pose of this "
                         "long before: half a stride of a walk (default 0.52; 0 lets it relax "

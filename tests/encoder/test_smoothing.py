@@ -72,7 +72,7 @@ def test_jitter_is_reduced_and_a_walking_swing_kept():
     """White noise on a 1 Hz swing of 0.4 rad (a hip in a walk, 25 fps), the default
     smoother: the noise's RMS falls to the norm of the local fit's equivalent kernel, the
     swing keeps 99 % of its amplitude."""
-    from encoder.smoothing import SMOOTH_LAG, SMOOTH_ORDER, SMOOTH_SIGMA
+    from encoder.smoothing import SMOOTH_LAG, SMOOTH_ORDER
 
     rng = np.random.default_rng(1)
     T = 2000
@@ -92,7 +92,7 @@ def test_jitter_is_reduced_and_a_walking_swing_kept():
     inner = slice(SMOOTH_LAG, T - SMOOTH_LAG)
     # The estimate at the centre is h . y, h the first row of the weighted pseudo-inverse.
     d = np.arange(-SMOOTH_LAG, SMOOTH_LAG + 1, dtype=float)
-    root = np.sqrt(np.exp(-0.5 * (d / SMOOTH_SIGMA) ** 2))
+    root = np.sqrt(np.exp(-0.5 * (d / (SMOOTH_LAG / 2)) ** 2))  # sigma: half the lag
     A = np.vander(d, SMOOTH_ORDER + 1, increasing=True)
     h = (np.linalg.pinv(A * root[:, None]) * root)[0]
     assert h.sum() == pytest.approx(1.0)
