@@ -61,6 +61,7 @@ _HALF_TURN = np.pi / ROTATION_UNIT  # pi in BAP units
 _ROTATION = np.array([b.kind == "rotation" for b in BAPS])
 
 Frame = tuple[int, np.ndarray, np.ndarray]
+_Held = tuple[int, np.ndarray, np.ndarray, np.ndarray]  # a frame and its guessed BAPs
 
 
 class FixedLagSmoother:
@@ -87,7 +88,7 @@ class FixedLagSmoother:
         self._kernel = np.exp(-0.5 * (d / self.sigma) ** 2)
         # The run's recent frames: up to `lag` already emitted (their values still count for
         # their successors) and the ones not yet emitted.
-        self._frames: deque[Frame] = deque()
+        self._frames: deque[_Held] = deque()
         self._pending = 0  # frames at the end of _frames not yet emitted
 
     def push(self, index: int, values: np.ndarray, mask: np.ndarray,
