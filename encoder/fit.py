@@ -1203,6 +1203,9 @@ class PoseFitter:
         self.last_rms = np.nan
         self.last_nfev = 0
         self.last_outliers = np.zeros(0, dtype=np.int64)  # points the last fit left out
+        # The last fit's points (K, 3) and those it used (K,) bool (seen, known, not outliers).
+        self.last_points: np.ndarray | None = None
+        self.last_kept: np.ndarray | None = None
         self._observed: np.ndarray | None = None  # DOFs the last fit's seen points moved
         self._joint_points = np.zeros(len(JOINT_NAMES), dtype=np.int64)  # per joint, last fit
 
@@ -1407,6 +1410,7 @@ class PoseFitter:
         kept = np.all(np.isfinite(points), axis=-1) & self._known
         kept[self.last_outliers] = False
         self._joint_points = np.bincount(self._pj[kept], minlength=len(JOINT_NAMES))
+        self.last_points, self.last_kept = points, kept
         return result
 
     def _learn(self, points: np.ndarray, params: np.ndarray) -> None:

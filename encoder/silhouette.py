@@ -15,7 +15,9 @@ a walker's limbs swing in the sagittal plane, and seen from the side the outline
 a limb's place across it.
 A sample over the placed body is not held against the limb (it may be hidden behind it); one
 over the backdrop is. A limb hidden behind the torso in every view leaves no remainder and is
-left alone. The moved pose is the frame's output only: fed back to the fitter, the moved
+left alone. A second pass moves each limb the fit's points do place the same way, those
+points held at their tracked places (:data:`POINT_WEIGHT`): the outline corrects the turn
+about the bone that the body estimate's offsets can carry. The moved pose is the frame's output only: fed back to the fitter, the moved
 limb's predictions let the tracker find lost points again on wrong places.
 
 Measured on the sets of ``bapcast bench sequences`` (50 frames, through tracking): see
@@ -33,7 +35,8 @@ from shared.body import body_segments
 from shared.camera import Rig
 from shared.skeleton import JOINT_INDEX
 
-__all__ = ["ANCHOR", "HeldLimbRefiner", "foreground", "signed_distance"]
+__all__ = ["ANCHOR", "LATERAL_WEIGHT", "POINT_WEIGHT", "HeldLimbRefiner", "foreground",
+           "signed_distance"]
 
 MIN_BLOB_PX = 40
 """Least area (px) of a foreground blob :func:`foreground` keeps (a leg the image border cuts
@@ -51,10 +54,13 @@ COVER_STRIDE_PX = 2
 """The remainder is taken on a grid of this pitch (px)."""
 COVER_PIXELS = 150
 """Most remainder pixels a view contributes (evenly thinned beyond)."""
-COVER_WEIGHT = 2.0
+COVER_WEIGHT = 4.0
 """Weight of the remainder's cover against the bone samples': each view's remainder pixels
-together weigh twice the samples, whatever their number. On the sets (fit MPJPE, tuned /
-held-out): 1 21.35 / 23.14 mm, 2 21.29 / 23.01, 0.5 21.60 / 23.36 (the solver before)."""
+together weigh four times the samples, whatever their number. On the sets (fit MPJPE, tuned /
+held-out): 1 21.35 / 23.14 mm, 2 21.29 / 23.01, 0.5 21.60 / 23.36 (the solver before); with
+the lateral hold, the guessed BAPs and the smoother's lag at 4, 2 20.30 / 22.13, 4 20.20 /
+22.00; with the seen limbs' pass too, 2 20.12 / 22.00 mm and 9.42 / 9.35 degrees, 4 19.91 /
+21.78 mm and 9.18 / 9.25 degrees."""
 DILATE_PX = 3
 """Pixels each placed segment's drawn outline is widened by (the model's girths and the
 segments' places are not exact)."""
@@ -77,6 +83,16 @@ disparity between the outer cameras is 26 mm): without it the cover moved 07_01'
 direction), 0.25 20.63 / 22.18, 0.5 20.59 / 22.23, 1 20.61 / 22.34, 2 20.63 / 22.39; along
 the mean of the cameras' rays to the limb (14 degrees off it where the walker is), 0.5 20.79 /
 22.36."""
+POINT_WEIGHT = 3.0
+"""Weight (per metre) of a seen limb's tracked points against their places on the moved limb,
+in :meth:`HeldLimbRefiner.refine`'s second pass (limbs a point places, their rotations moved
+to cover their outline as a held limb's are, the points holding them): the body estimate's
+offsets of a limb's points can sit turned about the bone with the joint angle turned back
+(02_01's near wrist 27 mm off in every frame, its joint centres within 1 mm), which the
+outline, across the bone, pins. On the sets (fit MPJPE, tuned / held-out): without the pass
+20.30 / 22.13 mm, joint angles 9.87 / 9.64 degrees; at 3 20.12 / 22.00 mm, 9.42 / 9.35
+degrees; `bench fitting`'s path at 1: 02_01 15.86 mm (its ankles 10 -> 14 mm), 07_01 15.51;
+at 3: 15.60, 15.68 (07_01's left ankle 33 -> 25 mm, near wrist 17 -> 16)."""
 MAX_NFEV = 12
 """Most residual evaluations of a frame's refinement (sets: 6 21.38 / 23.19 mm, 12 21.36 /
 23.15, 24 21.36 / 23.14, with SciPy's solver)."""
@@ -84,6 +100,11 @@ MAX_NFEV = 12
 # Each moved joint's limb (the fit's): the limb's segments are moved, and left out of the
 # explained foreground.
 _LIMB = LIMB_OF_JOINT
+
+
+def _limb_dofs(joints: set[str]) -> np.ndarray:
+    """The pose parameters (indices) that turn the limb joints ``joints``."""
+    return np.array([i for i, j in enumerate(_PARAM_JOINT) if j in joints], np.int64)
 
 
 def foreground(image: np.ndarray, plate: np.ndarray, threshold: float = 3.0,
@@ -267,7 +288,8 @@ class HeldLimbRefiner:
 
     def __init__(self, rig: Rig, background: np.ndarray, *, anchor: float = ANCHOR,
                  near_px: float = NEAR_PX, dilate_px: int = DILATE_PX,
-                 max_nfev: int = MAX_NFEV, lateral_weight: float = LATERAL_WEIGHT) -> None:
+                 max_nfev: int = MAX_NFEV, lateral_weight: float = LATERAL_WEIGHT,
+                 point_weight: float | None = POINT_WEIGHT) -> None:
         self.rig = rig
         self.background = np.asarray(background)
         if self.background.shape[0] != len(rig):
@@ -276,7 +298,10 @@ class HeldLimbRefiner:
         self.anchor, self.near_px, self.dilate_px = float(anchor), float(near_px), int(dilate_px)
         self.max_nfev = int(max_nfev)
         self.lateral_weight = float(lateral_weight)
+        # None: seen limbs are left as the fit put them (no second pass).
+        self.point_weight = None if point_weight is None else float(point_weight)
         self.frames_moved = 0  # frames whose held limbs the refinement moved
+        self.seen_moved = 0  # seen limbs the second pass moved
         # The last call's held rotations (indices into the pose) of limbs no view showed
         # apart from the body: nothing in the images placed them.
         self.last_unseen = np.zeros(0, np.int64)
@@ -285,19 +310,41 @@ class HeldLimbRefiner:
                ) -> np.ndarray:
         """The fit's pose ``params`` (P,) of this frame with its held limbs moved to explain
         the unexplained foreground of ``images`` (C, H, W); ``params`` where nothing is held,
-        no view shows such foreground near the limb, or the move does not lower the cost. The
-        moved pose is the frame's output only: ``fitter`` goes on from its own fit."""
+        no view shows such foreground near the limb, or the move does not lower the cost.
+        Then each limb the fit's points place (two or more it used) is moved the same way,
+        its points held at their tracked places (:data:`POINT_WEIGHT`). The moved pose is the
+        frame's output only: ``fitter`` goes on from its own fit."""
         dofs, joints = fitter.held_limbs()
-        return self.refine_limbs(params, images, dofs, joints, fitter.centres,
-                                 fitter.body.girths, fitter.bounds)
+        out = self.refine_limbs(params, images, dofs, joints, fitter.centres,
+                                fitter.body.girths, fitter.bounds)
+        if self.point_weight is None or fitter.last_points is None:
+            return out
+        unseen = self.last_unseen  # the held limbs', for the smoother
+        held = {_LIMB[j] for j in joints}
+        body = fitter.body
+        for limb in sorted(set(_LIMB.values()) - held):
+            limb_joints = {j for j, name in _LIMB.items() if name == limb}
+            on = fitter.last_kept & np.isin(body.point_joint,
+                                            [JOINT_INDEX[j] for j in limb_joints])
+            if on.sum() < 2:
+                continue
+            points = (body.point_joint[on], body.offsets[on], fitter.last_points[on])
+            out = self.refine_limbs(out, images, _limb_dofs(limb_joints), limb_joints,
+                                    fitter.centres, body.girths, fitter.bounds, points)
+        self.last_unseen = unseen
+        return out
 
     def refine_limbs(self, params: np.ndarray, images: np.ndarray, dofs: np.ndarray,
                      joints: set[str], centres: np.ndarray, girths: dict | None,
-                     bounds: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+                     bounds: tuple[np.ndarray, np.ndarray],
+                     points: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+                     ) -> np.ndarray:
         """:meth:`refine` of a pose ``params`` whose held limb rotations are ``dofs`` (n,),
         with its held limb joints ``joints`` (:func:`encoder.fit.
         held_limbs`), on the body of joint ``centres`` (J, 3) and ``girths``, within the
-        pose parameters' ``bounds`` (lower, upper)."""
+        pose parameters' ``bounds`` (lower, upper). With ``points`` (joint indices (k,),
+        offsets (k, 3), tracked places (k, 3)), the limb is a seen one and those points are
+        held at their places (:data:`POINT_WEIGHT`)."""
         self.last_unseen = np.zeros(0, np.int64)
         if not dofs.size:
             return params
@@ -365,6 +412,10 @@ class HeldLimbRefiner:
             wl = self.lateral_weight
             res = [self.anchor * (z - start), wl * (X[S:] @ axis - lateral0)]
             jac = [self.anchor * np.eye(n), wl * np.einsum("a,man->mn", axis, dX[S:])]
+            if points is not None:
+                Xp, _pos, _glob, dXp = _kinematics(x, centres, points[0], points[1], True)
+                res.append(self.point_weight * (Xp - points[2]).ravel())
+                jac.append(self.point_weight * dXp[:, :, dofs].reshape(-1, n))
             for cam, sdf, at, near, r_px, m_px in views:
                 w = COVER_WEIGHT * np.sqrt(S / len(near)) * m_px if len(near) else 0.0
                 r, dr = _view_residuals(cam, sdf, at, near, r_px, X, dX, S, w)
@@ -378,7 +429,10 @@ class HeldLimbRefiner:
             return params
         out = params.copy()
         out[dofs] = z
-        self.frames_moved += 1
+        if points is None:
+            self.frames_moved += 1
+        else:
+            self.seen_moved += 1
         return out
 
     def _drawn(self, cam, segs, pos, glob, centres, shape, at=(0, 0)) -> np.ndarray:

@@ -147,7 +147,7 @@ def test_a_held_leg_turned_away_is_pulled_back_into_its_outline(studio16, f, tur
     fitter, _fitted, turned = _held(seq, f, LEFT_LEG, 4, turn)  # BAP 4: l_hip_flexion
     dofs, joints = fitter.held_limbs()
     assert {"l_hip", "l_knee"} <= joints
-    refiner = HeldLimbRefiner(seq.rig, seq.background)
+    refiner = HeldLimbRefiner(seq.rig, seq.background, point_weight=None)  # held limbs only
     out = refiner.refine(fitter, turned, seq.images[f])
     before = _joint_error_mm(seq, f, turned, ("l_knee", "l_ankle"))
     after = _joint_error_mm(seq, f, out, ("l_knee", "l_ankle"))
@@ -209,7 +209,7 @@ def test_a_held_arm_inside_the_body_outline_is_left_alone(studio16):
     seq = studio16
     fitter, _fitted, turned = _held(seq, 8, LEFT_ARM, 32, 0.5)  # BAP 32: l_shoulder_flexion
     assert {"l_shoulder", "l_elbow"} <= fitter.held_limbs()[1]
-    refiner = HeldLimbRefiner(seq.rig, seq.background)
+    refiner = HeldLimbRefiner(seq.rig, seq.background, point_weight=None)  # held limbs only
     assert np.array_equal(refiner.refine(fitter, turned, seq.images[8]), turned)
     assert refiner.frames_moved == 0
     # Nothing in the images placed the arm: its held rotations are reported unseen (the
@@ -220,15 +220,56 @@ def test_a_held_arm_inside_the_body_outline_is_left_alone(studio16):
     assert arm and set(arm) <= set(refiner.last_unseen)
 
 
-def test_nothing_held_nothing_moved(studio16):
+LIMB_ENDS = ("l_elbow", "l_wrist", "r_elbow", "r_wrist", "l_knee", "l_ankle", "r_knee", "r_ankle")
+
+
+def test_nothing_held_nothing_moved_and_a_true_pose_stays(studio16):
+    """Every point seen on the true body: no limb is held, and the second pass over the seen
+    limbs leaves the (right) pose where it is (0.13 mm at elbows, wrists, knees and ankles
+    before and after)."""
     seq = studio16
     f = 8
     fitter = _truth_fitter(seq, f)
     fitted = fitter.fit(seq.points[f])
     assert fitter.held_limbs()[0].size == 0
-    refiner = HeldLimbRefiner(seq.rig, seq.background)
+    refiner = HeldLimbRefiner(seq.rig, seq.background, point_weight=None)
     assert np.array_equal(refiner.refine(fitter, fitted, seq.images[f]), fitted)
     assert refiner.frames_moved == 0
+    out = HeldLimbRefiner(seq.rig, seq.background).refine(fitter, fitted, seq.images[f])
+    assert _joint_error_mm(seq, f, out, LIMB_ENDS) < _joint_error_mm(seq, f, fitted,
+                                                                     LIMB_ENDS) + 0.5
+
+
+@pytest.mark.parametrize("turn", [0.2, -0.2])
+def test_a_seen_forearm_with_turned_offsets_is_brought_towards_its_outline(studio16, turn):
+    """The right forearm's three points given offsets turned 0.2 rad about the body's
+    left-right axis (the body estimate's basin: offsets turned about the bone, the joint angle
+    turned back): the fit follows its points and puts the wrist 38 mm (32 at -0.2) off; the
+    second pass, the points held at their places, moves the forearm towards its outline
+    (30 and 26 mm)."""
+    from dataclasses import replace
+
+    from scipy.spatial.transform import Rotation
+
+    seq = studio16
+    f = 8
+    body = _truth_fitter(seq, f).body
+    on = np.asarray(seq.point_parts) == "r_forearm"
+    offsets = body.offsets.copy()
+    offsets[on] = offsets[on] @ Rotation.from_rotvec([turn, 0.0, 0.0]).as_matrix().T
+    fitter = PoseFitter(replace(body, offsets=offsets), fps=seq.fps, gait_half_period=None)
+    fitter.reset(seq.bap_values[f - 1, np.array(FIT_BAPS) - 1])
+    fitted = fitter.fit(seq.points[f])
+    refiner = HeldLimbRefiner(seq.rig, seq.background)
+    out = refiner.refine(fitter, fitted, seq.images[f])
+    before = _joint_error_mm(seq, f, fitted, ("r_wrist",))
+    after = _joint_error_mm(seq, f, out, ("r_wrist",))
+    assert before > 25
+    assert after < 0.85 * before, (before, after)
+    assert refiner.seen_moved >= 1 and refiner.frames_moved == 0
+    changed = np.flatnonzero(out != fitted)
+    assert {FIT_BAP_JOINT[d][2:] for d in changed} <= {"shoulder", "elbow", "wrist", "hip",
+                                                       "knee", "ankle"}
 
 
 def test_refiner_checks_its_plates(studio16):
