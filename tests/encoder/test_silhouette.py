@@ -140,9 +140,8 @@ def test_a_held_leg_turned_away_is_pulled_back_into_its_outline(studio16, f, tur
     """The left leg's points hidden from the fit, which holds the leg, then turned at the hip:
     in the images the leg's outline is foreground the rest of the (true) body does not
     explain, and the refinement brings knee and ankle back over it (frame 8, 0.25 rad: 230 ->
-    22 mm; frame 12, 0.4 rad: 246 -> 29; the fit itself 74 and 20). A leg turned so far that
-    little of its outline lies within NEAR_PX of it (frame 8, 0.4 rad: 322 mm) comes back
-    most of the way (63 mm; 233 without the hold along the body's left-right axis)."""
+    16 mm; frame 12, 0.4 rad: 246 -> 21; frame 8, 0.4 rad: 322 -> 18; the fit itself 74 and
+    20)."""
     seq = studio16
     fitter, _fitted, turned = _held(seq, f, LEFT_LEG, 4, turn)  # BAP 4: l_hip_flexion
     dofs, joints = fitter.held_limbs()
@@ -165,7 +164,7 @@ def test_a_held_leg_turned_away_is_pulled_back_into_its_outline(studio16, f, tur
 def test_a_held_near_arm_turned_away_is_brought_back(studio16, turn):
     """The right (near) arm's points hidden from the fit, which holds it, then turned at the
     shoulder: its capsules are moved back over the arm the cameras see beside the body (elbow
-    and wrist 147 -> 26 mm at -0.25 rad, 126 -> 30 at 0.4, frame 8; the fit itself 43)."""
+    and wrist 147 -> 24 mm at -0.25 rad, 126 -> 28 at 0.4, frame 8; the fit itself 43)."""
     seq = studio16
     fitter, _fitted, turned = _held(seq, 8, RIGHT_ARM, 33, turn)  # BAP 33: r_shoulder_flexion
     assert {"r_shoulder", "r_elbow"} <= fitter.held_limbs()[1]
@@ -178,9 +177,9 @@ def test_a_held_near_arm_turned_away_is_brought_back(studio16, turn):
 
 def test_a_held_arm_keeps_its_place_along_the_body_left_right_axis(studio16):
     """The right arm hidden and turned at the shoulder, as above: the refinement brings it
-    back (elbow and wrist moved 82 and 182 mm) while holding its ends at their place along
+    back (elbow and wrist moved 83 and 186 mm) while holding its ends at their place along
     the body's left-right axis, which a row of cameras seeing the walker from the side hardly
-    tells (moved 0 and 1 mm; 3 and 5 mm without the hold)."""
+    tells (moved 1 and 1 mm; 5 and 9 mm without the hold)."""
     seq = studio16
     fitter, _fitted, turned = _held(seq, 8, RIGHT_ARM, 33, -0.25)
 
@@ -246,7 +245,7 @@ def test_a_seen_forearm_with_turned_offsets_is_brought_towards_its_outline(studi
     left-right axis (the body estimate's basin: offsets turned about the bone, the joint angle
     turned back): the fit follows its points and puts the wrist 38 mm (32 at -0.2) off; the
     second pass, the points held at their places, moves the forearm towards its outline
-    (30 and 26 mm)."""
+    (22 and 19 mm)."""
     from dataclasses import replace
 
     from scipy.spatial.transform import Rotation
