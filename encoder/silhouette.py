@@ -60,7 +60,8 @@ together weigh eight times the samples, whatever their number. On the sets (fit 
 held-out): 1 21.35 / 23.14 mm, 2 21.29 / 23.01, 0.5 21.60 / 23.36 (the solver before); with
 the lateral hold, the guessed BAPs and the smoother's lag at 4, 2 20.30 / 22.13, 4 20.20 /
 22.00; with the seen limbs' pass too, 2 20.12 / 22.00 mm and 9.42 / 9.35 degrees, 4 19.91 /
-21.78 mm and 9.18 / 9.25 degrees, 8 19.68 / 21.63 mm and 8.98 / 9.16 degrees (16 not tried)."""
+21.78 mm and 9.18 / 9.25 degrees, 8 19.68 / 21.63 mm and 8.98 / 9.16 degrees; 16 (not yet
+adopted) 19.48 / 21.43 mm and 8.80 / 9.12 degrees."""
 DILATE_PX = 3
 """Pixels each placed segment's drawn outline is widened by (the model's girths and the
 segments' places are not exact)."""
