@@ -27,7 +27,7 @@ from encoder.occlusion import BodySpheres, occluded_views, segment_index
 from encoder.silhouette import HeldLimbRefiner
 from encoder.smoothing import SMOOTH_LAG, FixedLagSmoother
 from encoder.tracker import Tracker, TrackFrame, check_start_frames, first_start_frame
-from protocol.bap_table import NUM_BAPS, ROTATION_UNIT
+from protocol.bap_table import ROTATION_UNIT
 from protocol.bdp import Bdp
 from protocol.codec import MODES, BapEncoder
 from protocol.keys import bap_key, bdp_key, keyframe_key
@@ -157,9 +157,6 @@ class EncoderSettings:
                              "take them from the views, not both")
 
 
-_FIT_INDEX = np.array(FIT_BAPS) - 1  # each pose parameter's place among the 296 BAPs
-
-
 def part_joints(parts) -> list[str]:
     """The joint each body part (segment name) hangs from; InputError for unknown parts."""
     owner = {s.name: s.joint for s in body_segments()}
@@ -284,9 +281,9 @@ class MotionPipeline:
         weighs them down: :data:`encoder.smoothing.GUESSED_WEIGHT`); None without one."""
         if self.limbs is None:
             return None
-        out = np.zeros(NUM_BAPS, bool)
-        out[_FIT_INDEX[self.limbs.last_unseen]] = True
-        return out
+        flags = np.zeros(len(FIT_BAPS))
+        flags[self.limbs.last_unseen] = 1.0
+        return params_to_values(flags) > 0  # the pose parameters' own places among the BAPs
 
     def process(self, index: int, images: np.ndarray) -> list[tuple[int, np.ndarray, np.ndarray]]:
         out = []
