@@ -414,17 +414,23 @@ class MotionPipeline:
     def _refine_window(self, params: np.ndarray, points: np.ndarray
                        ) -> tuple[np.ndarray, list[np.ndarray]]:
         """The body estimate's poses (W, P) of the buffered frames, each frame's held limbs
-        (those no point of ``points`` (W, K, 3) the estimate used moves) refined as a fitted
-        frame's are (:class:`HeldLimbRefiner`), and each frame's BAPs no view showed."""
+        (those no point of ``points`` (W, K, 3) the estimate used moves) and seen limbs (two or
+        more of them on it) refined as a fitted frame's are (:class:`HeldLimbRefiner`), and
+        each frame's BAPs no view showed."""
         known = self.body.known_mask
         out, guessed = params.copy(), []
         for k, (i, *_) in enumerate(self._buffer):
             seen = np.isfinite(points[k][:, 0]) & known
             dofs, joints = held_limbs(observed_dofs(self.body.point_joint[seen]))
-            out[k] = self.limbs.refine_limbs(params[k], self._window_images[i], dofs, joints,
+            images = self._window_images[i]
+            out[k] = self.limbs.refine_limbs(params[k], images, dofs, joints,
                                              self.body.centres, self.body.girths,
                                              self.fitter.bounds)
             guessed.append(self._guessed())
+            out[k] = self.limbs.refine_seen(out[k], images, joints, self.body.point_joint[seen],
+                                            self.body.offsets[seen], points[k][seen],
+                                            self.body.centres, self.body.girths,
+                                            self.fitter.bounds)
         return out, guessed
 
     def _off_surface(self, points: np.ndarray, params: np.ndarray) -> np.ndarray:

@@ -54,14 +54,14 @@ COVER_STRIDE_PX = 2
 """The remainder is taken on a grid of this pitch (px)."""
 COVER_PIXELS = 150
 """Most remainder pixels a view contributes (evenly thinned beyond)."""
-COVER_WEIGHT = 8.0
+COVER_WEIGHT = 16.0
 """Weight of the remainder's cover against the bone samples': each view's remainder pixels
-together weigh eight times the samples, whatever their number. On the sets (fit MPJPE, tuned /
+together weigh sixteen times the samples, whatever their number. On the sets (fit MPJPE, tuned /
 held-out): 1 21.35 / 23.14 mm, 2 21.29 / 23.01, 0.5 21.60 / 23.36 (the solver before); with
 the lateral hold, the guessed BAPs and the smoother's lag at 4, 2 20.30 / 22.13, 4 20.20 /
 22.00; with the seen limbs' pass too, 2 20.12 / 22.00 mm and 9.42 / 9.35 degrees, 4 19.91 /
-21.78 mm and 9.18 / 9.25 degrees, 8 19.68 / 21.63 mm and 8.98 / 9.16 degrees; 16 (not yet
-adopted) 19.48 / 21.43 mm and 8.80 / 9.12 degrees."""
+21.78 mm and 9.18 / 9.25 degrees, 8 19.68 / 21.63 mm and 8.98 / 9.16 degrees, 16 19.48 /
+21.43 mm and 8.80 / 9.12 degrees, 32 19.55 / 21.51 mm and 8.70 / 9.17 degrees."""
 DILATE_PX = 3
 """Pixels each placed segment's drawn outline is widened by (the model's girths and the
 segments' places are not exact)."""
@@ -318,20 +318,35 @@ class HeldLimbRefiner:
         dofs, joints = fitter.held_limbs()
         out = self.refine_limbs(params, images, dofs, joints, fitter.centres,
                                 fitter.body.girths, fitter.bounds)
-        if self.point_weight is None or fitter.last_points is None:
+        if fitter.last_points is None:
             return out
-        unseen = self.last_unseen  # the held limbs', for the smoother
-        held = {_LIMB[j] for j in joints}
         body = fitter.body
-        for limb in sorted(set(_LIMB.values()) - held):
+        return self.refine_seen(out, images, joints, body.point_joint[fitter.last_kept],
+                                body.offsets[fitter.last_kept],
+                                fitter.last_points[fitter.last_kept], fitter.centres,
+                                body.girths, fitter.bounds)
+
+    def refine_seen(self, params: np.ndarray, images: np.ndarray, held: set[str],
+                    point_joint: np.ndarray, offsets: np.ndarray, points: np.ndarray,
+                    centres: np.ndarray, girths: dict | None,
+                    bounds: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+        """The second pass of :meth:`refine`: each limb none of whose joints is in ``held``
+        and that two or more of the placed ``points`` (k, 3; on joints ``point_joint`` (k,) at
+        ``offsets`` (k, 3)) lie on, moved to cover its outline with those points held at their
+        places (:data:`POINT_WEIGHT`). ``last_unseen`` is left as the held limbs' pass set it.
+        """
+        if self.point_weight is None:
+            return params
+        unseen = self.last_unseen  # the held limbs', for the smoother
+        out = params
+        for limb in sorted(set(_LIMB.values()) - {_LIMB[j] for j in held}):
             limb_joints = {j for j, name in _LIMB.items() if name == limb}
-            on = fitter.last_kept & np.isin(body.point_joint,
-                                            [JOINT_INDEX[j] for j in limb_joints])
+            on = np.isin(point_joint, [JOINT_INDEX[j] for j in limb_joints])
             if on.sum() < 2:
                 continue
-            points = (body.point_joint[on], body.offsets[on], fitter.last_points[on])
             out = self.refine_limbs(out, images, _limb_dofs(limb_joints), limb_joints,
-                                    fitter.centres, body.girths, fitter.bounds, points)
+                                    centres, girths, bounds,
+                                    (point_joint[on], offsets[on], points[on]))
         self.last_unseen = unseen
         return out
 

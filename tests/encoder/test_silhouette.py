@@ -140,7 +140,7 @@ def test_a_held_leg_turned_away_is_pulled_back_into_its_outline(studio16, f, tur
     """The left leg's points hidden from the fit, which holds the leg, then turned at the hip:
     in the images the leg's outline is foreground the rest of the (true) body does not
     explain, and the refinement brings knee and ankle back over it (frame 8, 0.25 rad: 230 ->
-    13 mm; frame 12, 0.4 rad: 246 -> 25; frame 8, 0.4 rad: 322 -> 14; the fit itself 74 and
+    12 mm; frame 12, 0.4 rad: 246 -> 13; frame 8, 0.4 rad: 322 -> 15; the fit itself 74 and
     20)."""
     seq = studio16
     fitter, _fitted, turned = _held(seq, f, LEFT_LEG, 4, turn)  # BAP 4: l_hip_flexion
@@ -164,7 +164,7 @@ def test_a_held_leg_turned_away_is_pulled_back_into_its_outline(studio16, f, tur
 def test_a_held_near_arm_turned_away_is_brought_back(studio16, turn):
     """The right (near) arm's points hidden from the fit, which holds it, then turned at the
     shoulder: its capsules are moved back over the arm the cameras see beside the body (elbow
-    and wrist 147 -> 23 mm at -0.25 rad, 126 -> 27 at 0.4, frame 8; the fit itself 43)."""
+    and wrist 147 -> 22 mm at -0.25 rad, 126 -> 26 at 0.4, frame 8; the fit itself 43)."""
     seq = studio16
     fitter, _fitted, turned = _held(seq, 8, RIGHT_ARM, 33, turn)  # BAP 33: r_shoulder_flexion
     assert {"r_shoulder", "r_elbow"} <= fitter.held_limbs()[1]
@@ -177,9 +177,9 @@ def test_a_held_near_arm_turned_away_is_brought_back(studio16, turn):
 
 def test_a_held_arm_keeps_its_place_along_the_body_left_right_axis(studio16):
     """The right arm hidden and turned at the shoulder, as above: the refinement brings it
-    back (elbow and wrist moved 84 and 188 mm) while holding its ends at their place along
+    back (elbow and wrist moved 86 and 189 mm) while holding its ends at their place along
     the body's left-right axis, which a row of cameras seeing the walker from the side hardly
-    tells (moved 1 and 2 mm; 6 and 12 mm without the hold)."""
+    tells (moved 1 and 2 mm; 9 and 16 mm without the hold)."""
     seq = studio16
     fitter, _fitted, turned = _held(seq, 8, RIGHT_ARM, 33, -0.25)
 
@@ -245,7 +245,7 @@ def test_a_seen_forearm_with_turned_offsets_is_brought_towards_its_outline(studi
     left-right axis (the body estimate's basin: offsets turned about the bone, the joint angle
     turned back): the fit follows its points and puts the wrist 38 mm (32 at -0.2) off; the
     second pass, the points held at their places, moves the forearm towards its outline
-    (14 and 13 mm)."""
+    (10 and 9 mm)."""
     from dataclasses import replace
 
     from scipy.spatial.transform import Rotation
@@ -264,11 +264,55 @@ def test_a_seen_forearm_with_turned_offsets_is_brought_towards_its_outline(studi
     before = _joint_error_mm(seq, f, fitted, ("r_wrist",))
     after = _joint_error_mm(seq, f, out, ("r_wrist",))
     assert before > 25
-    assert after < 0.85 * before, (before, after)
+    assert after < 0.5 * before, (before, after)
     assert refiner.seen_moved >= 1 and refiner.frames_moved == 0
     changed = np.flatnonzero(out != fitted)
     assert {FIT_BAP_JOINT[d][2:] for d in changed} <= {"shoulder", "elbow", "wrist", "hip",
                                                        "knee", "ankle"}
+
+
+def test_the_seen_pass_on_given_points_is_the_frames_own(studio16):
+    """The body estimate's window frames have no fitter of their own: their seen limbs are
+    refined from the points the estimate used (:meth:`HeldLimbRefiner.refine_seen`), the same
+    pass a fitted frame gets from its fitter's kept points. Given the fitter's, it gives the
+    fitter's result; a limb with a single point is left alone."""
+    from dataclasses import replace
+
+    from scipy.spatial.transform import Rotation
+
+    seq = studio16
+    f = 8
+    body = _truth_fitter(seq, f).body
+    on = np.asarray(seq.point_parts) == "r_forearm"
+    offsets = body.offsets.copy()
+    offsets[on] = offsets[on] @ Rotation.from_rotvec([0.2, 0.0, 0.0]).as_matrix().T
+    body = replace(body, offsets=offsets)
+    fitter = PoseFitter(body, fps=seq.fps, gait_half_period=None)
+    fitter.reset(seq.bap_values[f - 1, np.array(FIT_BAPS) - 1])
+    fitted = fitter.fit(seq.points[f])
+    assert fitter.held_limbs()[0].size == 0
+    expected = HeldLimbRefiner(seq.rig, seq.background).refine(fitter, fitted, seq.images[f])
+    kept = fitter.last_kept
+    refiner = HeldLimbRefiner(seq.rig, seq.background)
+    args = (seq.images[f], set(), body.point_joint[kept], offsets[kept],
+            fitter.last_points[kept], fitter.centres, body.girths, fitter.bounds)
+    out = refiner.refine_seen(fitted, *args)
+    assert np.array_equal(out, expected)
+    assert _joint_error_mm(seq, f, out, ("r_wrist",)) < 0.5 * _joint_error_mm(
+        seq, f, fitted, ("r_wrist",))
+    # The arm's points but one: it is no longer a seen limb, and nothing moves there.
+    limb = np.isin(np.asarray(seq.point_parts), RIGHT_ARM) & kept
+    lone = kept & ~(limb & (np.cumsum(limb) > 1))
+    out = HeldLimbRefiner(seq.rig, seq.background).refine_seen(
+        fitted, seq.images[f], set(), body.point_joint[lone], offsets[lone],
+        fitter.last_points[lone], fitter.centres, body.girths, fitter.bounds)
+    arm = [d for d, j in enumerate(FIT_BAP_JOINT) if j in ("r_shoulder", "r_elbow", "r_wrist")]
+    assert np.array_equal(out[arm], fitted[arm])
+    # Held limbs are not the seen pass's.
+    held = {"r_shoulder", "r_elbow", "r_wrist"}
+    out = HeldLimbRefiner(seq.rig, seq.background).refine_seen(fitted, *(args[:1] + (held,)
+                                                                         + args[2:]))
+    assert np.array_equal(out[arm], fitted[arm])
 
 
 def test_refiner_checks_its_plates(studio16):
