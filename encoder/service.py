@@ -389,7 +389,7 @@ class MotionPipeline:
             return out
         if index == self.first_frame:
             self.fitter.reset(self._first_pose)
-        params = self.fitter.fit(track.points)
+        fitted = params = self.fitter.fit(track.points)
         guessed = None
         if self.limbs is not None:
             params = self.limbs.refine(self.fitter, params, images)
@@ -404,9 +404,11 @@ class MotionPipeline:
         # the fit left out were > 50 mm off the truth, none < 20 mm): the tracker drops them
         # from this frame's output and its state, so they are searched for again where the
         # skeleton puts them instead of followed.
+        # Judged against the fit's own pose: the silhouettes' moves are the output only, and
+        # fed back here they dropped good points (a turned upper spine, 08_01 seed 2).
         off = self.fitter.last_outliers
         if SURFACE_GATE_M is not None:
-            off = np.union1d(off, self._off_surface(track.points, params))
+            off = np.union1d(off, self._off_surface(track.points, fitted))
         if off.size:
             self.tracker.reject(off, track)
         return [(index, self._values(params), self.mask, guessed)]

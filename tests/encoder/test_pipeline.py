@@ -368,11 +368,12 @@ def test_points_without_an_offset_are_rejected_off_their_segments_surface(seq):
     assert pipe._off_surface(moved, params).size == 0
 
 
-def test_the_windows_frames_have_their_held_limbs_refined(seq, monkeypatch):
-    """The body estimate's own frames come out with their held limbs refined as every later
-    frame's are (the studio's plates known): with no key point on the right arm the window's
-    poses guess it, and what comes out moves only limb rotations, bringing the arm nearer
-    the truth (elbow and wrist 93 -> 64 mm in the first frame, 93 -> 84 over the six; less
+def test_the_windows_frames_have_their_limbs_refined(seq, monkeypatch):
+    """The body estimate's own frames come out with their held and seen limbs refined as
+    every later frame's are (the studio's plates known): with no key point on the right arm
+    the window's poses guess it, and what comes out moves only limb rotations, bringing the
+    arm nearer
+    the truth (elbow and wrist 93 -> 56 mm in the first frame, 93 -> 82 over the six; less
     than without the hold along the body's left-right axis, which keeps the guess's lateral
     place: see ``encoder.silhouette.LATERAL_WEIGHT``)."""
     from encoder import service
@@ -402,8 +403,11 @@ def test_the_windows_frames_have_their_held_limbs_refined(seq, monkeypatch):
     refined = np.array([v for _, v, _ in out])
     changed = np.flatnonzero(np.any(np.abs(refined - guessed) > 1e-6, axis=0))
     assert changed.size
-    assert {BAPS[i].joint for i in changed} <= {f"{side}_{j}" for side in "lr"
-                                                 for j in ("shoulder", "elbow", "wrist")}
+    moved = {BAPS[i].joint for i in changed}
+    assert moved <= {f"{side}_{j}" for side in "lr"
+                     for j in ("shoulder", "elbow", "wrist", "hip", "knee", "ankle")}
+    # The held arm, and the seen legs (the second pass: their points hold them).
+    assert {"r_shoulder", "r_elbow"} & moved and {"l_knee", "r_knee"} & moved
     arm = [JOINT_INDEX["r_elbow"], JOINT_INDEX["r_wrist"]]
 
     def error_mm(values):
@@ -414,3 +418,29 @@ def test_the_windows_frames_have_their_held_limbs_refined(seq, monkeypatch):
 
     assert error_mm(refined)[0] < 0.85 * error_mm(guessed)[0]
     assert error_mm(refined).mean() < 0.95 * error_mm(guessed).mean()
+
+
+def test_the_silhouettes_moves_do_not_reach_the_tracker(seq, monkeypatch):
+    """The refined pose is the frame's output only: the surface gate that drops mistracked
+    points judges them against the fit's own pose, whatever the refinement made of it."""
+    from encoder.fit import params_to_values
+    from protocol.bap_table import ROTATION_UNIT
+
+    kp, _ids, parts, start = seq.keypoints()
+    pipe = MotionPipeline(seq.rig, kp, parts, window=4, start_frames=start, smooth_lag=0,
+                          texture=False, background=seq.background)
+    judged = []
+    gate = pipe._off_surface
+    monkeypatch.setattr(pipe, "_off_surface", lambda pts, params: judged.append(params.copy())
+                        or gate(pts, params))
+
+    def turned(fitter, params, images):  # a refinement that moves the whole pose
+        return params + 0.3
+
+    monkeypatch.setattr(pipe.limbs, "refine", turned)
+    for i in range(7):
+        out = pipe.process(i, seq.images[i])
+        if i >= 5:  # frames fitted one by one, after the body estimate's window
+            assert np.array_equal(judged[-1], pipe.fitter._prev)
+            assert not np.allclose(out[0][1], params_to_values(pipe.fitter._prev)
+                                   / ROTATION_UNIT)
