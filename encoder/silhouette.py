@@ -312,7 +312,7 @@ class HeldLimbRefiner:
         """The fit's pose ``params`` (P,) of this frame with its held limbs moved to explain
         the unexplained foreground of ``images`` (C, H, W); ``params`` where nothing is held,
         no view shows such foreground near the limb, or the move does not lower the cost.
-        Then each limb the fit's points place (two or more it used) is moved the same way,
+        Then each limb the fit's points place (one or more it used) is moved the same way,
         its points held at their tracked places (:data:`POINT_WEIGHT`). The moved pose is the
         frame's output only: ``fitter`` goes on from its own fit."""
         dofs, joints = fitter.held_limbs()
@@ -331,7 +331,7 @@ class HeldLimbRefiner:
                     centres: np.ndarray, girths: dict | None,
                     bounds: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
         """The second pass of :meth:`refine`: each limb none of whose joints is in ``held``
-        and that two or more of the placed ``points`` (k, 3; on joints ``point_joint`` (k,) at
+        and that one or more of the placed ``points`` (k, 3; on joints ``point_joint`` (k,) at
         ``offsets`` (k, 3)) lie on, moved to cover its outline with those points held at their
         places (:data:`POINT_WEIGHT`). ``last_unseen`` is left as the held limbs' pass set it.
         """
@@ -342,7 +342,7 @@ class HeldLimbRefiner:
         for limb in sorted(set(_LIMB.values()) - {_LIMB[j] for j in held}):
             limb_joints = {j for j, name in _LIMB.items() if name == limb}
             on = np.isin(point_joint, [JOINT_INDEX[j] for j in limb_joints])
-            if on.sum() < 2:
+            if not on.any():
                 continue
             out = self.refine_limbs(out, images, _limb_dofs(limb_joints), limb_joints,
                                     centres, girths, bounds,

@@ -275,7 +275,7 @@ def test_the_seen_pass_on_given_points_is_the_frames_own(studio16):
     """The body estimate's window frames have no fitter of their own: their seen limbs are
     refined from the points the estimate used (:meth:`HeldLimbRefiner.refine_seen`), the same
     pass a fitted frame gets from its fitter's kept points. Given the fitter's, it gives the
-    fitter's result; a limb with a single point is left alone."""
+    fitter's result; a limb no point lies on is left alone."""
     from dataclasses import replace
 
     from scipy.spatial.transform import Rotation
@@ -300,12 +300,11 @@ def test_the_seen_pass_on_given_points_is_the_frames_own(studio16):
     assert np.array_equal(out, expected)
     assert _joint_error_mm(seq, f, out, ("r_wrist",)) < 0.5 * _joint_error_mm(
         seq, f, fitted, ("r_wrist",))
-    # The arm's points but one: it is no longer a seen limb, and nothing moves there.
-    limb = np.isin(np.asarray(seq.point_parts), RIGHT_ARM) & kept
-    lone = kept & ~(limb & (np.cumsum(limb) > 1))
+    # No point on the arm: it is not a seen limb, and nothing moves there.
+    off_arm = kept & ~np.isin(np.asarray(seq.point_parts), RIGHT_ARM)
     out = HeldLimbRefiner(seq.rig, seq.background).refine_seen(
-        fitted, seq.images[f], set(), body.point_joint[lone], offsets[lone],
-        fitter.last_points[lone], fitter.centres, body.girths, fitter.bounds)
+        fitted, seq.images[f], set(), body.point_joint[off_arm], offsets[off_arm],
+        fitter.last_points[off_arm], fitter.centres, body.girths, fitter.bounds)
     arm = [d for d, j in enumerate(FIT_BAP_JOINT) if j in ("r_shoulder", "r_elbow", "r_wrist")]
     assert np.array_equal(out[arm], fitted[arm])
     # Held limbs are not the seen pass's.
