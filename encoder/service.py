@@ -416,7 +416,7 @@ class MotionPipeline:
     def _refine_window(self, params: np.ndarray, points: np.ndarray
                        ) -> tuple[np.ndarray, list[np.ndarray]]:
         """The body estimate's poses (W, P) of the buffered frames, each frame's held limbs
-        (those no point of ``points`` (W, K, 3) the estimate used moves) and seen limbs (two or
+        (those no point of ``points`` (W, K, 3) the estimate used moves) and seen limbs (one or
         more of them on it) refined as a fitted frame's are (:class:`HeldLimbRefiner`), and
         each frame's BAPs no view showed."""
         known = self.body.known_mask

@@ -372,10 +372,9 @@ def test_the_windows_frames_have_their_limbs_refined(seq, monkeypatch):
     """The body estimate's own frames come out with their held and seen limbs refined as
     every later frame's are (the studio's plates known): with no key point on the right arm
     the window's poses guess it, and what comes out moves only limb rotations, bringing the
-    arm nearer
-    the truth (elbow and wrist 93 -> 56 mm in the first frame, 93 -> 82 over the six; less
-    than without the hold along the body's left-right axis, which keeps the guess's lateral
-    place: see ``encoder.silhouette.LATERAL_WEIGHT``)."""
+    arm nearer the truth (elbow and wrist 93 -> 56 mm in the first frame, 93 -> 82 over the
+    six; less than without the hold along the body's left-right axis, which keeps the guess's
+    lateral place: see ``encoder.silhouette.LATERAL_WEIGHT``)."""
     from encoder import service
     from encoder.fit import params_to_values
     from protocol.bap_table import BAPS, ROTATION_UNIT

@@ -239,6 +239,22 @@ def test_nothing_held_nothing_moved_and_a_true_pose_stays(studio16):
                                                                      LIMB_ENDS) + 0.5
 
 
+def _turned_forearm(seq, f: int, turn: float):
+    """A fitter of frame f on the true body with the right forearm's offsets turned ``turn``
+    rad about the body's left-right axis, and its fit: (fitter, fitted)."""
+    from dataclasses import replace
+
+    from scipy.spatial.transform import Rotation
+
+    body = _truth_fitter(seq, f).body
+    on = np.asarray(seq.point_parts) == "r_forearm"
+    offsets = body.offsets.copy()
+    offsets[on] = offsets[on] @ Rotation.from_rotvec([turn, 0.0, 0.0]).as_matrix().T
+    fitter = PoseFitter(replace(body, offsets=offsets), fps=seq.fps, gait_half_period=None)
+    fitter.reset(seq.bap_values[f - 1, np.array(FIT_BAPS) - 1])
+    return fitter, fitter.fit(seq.points[f])
+
+
 @pytest.mark.parametrize("turn", [0.2, -0.2])
 def test_a_seen_forearm_with_turned_offsets_is_brought_towards_its_outline(studio16, turn):
     """The right forearm's three points given offsets turned 0.2 rad about the body's
@@ -246,19 +262,9 @@ def test_a_seen_forearm_with_turned_offsets_is_brought_towards_its_outline(studi
     turned back): the fit follows its points and puts the wrist 38 mm (32 at -0.2) off; the
     second pass, the points held at their places, moves the forearm towards its outline
     (10 and 9 mm)."""
-    from dataclasses import replace
-
-    from scipy.spatial.transform import Rotation
-
     seq = studio16
     f = 8
-    body = _truth_fitter(seq, f).body
-    on = np.asarray(seq.point_parts) == "r_forearm"
-    offsets = body.offsets.copy()
-    offsets[on] = offsets[on] @ Rotation.from_rotvec([turn, 0.0, 0.0]).as_matrix().T
-    fitter = PoseFitter(replace(body, offsets=offsets), fps=seq.fps, gait_half_period=None)
-    fitter.reset(seq.bap_values[f - 1, np.array(FIT_BAPS) - 1])
-    fitted = fitter.fit(seq.points[f])
+    fitter, fitted = _turned_forearm(seq, f, turn)
     refiner = HeldLimbRefiner(seq.rig, seq.background)
     out = refiner.refine(fitter, fitted, seq.images[f])
     before = _joint_error_mm(seq, f, fitted, ("r_wrist",))
@@ -276,20 +282,11 @@ def test_the_seen_pass_on_given_points_is_the_frames_own(studio16):
     refined from the points the estimate used (:meth:`HeldLimbRefiner.refine_seen`), the same
     pass a fitted frame gets from its fitter's kept points. Given the fitter's, it gives the
     fitter's result; a limb no point lies on is left alone."""
-    from dataclasses import replace
-
-    from scipy.spatial.transform import Rotation
-
     seq = studio16
     f = 8
-    body = _truth_fitter(seq, f).body
-    on = np.asarray(seq.point_parts) == "r_forearm"
-    offsets = body.offsets.copy()
-    offsets[on] = offsets[on] @ Rotation.from_rotvec([0.2, 0.0, 0.0]).as_matrix().T
-    body = replace(body, offsets=offsets)
-    fitter = PoseFitter(body, fps=seq.fps, gait_half_period=None)
-    fitter.reset(seq.bap_values[f - 1, np.array(FIT_BAPS) - 1])
-    fitted = fitter.fit(seq.points[f])
+    fitter, fitted = _turned_forearm(seq, f, 0.2)
+    body = fitter.body
+    offsets = body.offsets
     assert fitter.held_limbs()[0].size == 0
     expected = HeldLimbRefiner(seq.rig, seq.background).refine(fitter, fitted, seq.images[f])
     kept = fitter.last_kept
