@@ -17,8 +17,9 @@ A sample over the placed body is not held against the limb (it may be hidden beh
 over the backdrop is. A limb hidden behind the torso in every view leaves no remainder and is
 left alone. A second pass moves each limb the fit's points do place the same way, those
 points held at their tracked places (:data:`POINT_WEIGHT`): the outline corrects the turn
-about the bone that the body estimate's offsets can carry. The moved pose is the frame's output only: fed back to the fitter, the moved
-limb's predictions let the tracker find lost points again on wrong places.
+about the bone that the body estimate's offsets can carry. The moved pose is the frame's
+output only: fed back to the fitter, the moved limb's predictions let the tracker find lost
+points again on wrong places.
 
 Measured on the sets of ``bapcast bench sequences`` (50 frames, through tracking): see
 :data:`ANCHOR` and docs/ARCHITECTURE.md.
@@ -101,6 +102,8 @@ MAX_NFEV = 12
 # Each moved joint's limb (the fit's): the limb's segments are moved, and left out of the
 # explained foreground.
 _LIMB = LIMB_OF_JOINT
+_LIMB_JOINTS = {limb: {j for j, name in _LIMB.items() if name == limb}
+                for limb in sorted(set(_LIMB.values()))}  # each limb's joints
 
 
 def _limb_dofs(joints: set[str]) -> np.ndarray:
@@ -284,7 +287,8 @@ def _levenberg_marquardt(evaluate, start: np.ndarray, lo: np.ndarray, hi: np.nda
 
 class HeldLimbRefiner:
     """Moves the rotations of limbs the last fit held (no seen point moved them) into the
-    foreground the placed body leaves unexplained (see the module). ``rig`` and ``background``
+    foreground the placed body leaves unexplained, then those of the limbs its points place
+    onto their outline, the points held (see the module). ``rig`` and ``background``
     (C, H, W), one grey plate per camera, as the tracker takes them."""
 
     def __init__(self, rig: Rig, background: np.ndarray, *, anchor: float = ANCHOR,
@@ -316,15 +320,15 @@ class HeldLimbRefiner:
         its points held at their tracked places (:data:`POINT_WEIGHT`). The moved pose is the
         frame's output only: ``fitter`` goes on from its own fit."""
         dofs, joints = fitter.held_limbs()
-        out = self.refine_limbs(params, images, dofs, joints, fitter.centres,
-                                fitter.body.girths, fitter.bounds)
+        body = fitter.body
+        out = self.refine_limbs(params, images, dofs, joints, fitter.centres, body.girths,
+                                fitter.bounds)
         if fitter.last_points is None:
             return out
-        body = fitter.body
-        return self.refine_seen(out, images, joints, body.point_joint[fitter.last_kept],
-                                body.offsets[fitter.last_kept],
-                                fitter.last_points[fitter.last_kept], fitter.centres,
-                                body.girths, fitter.bounds)
+        kept = fitter.last_kept
+        return self.refine_seen(out, images, joints, body.point_joint[kept], body.offsets[kept],
+                                fitter.last_points[kept], fitter.centres, body.girths,
+                                fitter.bounds)
 
     def refine_seen(self, params: np.ndarray, images: np.ndarray, held: set[str],
                     point_joint: np.ndarray, offsets: np.ndarray, points: np.ndarray,
@@ -339,8 +343,10 @@ class HeldLimbRefiner:
             return params
         unseen = self.last_unseen  # the held limbs', for the smoother
         out = params
-        for limb in sorted(set(_LIMB.values()) - {_LIMB[j] for j in held}):
-            limb_joints = {j for j, name in _LIMB.items() if name == limb}
+        skip = {_LIMB[j] for j in held}
+        for limb, limb_joints in _LIMB_JOINTS.items():
+            if limb in skip:
+                continue
             on = np.isin(point_joint, [JOINT_INDEX[j] for j in limb_joints])
             if not on.any():
                 continue
