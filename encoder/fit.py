@@ -1132,6 +1132,30 @@ def held_limbs(observed: np.ndarray) -> tuple[np.ndarray, set[str]]:
     return (held, joints) if joints else (np.zeros(0, np.int64), set())
 
 
+def offsets_in_poses(poses: np.ndarray, points: np.ndarray, centres: np.ndarray,
+                     point_joint: np.ndarray) -> np.ndarray:
+    """Each key point's offset (K, 3) from its joint as poses ``poses`` (W, P) on joint
+    ``centres`` put it: the median over the frames of ``points`` (W, K, 3) that place it of
+    ``G_j^T (X - p_j)``, its place in its joint's frame; NaN for a point no frame places."""
+    poses = np.asarray(poses, float)
+    points = np.asarray(points, float)
+    if poses.ndim != 2 or poses.shape[1] != P or points.shape != (len(poses), len(point_joint), 3):
+        raise ValueError(f"poses must be (W, {P}) and points (W, {len(point_joint)}, 3), got "
+                         f"{poses.shape} and {points.shape}")
+    seen = np.all(np.isfinite(points), axis=-1)  # (W, K)
+    out = np.full((len(point_joint), 3), np.nan)
+    idx = np.flatnonzero(seen.any(axis=0))
+    if not idx.size:
+        return out
+    rots, trans = baps_to_pose_batch(params_to_values(poses))
+    pos, glob = forward_kinematics(rots, trans, centres)
+    j = np.asarray(point_joint)[idx]
+    offs = np.einsum("wkba,wkb->wka", glob[:, j], points[:, idx] - pos[:, j])  # G^T (X - p)
+    offs[~seen[:, idx]] = np.nan
+    out[idx] = np.nanmedian(offs, axis=0)
+    return out
+
+
 LEARN_FRAMES = 3
 LEARN_SPREAD_M = 0.01
 LEARN_REACH_M = 0.15
@@ -1289,13 +1313,22 @@ class PoseFitter:
         idx = np.flatnonzero(which & seen.any(axis=0))
         if not idx.size:
             return idx
-        rots, trans = baps_to_pose_batch(params_to_values(poses))
-        pos, glob = forward_kinematics(rots, trans, self._centres)
-        j = self._pj[idx]
-        offs = np.einsum("wkba,wkb->wka", glob[:, j], points[:, idx] - pos[:, j])  # G^T (X - p)
-        offs[~seen[:, idx]] = np.nan
-        self._prov_off[idx] = np.nanmedian(offs, axis=0)
+        self._prov_off[idx] = offsets_in_poses(poses, points[:, idx], self._centres,
+                                               self._pj[idx])
         return idx
+
+    def set_offsets(self, which: np.ndarray, offsets: np.ndarray) -> None:
+        """Give the known key points ``which`` (indices) the offsets ``offsets`` (n, 3): the
+        fit, its predictions and :attr:`body` use them from the next frame on."""
+        which = np.asarray(which, dtype=np.int64)
+        offsets = np.asarray(offsets, float)
+        if offsets.shape != (which.size, 3) or not np.isfinite(offsets).all():
+            raise ValueError(f"offsets must be finite, ({which.size}, 3), got {offsets.shape}")
+        if not self._known[which].all():
+            raise ValueError("set_offsets: only known points' offsets are set (the others "
+                             "are learned: place_provisional, LEARN_FRAMES)")
+        self._off[which] = offsets
+        self.body = replace(self.body, offsets=self._off.copy())
 
     @property
     def provisional_offsets(self) -> np.ndarray:

@@ -14,12 +14,14 @@ import numpy as np
 from encoder.fit import (
     FIT_BAPS,
     GAIT_HALF_PERIOD_S,
+    LIMB_OF_JOINT,
     Body,
     PoseFitter,
     estimate_body,
     fit_mask,
     held_limbs,
     observed_dofs,
+    offsets_in_poses,
     params_to_values,
     surface_distance,
 )
@@ -50,6 +52,22 @@ PROVISIONAL_OFFSETS = True
 are searched for (and their part re-detected) where it puts them; the fit uses them once it
 has learned their offsets. 08_01's hands, matched in the frame they were picked in and lost
 in the next, were otherwise never predicted again."""
+OUTLINE_OFFSETS = True
+"""With the silhouettes (:class:`HeldLimbRefiner`), the limbs' key points take their offsets
+from the body estimate's window frames as the refinement left them, not as the estimate
+solved them (:meth:`MotionPipeline._offsets_from_outline`): the estimate's offsets can sit
+turned about a limb's bone with the joint angle turned back (a basin the points alone cannot
+leave), the refinement turns each limb onto its outline with its points held, and the points'
+places in those poses are the offsets that agree with it. Every later frame's fit and the
+tracker's predictions then start from the outline's limbs. On the sets (fit MPJPE, tuned /
+held-out): 19.22 / 21.25 -> 19.91 / 20.93 mm, joint angles 8.62 / 9.05 -> 8.74 / 9.18 degrees:
+07_01, 02_01 and the gait better on 22 of their 24 sequences (median change -0.3 mm), 08_01
+worse on four of six, 08_01 seed 2 38.7 -> 58.2 mm (a walker entering the view whose fit flips
+between basins under any change: there the offsets moved 5 mm at most); on fresh seeds
+(07_01 and 02_01 seeds 7-9) 5 of 6 better, -0.5 mm on average, and 08_01 seeds 6-11 49.0 ->
+44.9 mm (4 better). Moved half way only: 20.23 / 22.15 mm; with the fit restarted from the
+refined last frame: 20.51 / 21.67; the tracker's part shapes left at the estimate's offsets:
+20.08 / 20.57."""
 SURFACE_GATE_M: float | None = 0.04
 """A tracked point whose offset the body estimate did not learn (the fit neither uses nor
 checks it) is rejected where it lies farther than this from the surface of its segment's
@@ -383,6 +401,8 @@ class MotionPipeline:
             guessed = [None] * len(params)
             if self.limbs is not None:  # the window's output only, as every later frame's
                 params, guessed = self._refine_window(params, pts)
+                if OUTLINE_OFFSETS:
+                    self._offsets_from_outline(params, pts)
             out = [(i, self._values(p), self.mask, g)
                    for (i, *_), p, g in zip(self._buffer, params, guessed, strict=True)]
             self._buffer, self._window_images = [], {}
@@ -434,6 +454,27 @@ class MotionPipeline:
                                             self.body.centres, self.body.girths,
                                             self.fitter.bounds)
         return out, guessed
+
+    def _offsets_from_outline(self, params: np.ndarray, points: np.ndarray) -> None:
+        """The known limb points' offsets (:data:`OUTLINE_OFFSETS`) taken from the window's
+        refined poses ``params`` (W, P) and its points ``points`` (W, K, 3), for the fitter
+        and the tracker's part shapes alike."""
+        limb = np.isin(self.body.point_joint, [JOINT_INDEX[j] for j in LIMB_OF_JOINT])
+        which = np.flatnonzero(limb & self.body.known_mask)
+        if not which.size:
+            return
+        new = offsets_in_poses(params, points[:, which], self.body.centres,
+                               self.body.point_joint[which])
+        ok = np.all(np.isfinite(new), axis=1)
+        which, new = which[ok], new[ok]
+        if not which.size:
+            return
+        moved = np.linalg.norm(new - self.body.offsets[which], axis=1)
+        self.fitter.set_offsets(which, new)
+        self.body = self.fitter.body
+        self._part_shape[which] = new
+        log.info("limb points' offsets from the refined window: %d moved, median %.1f mm, "
+                 "most %.1f mm", which.size, 1e3 * np.median(moved), 1e3 * moved.max())
 
     def _off_surface(self, points: np.ndarray, params: np.ndarray) -> np.ndarray:
         """Points without a known offset (the fit does not use them) whose tracked place lies

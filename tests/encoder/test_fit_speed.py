@@ -28,6 +28,7 @@ from encoder.fit import (
     model_jacobian,
     model_points,
     observed_dofs,
+    offsets_in_poses,
 )
 from protocol import codec
 from protocol.bap_table import BAP_BY_NAME, BAPS
@@ -851,6 +852,60 @@ def test_a_point_the_window_placed_once_is_predicted_from_then_on_but_not_fitted
     assert_allclose(fitter.body.offsets[k], body.offsets[k], atol=1e-3)
     with pytest.raises(ValueError, match="poses must be"):
         fitter.place_provisional(poses[:4], window[:3], ~known)
+
+
+def test_offsets_in_poses_are_the_points_places_in_their_joints_frames():
+    """offsets_in_poses: exact poses and the points they put give back the offsets; frames
+    that miss a point leave it to the others, a point no frame places is NaN, and a third of
+    the frames 5 cm off moves nothing (the median)."""
+    body = synthetic_body()
+    poses = walk(6)
+    points, _ = model_points(poses, body.centres, body.point_joint, body.offsets)
+    gappy = points.copy()
+    gappy[[0, 3], 4] = np.nan
+    gappy[:, 7] = np.nan
+    gappy[[1, 5], 9] += 0.05
+    got = offsets_in_poses(poses, gappy, body.centres, body.point_joint)
+    placed = np.ones(len(body.point_joint), bool)
+    placed[7] = False
+    assert_allclose(got[placed], body.offsets[placed], atol=1e-9)
+    assert np.isnan(got[7]).all()
+    with pytest.raises(ValueError, match="poses must be"):
+        offsets_in_poses(poses[:3], points, body.centres, body.point_joint)
+
+
+def test_set_offsets_moves_the_fit_and_its_predictions():
+    """PoseFitter.set_offsets: the known points' new offsets are what the next fit and the
+    predictions use (a body given the wrong offsets fits its points back to the truth once
+    they are set right); only known points, finite and of the right shape, are taken."""
+    from dataclasses import replace
+
+    body = synthetic_body()
+    poses = walk(4)
+    points, _ = model_points(poses, body.centres, body.point_joint, body.offsets)
+    ankle = JOINT_NAMES.index("l_ankle")
+    foot = np.flatnonzero(body.point_joint == ankle)
+    wrong = body.offsets.copy()
+    wrong[foot] += 0.03
+    fitter = PoseFitter(replace(body, offsets=wrong))
+    fitter.reset(poses[0])
+    fitter.set_offsets(foot, body.offsets[foot])
+    assert_allclose(fitter.body.offsets, body.offsets)
+    fitter.fit(points[1])
+    expected, _ = model_points(fitter.predict(), body.centres, body.point_joint, body.offsets)
+    assert_allclose(fitter.predicted_points(), expected, atol=1e-9)
+    fitted = fitter.fit(points[2])
+    model, _ = model_points(fitted, body.centres, body.point_joint, body.offsets)
+    assert np.linalg.norm(model - points[2], axis=1).max() < 2e-3
+    with pytest.raises(ValueError, match="finite"):
+        fitter.set_offsets(foot, np.full((foot.size, 3), np.nan))
+    with pytest.raises(ValueError, match="finite"):
+        fitter.set_offsets(foot, body.offsets[foot][:1])
+    unknown = np.ones(len(body.point_joint), bool)
+    unknown[foot[0]] = False
+    other = PoseFitter(replace(body, known=unknown))
+    with pytest.raises(ValueError, match="only known"):
+        other.set_offsets(foot[:1], body.offsets[foot[:1]])
 
 
 def test_a_segment_seen_by_one_point_is_located_but_not_placed_by_two():

@@ -419,6 +419,51 @@ def test_the_windows_frames_have_their_limbs_refined(seq, monkeypatch):
     assert error_mm(refined).mean() < 0.95 * error_mm(guessed).mean()
 
 
+@pytest.mark.parametrize("outline", [True, False])
+def test_the_limbs_points_take_their_offsets_from_the_refined_window(seq, monkeypatch,
+                                                                     outline):
+    """With ``OUTLINE_OFFSETS`` the limbs' points leave the window with the offsets the
+    refined window poses give them (the fit's and the tracker's part shapes alike), the
+    other points with the body estimate's; without it every point keeps the estimate's."""
+    from encoder import service
+    from encoder.fit import FIT_BAPS, LIMB_OF_JOINT, offsets_in_poses
+    from protocol.bap_table import ROTATION_UNIT
+    from shared.skeleton import JOINT_INDEX
+
+    estimated = {}
+    estimate = service.estimate_body
+
+    def recording(points, *args, **kwargs):
+        body, params = estimate(points, *args, **kwargs)
+        estimated.update(points=points.copy(), body=body)
+        return body, params
+
+    monkeypatch.setattr(service, "estimate_body", recording)
+    monkeypatch.setattr(service, "OUTLINE_OFFSETS", outline)
+    kp, _ids, parts, start = seq.keypoints()
+    pipe = MotionPipeline(seq.rig, kp, parts, window=6, start_frames=start, smooth_lag=0,
+                          texture=False, background=seq.background)
+    out = []
+    for i in range(6):
+        out += pipe.process(i, seq.images[i])
+    assert len(out) == 6
+    body = estimated["body"]
+    limb = np.isin(body.point_joint, [JOINT_INDEX[j] for j in LIMB_OF_JOINT]) & body.known_mask
+    assert limb.sum() >= 6 and (~limb & body.known_mask).sum() >= 6
+    offsets = pipe.fitter.body.offsets
+    assert np.array_equal(offsets[~limb], body.offsets[~limb])
+    assert np.array_equal(pipe._part_shape[body.known_mask], offsets[body.known_mask])
+    if not outline:
+        assert np.array_equal(offsets, body.offsets)
+        return
+    refined = np.array([v for _, v, _ in out])[:, np.array(FIT_BAPS) - 1] * ROTATION_UNIT
+    which = np.flatnonzero(limb)
+    expected = offsets_in_poses(refined, estimated["points"][:, which], body.centres,
+                                body.point_joint[which])
+    np.testing.assert_allclose(offsets[which], expected, atol=1e-6)
+    assert np.abs(offsets[which] - body.offsets[which]).max() > 1e-4  # the outline moved some
+
+
 def test_the_silhouettes_moves_do_not_reach_the_tracker(seq, monkeypatch):
     """The refined pose is the frame's output only: the surface gate that drops mistracked
     points judges them against the fit's own pose, whatever the refinement made of it."""

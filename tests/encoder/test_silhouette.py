@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from encoder.fit import FIT_BAPS, Body, PoseFitter, params_to_values
+from encoder.fit import FIT_BAPS, Body, PoseFitter, offsets_in_poses, params_to_values
 from encoder.silhouette import (
     LATERAL_WEIGHT,
     HeldLimbRefiner,
@@ -275,6 +275,36 @@ def test_a_seen_forearm_with_turned_offsets_is_brought_towards_its_outline(studi
     changed = np.flatnonzero(out != fitted)
     assert {FIT_BAP_JOINT[d][2:] for d in changed} <= {"shoulder", "elbow", "wrist", "hip",
                                                        "knee", "ankle"}
+
+
+@pytest.mark.parametrize("turn", [0.2, -0.2])
+def test_offsets_taken_from_refined_poses_carry_the_outline_into_later_fits(studio16, turn):
+    """The encoder's window (``encoder.service.OUTLINE_OFFSETS``): the right forearm's points
+    given offsets turned 0.2 rad about the body's left-right axis (16-32 mm off), eight
+    frames' poses refined onto the outline with those points held, and the points' places in
+    those poses taken as their offsets: 7-11 mm off. A later frame fitted with them, before any
+    refinement, puts the wrist 12 mm off instead of 38 (32 at -0.2)."""
+    seq = studio16
+    on = np.flatnonzero(np.asarray(seq.point_parts) == "r_forearm")
+    poses = []
+    for f in range(4, 12):
+        fitter, fitted = _turned_forearm(seq, f, turn)
+        poses.append(HeldLimbRefiner(seq.rig, seq.background).refine(fitter, fitted,
+                                                                      seq.images[f]))
+    truth = _truth_fitter(seq, 8).body.offsets[on]
+    turned = fitter.body.offsets[on]
+    taken = offsets_in_poses(np.array(poses), seq.points[4:12, on], fitter.centres,
+                             fitter.body.point_joint[on])
+    before = np.linalg.norm(turned - truth, axis=1)
+    after = np.linalg.norm(taken - truth, axis=1)
+    assert before.max() > 0.03 and after.max() < 0.5 * before.max(), (before, after)
+    f = 13
+    fitter, fitted = _turned_forearm(seq, f, turn)
+    wrist_before = _joint_error_mm(seq, f, fitted, ("r_wrist",))
+    fitter.reset(seq.bap_values[f - 1, np.array(FIT_BAPS) - 1])
+    fitter.set_offsets(on, taken)
+    wrist_after = _joint_error_mm(seq, f, fitter.fit(seq.points[f]), ("r_wrist",))
+    assert wrist_before > 25 and wrist_after < 0.5 * wrist_before, (wrist_before, wrist_after)
 
 
 def test_the_seen_pass_on_given_points_is_the_frames_own(studio16):
