@@ -6,6 +6,7 @@ import logging
 import secrets
 import threading
 import time
+from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 
@@ -54,20 +55,31 @@ has learned their offsets. 08_01's hands, matched in the frame they were picked 
 in the next, were otherwise never predicted again."""
 OUTLINE_OFFSETS = True
 """With the silhouettes (:class:`HeldLimbRefiner`), the limbs' key points take their offsets
-from the body estimate's window frames as the refinement left them, not as the estimate
-solved them (:meth:`MotionPipeline._offsets_from_outline`): the estimate's offsets can sit
-turned about a limb's bone with the joint angle turned back (a basin the points alone cannot
-leave), the refinement turns each limb onto its outline with its points held, and the points'
-places in those poses are the offsets that agree with it. Every later frame's fit and the
-tracker's predictions then start from the outline's limbs. On the sets (fit MPJPE, tuned /
-held-out): 19.22 / 21.25 -> 19.91 / 20.93 mm, joint angles 8.62 / 9.05 -> 8.74 / 9.18 degrees:
-07_01, 02_01 and the gait better on 22 of their 24 sequences (median change -0.3 mm), 08_01
-worse on four of six, 08_01 seed 2 38.7 -> 58.2 mm (a walker entering the view whose fit flips
-between basins under any change: there the offsets moved 5 mm at most); on fresh seeds
-(07_01 and 02_01 seeds 7-9) 5 of 6 better, -0.5 mm on average, and 08_01 seeds 6-11 49.0 ->
-44.9 mm (4 better). Moved half way only: 20.23 / 22.15 mm; with the fit restarted from the
-refined last frame: 20.51 / 21.67; the tracker's part shapes left at the estimate's offsets:
-20.08 / 20.57."""
+from the poses the refinement left (:meth:`MotionPipeline._offsets_from_outline`), not as the
+body estimate solved them: the estimate's offsets can sit turned about a limb's bone with the
+joint angle turned back (a basin the points alone cannot leave), the refinement turns each
+limb onto its outline with its points held, and the points' places in those poses are the
+offsets that agree with it. First from the estimate's window frames, then every
+:data:`OUTLINE_EVERY` frames from the last :data:`OUTLINE_FRAMES` refined frames; the fit
+and the tracker's predictions go on from the outline's limbs. On the sets (fit MPJPE, tuned
+/ held-out; joint angles): 19.22 / 21.25 mm, 8.62 / 9.05 degrees -> 19.34 / 21.03 mm, 8.37 /
+8.89 degrees; 07_01, 02_01 and the gait 0.59 / 0.33 mm better on average, 08_01 (a walker
+entering the view, whose fit flips between basins under small changes) mixed; on 18 fresh
+seeds (07_01, 02_01 7-9, 08_01 6-11) 49.0 -> 42.7 mm on 08_01, 21.0 -> 20.1 on 07_01, 16.3 ->
+16.4 on 02_01, the joint angles better on all three. From the window's frames alone: 19.91 /
+20.93 mm, 8.74 / 9.18 degrees (the fresh seeds 44.9, 20.4, 15.9 mm); every 10 frames: 19.68
+/ 20.47 mm, 8.39 / 8.79 degrees; from the window, moved half way: 20.23 / 22.15 mm; with
+the fit restarted from the refined last window frame: 20.51 / 21.67; the tracker's part
+shapes left at the estimate's: 20.08 / 20.57; the ends (wrists and ankles) or the ankles left
+out: 20.64 / 22.16 and 20.89 / 22.24; each point's move around the bone (the twist) taken
+out: 07_01 and 02_01 15.03 and 15.36 mm instead of 14.44 and 14.64."""
+OUTLINE_EVERY = 5
+"""Frames between two updates of the limbs' offsets from the refined poses."""
+OUTLINE_FRAMES = 250
+"""Most refined frames (the newest) the limbs' offsets are taken from: 10 s at 25 fps. On a
+200-frame slow walk of the procedural gait (0.25 m/s, in view throughout) no drift: fit
+MPJPE per second 17.5, 15.0, 14.0, 14.0, 13.3, 14.9, 14.1, 15.2 mm (15.10 mm over the clip
+without the offsets taken from the outline, 14.75 with them; the last 50 frames only: 15.21)."""
 SURFACE_GATE_M: float | None = 0.04
 """A tracked point whose offset the body estimate did not learn (the fit neither uses nor
 checks it) is rejected where it lies farther than this from the surface of its segment's
@@ -290,6 +302,10 @@ class MotionPipeline:
         self._part_shape: np.ndarray | None = None
         self.smoother = FixedLagSmoother(smooth_lag)
         self.gait_prior_s = gait_prior_s or None  # PoseFitter's gait_half_period (0: off)
+        # The refined poses (P,) and the points (K, 3) the fit used of the last frames, for
+        # the limbs' offsets (OUTLINE_OFFSETS), and the frames since the last update.
+        self._outline: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=OUTLINE_FRAMES)
+        self._outline_due = 0
 
     def _values(self, params: np.ndarray) -> np.ndarray:
         return params_to_values(params) / ROTATION_UNIT  # SI -> BAP units (both 1e-5)
@@ -402,7 +418,8 @@ class MotionPipeline:
             if self.limbs is not None:  # the window's output only, as every later frame's
                 params, guessed = self._refine_window(params, pts)
                 if OUTLINE_OFFSETS:
-                    self._offsets_from_outline(params, pts)
+                    self._outline.extend(zip(params, pts))
+                    self._offsets_from_outline()
             out = [(i, self._values(p), self.mask, g)
                    for (i, *_), p, g in zip(self._buffer, params, guessed, strict=True)]
             self._buffer, self._window_images = [], {}
@@ -414,6 +431,13 @@ class MotionPipeline:
         if self.limbs is not None:
             params = self.limbs.refine(self.fitter, params, images)
             guessed = self._guessed()
+            if OUTLINE_OFFSETS:
+                kept = self.fitter.last_kept
+                self._outline.append((params.copy(),
+                                      np.where(kept[:, None], self.fitter.last_points, np.nan)))
+                self._outline_due += 1
+                if self._outline_due >= OUTLINE_EVERY:
+                    self._offsets_from_outline()
         if self._texture_acc is not None:
             self._refine_texture(index, params, images)
         if self.fitter.last_learned.size:  # points the body estimate missed, placed now
@@ -455,14 +479,17 @@ class MotionPipeline:
                                             self.fitter.bounds)
         return out, guessed
 
-    def _offsets_from_outline(self, params: np.ndarray, points: np.ndarray) -> None:
-        """The known limb points' offsets (:data:`OUTLINE_OFFSETS`) taken from the window's
-        refined poses ``params`` (W, P) and its points ``points`` (W, K, 3), for the fitter
-        and the tracker's part shapes alike."""
+    def _offsets_from_outline(self) -> None:
+        """The known limb points' offsets (:data:`OUTLINE_OFFSETS`) taken from the refined
+        poses and the points of the frames kept for it, for the fitter and the tracker's part
+        shapes alike."""
+        self._outline_due = 0
         limb = np.isin(self.body.point_joint, [JOINT_INDEX[j] for j in LIMB_OF_JOINT])
         which = np.flatnonzero(limb & self.body.known_mask)
-        if not which.size:
+        if not which.size or not self._outline:
             return
+        params = np.array([p for p, _ in self._outline])
+        points = np.array([x for _, x in self._outline])
         new = offsets_in_poses(params, points[:, which], self.body.centres,
                                self.body.point_joint[which])
         ok = np.all(np.isfinite(new), axis=1)
@@ -473,8 +500,9 @@ class MotionPipeline:
         self.fitter.set_offsets(which, new)
         self.body = self.fitter.body
         self._part_shape[which] = new
-        log.info("limb points' offsets from the refined window: %d moved, median %.1f mm, "
-                 "most %.1f mm", which.size, 1e3 * np.median(moved), 1e3 * moved.max())
+        log.debug("limb points' offsets from %d refined frames: %d set, moved a median %.1f "
+                  "mm, at most %.1f", len(params), which.size, 1e3 * np.median(moved),
+                  1e3 * moved.max())
 
     def _off_surface(self, points: np.ndarray, params: np.ndarray) -> np.ndarray:
         """Points without a known offset (the fit does not use them) whose tracked place lies

@@ -420,11 +420,13 @@ def test_the_windows_frames_have_their_limbs_refined(seq, monkeypatch):
 
 
 @pytest.mark.parametrize("outline", [True, False])
-def test_the_limbs_points_take_their_offsets_from_the_refined_window(seq, monkeypatch,
-                                                                     outline):
+def test_the_limbs_points_take_their_offsets_from_the_refined_poses(seq, monkeypatch,
+                                                                    outline):
     """With ``OUTLINE_OFFSETS`` the limbs' points leave the window with the offsets the
     refined window poses give them (the fit's and the tracker's part shapes alike), the
-    other points with the body estimate's; without it every point keeps the estimate's."""
+    other points with the body estimate's, and every ``OUTLINE_EVERY`` frames after it they
+    take them again from the refined poses and the fit's points of every frame so far;
+    without it every point keeps the estimate's."""
     from encoder import service
     from encoder.fit import FIT_BAPS, LIMB_OF_JOINT, offsets_in_poses
     from protocol.bap_table import ROTATION_UNIT
@@ -443,25 +445,38 @@ def test_the_limbs_points_take_their_offsets_from_the_refined_window(seq, monkey
     kp, _ids, parts, start = seq.keypoints()
     pipe = MotionPipeline(seq.rig, kp, parts, window=6, start_frames=start, smooth_lag=0,
                           texture=False, background=seq.background)
-    out = []
-    for i in range(6):
+    out, used, offsets = [], [], {}
+    for i in range(6 + service.OUTLINE_EVERY):
         out += pipe.process(i, seq.images[i])
-    assert len(out) == 6
+        if i >= 6:  # the points each fitted frame used
+            kept = pipe.fitter.last_kept
+            used.append(np.where(kept[:, None], pipe.fitter.last_points, np.nan))
+        if pipe.fitter is not None:
+            offsets[i] = pipe.fitter.body.offsets.copy()
+    assert len(out) == 6 + service.OUTLINE_EVERY
     body = estimated["body"]
     limb = np.isin(body.point_joint, [JOINT_INDEX[j] for j in LIMB_OF_JOINT]) & body.known_mask
     assert limb.sum() >= 6 and (~limb & body.known_mask).sum() >= 6
-    offsets = pipe.fitter.body.offsets
-    assert np.array_equal(offsets[~limb], body.offsets[~limb])
-    assert np.array_equal(pipe._part_shape[body.known_mask], offsets[body.known_mask])
+    last = offsets[5 + service.OUTLINE_EVERY]
+    assert np.array_equal(last[~limb], body.offsets[~limb])
+    assert np.array_equal(pipe._part_shape[body.known_mask], last[body.known_mask])
     if not outline:
-        assert np.array_equal(offsets, body.offsets)
+        assert np.array_equal(last, body.offsets)
         return
     refined = np.array([v for _, v, _ in out])[:, np.array(FIT_BAPS) - 1] * ROTATION_UNIT
     which = np.flatnonzero(limb)
-    expected = offsets_in_poses(refined, estimated["points"][:, which], body.centres,
+    points = np.concatenate([estimated["points"], np.array(used)])
+
+    def expected(n):
+        return offsets_in_poses(refined[:n], points[:n, which], body.centres,
                                 body.point_joint[which])
-    np.testing.assert_allclose(offsets[which], expected, atol=1e-6)
-    assert np.abs(offsets[which] - body.offsets[which]).max() > 1e-4  # the outline moved some
+
+    window = expected(6)
+    assert np.abs(window - body.offsets[which]).max() > 1e-4  # the outline moved some
+    for i in range(5, 5 + service.OUTLINE_EVERY):  # from the window until the next update
+        np.testing.assert_allclose(offsets[i][which], window, atol=1e-6)
+    np.testing.assert_allclose(last[which], expected(6 + service.OUTLINE_EVERY), atol=1e-6)
+    assert np.abs(last[which] - window).max() > 1e-5
 
 
 def test_the_silhouettes_moves_do_not_reach_the_tracker(seq, monkeypatch):
