@@ -73,6 +73,7 @@ the fit restarted from the refined last window frame: 20.51 / 21.67; the tracker
 shapes left at the estimate's: 20.08 / 20.57; the ends (wrists and ankles) or the ankles left
 out: 20.64 / 22.16 and 20.89 / 22.24; each point's move around the bone (the twist) taken
 out: 07_01 and 02_01 15.03 and 15.36 mm instead of 14.44 and 14.64."""
+_LIMB_JOINT_INDEX = np.array([JOINT_INDEX[j] for j in LIMB_OF_JOINT])  # OUTLINE_OFFSETS moves
 OUTLINE_EVERY = 5
 """Frames between two updates of the limbs' offsets from the refined poses."""
 OUTLINE_FRAMES = 250
@@ -415,7 +416,7 @@ class MotionPipeline:
             if self.texture:
                 self._capture_texture(params)
             guessed = [None] * len(params)
-            if self.limbs is not None:  # the window's output only, as every later frame's
+            if self.limbs is not None:  # refined as every later frame is
                 params, guessed = self._refine_window(params, pts)
                 if OUTLINE_OFFSETS:
                     self._outline.extend(zip(params, pts))
@@ -484,8 +485,8 @@ class MotionPipeline:
         poses and the points of the frames kept for it, for the fitter and the tracker's part
         shapes alike."""
         self._outline_due = 0
-        limb = np.isin(self.body.point_joint, [JOINT_INDEX[j] for j in LIMB_OF_JOINT])
-        which = np.flatnonzero(limb & self.body.known_mask)
+        which = np.flatnonzero(np.isin(self.body.point_joint, _LIMB_JOINT_INDEX)
+                               & self.body.known_mask)
         if not which.size or not self._outline:
             return
         params = np.array([p for p, _ in self._outline])

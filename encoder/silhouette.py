@@ -19,7 +19,9 @@ left alone. A second pass moves each limb the fit's points do place the same way
 points held at their tracked places (:data:`POINT_WEIGHT`): the outline corrects the turn
 about the bone that the body estimate's offsets can carry. The moved pose is the frame's
 output only: fed back to the fitter, the moved limb's predictions let the tracker find lost
-points again on wrong places.
+points again on wrong places. What the encoder feeds back is the seen limbs' points' offsets,
+medians of their places in the moved poses over many frames
+(``encoder.service.OUTLINE_OFFSETS``).
 
 Measured on the sets of ``bapcast bench sequences`` (50 frames, through tracking): see
 :data:`ANCHOR` and docs/ARCHITECTURE.md.
