@@ -13,9 +13,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from encoder.fit import (
+    _LIMB_JOINTS,
     FIT_BAPS,
     GAIT_HALF_PERIOD_S,
-    LIMB_OF_JOINT,
     Body,
     PoseFitter,
     estimate_body,
@@ -73,7 +73,6 @@ the fit restarted from the refined last window frame: 20.51 / 21.67; the tracker
 shapes left at the estimate's: 20.08 / 20.57; the ends (wrists and ankles) or the ankles left
 out: 20.64 / 22.16 and 20.89 / 22.24; each point's move around the bone (the twist) taken
 out: 07_01 and 02_01 15.03 and 15.36 mm instead of 14.44 and 14.64."""
-_LIMB_JOINT_INDEX = np.array([JOINT_INDEX[j] for j in LIMB_OF_JOINT])  # OUTLINE_OFFSETS moves
 OUTLINE_EVERY = 5
 """Frames between two updates of the limbs' offsets from the refined poses (sets: 5 19.34 /
 21.03 mm, 2 19.79 / 20.95, 10 19.68 / 20.47; 07_01, 02_01 and the gait best at 5)."""
@@ -486,7 +485,7 @@ class MotionPipeline:
         poses and the points of the frames kept for it, for the fitter and the tracker's part
         shapes alike."""
         self._outline_due = 0
-        which = np.flatnonzero(np.isin(self.body.point_joint, _LIMB_JOINT_INDEX)
+        which = np.flatnonzero(np.isin(self.body.point_joint, _LIMB_JOINTS)
                                & self.body.known_mask)
         if not which.size or not self._outline:
             return
