@@ -116,6 +116,40 @@ LIMB_OF_JOINT = {f"{side}_{joint}": f"{side}_{limb}" for side in "lr"
                  for joint in joints}
 P = len(FIT_BAPS)
 _SPINE = np.array([n.startswith(("vl5", "vt1")) for n, _, _ in _FIT])
+_FIT_NAMES = [n for n, _, _ in _FIT]
+# The shoulders' flexions, and the tilts they make up for to hang an arm straight down: all
+# turns about the body's left-right axis, the root's by +tilt, vl5's and vt1's by -tilt, the
+# shoulder's by -flexion (shared.skeleton's axes and signs).
+_FLEX = np.array([_FIT_NAMES.index(f"{s}_shoulder_flexion") for s in "lr"])
+_TILTS = np.array([_FIT_NAMES.index(n) for n in ("HumanoidRoot_rt_body_tilt", "vl5tilt",
+                                                  "vt1tilt")])
+_TILT_SIGNS = np.array([1.0, -1.0, -1.0])
+HANGING_ARMS = True
+"""The rest an arm relaxes to, where no point holds it, hangs it straight down
+(:func:`hanging_rest`), in the body estimate's window (its neutral-pose prior on the shoulders'
+flexion) and the per-frame fit (a held arm's decay and its prior), instead of along the torso.
+The CMU walks lean their upper spine forward 17-18 degrees (vt1, retargeted) and their arms
+hang: their shoulders' mean flexion makes up for the lean (02_01: the spine and root tilt by
+-20.7 degrees, the shoulders flex by 23.8 and 19.5). An arm at rest along a leaning torso
+swings forward with it: 02_01's far arm, which no camera pair sees, went 33 -> 57 mm at the
+elbow once the fit bent the spine as far as the truth (:data:`POSTURE_PRIOR`). Sets (fit
+MPJPE tuned / held-out, joint angles), from 19.34 / 21.03 mm, 8.37 / 8.89 degrees: alone
+19.22 / 19.74 mm, 8.26 / 8.36 degrees; with the posture priors 16.95 / 17.98 mm, 7.50 / 8.04
+degrees, 17.14 / 18.67 without :data:`encoder.silhouette.SEEN_POINT_TOL_M`."""
+
+
+def hanging_rest(x: np.ndarray) -> np.ndarray:
+    """The rest pose (P,) the held limbs of pose ``x`` relax to: zero but for the shoulders'
+    flexion, which hangs the arms straight down under ``x``'s root and spine tilts
+    (:data:`HANGING_ARMS`; all zero without)."""
+    rest = np.zeros(P)
+    if HANGING_ARMS:
+        rest[_FLEX] = _TILT_SIGNS @ np.asarray(x, float)[_TILTS]
+    return rest
+
+
+# The spine's tilts, whose neutral is the subject's posture, not the rest pose.
+_POSTURE = np.array([n in ("vl5tilt", "vt1tilt") for n in _FIT_NAMES])
 _PELVIS_JOINTS = np.array([JOINT_INDEX["HumanoidRoot"], JOINT_INDEX["sacroiliac"]])
 SPINE_PRIOR = 0.06
 """Weight (metres per radian) of the neutral-pose prior on the lumbar and thoracic joints
@@ -130,6 +164,32 @@ mm; 20, 50 and 100 times gave 39.4, 36.4 and 38.2 mm, 10 times 56.5: the tracker
 chaotic); in every frame it also held back the fit on all true points (a spine that does
 bend: 1.46 -> 2.85 mm MPJPE, 1.42 -> 2.32 degrees on 02_01 and 07_01), hence only where the
 pelvis is not seen (38.8 mm on the five; the all-true-points fit as without it)."""
+POSTURE_PRIOR = True
+"""The per-frame fit's neutral-pose prior on the spine's tilts (vl5, vt1; :data:`SPINE_PRIOR`
+where the pelvis is not seen) pulls towards the body estimate's window's mean tilts, the
+subject's posture (:meth:`PoseFitter.reset` with ``history``), not the rest pose. With the
+window's posture ties (:data:`WINDOW_POSTURE`): the rest pose's pull had left the fitted vt1
+bent 8-10 degrees less than the truth on every clip (-6.6 against -16.7 on 02_01, -10.5
+against -18.2 on 07_01, the shoulders' angles carrying the difference), the head 15-25 less;
+through tracking in 02_01 32 of the 40 frames after the window and in 07_01 11 see fewer
+than :data:`PELVIS_POINTS` pelvis points. Fitted open loop (``fit_points``) to the true points
+at the pairs the tracker placed, vt1 comes out at -16.8 and -18.1 degrees instead of -8.2 and
+-13.7, and to the same points with 5 mm of noise at -12 to -18 instead of -4 to -11 (the fit
+15.2 instead of 17.7 mm on 02_01, 22.6 instead of 23.8 on 07_01, three noise seeds). Not
+without :data:`HANGING_ARMS`: alone the two priors took the sets from 19.34 / 21.03 to
+19.16 / 20.14 mm but 02_01 worse on five of its six seeds (its far arm swung forward with the
+torso)."""
+WINDOW_POSTURE = True
+"""The body estimate's window solved once more, from its solution, with its spine's tilts in
+the frames that see too few pelvis points tied to the window's mean tilts (at
+:data:`SPINE_PRIOR`) instead of pulled to the rest pose: the posture, which the points of
+every frame decide together, while each frame's root and spine still cannot trade tilts. The
+other spine angles keep the rest pose's prior (tied too, the root rolled 3-5 degrees on
+07_01, 14.9 -> 19.3 mm). The scale is held at the solution's: solved free the re-solve shrank
+the tracked windows' bodies (07_01 0.9937 -> 0.9895, `bench fitting`'s BDP 0.63 -> 1.04 %;
+clean windows unchanged); the sets gave 16.94 / 18.06 mm and 7.33 / 7.57 degrees that way,
+16.95 / 17.98 and 7.50 / 8.04 held. Solved so from the neutral start instead, 02_01's
+tracked window fell into another basin (its right ankle 5 -> 85 mm)."""
 PELVIS_POINTS = 5
 """Seen points on the pelvis (the root's rigid body) below which a frame's spine gets
 :data:`SPINE_PRIOR` (3 and 4 gave 39.9 and 40.7 mm on the five sequences)."""
@@ -570,7 +630,7 @@ class _BodyProblem:
 
 def _body_problem(points: np.ndarray, pj: np.ndarray, point_parts, prior: float,
                   surface: float, centre_obs=(), spine_prior: float = SPINE_PRIOR,
-                  viewpoint: np.ndarray | None = None) -> _BodyProblem:
+                  viewpoint: np.ndarray | None = None, tie: bool = False) -> _BodyProblem:
     """``centre_obs``: (joint index, positions (W, 3), whitening (W, 3, 3)) of functional joint
     centres; each adds the residual ``whitening @ (joint position - centre)`` per frame.
     ``viewpoint`` (3,): where the cameras are (see :func:`estimate_body`)."""
@@ -620,8 +680,16 @@ def _body_problem(points: np.ndarray, pj: np.ndarray, point_parts, prior: float,
     prior_w = np.where(_IS_TRANSLATION, 0.0, np.where(below >= 3, prior, 10 * prior))
     # Per frame: the spine stiffer where the pelvis is not seen (SPINE_PRIOR).
     loose = (seen & np.isin(pj, _PELVIS_JOINTS)[None, :]).sum(axis=1) < PELVIS_POINTS
-    prior_w = np.where(loose[:, None] & _SPINE[None, :], np.maximum(prior_w, spine_prior),
-                       prior_w[None, :])
+    if tie:
+        # The posture ties: each loose frame's spine tilts held to the window's mean (its
+        # posture, which the points of every frame decide together).
+        prior_w = np.broadcast_to(prior_w, (W, P)).copy()
+        prior_w[loose[:, None] & (_SPINE & ~_POSTURE)[None, :]] = spine_prior
+        tie = [(w, q) for w in np.flatnonzero(loose) for q in np.flatnonzero(_POSTURE)]
+    else:
+        prior_w = np.where(loose[:, None] & _SPINE[None, :], np.maximum(prior_w, spine_prior),
+                           prior_w[None, :])
+        tie = []
     if point_parts is not None:
         seg_start = np.array([sg.start for sg in chosen])
         seg_end = np.array([sg.end for sg in chosen])
@@ -650,7 +718,15 @@ def _body_problem(points: np.ndarray, pj: np.ndarray, point_parts, prior: float,
         for a in range(3):
             row_cols.append(c)
             gather.append(((w * K + k) * 3 + a) * block + sel)
-    row_cols += [np.array([i]) for i in range(W * P)]
+    # The neutral-pose prior's rows: one parameter each, a shoulder's flexion with the tilts
+    # its hanging rest makes up for (HANGING_ARMS).
+    hang = HANGING_ARMS
+    for w in range(W):
+        for i in range(P):
+            if hang and i in _FLEX:
+                row_cols.append(w * P + np.concatenate([[i], _TILTS]))
+            else:
+                row_cols.append(np.array([w * P + i]))
     row_cols += [np.array([W * P + 3 * k, W * P + 3 * k + 1, W * P + 3 * k + 2, n - 1])
                  for k in surf_k]
     # Functional joint centres: virtual points at the joints (offset 0, not unknowns).
@@ -669,12 +745,23 @@ def _body_problem(points: np.ndarray, pj: np.ndarray, point_parts, prior: float,
             c_gather.append(((w * V + v) * 3 + a) * (P + 1) + sel)
     c_gather = np.concatenate(c_gather) if c_gather else np.zeros(0, np.int64)
     n_res += 3 * c_obs.size
+    for _w, q in tie:
+        row_cols.append(np.arange(W) * P + q)
+    tie_w = np.array([w for w, _ in tie], dtype=np.int64)
+    tie_q = np.array([q for _, q in tie], dtype=np.int64)
+    tie_jac = (spine_prior * (np.eye(W)[tie_w] - 1.0 / W)).ravel() if tie else np.zeros(0)
+    n_res += len(tie)
     pj_all = np.concatenate([pj, vj])
     zero_off = np.zeros((V, 3))
     indptr = np.concatenate([[0], np.cumsum([len(c) for c in row_cols])]).astype(np.int64)
     indices = np.concatenate(row_cols).astype(np.int64)
     gather = np.concatenate(gather) if gather else np.zeros(0, np.int64)
-    prior_jac = prior_w.ravel()
+    if hang:
+        prior_jac = np.concatenate([
+            prior_w[w, i] * np.concatenate([[1.0], -_TILT_SIGNS]) if i in _FLEX
+            else [prior_w[w, i]] for w in range(W) for i in range(P)])
+    else:
+        prior_jac = prior_w.ravel()
     last: list = [None, None, None]  # x, residuals, Jacobian of the latest evaluation
 
     def evaluate(x: np.ndarray) -> tuple[np.ndarray, csr_matrix]:
@@ -701,7 +788,11 @@ def _body_problem(points: np.ndarray, pj: np.ndarray, point_parts, prior: float,
                 cj = np.concatenate([jac[K:], d_scale[:, :, None]], axis=2)  # (V, 3, P+1)
                 c_local[w] = np.einsum("vab,vbc->vac", c_wht[w], cj)
                 c_res[w] = np.einsum("vab,vb->va", c_wht[w], allpts[K:] - c_pos[w])
-        residuals = [(pts - points).reshape(W * K, 3)[obs].ravel(), (params * prior_w).ravel()]
+        prior_res = params * prior_w
+        if hang:  # the shoulders' flexion against the hanging rest
+            prior_res[:, _FLEX] = prior_w[:, _FLEX] * (
+                params[:, _FLEX] - (params[:, _TILTS] @ _TILT_SIGNS)[:, None])
+        residuals = [(pts - points).reshape(W * K, 3)[obs].ravel(), prior_res.ravel()]
         values = [local.ravel()[gather], prior_jac]
         if point_parts is not None:
             off_s = offsets[surf_k]
@@ -714,6 +805,10 @@ def _body_problem(points: np.ndarray, pj: np.ndarray, point_parts, prior: float,
         if V:
             residuals.append(c_res.reshape(W * V, 3)[c_obs].ravel())
             values.append(c_local.ravel()[c_gather])
+        if tie:
+            residuals.append(spine_prior * (params[tie_w, tie_q]
+                                            - params[:, tie_q].mean(axis=0)))
+            values.append(tie_jac)
         r = np.concatenate(residuals)
         J = csr_matrix((np.concatenate(values), indices, indptr), shape=(n_res, n))
         last[:] = [x.copy(), r, J]
@@ -1047,6 +1142,7 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
         return prob, sol, rms
 
     prob, sol, rms = solve_all(centre_sigma)
+    sigma = centre_sigma
     if noisy_centre_sigma is not None and centre_sigma is not None and rms > NOISY_POINT_RMS_M:
         # Centres from noisy points are far off: solved again with them weaker, from the
         # solution (see noisy_centre_sigma).
@@ -1054,8 +1150,17 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
                  "with the joint centres at %.1f mm", rms * 1e3, NOISY_POINT_RMS_M * 1e3,
                  noisy_centre_sigma * 1e3)
         prob, sol, rms = solve_all(noisy_centre_sigma, sol.x)
+        sigma = noisy_centre_sigma
     if viewpoint is not None and point_parts is not None:
         sol, rms = _mirror_far_sides(prob, sol, rms, pj, seen, viewpoint, solve)
+    if WINDOW_POSTURE:
+        prob = _body_problem(points, pj, point_parts, prior, surface, _weighted(terms, sigma),
+                             spine_prior, viewpoint, tie=True)
+        lo, hi = prob.lo.copy(), prob.hi.copy()
+        lo[-1], hi[-1] = sol.x[-1] - 1e-6, sol.x[-1] + 1e-6  # the scale held
+        sol = solve(replace(prob, lo=lo, hi=hi), sol.x, inner=None)
+        n_pts = prob.n_point_residuals
+        rms = np.sqrt(np.mean(sol.fun[:n_pts] ** 2)) if n_pts else np.nan
     params, offsets, scale = prob.unpack(sol.x)
     # The evaluation cap is the usual end (more evaluations changed nothing: tracked
     # windows of 07_01, 02_01, 08_01 at 80, 200 and 400 gave the same fit within 1 mm).
@@ -1219,6 +1324,9 @@ class PoseFitter:
         self._known = body.known_mask.copy()
         self._prev: np.ndarray | None = None
         self._prev2: np.ndarray | None = None
+        # The spine's posture (P,; zero but for the spine) its prior pulls towards: the body
+        # estimate's window's mean (reset(history=)), else the rest pose (None).
+        self._posture: np.ndarray | None = None
         self._learning: dict[int, list[np.ndarray]] = {}  # unknown point -> offsets seen
         # Provisional offsets of unknown points (place_provisional; NaN: none): predicted,
         # not fitted.
@@ -1241,11 +1349,14 @@ class PoseFitter:
         self._prev = None if params is None else np.asarray(params, float).copy()
         self._prev2 = None
         self._hist = []
-        if history is not None and self._half:
+        if history is not None:
             poses, points = (np.asarray(h, float) for h in history)
             if poses.ndim != 2 or poses.shape[1] != P or points.shape[:1] != poses.shape[:1]:
                 raise ValueError(f"history must be poses (W, {P}) and points (W, K, 3) of "
                                  f"the same W frames, got {poses.shape} and {points.shape}")
+            if POSTURE_PRIOR:
+                self._posture = np.where(_POSTURE, poses.mean(axis=0), 0.0)
+        if history is not None and self._half:
             for x, pts in zip(poses[-self._half:], points[-self._half:]):
                 seen = np.all(np.isfinite(pts), axis=-1) & self._known
                 self._hist.append((x.copy(), observed_dofs(self._pj[seen])))
@@ -1387,7 +1498,8 @@ class PoseFitter:
         self._observed = observed_dofs(self._pj[seen])
         unseen = ~self._observed
         held = unseen & ~_IS_TRANSLATION
-        x_pred = np.where(held, HELD_DECAY * self._prev,
+        rest = hanging_rest(self._prev)
+        x_pred = np.where(held, rest + HELD_DECAY * (self._prev - rest),
                           np.where(unseen, self._prev, x_pred))  # an unseen root stays
         # The gait prior: a held limb parameter takes its counterpart's value of half a stride
         # before, where that was seen (GAIT_HALF_PERIOD_S).
@@ -1408,9 +1520,25 @@ class PoseFitter:
             pelvis = int((seen & self._on_pelvis).sum())
             w_prior = self._w_prior if pelvis >= PELVIS_POINTS else self._w_prior_loose
 
+            ws2, wp2 = self._w_smooth ** 2, w_prior ** 2
+            target = rest.copy()
+            towards = np.zeros(P, bool)
+            towards[_FLEX] = HANGING_ARMS
+            if self._posture is not None:
+                target[_POSTURE] = self._posture[_POSTURE]
+                towards |= _POSTURE
+            towards &= wp2 > 0
+            if towards.any():
+                # The prior towards a posture (the spine's, the hanging arms') folded into the
+                # smoothness term (ws2 (x - a)^2 + wp2 (x - t)^2 = (ws2 + wp2) (x - a')^2 + c).
+                a2 = np.where(towards, (ws2 * anchor + wp2 * target) / (ws2 + wp2), anchor)
+                anchor = np.ascontiguousarray(a2)
+                ws2 = np.where(towards, ws2 + wp2, ws2)
+                wp2 = np.where(towards, 0.0, wp2)
+
             def solve(use):
                 return _solve_pose(
-                    x0, anchor, self._w_smooth ** 2, w_prior ** 2, _LOWER, _UPPER,
+                    x0, anchor, ws2, wp2, _LOWER, _UPPER,
                     np.ascontiguousarray(points[use]), self._centres, self._pj[use],
                     self._off[use], *_TABLES, self._max_nfev, self._xtol, self._ftol)
 

@@ -87,6 +87,16 @@ disparity between the outer cameras is 26 mm): without it the cover moved 07_01'
 direction), 0.25 20.63 / 22.18, 0.5 20.59 / 22.23, 1 20.61 / 22.34, 2 20.63 / 22.39; along
 the mean of the cameras' rays to the limb (14 degrees off it where the walker is), 0.5 20.79 /
 22.36."""
+SEEN_POINT_TOL_M = 0.03
+"""A seen limb's move in :meth:`HeldLimbRefiner.refine`'s second pass is not kept where it
+takes the limb's points further than this RMS (m) from their tracked places: the fit keeps
+only points it reaches within 3 cm, and an outline that pulls them further is not the limb's.
+Once the fit bent the spine as the truth does (:data:`encoder.fit.POSTURE_PRIOR`), 07_01's
+near arm, fitted within 2-6 mm at the elbow with 6-8 points, was moved 72-121 mm off in the
+five frames after the window: its capsules pulled over foreground the leaning torso's capsules
+leave uncovered. Sets (fit MPJPE tuned / held-out, with the posture priors and
+:data:`encoder.fit.HANGING_ARMS`): 17.14 / 18.67 mm without, 16.95 / 17.98 with. Alone, on the
+fit before those (the spine pulled to the rest pose), it cost: 19.34 / 21.03 -> 19.70 / 21.39."""
 POINT_WEIGHT = 3.0
 """Weight (per metre) of a seen limb's tracked points against their places on the moved limb,
 in :meth:`HeldLimbRefiner.refine`'s second pass (limbs a point places, their rotations moved
@@ -309,6 +319,7 @@ class HeldLimbRefiner:
         self.point_weight = None if point_weight is None else float(point_weight)
         self.frames_moved = 0  # frames whose held limbs the refinement moved
         self.seen_moved = 0  # seen limbs the second pass moved
+        self.seen_rejected = 0  # seen limbs whose move took their points too far
         # The last call's held rotations (indices into the pose) of limbs no view showed
         # apart from the body: nothing in the images placed them.
         self.last_unseen = np.zeros(0, np.int64)
@@ -451,6 +462,13 @@ class HeldLimbRefiner:
         z, cost0, cost = _levenberg_marquardt(evaluate, start, lo[dofs], hi[dofs], self.max_nfev)
         if not cost < cost0 - 1e-12:
             return params
+        if points is not None and SEEN_POINT_TOL_M is not None:
+            x = params.copy()
+            x[dofs] = z
+            Xp = _kinematics(x, centres, points[0], points[1])[0]
+            if np.sqrt(np.mean(np.sum((Xp - points[2]) ** 2, axis=1))) > SEEN_POINT_TOL_M:
+                self.seen_rejected += 1
+                return params
         out = params.copy()
         out[dofs] = z
         if points is None:

@@ -2,6 +2,7 @@
 body estimate's analytic sparse Jacobian and the codec's fast encoding path. No timings."""
 
 import logging
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -25,6 +26,7 @@ from encoder.fit import (
     PoseFitter,
     _body_problem,
     estimate_body,
+    hanging_rest,
     model_jacobian,
     model_points,
     observed_dofs,
@@ -220,10 +222,12 @@ def test_fit_matches_scipy_reference_cost():
         seen = np.all(np.isfinite(p), axis=1)
         loose = (seen & pelvis).sum() < PELVIS_POINTS
         w_p = np.where(_IS_TRANSLATION, 0.0, np.where(_SPINE & loose, SPINE_PRIOR, 0.002))
+        rest = hanging_rest(anchor)  # the shoulders' prior hangs the arms (HANGING_ARMS)
 
-        def residuals(x, seen=seen, p=p, anchor=anchor, w_p=w_p):
+        def residuals(x, seen=seen, p=p, anchor=anchor, w_p=w_p, rest=rest):
             pts, _ = model_points(x, body.centres, body.point_joint[seen], body.offsets[seen])
-            return np.concatenate([(pts - p[seen]).ravel(), (x - anchor) * w_s, x * w_p])
+            return np.concatenate([(pts - p[seen]).ravel(), (x - anchor) * w_s,
+                                   (x - rest) * w_p])
 
         ref = least_squares(residuals, np.clip(x0, _LOWER + 1e-9, _UPPER - 1e-9),
                             bounds=(_LOWER, _UPPER), method="trf", xtol=1e-12, ftol=1e-12,
@@ -283,10 +287,13 @@ def test_fit_holds_prediction_with_too_few_points():
     lost[:2] = points[2, :2]  # two points seen: not enough
     x2 = fitter.fit(lost)
     # Constant velocity for what the two points see; the rest relaxes from the last pose
-    # towards the rest pose (rotations) or stays (the root).
+    # towards the rest pose (rotations; the arms' hanging under the torso's tilts) or stays
+    # (the root).
     seen_dofs = observed_dofs(body.point_joint[:2])
     assert seen_dofs.any() and not seen_dofs.all()
-    unseen = np.where(_IS_TRANSLATION, x1, HELD_DECAY * x1)
+    rest = hanging_rest(x1)
+    assert np.count_nonzero(rest) == 2
+    unseen = np.where(_IS_TRANSLATION, x1, rest + HELD_DECAY * (x1 - rest))
     assert_allclose(x2, np.clip(np.where(seen_dofs, 2 * x1 - poses[0], unseen), _LOWER, _UPPER))
     assert fitter.last_nfev == 0
     pred = fitter.predicted_points()
@@ -928,3 +935,106 @@ def test_a_segment_seen_by_one_point_is_located_but_not_placed_by_two():
     fitter.fit(p)
     assert fitter.joints_located()[ankle] and fitter.joints_located(min_points=1)[ankle]
     assert not fitter.joints_located(min_points=2)[ankle]
+
+
+# ---------------------------------------------------------------------------------------------
+# The subject's posture: a leaning spine, and arms that hang
+
+
+def _tilts(root: float, vl5: float, vt1: float) -> np.ndarray:
+    x = np.zeros(P)
+    for name, v in (("HumanoidRoot_rt_body_tilt", root), ("vl5tilt", vl5), ("vt1tilt", vt1)):
+        x[FIT_BAPS.index(BAP_BY_NAME[name].id)] = v
+    return x
+
+
+def test_the_hanging_rest_keeps_the_upper_arms_as_they_hang_unleaning():
+    """Root, lumbar and thoracic tilts of a leaning walker: with the shoulders at zero the
+    upper arms lean with the torso, turned by the lean from the way they hang in the rest
+    pose; at the hanging rest they hang as in the rest pose (straight down, as far as the
+    H-Anim rest pose holds them so); other parameters rest at zero."""
+    def upper_arms(pose):
+        _, joints = model_points(pose, DEFAULT_CENTRES, np.zeros(0, np.int64), np.zeros((0, 3)))
+        bones = [joints[JOINT_INDEX[f"{s}_elbow"]] - joints[JOINT_INDEX[f"{s}_shoulder"]]
+                 for s in "lr"]
+        return [b / np.linalg.norm(b) for b in bones]
+
+    upright = upper_arms(np.zeros(P))
+    flex = [FIT_BAPS.index(BAP_BY_NAME[f"{s}_shoulder_flexion"].id) for s in "lr"]
+    for root, vl5, vt1 in ((0.0, 0.0, 0.3), (0.1, -0.15, 0.3), (-0.2, 0.1, -0.1)):
+        x = _tilts(root, vl5, vt1)
+        rest = hanging_rest(x)
+        assert np.count_nonzero(np.delete(rest, flex)) == 0
+        for a, b in zip(upper_arms(x + rest), upright, strict=True):
+            assert_allclose(a, b, atol=1e-9)
+        for a, b in zip(upper_arms(x), upright, strict=True):
+            assert np.arccos(np.clip(a @ b, -1, 1)) == pytest.approx(abs(root - vl5 - vt1),
+                                                                     abs=1e-4)
+
+
+def test_a_held_arm_relaxes_to_hang_under_a_leaning_torso():
+    """A walker leaning 0.3 rad at vt1 whose right arm's points are lost (no gait prior): the
+    held shoulder relaxes from its last flexion towards the hanging rest (-0.3), not towards
+    zero (along the torso)."""
+    body = synthetic_body()
+    poses = walk(25)
+    lean = _tilts(0.0, 0.0, 0.3)
+    tilt = np.flatnonzero(lean)
+    poses[:, FIT_BAPS.index(BAP_BY_NAME["HumanoidRoot_rt_body_tilt"].id)] = 0.0
+    poses[:, FIT_BAPS.index(BAP_BY_NAME["vl5tilt"].id)] = 0.0
+    poses[:, tilt] = 0.3
+    flex = FIT_BAPS.index(BAP_BY_NAME["r_shoulder_flexion"].id)
+    poses[:, flex] = 0.5
+    points, _ = model_points(poses, body.centres, body.point_joint, body.offsets)
+    hidden = _points_of(body, "r_shoulder", "r_elbow", "r_wrist")
+    fitted = _fit_hiding(body, poses, points, hidden, 2, gait_half_period=None)
+    rest = hanging_rest(fitted[-1])[flex]
+    assert rest == pytest.approx(-0.3, abs=0.01)  # the fit keeps the lean it sees
+    assert abs(fitted[-1, flex] - rest) < 0.15 * (0.5 - rest)
+    assert fitted[-1, flex] < -0.2
+
+
+@pytest.fixture(scope="module")
+def walk_02_01(pytestconfig):
+    from encoder.studio import StudioConfig, load_or_render
+
+    clip = Path(__file__).resolve().parents[3] / "shared" / "data" / "mocap" / "02_01.bvh"
+    if not clip.exists():
+        pytest.skip("../shared/data/mocap/02_01.bvh missing")
+    return load_or_render(StudioConfig(frames=16, bvh=str(clip)),
+                          pytestconfig.cache.mkdir("bapcast-studio"))
+
+
+def test_the_body_estimate_and_the_fit_keep_the_subjects_lean(walk_02_01, monkeypatch):
+    """02_01's subject leans 16 degrees at vt1 (the CMU walks, retargeted, 17-18). Its true
+    key points with every pelvis point hidden (the spine then gets SPINE_PRIOR, lest root and
+    spine trade tilts): the window's posture ties and the fit's prior towards the window's
+    posture keep the lean (window 18.7 degrees, the next six frames 17.7, against 16.0 and
+    15.4), where the rest pose's pull took it to 4.4 and 3.7."""
+    from encoder import fit
+    from encoder.service import part_joints
+
+    seq = walk_02_01
+    _kp, ids, parts, _start = seq.keypoints()
+    pts = seq.points[:, ids].copy()
+    joints = part_joints(parts)
+    pj = np.array([JOINT_INDEX[j] for j in joints])
+    pts[:, np.isin(pj, [JOINT_INDEX["HumanoidRoot"], JOINT_INDEX["sacroiliac"]])] = np.nan
+    vt1 = FIT_BAPS.index(BAP_BY_NAME["vt1tilt"].id)
+    true = np.degrees(seq.bap_values[:, BAP_BY_NAME["vt1tilt"].id - 1])
+
+    def lean():
+        body, params = estimate_body(pts[:10], joints, parts, viewpoint=seq.rig.viewpoint)
+        fitter = PoseFitter(body, fps=seq.fps)
+        fitter.reset(params[-1], history=(params, pts[:10]))
+        later = np.array([fitter.fit(pts[t]) for t in range(10, 16)])
+        return (np.degrees(params[:, vt1].mean()) - true[:10].mean(),
+                np.degrees(later[:, vt1].mean()) - true[10:16].mean())
+
+    assert true.mean() > 14
+    window, later = lean()
+    assert abs(window) < 4 and abs(later) < 4, (window, later)
+    monkeypatch.setattr(fit, "WINDOW_POSTURE", False)
+    monkeypatch.setattr(fit, "POSTURE_PRIOR", False)
+    window, later = lean()
+    assert window < -8 and later < -8, (window, later)

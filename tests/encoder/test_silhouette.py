@@ -356,3 +356,37 @@ def test_held_limbs_include_limbs_without_key_points(studio16):
     dofs, joints = fitter.held_limbs()
     assert joints == {"l_shoulder", "l_elbow", "l_wrist"}
     assert dofs.size >= 4  # the shoulder's three turns and the elbow's flexion at least
+
+
+def test_a_seen_arm_is_not_pulled_off_its_points_by_foreground_beside_it(studio16,
+                                                                          monkeypatch):
+    """Frame 8 fitted on the true body and points (the right wrist where the truth has it),
+    with a disc of foreground (9 cm across) painted 8 cm in front of the wrist in every view:
+    the second pass would pull the arm over it, its wrist about 10 cm off, had
+    :data:`~encoder.silhouette.SEEN_POINT_TOL_M` not stopped a move that takes the limb's
+    points more than 3 cm (RMS) from where they were tracked."""
+    import cv2
+
+    from encoder import silhouette
+
+    seq = studio16
+    f = 8
+    fitter = _truth_fitter(seq, f)
+    fitted = fitter.fit(seq.points[f])
+    rots, trans = baps_to_pose_batch(params_to_values(fitted)[None])
+    pos, glob = forward_kinematics(rots, trans, seq.centres)
+    centre = pos[0, JOINT_INDEX["r_wrist"]] + 0.08 * glob[0, 0][:, 2]  # ahead of the body
+    images = seq.images[f].copy()
+    for img, cam, plate in zip(images, seq.rig.cameras, seq.background, strict=True):
+        u = cam.project(np.array([centre, centre + 0.09 * glob[0, 0][:, 1]]))
+        x, y = (int(v) for v in u[0])
+        cv2.circle(img, (x, y), int(np.linalg.norm(u[1] - u[0])), int(255 - plate[y, x] // 2),
+                   -1)
+    assert _joint_error_mm(seq, f, fitted, ("r_wrist",)) < 1
+    refiner = HeldLimbRefiner(seq.rig, seq.background)
+    out = refiner.refine(fitter, fitted, images)
+    assert refiner.seen_rejected >= 1
+    assert _joint_error_mm(seq, f, out, ("r_wrist",)) < 1
+    monkeypatch.setattr(silhouette, "SEEN_POINT_TOL_M", None)
+    out = HeldLimbRefiner(seq.rig, seq.background).refine(fitter, fitted, images)
+    assert _joint_error_mm(seq, f, out, ("r_wrist",)) > 60
