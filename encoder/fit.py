@@ -189,7 +189,10 @@ other spine angles keep the rest pose's prior (tied too, the root rolled 3-5 deg
 the tracked windows' bodies (07_01 0.9937 -> 0.9895, `bench fitting`'s BDP 0.63 -> 1.04 %;
 clean windows unchanged); the sets gave 16.94 / 18.06 mm and 7.33 / 7.57 degrees that way,
 16.95 / 17.98 and 7.50 / 8.04 held. Solved so from the neutral start instead, 02_01's
-tracked window fell into another basin (its right ankle 5 -> 85 mm)."""
+tracked window fell into another basin (its right ankle 5 -> 85 mm). A window without such
+frames is solved on as it was (exact steps from where the evaluation cap stopped it): `bench
+fitting`'s fit of every true point, 1.56 -> 1.20 degrees (skipping it there changed none of
+the sets' sequences, whose windows all have loose frames)."""
 PELVIS_POINTS = 5
 """Seen points on the pelvis (the root's rigid body) below which a frame's spine gets
 :data:`SPINE_PRIOR` (3 and 4 gave 39.9 and 40.7 mm on the five sequences)."""
