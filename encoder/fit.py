@@ -173,7 +173,7 @@ bent 8-10 degrees less than the truth on every clip (-6.6 against -16.7 on 02_01
 against -18.2 on 07_01, the shoulders' angles carrying the difference), the head 15-25 less;
 through tracking in 02_01 32 of the 40 frames after the window and in 07_01 11 see fewer
 than :data:`PELVIS_POINTS` pelvis points. Fitted open loop (``fit_points``) to the true points
-at the pairs the tracker placed, vt1 comes out at -16.8 and -18.1 degrees instead of -8.2 and
+at the pairs the tracker placed, vt1 comes out at -16.8 and -18.0 degrees instead of -8.2 and
 -13.7, and to the same points with 5 mm of noise at -12 to -18 instead of -4 to -11 (the fit
 15.2 instead of 17.7 mm on 02_01, 22.6 instead of 23.8 on 07_01, three noise seeds). Not
 without :data:`HANGING_ARMS`: alone the two priors took the sets from 19.34 / 21.03 to
@@ -1327,8 +1327,9 @@ class PoseFitter:
         self._known = body.known_mask.copy()
         self._prev: np.ndarray | None = None
         self._prev2: np.ndarray | None = None
-        # The spine's posture (P,; zero but for the spine) its prior pulls towards: the body
-        # estimate's window's mean (reset(history=)), else the rest pose (None).
+        # The spine's posture (P,; zero but for the vl5 and vt1 tilts) its prior pulls
+        # towards: the body estimate's window's mean (reset(history=)), else the rest pose
+        # (None).
         self._posture: np.ndarray | None = None
         self._learning: dict[int, list[np.ndarray]] = {}  # unknown point -> offsets seen
         # Provisional offsets of unknown points (place_provisional; NaN: none): predicted,

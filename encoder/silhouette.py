@@ -462,15 +462,13 @@ class HeldLimbRefiner:
         z, cost0, cost = _levenberg_marquardt(evaluate, start, lo[dofs], hi[dofs], self.max_nfev)
         if not cost < cost0 - 1e-12:
             return params
+        out = params.copy()
+        out[dofs] = z
         if points is not None and SEEN_POINT_TOL_M is not None:
-            x = params.copy()
-            x[dofs] = z
-            Xp = _kinematics(x, centres, points[0], points[1])[0]
+            Xp = _kinematics(out, centres, points[0], points[1])[0]
             if np.sqrt(np.mean(np.sum((Xp - points[2]) ** 2, axis=1))) > SEEN_POINT_TOL_M:
                 self.seen_rejected += 1
                 return params
-        out = params.copy()
-        out[dofs] = z
         if points is None:
             self.frames_moved += 1
         else:
