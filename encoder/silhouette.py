@@ -96,7 +96,8 @@ near arm, fitted within 2-6 mm at the elbow with 6-8 points, was moved 72-121 mm
 five frames after the window: its capsules pulled over foreground the leaning torso's capsules
 leave uncovered. Sets (fit MPJPE tuned / held-out, with the posture priors and
 :data:`encoder.fit.HANGING_ARMS`): 17.14 / 18.67 mm without, 16.95 / 17.98 with. Alone, on the
-fit before those (the spine pulled to the rest pose), it cost: 19.34 / 21.03 -> 19.70 / 21.39."""
+fit before those (the spine pulled to the rest pose), it cost: 19.34 / 21.03 -> 19.70 / 21.39.
+At 2 cm: 16.87 / 18.72 mm; at 5 cm: 17.16 / 18.32."""
 POINT_WEIGHT = 3.0
 """Weight (per metre) of a seen limb's tracked points against their places on the moved limb,
 in :meth:`HeldLimbRefiner.refine`'s second pass (limbs a point places, their rotations moved
