@@ -116,12 +116,11 @@ LIMB_OF_JOINT = {f"{side}_{joint}": f"{side}_{limb}" for side in "lr"
                  for joint in joints}
 P = len(FIT_BAPS)
 _SPINE = np.array([n.startswith(("vl5", "vt1")) for n, _, _ in _FIT])
-_FIT_NAMES = [n for n, _, _ in _FIT]
 # The shoulders' flexions, and the tilts they make up for to hang an arm straight down: all
 # turns about the body's left-right axis, the root's by +tilt, vl5's and vt1's by -tilt, the
 # shoulder's by -flexion (shared.skeleton's axes and signs).
-_FLEX = np.array([_FIT_NAMES.index(f"{s}_shoulder_flexion") for s in "lr"])
-_TILTS = np.array([_FIT_NAMES.index(n) for n in ("HumanoidRoot_rt_body_tilt", "vl5tilt",
+_FLEX = np.array([_NAMES.index(f"{s}_shoulder_flexion") for s in "lr"])
+_TILTS = np.array([_NAMES.index(n) for n in ("HumanoidRoot_rt_body_tilt", "vl5tilt",
                                                   "vt1tilt")])
 _TILT_SIGNS = np.array([1.0, -1.0, -1.0])
 HANGING_ARMS = True
@@ -149,7 +148,7 @@ def hanging_rest(x: np.ndarray) -> np.ndarray:
 
 
 # The spine's tilts, whose neutral is the subject's posture, not the rest pose.
-_POSTURE = np.array([n in ("vl5tilt", "vt1tilt") for n in _FIT_NAMES])
+_POSTURE = np.array([n in ("vl5tilt", "vt1tilt") for n in _NAMES])
 _PELVIS_JOINTS = np.array([JOINT_INDEX["HumanoidRoot"], JOINT_INDEX["sacroiliac"]])
 SPINE_PRIOR = 0.06
 """Weight (metres per radian) of the neutral-pose prior on the lumbar and thoracic joints
@@ -683,16 +682,16 @@ def _body_problem(points: np.ndarray, pj: np.ndarray, point_parts, prior: float,
     prior_w = np.where(_IS_TRANSLATION, 0.0, np.where(below >= 3, prior, 10 * prior))
     # Per frame: the spine stiffer where the pelvis is not seen (SPINE_PRIOR).
     loose = (seen & np.isin(pj, _PELVIS_JOINTS)[None, :]).sum(axis=1) < PELVIS_POINTS
+    base_w = prior_w
+    prior_w = np.where(loose[:, None] & _SPINE[None, :], np.maximum(base_w, spine_prior),
+                       base_w[None, :])
+    ties = []  # (frame, parameter): held to the window's mean at spine_prior
     if tie:
         # The posture ties: each loose frame's spine tilts held to the window's mean (its
-        # posture, which the points of every frame decide together).
-        prior_w = np.broadcast_to(prior_w, (W, P)).copy()
-        prior_w[loose[:, None] & (_SPINE & ~_POSTURE)[None, :]] = spine_prior
-        tie = [(w, q) for w in np.flatnonzero(loose) for q in np.flatnonzero(_POSTURE)]
-    else:
-        prior_w = np.where(loose[:, None] & _SPINE[None, :], np.maximum(prior_w, spine_prior),
-                           prior_w[None, :])
-        tie = []
+        # posture, which the points of every frame decide together) instead of pulled to rest.
+        at = loose[:, None] & _POSTURE[None, :]
+        prior_w[at] = np.broadcast_to(base_w, (W, P))[at]
+        ties = [(w, q) for w, q in zip(*np.nonzero(at))]
     if point_parts is not None:
         seg_start = np.array([sg.start for sg in chosen])
         seg_end = np.array([sg.end for sg in chosen])
@@ -748,12 +747,12 @@ def _body_problem(points: np.ndarray, pj: np.ndarray, point_parts, prior: float,
             c_gather.append(((w * V + v) * 3 + a) * (P + 1) + sel)
     c_gather = np.concatenate(c_gather) if c_gather else np.zeros(0, np.int64)
     n_res += 3 * c_obs.size
-    for _w, q in tie:
+    for _w, q in ties:
         row_cols.append(np.arange(W) * P + q)
-    tie_w = np.array([w for w, _ in tie], dtype=np.int64)
-    tie_q = np.array([q for _, q in tie], dtype=np.int64)
-    tie_jac = (spine_prior * (np.eye(W)[tie_w] - 1.0 / W)).ravel() if tie else np.zeros(0)
-    n_res += len(tie)
+    tie_w = np.array([w for w, _ in ties], dtype=np.int64)
+    tie_q = np.array([q for _, q in ties], dtype=np.int64)
+    tie_jac = (spine_prior * (np.eye(W)[tie_w] - 1.0 / W)).ravel()
+    n_res += len(ties)
     pj_all = np.concatenate([pj, vj])
     zero_off = np.zeros((V, 3))
     indptr = np.concatenate([[0], np.cumsum([len(c) for c in row_cols])]).astype(np.int64)
@@ -808,7 +807,7 @@ def _body_problem(points: np.ndarray, pj: np.ndarray, point_parts, prior: float,
         if V:
             residuals.append(c_res.reshape(W * V, 3)[c_obs].ravel())
             values.append(c_local.ravel()[c_gather])
-        if tie:
+        if ties:
             residuals.append(spine_prior * (params[tie_w, tie_q]
                                             - params[:, tie_q].mean(axis=0)))
             values.append(tie_jac)
@@ -1353,17 +1352,19 @@ class PoseFitter:
         self._prev = None if params is None else np.asarray(params, float).copy()
         self._prev2 = None
         self._hist = []
-        if history is not None:
-            poses, points = (np.asarray(h, float) for h in history)
-            if poses.ndim != 2 or poses.shape[1] != P or points.shape[:1] != poses.shape[:1]:
-                raise ValueError(f"history must be poses (W, {P}) and points (W, K, 3) of "
-                                 f"the same W frames, got {poses.shape} and {points.shape}")
-            if POSTURE_PRIOR:
-                self._posture = np.where(_POSTURE, poses.mean(axis=0), 0.0)
-        if history is not None and self._half:
-            for x, pts in zip(poses[-self._half:], points[-self._half:]):
-                seen = np.all(np.isfinite(pts), axis=-1) & self._known
-                self._hist.append((x.copy(), observed_dofs(self._pj[seen])))
+        if history is None:
+            return
+        poses, points = (np.asarray(h, float) for h in history)
+        if poses.ndim != 2 or poses.shape[1] != P or points.shape[:1] != poses.shape[:1]:
+            raise ValueError(f"history must be poses (W, {P}) and points (W, K, 3) of "
+                             f"the same W frames, got {poses.shape} and {points.shape}")
+        if POSTURE_PRIOR:
+            self._posture = np.where(_POSTURE, poses.mean(axis=0), 0.0)
+        if not self._half:
+            return
+        for x, pts in zip(poses[-self._half:], points[-self._half:]):
+            seen = np.all(np.isfinite(pts), axis=-1) & self._known
+            self._hist.append((x.copy(), observed_dofs(self._pj[seen])))
 
     def predict(self) -> np.ndarray | None:
         """Constant-velocity prediction of the next pose (P,) or None before the first fit."""
