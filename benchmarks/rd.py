@@ -51,6 +51,7 @@ at least 50x the BAP stream's (image) bitrate to reach the decoded render's PSNR
 from __future__ import annotations
 
 import logging
+import os
 import socket
 import threading
 import time
@@ -761,6 +762,9 @@ def _video_point(name: str, encoder_name: str, decoder_name: str, options: dict,
     control as ``options`` set it); measure what came out."""
     import av
 
+    # SVT-AV1 prints two dozen lines of banner and settings per encoder on stderr unless
+    # told otherwise (its log level: 1, errors only); a caller's own setting wins.
+    os.environ.setdefault("SVT_LOG", "1")
     T, H, W = frames.shape
     rate = Fraction(fps).limit_denominator(1001)
     ctx = av.CodecContext.create(encoder_name, "w")

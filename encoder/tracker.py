@@ -380,6 +380,20 @@ def _coarse_flow(prev: np.ndarray, cur: np.ndarray, pts: np.ndarray, pred: np.nd
     return out
 
 
+FAST_BODY_PX = 18.0
+"""A view's body moving faster than this (px a frame: the median motion of its tracked points
+over the last step, or, while none of them has moved yet, of their coarse starts) takes the
+temporal step's coarse start (pyramidal Lucas-Kanade, :func:`_coarse_flow`) on both frames
+with their background blanked against the view's plate (:meth:`Tracker._blank`): the pyramid's
+coarse levels, whose window at level 3 takes in 120 px of mostly static backdrop around a limb
+a few pixels wide, then follow the body, not the backdrop. Only with plates
+(``Tracker(background=)``). The CMU runs move 21-28 px a frame at 25 fps in the studio's
+centre view, the walks 6-13: 09_01 (seeds 0 and 1) 246 -> 126 and 228 -> 138 mm fit MPJPE;
+02_03, whose points begin slower, 97 -> 98 mm; of the 30 sequences of the two sets only
+three 08_01 ones change (the walker entering the view: 41.1 -> 37.6, 36.7 -> 38.0, 25.4 ->
+25.6 mm). Blanked for every view and step instead, the runs gain as much (02_03 81 mm) but
+the walks lose (sets 16.95 / 17.98 -> 18.09 / 19.17 mm); at 15 px 08_01 swings both ways
+(24 -> 29, 41 -> 32 mm)."""
 _REFERENCE_SEARCH_PX = 8
 """Half width (px) of the window a lost point's reference patch is searched in around its
 predicted projection."""
@@ -742,6 +756,8 @@ class Tracker:
         self.background = None if background is None else self._check_background(background)
         self._ref_fg = np.ones((C, N, S, S), np.float32)  # each reference's foreground mask
         self._fg_frame: dict[int, tuple[np.ndarray, float]] = {}  # view -> (frame, threshold)
+        # View -> (frame, its image with the background blanked), for the coarse starts.
+        self._blanked: dict[int, tuple[int, np.ndarray]] = {}
         self._ref_at = np.full((C, N, 2), np.nan)  # patch centre within the crop
         self._lin = np.tile(_IDENTITY, (C, N, 1))
         self._sigma = np.full((C, N), np.nan)  # last accepted reference-match sigma0
@@ -784,6 +800,7 @@ class Tracker:
         status = np.where(np.all(np.isfinite(pixels), axis=-1), TrackStatus.OK, TrackStatus.LOST)
         self.index = 0
         self._images = images
+        self._blanked = {}
         for v in range(C):
             self._anchor(images, v, np.flatnonzero(np.isfinite(pixels[v, :, 0])), pixels[v])
         return self._finish(images, pixels, status, None)
@@ -1058,7 +1075,7 @@ class Tracker:
         predicted[idx_t] = pos[idx_t] + self._velocity[v, idx_t]
         if idx_t.size:
             pred = predicted[idx_t]
-            start[idx_t] = _coarse_flow(prev, cur, pos[idx_t], pred, hs)
+            start[idx_t] = self._coarse_start(v, prev, cur, idx_t, pred)
             miss = np.flatnonzero(~np.isfinite(start[idx_t, 0]))
             if miss.size:  # where the pyramid fails, NCC over a wide window
                 start[idx_t[miss]] = ncc_search(prev, cur, pos[idx_t[miss]], pred[miss],
@@ -1108,6 +1125,35 @@ class Tracker:
             sigma0[ok_idx] > self.reanchor_sigma0)
         self._reanchor_next.setdefault(v, set()).update(ok_idx[far].tolist())
         return out
+
+    def _coarse_start(self, v: int, prev: np.ndarray, cur: np.ndarray, idx: np.ndarray,
+                      pred: np.ndarray) -> np.ndarray:
+        """Coarse temporal starts (len(idx), 2) of view v's tracked points ``idx`` from their
+        predictions ``pred``: on the plain frames, or on the blanked ones where the view's
+        body moves fast (:data:`FAST_BODY_PX`)."""
+        pos = self._pixels[v, idx]
+        if self.background is None:
+            return _coarse_flow(prev, cur, pos, pred, self.half_size)
+        vel = self._velocity[v, idx]
+        known = np.any(vel != 0, axis=1)  # moved at least once since found
+        blanked = None
+        if known.sum() >= 3:
+            speed = float(np.median(np.linalg.norm(vel[known], axis=1)))
+        else:  # a first step: how far the body's own pixels carry the points
+            blanked = self._blanked_flow(v, prev, cur, pos, pred)
+            ok = np.isfinite(blanked[:, 0])
+            speed = float(np.median(np.linalg.norm(blanked[ok] - pos[ok], axis=1))
+                          ) if ok.sum() >= 3 else 0.0
+        if speed <= FAST_BODY_PX:
+            return _coarse_flow(prev, cur, pos, pred, self.half_size)
+        return blanked if blanked is not None else self._blanked_flow(v, prev, cur, pos, pred)
+
+    def _blanked_flow(self, v: int, prev: np.ndarray, cur: np.ndarray, pos: np.ndarray,
+                      pred: np.ndarray) -> np.ndarray:
+        """:func:`_coarse_flow` of view v from ``pos`` to ``pred`` on the step's two frames
+        with their background blanked (:meth:`_blank`)."""
+        return _coarse_flow(self._blank(prev, v, self.index), self._blank(cur, v, self.index + 1),
+                            pos, pred, self.half_size)
 
     def _turned_temporal(self, v: int, cur: np.ndarray, idx: np.ndarray,
                          predicted: np.ndarray, out: np.ndarray, sigma0: np.ndarray) -> None:
@@ -1212,6 +1258,22 @@ class Tracker:
         base = np.ones((side, side)) if base is None else base
         # The patch is centred within half a pixel of the crop's centre (see _anchor).
         return _masked_weights(base, self._ref_fg[v, idx, r - hs:r + hs + 1, r - hs:r + hs + 1])[0]
+
+    def _blank(self, img: np.ndarray, v: int, frame: int) -> np.ndarray:
+        """View v's image ``img`` of ``frame`` with its background blanked to 0: the pixels
+        within the foreground threshold of the plate (:func:`foreground_threshold`), the
+        foreground grown by 2 px. Kept for the next step, whose previous frame it is."""
+        cached = self._blanked.get(v)
+        if cached is not None and cached[0] == frame:
+            return cached[1]
+        plate = self.background[v]
+        thr = foreground_threshold(img, plate, self.foreground_threshold)
+        diff = cv2.absdiff(img, plate) if img.dtype == plate.dtype == np.uint8 else \
+            np.abs(img.astype(np.float32) - plate.astype(np.float32))
+        fg = cv2.dilate((diff > thr).astype(np.uint8), np.ones((5, 5), np.uint8))
+        out = img * fg.astype(img.dtype)
+        self._blanked[v] = (frame, out)
+        return out
 
     def _foreground(self, images: np.ndarray, v: int, x0: int, y0: int, size: int
                     ) -> np.ndarray:

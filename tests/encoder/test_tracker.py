@@ -1142,3 +1142,89 @@ def test_a_point_back_from_coasting_views_must_land_near_its_prediction(studio16
     else:
         assert not np.isfinite(frame.points[k]).any()
         assert (frame.status[:, k] == TrackStatus.REJECTED).any()
+
+
+def _bar_frames(shift: int):
+    """A textured bar 9 px wide (a forearm) over a textured static backdrop, before and after
+    moving ``shift`` px to the right: (plate, previous frame, current frame, points on the
+    bar in the previous frame)."""
+    rng = np.random.default_rng(3)
+
+    def texture(h, w):
+        return cv2.GaussianBlur(rng.uniform(0, 255, (h, w)).astype(np.float32), (0, 0), 1.2)
+
+    plate = texture(120, 200).astype(np.uint8)
+    bar = texture(80, 9)
+    bar = ((bar - bar.mean()) * 1.5 + 128).clip(0, 255).astype(np.uint8)
+
+    def frame(x):
+        img = plate.copy()
+        img[20:100, x:x + 9] = bar
+        return img
+
+    pts = np.array([[64.0, y] for y in range(30, 95, 6)])
+    return plate, frame(60), frame(60 + shift), pts
+
+
+def _bare_tracker(plate, pixels, velocity):
+    """Just the state :meth:`Tracker._coarse_start` reads: one view, its plate, the points'
+    pixels and velocities in the previous frame."""
+    from types import MethodType, SimpleNamespace
+
+    t = SimpleNamespace(background=plate[None], foreground_threshold=3.0, _blanked={},
+                        half_size=7, index=0, _pixels=pixels[None], _velocity=velocity[None])
+    t._blank = MethodType(Tracker._blank, t)
+    t._blanked_flow = MethodType(Tracker._blanked_flow, t)
+    return t
+
+
+def test_the_coarse_start_follows_a_thin_limb_over_a_textured_backdrop():
+    """The bar moves 10 px and pyramidal LK starts from its old place (a point's first step
+    has no velocity). On the plain frames the pyramid's coarse levels, whose window is mostly
+    backdrop, hold the points still (measured: 0 of 11 within 1 px); with the backdrop
+    blanked against its plate they follow the bar (10 of 11)."""
+    from encoder.tracker import _coarse_flow
+
+    plate, prev, cur, pts = _bar_frames(10)
+    truth = pts + [10.0, 0.0]
+    t = _bare_tracker(plate, pts, np.zeros_like(pts))
+    blanked = [t._blank(img, 0, f) for f, img in enumerate((prev, cur))]
+    assert blanked[0][50, 10] == 0 and np.array_equal(blanked[0][20:100, 60:69], prev[20:100, 60:69])
+    assert t._blank(prev, 0, 1) is blanked[1]  # frame 1's, kept for the next step
+    with np.errstate(invalid="ignore"):
+        plain = np.linalg.norm(_coarse_flow(prev, cur, pts, pts, 7) - truth, axis=1) < 1
+        masked = np.linalg.norm(_coarse_flow(*blanked, pts, pts, 7) - truth, axis=1) < 1
+    assert plain.sum() <= 2 and masked.sum() >= 9, (plain.sum(), masked.sum())
+
+
+@pytest.mark.parametrize("shift, velocity, fast", [
+    (10, 0.0, False),  # a first step of a walk's speed: measured on the blanked starts
+    (20, 0.0, True),  # ... of a run's (LK from no motion follows this bar up to ~20 px)
+    (10, 9.0, False),  # later steps: the points' own last motion decides
+    (26, 23.0, True),
+])
+def test_only_a_fast_body_takes_its_coarse_start_on_the_blanked_frames(shift, velocity, fast):
+    """:data:`encoder.tracker.FAST_BODY_PX` splits the studio's walks (6-13 px a frame) from
+    its runs (21-28): a slow view keeps the plain frames' start, a fast one gets the blanked
+    frames', and the fast view's points follow the bar there."""
+    from encoder.tracker import FAST_BODY_PX, _coarse_flow
+
+    plate, prev, cur, pts = _bar_frames(shift)
+    vel = np.tile([velocity, 0.0], (len(pts), 1))
+    t = _bare_tracker(plate, pts, vel)
+    pred = pts + vel
+    with np.errstate(invalid="ignore"):
+        got = Tracker._coarse_start(t, 0, prev, cur, np.arange(len(pts)), pred)
+        plain = _coarse_flow(prev, cur, pts, pred, 7)
+        blanked = _coarse_flow(t._blank(prev, 0, 0), t._blank(cur, 0, 1), pts, pred, 7)
+    assert (velocity > FAST_BODY_PX) == (fast and velocity > 0)
+    assert_allclose(got, blanked if fast else plain, equal_nan=True)
+    if fast:
+        found = np.isfinite(got[:, 0])  # the rest go on to the NCC search
+        assert found.sum() >= (9 if velocity else 5)
+        assert (np.linalg.norm(got[found] - (pts[found] + [shift, 0.0]), axis=1) < 1).all()
+    else:
+        t_none = _bare_tracker(plate, pts, vel)
+        t_none.background = None  # without plates, always the plain frames
+        assert_allclose(Tracker._coarse_start(t_none, 0, prev, cur, np.arange(len(pts)), pred),
+                        plain, equal_nan=True)
