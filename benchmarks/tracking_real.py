@@ -211,17 +211,15 @@ def read_grey(path: Path, n: int) -> np.ndarray:
 
 def fit_to_video(cam, frame: np.ndarray, rep: BenchReport, root: Path):
     """The camera for frames of another size than its calibration (cam01, cam02: 1080x1920
-    video, 1088x1920 calibration).
-
-    Where the width differs and the frame carries black bands top and bottom, the video is the
-    calibrated image scaled by ``s = width ratio`` and letterboxed: ``x' = s (x + 0.5) - 0.5``,
-    ``y' = s (y + 0.5) - 0.5 + pad``, ``pad = (H - s H_cal) / 2`` (K scaled accordingly; the
-    distortion, in normalised coordinates, is unchanged). Otherwise a crop at the top-left
-    corner is assumed (K unchanged). Checked, where the calibration's scene image
+    video, 1088x1920 calibration): the calibrated image scaled and letterboxed where the frame
+    has black bands (:func:`encoder.capture.letterboxed_camera`, as ``bapcast encode`` and
+    ``track`` take such videos), else a crop at the top-left corner (K unchanged; an
+    assumption). Checked, where the calibration's scene image
     (``calibration/extrinsics/<cam>_ext.png``) exists, by the NCC of the frame with that image
-    mapped by either model.
-    """
-    from shared.camera import Camera
+    mapped by either model."""
+    from dataclasses import replace
+
+    from encoder.capture import letterboxed_camera
 
     H, W = frame.shape
     wc, hc = cam.size
@@ -230,21 +228,21 @@ def fit_to_video(cam, frame: np.ndarray, rep: BenchReport, root: Path):
     s = W / wc
     pad = (H - s * hc) / 2
     band = int(np.floor(pad))
-    letterbox = (band >= 1 and frame[:band].mean() < 12 and frame[H - band:].mean() < 12)
-    if letterbox:
-        A = np.array([[s, 0, 0.5 * (s - 1)], [0, s, 0.5 * (s - 1) + pad], [0, 0, 1.0]])
+    fitted = letterboxed_camera(cam, frame)
+    if fitted is not None:
         model = f"scaled by {W}/{wc} and letterboxed ({pad:.2f} px bands, black)"
     else:
-        A = np.eye(3)
+        fitted = replace(cam, size=(W, H))
         model = "cropped at the top-left corner (an assumption: no black bands)"
     check = ""
     scene = root / "calibration" / "extrinsics" / f"{cam.name}_ext.png"
     img = cv2.imread(str(scene), cv2.IMREAD_GRAYSCALE) if scene.exists() else None
     if img is not None and img.shape == (hc, wc):
         scores = {}
-        for label, M in (("scale+letterbox", np.array([[s, 0, 0.5 * (s - 1)],
-                                                      [0, s, 0.5 * (s - 1) + pad]])),
-                         ("crop", np.array([[1.0, 0, 0], [0, 1.0, 0]]))):
+        scaled = replace(cam, K=np.diag([s, s, 1.0]) @ cam.K)  # for the pixel map alone
+        boxed = letterboxed_camera(cam, np.zeros((H, W), np.uint8)) or scaled
+        for label, c in (("scale+letterbox", boxed), ("crop", cam)):
+            M = (c.K @ np.linalg.inv(cam.K))[:2]  # calibrated pixel -> video pixel
             warped = cv2.warpAffine(img, M, (W, H), flags=cv2.INTER_AREA)
             scores[label] = _ncc(warped[max(band, 1) + 8:H - band - 8, 8:W - 8],
                                  frame[max(band, 1) + 8:H - band - 8, 8:W - 8])
@@ -252,7 +250,7 @@ def fit_to_video(cam, frame: np.ndarray, rep: BenchReport, root: Path):
                  ", ".join(f"{k} {v:.3f}" for k, v in scores.items()) + ")")
     rep.notes.append(f"{cam.name}: video {W}x{H}, calibration {wc}x{hc}: frames taken as "
                      f"{model}{check}")
-    return Camera(cam.name, A @ cam.K, cam.dist, cam.R, cam.t, (W, H))
+    return fitted
 
 
 def _ncc(a: np.ndarray, b: np.ndarray) -> float:

@@ -587,6 +587,10 @@ def _label(traj, usable, clusters, mask, cam, fps, parts, confident, max_distanc
     return (front if moving else None), scale
 
 
+MIN_KEYPOINTS = 6
+"""Fewest confident points :func:`auto_keypoints` returns (a key-point file needs as many)."""
+
+
 def auto_keypoints(images: np.ndarray, rig: Rig, *, n_points: int = 48, frames: int = 10,
                    seed: int = 0, fps: float = 25.0) -> tuple[np.ndarray, list[str]]:
     """Key points of frame 0 (centre view) and their body parts, found automatically.
@@ -617,8 +621,15 @@ def auto_keypoints(images: np.ndarray, rig: Rig, *, n_points: int = 48, frames: 
     Raises
     ------
     ValueError
-        Wrong shapes or dtype, images that do not fit the rig, too few frames, or no moving
-        foreground.
+        Wrong shapes or dtype, images that do not fit the rig, too few frames, no moving
+        foreground, or fewer than :data:`MIN_KEYPOINTS` confident points.
     """
     res = auto_init(images, rig, n_points=n_points, frames=frames, seed=seed, fps=fps)
+    if len(res.points) < MIN_KEYPOINTS:
+        placed = int(np.isfinite(res.trajectories[..., 0]).any(axis=0).sum())
+        raise ValueError(
+            f"{len(res.points)} of {len(res.candidates)} textured points on the moving "
+            f"foreground came out confident, {MIN_KEYPOINTS} are needed; {placed} of them were "
+            "matched between the views at all (patch matching needs cameras that see the "
+            "body alike: a row a few tens of centimetres apart, not a ring around the room)")
     return res.points, res.parts

@@ -3,13 +3,17 @@
 from __future__ import annotations
 
 import json
+import logging
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from shared.camera import Rig
+from shared.camera import Camera, Rig
 from shared.errors import InputError
+
+log = logging.getLogger(__name__)
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
@@ -48,22 +52,76 @@ def _read_view(path: Path) -> np.ndarray:
     return np.stack(frames)
 
 
-def load_views(paths, rig: Rig) -> np.ndarray:
-    """Frames (T, C, H, W) of three views (rig order), checked against each other and the rig."""
+LETTERBOX_BLACK = 12.0
+"""Mean grey level under which the bands at a frame's top and bottom count as black."""
+
+
+def letterboxed_camera(cam: Camera, frame: np.ndarray) -> Camera | None:
+    """``cam`` as it sees the frames of a video that is its calibrated image scaled to the
+    frame's width and letterboxed (black bands top and bottom), or None where ``frame``
+    (H, W) is not such a picture. Qualisys exports its Miqus videos so: 1080x1920 frames of a
+    sensor calibrated at 1088x1920 (Pose2Sim's demo). With ``s = W / W_cal`` and ``pad = (H -
+    s H_cal) / 2``, a calibrated pixel (x, y) lands at ``(s (x + 0.5) - 0.5, s (y + 0.5) - 0.5
+    + pad)``: K is scaled accordingly; the distortion, in normalised coordinates, is kept."""
+    H, W = frame.shape[:2]
+    wc, hc = cam.size
+    s = W / wc
+    pad = (H - s * hc) / 2
+    band = int(np.floor(pad))
+    if (W, H) == (wc, hc) or band < 1 or abs(s - 1) > 0.05:
+        return None
+    if not (frame[:band].mean() < LETTERBOX_BLACK and frame[H - band:].mean() < LETTERBOX_BLACK):
+        return None
+    A = np.array([[s, 0, 0.5 * (s - 1)], [0, s, 0.5 * (s - 1) + pad], [0, 0, 1.0]])
+    return replace(cam, K=A @ cam.K, size=(W, H))
+
+
+def load_views(paths, rig: Rig) -> tuple[np.ndarray, Rig]:
+    """Frames (T, C, H, W) of three views (rig order), checked against each other and the
+    rig, and the rig as they see it. A view whose frames are its camera's calibrated image
+    letterboxed (:func:`letterboxed_camera`) gets its camera fitted to them (logged); any other
+    size than the camera's is an error. Views of different sizes are padded with black at the
+    right and bottom to the largest (their pixels' coordinates unchanged), which becomes every
+    camera's size."""
     paths = [Path(p) for p in paths]
     if len(paths) != len(rig):
-        raise InputError(f"{len(paths)} views given but the rig has {len(rig)} cameras")
+        hint = (f"; choose {len(paths)} of them with --cameras ({', '.join(rig.names)})"
+                if len(rig) > len(paths) else "")
+        raise InputError(f"{len(paths)} views given but the rig has {len(rig)} cameras{hint}")
     views = [_read_view(p) for p in paths]
     lengths = {len(v) for v in views}
     if len(lengths) != 1:
         raise InputError("views of different lengths: " +
                          ", ".join(f"{p}: {len(v)} frames" for p, v in zip(paths, views)))
+    cams = []
     for p, v, cam in zip(paths, views, rig.cameras):
         h, w = v.shape[1:]
         if (w, h) != tuple(cam.size):
-            raise InputError(f"{p}: frames are {w}x{h} but rig camera {cam.name!r} is "
-                             f"{cam.size[0]}x{cam.size[1]}")
-    return np.stack(views, axis=1)
+            fitted = letterboxed_camera(cam, v[0])
+            if fitted is None:
+                raise InputError(f"{p}: frames are {w}x{h} but rig camera {cam.name!r} is "
+                                 f"{cam.size[0]}x{cam.size[1]}")
+            log.warning("%s: frames are %dx%d, rig camera %r %dx%d: taken as its image scaled "
+                        "by %.4f and letterboxed (black bands of %.2f px top and bottom)", p, w,
+                        h, cam.name, *cam.size, w / cam.size[0],
+                        (h - w / cam.size[0] * cam.size[1]) / 2)
+            cam = fitted
+        cams.append(cam)
+    frames = pad_views(views)
+    size = (frames.shape[-1], frames.shape[-2])
+    return frames, replace(rig, cameras=tuple(replace(c, size=size) for c in cams))
+
+
+def pad_views(views) -> np.ndarray:
+    """Per-view frames (T, H_c, W_c) or images (H_c, W_c) stacked along a new second (first)
+    axis, padded with black at the right and bottom to the largest size."""
+    views = [np.asarray(v) for v in views]
+    H = max(v.shape[-2] for v in views)
+    W = max(v.shape[-1] for v in views)
+    out = np.zeros((*views[0].shape[:-2], len(views), H, W), views[0].dtype)
+    for c, v in enumerate(views):
+        out[..., c, :v.shape[-2], :v.shape[-1]] = v
+    return out
 
 
 MEDIAN_FRAMES = 51
@@ -94,7 +152,8 @@ def median_plate(frames: np.ndarray, max_frames: int = MEDIAN_FRAMES) -> np.ndar
 def load_background(paths, rig: Rig) -> np.ndarray:
     """Each camera's plate of the empty set (C, H, W) uint8, rig order: from an image, or the
     per-pixel median of an image folder's or a video's frames (a few seconds of the empty set
-    give a plate with little of the cameras' noise), checked against the rig."""
+    give a plate with little of the cameras' noise), checked against the rig (as
+    :func:`load_views` returns it) and padded as :func:`load_views` pads the views."""
     import cv2
 
     paths = [Path(p) for p in paths]
@@ -116,7 +175,7 @@ def load_background(paths, rig: Rig) -> np.ndarray:
             raise InputError(f"{p}: the background is {w}x{h} but rig camera {cam.name!r} is "
                              f"{cam.size[0]}x{cam.size[1]}")
         plates.append(img)
-    return np.stack(plates)
+    return pad_views(plates)
 
 
 KEYPOINTS_FORMAT = "bapcast-keypoints"

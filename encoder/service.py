@@ -126,6 +126,8 @@ class EncoderSettings:
     # subject who moves across the set, where no empty-set frames were shot.
     background_median: bool = False
     rig: str | None = None
+    # The rig's cameras the views are, in their order (a rig of more cameras than views).
+    cameras: list[str] = field(default_factory=list)
     keypoints: str | None = None
     window: int = 10  # frames of the body (BDP) estimate
     frames: int = 60  # studio sequence length
@@ -666,7 +668,9 @@ def prepare_source(s: EncoderSettings, progress=None):
         if s.rig is None:
             raise InputError("views need a rig file (--rig)")
         rig = load_rig(s.rig)
-        frames = load_views(s.views, rig)
+        if s.cameras:
+            rig = rig.select(s.cameras)
+        frames, rig = load_views(s.views, rig)
         plates = None
         if s.use_background and s.background:
             plates = load_background(s.background, rig)

@@ -131,11 +131,18 @@ def add_background_arguments(p) -> None:
                    const=False, help="track without background plates (the studio's included)")
 
 
+def add_camera_argument(p) -> None:
+    p.add_argument("--cameras", nargs=3, metavar=("LEFT", "CENTRE", "RIGHT"),
+                   help="the rig's cameras the views are, by name, in the views' order (a rig "
+                        "of more than three cameras; default: the rig's own three)")
+
+
 def add_arguments(p) -> None:
     p.add_argument("--out", "-o", required=True, help="output base name (writes OUT.csv, OUT.npz)")
     p.add_argument("--views", nargs=3, metavar=("LEFT", "CENTRE", "RIGHT"),
                    help="three videos or image folders in rig order (default: the studio)")
     p.add_argument("--rig", help="rig file (bapcast/Anipose TOML, OpenCV YAML/XML, Qualisys)")
+    add_camera_argument(p)
     add_background_arguments(p)
     p.add_argument("--keypoints", help="key-point file of the first centre-view frame "
                                        "(`bapcast pick` writes one)")

@@ -174,6 +174,21 @@ class Rig:
         """Where the rig looks from (3,): the mean of its cameras' centres."""
         return np.mean([c.centre for c in self.cameras], axis=0)
 
+    def select(self, names) -> Rig:
+        """The rig of the cameras ``names`` (in that order: a rig of four or more cameras
+        tracked with three of them, LEFT CENTRE RIGHT); the middle one is its centre.
+        InputError for a name the rig lacks or one given twice."""
+        names = [str(n) for n in names]
+        by_name = {c.name: c for c in self.cameras}
+        missing = [n for n in names if n not in by_name]
+        if missing:
+            raise InputError(f"no camera {', '.join(map(repr, missing))} in the rig (its "
+                             f"cameras: {', '.join(self.names)})")
+        if len(set(names)) != len(names):
+            raise InputError(f"cameras given twice: {', '.join(names)}")
+        return Rig(tuple(by_name[n] for n in names), centre=len(names) // 2,
+                   metadata=dict(self.metadata))
+
     def project(self, points: np.ndarray) -> np.ndarray:
         """Pixels (C, ..., 2) of world points (..., 3) in every camera."""
         return np.stack([c.project(points) for c in self.cameras])

@@ -139,8 +139,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="three videos or image folders in rig order")
     p.add_argument("--rig", help="rig file of the three cameras (bapcast or Anipose TOML, "
                                  "OpenCV YAML/XML, Qualisys .qca.txt)")
-    from encoder.track import add_background_arguments
+    from encoder.track import add_background_arguments, add_camera_argument
 
+    add_camera_argument(p)
     add_background_arguments(p)
     p.add_argument("--keypoints", help="key-point file (JSON) of the first centre-view frame "
                                        "(`bapcast pick` writes one; without it, found "
@@ -296,6 +297,7 @@ def _encoder_settings(args, table):
     over["stream_id"] = getattr(args, "stream_id", None)
     over["connect_retries"] = getattr(args, "connect_retries", None)
     over["views"] = getattr(args, "views", None)
+    over["cameras"] = getattr(args, "cameras", None)
     over["background"] = getattr(args, "background", None)
     over["use_background"] = getattr(args, "use_background", None)
     over["background_median"] = getattr(args, "background_median", None)

@@ -140,7 +140,7 @@ def test_background_plates_from_files(views, tmp_path, capsys):
     capsys.readouterr()
     got = np.load(tmp_path / "out" / "traj.npz")
     rig = load_rig(views / "rig.toml")
-    frames = load_views([views / n for n in ("left", "centre", "right")], rig)
+    frames, rig = load_views([views / n for n in ("left", "centre", "right")], rig)
     kp, parts, start = read_keypoints(views / "keypoints.json", rig.cameras[rig.centre].size)
     bg = np.stack([cv2.imread(p, cv2.IMREAD_GRAYSCALE) for p in plates])
     want = track_sequence(frames, rig, kp, parts, start_frames=start, background=bg, fit=False)
@@ -153,3 +153,33 @@ def test_background_plates_from_files(views, tmp_path, capsys):
     cv2.imwrite(str(small), cv2.imread(plates[1], cv2.IMREAD_GRAYSCALE)[:100])
     argv = _track(views, tmp_path, "--background", plates[0], str(small), plates[2])
     _fails(argv, capsys, r"small\.png: the background is 640x100", tmp_path)
+
+
+def test_a_rig_of_more_cameras_is_tracked_with_the_three_named(views, tmp_path, capsys):
+    """A rig file of four cameras (the studio's three and one more): `track` asks for
+    --cameras, and with them tracks as with the three-camera rig."""
+    from dataclasses import replace
+
+    import numpy as np
+
+    from shared.camera import Rig
+    from shared.rigfiles import load_rig
+
+    rig = load_rig(views / "rig.toml")
+    names = list(rig.names)
+    four = Rig((replace(rig.cameras[0], name="spare"), *rig.cameras), centre=2)
+    seq = _copy(views, tmp_path)
+    four.save(seq / "rig.toml")
+    _fails(_track(seq, tmp_path, "--no-fit"), capsys,
+           r"3 views given but the rig has 4 cameras; choose 3 of them with --cameras "
+           r"\(spare, " + ", ".join(names) + r"\)", tmp_path)
+    assert main(_track(seq, tmp_path, "--no-fit", "--cameras", *names)) == 0
+    got = np.load(tmp_path / "out" / "traj.npz")["points"]
+    shutil.rmtree(tmp_path / "out")
+    assert main(_track(views, tmp_path, "--no-fit")) == 0
+    want = np.load(tmp_path / "out" / "traj.npz")["points"]
+    capsys.readouterr()
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)  # the rig file's floats: 1e-14
+    shutil.rmtree(tmp_path / "out")
+    _fails(_track(seq, tmp_path, "--no-fit", "--cameras", names[0], "nope", names[2]), capsys,
+           r"no camera 'nope' in the rig", tmp_path)

@@ -115,6 +115,13 @@ def test_bad_input_raises(seq):
     still = np.repeat(images[:1], 10, axis=0)
     with pytest.raises(ValueError, match="no moving foreground"):
         auto_keypoints(still, rig)
+    # Side views that do not show the body as the rig says (mirrored): nothing matches
+    # between the views, and it says so rather than returning no key points.
+    mirrored = images.copy()
+    mirrored[:, [0, 2]] = images[:, [0, 2], :, ::-1]
+    with pytest.raises(ValueError, match=r"0 of \d+ textured points .* confident, 6 are "
+                                         r"needed; 0 of them were matched between the views"):
+        auto_keypoints(mirrored, rig)
 
 
 # -- the pieces -------------------------------------------------------------------------------

@@ -116,3 +116,91 @@ def test_plates_from_the_views_own_frames(rig, tmp_path):
         EncoderSettings(views=views, background=views, background_median=True)
     s.use_background = False
     assert prepare_source(s)[-1] is None
+
+
+def test_a_rig_of_more_cameras_gives_the_views_theirs_by_name(rig):
+    from dataclasses import replace
+
+    four = replace(rig, cameras=(*rig.cameras, replace(rig.cameras[0], name="extra")))
+    names = [c.name for c in rig.cameras]
+    got = four.select(["extra", names[2], names[0]])
+    assert [c.name for c in got.cameras] == ["extra", names[2], names[0]]
+    assert got.centre == 1 and got.cameras[1] is rig.cameras[2]
+    with pytest.raises(InputError, match=r"no camera 'cam9' in the rig \(its cameras: .*extra"):
+        four.select(["cam9", names[1], names[2]])
+    with pytest.raises(InputError, match="twice"):
+        four.select([names[0], names[0], names[1]])
+
+
+def _calibrated(size=(400, 200)):
+    from shared.camera import look_at
+
+    K = np.array([[300.0, 0, size[0] / 2 - 0.5], [0, 300.0, size[1] / 2 - 0.5], [0, 0, 1]])
+    return look_at("cam", [0.0, 1.0, 4.0], [0.0, 1.0, 0.0], K=K, size=size)
+
+
+def _letterbox(image: np.ndarray, width: int) -> np.ndarray:
+    """``image`` scaled to ``width`` and padded with black bands top and bottom to its height."""
+    h, w = image.shape
+    small = cv2.resize(image, (width, round(h * width / w)), interpolation=cv2.INTER_AREA)
+    out = np.zeros((h, width), np.uint8)
+    top = (h - small.shape[0]) // 2
+    out[top:top + small.shape[0]] = small
+    return out
+
+
+def test_a_letterboxed_video_gets_its_camera_fitted():
+    """Qualisys's way: the calibrated 400x200 image scaled to 392 px wide (s = 0.98) with
+    2-px black bands top and bottom; a world point the calibration puts at (x, y) is then at
+    (s (x + 0.5) - 0.5, s (y + 0.5) - 0.5 + 2). A frame without black bands is no letterbox."""
+    from encoder.capture import letterboxed_camera
+
+    cam = _calibrated()
+    rng = np.random.default_rng(2)
+    picture = rng.integers(40, 220, (200, 400)).astype(np.uint8)
+    fitted = letterboxed_camera(cam, _letterbox(picture, 392))
+    assert fitted is not None and fitted.size == (392, 200)
+    X = np.array([[0.3, 1.2, 0.4], [-0.5, 0.9, -0.6]])
+    s = 392 / 400
+    assert_px = (cam.project(X) + 0.5) * s - 0.5 + [0.0, 2.0]
+    np.testing.assert_allclose(fitted.project(X), assert_px, atol=1e-9)
+    assert letterboxed_camera(cam, picture[:, :392]) is None  # cropped, not letterboxed
+    assert letterboxed_camera(cam, picture) is None  # the calibrated size itself
+
+
+def test_views_of_other_sizes_are_fitted_and_padded(tmp_path):
+    """The centre view letterboxed (392x200) against a 400x200 calibration: its camera is
+    fitted and its frames padded with black to the others' 400 px; a view of any other size
+    is a one-line error naming it; a rig of more cameras than views says to choose."""
+    from dataclasses import replace
+
+    from encoder.capture import letterboxed_camera, load_views
+    from shared.camera import Rig
+
+    cam = _calibrated()
+    rig = Rig((replace(cam, name="a"), replace(cam, name="b"), replace(cam, name="c")))
+    rng = np.random.default_rng(4)
+    pictures = rng.integers(40, 220, (3, 2, 200, 400)).astype(np.uint8)  # view, frame
+    paths = []
+    for v, name in enumerate("abc"):
+        d = tmp_path / name
+        d.mkdir()
+        for t in range(2):
+            img = _letterbox(pictures[v, t], 392) if name == "b" else pictures[v, t]
+            cv2.imwrite(str(d / f"{t}.png"), img)
+        paths.append(d)
+    frames, got = load_views(paths, rig)
+    assert frames.shape == (2, 3, 200, 400)
+    assert np.array_equal(frames[:, 0], pictures[0]) and not frames[:, 1, :, 392:].any()
+    assert all(c.size == (400, 200) for c in got.cameras)  # the padded frames'
+    np.testing.assert_array_equal(got.cameras[0].K, cam.K)
+    np.testing.assert_allclose(got.cameras[1].K, letterboxed_camera(cam, frames[0, 1, :, :392]).K)
+    np.testing.assert_allclose(got.cameras[1].K[0, 0], 300.0 * 392 / 400)
+    cv2.imwrite(str(paths[2] / "0.png"), pictures[2, 0, :, :380])
+    cv2.imwrite(str(paths[2] / "1.png"), pictures[2, 1, :, :380])
+    with pytest.raises(InputError, match=r"c: frames are 380x200 but rig camera 'c' is 400x200"):
+        load_views(paths, rig)
+    four = Rig((*rig.cameras, replace(cam, name="d")))
+    with pytest.raises(InputError, match=r"rig has 4 cameras; choose 3 of them with --cameras "
+                                         r"\(a, b, c, d\)"):
+        load_views(paths, four)
