@@ -179,6 +179,9 @@ class EncoderSettings:
         if self.views and len(self.views) != 3:
             raise ValueError(f"[encoder] views must list three videos or folders, got "
                              f"{len(self.views)}")
+        if self.cameras and (len(self.cameras) != 3 or not self.views):
+            raise ValueError(f"[encoder] cameras must name the three views' cameras (with "
+                             f"views), got {list(self.cameras)!r}")
         if self.background and len(self.background) != 3:
             raise ValueError(f"[encoder] background must list three plates (images, folders "
                              f"or videos), got {len(self.background)}")

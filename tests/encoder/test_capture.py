@@ -64,6 +64,10 @@ def test_bad_plates_are_input_errors_naming_the_file(rig, tmp_path):
 
 
 def test_plates_go_with_views_and_the_studio_brings_its_own(tmp_path):
+    with pytest.raises(ValueError, match="cameras must name the three views' cameras"):
+        EncoderSettings(cameras=["a", "b", "c"])  # no views
+    with pytest.raises(ValueError, match="cameras must name"):
+        EncoderSettings(views=["a", "b", "c"], cameras=["a", "b"])
     with pytest.raises(ValueError, match="background"):
         EncoderSettings(background=["a.png", "b.png", "c.png"])  # no views
     with pytest.raises(ValueError, match="three"):
