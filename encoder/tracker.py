@@ -388,8 +388,10 @@ with their background blanked against the view's plate (:meth:`Tracker._blank`):
 coarse levels, whose window at level 3 takes in 120 px of mostly static backdrop around a limb
 a few pixels wide, then follow the body, not the backdrop. Only with plates
 (``Tracker(background=)``). The CMU runs move 21-28 px a frame at 25 fps in the studio's
-centre view, the walks 6-13: 09_01 (seeds 0 and 1) 246 -> 126 and 228 -> 138 mm fit MPJPE;
-02_03, whose points begin slower, 97 -> 98 mm; of the 30 sequences of the two sets only
+centre view, the walks 6-13: 09_01 (texture seeds 0-3) 246, 228, 187, 145 -> 126, 138, 139,
+139 mm fit MPJPE; 02_03, whose points begin slower, 97, 133, 97, 84 -> 98, 139, 97, 120 (worse
+on average, 103 -> 114: the gate opens there only from the tenth frame or so, the body
+estimate's window half blanked and half not); of the 30 sequences of the two sets only
 three 08_01 ones change (the walker entering the view: 41.1 -> 37.6, 36.7 -> 38.0, 25.4 ->
 25.6 mm). Blanked for every view and step instead, the runs gain as much (02_03 81 mm) but
 the walks lose (sets 16.95 / 17.98 -> 18.09 / 19.17 mm); at 15 px 08_01 swings both ways
