@@ -59,10 +59,12 @@ LETTERBOX_BLACK = 12.0
 def letterboxed_camera(cam: Camera, frame: np.ndarray) -> Camera | None:
     """``cam`` as it sees the frames of a video that is its calibrated image scaled to the
     frame's width and letterboxed (black bands top and bottom), or None where ``frame``
-    (H, W) is not such a picture. Qualisys exports its Miqus videos so: 1080x1920 frames of a
-    sensor calibrated at 1088x1920 (Pose2Sim's demo). With ``s = W / W_cal`` and ``pad = (H -
-    s H_cal) / 2``, a calibrated pixel (x, y) lands at ``(s (x + 0.5) - 0.5, s (y + 0.5) - 0.5
-    + pad)``: K is scaled accordingly; the distortion, in normalised coordinates, is kept."""
+    (H, W) is not such a picture (bands under a pixel, a scale more than 5 % off 1, or bands
+    not black: :data:`LETTERBOX_BLACK`). Qualisys exports its Miqus videos so: 1080x1920
+    frames of a sensor calibrated at 1088x1920 (Pose2Sim's demo). With ``s = W / W_cal`` and
+    ``pad = (H - s H_cal) / 2``, a calibrated pixel (x, y) lands at ``(s (x + 0.5) - 0.5,
+    s (y + 0.5) - 0.5 + pad)``: K is scaled accordingly; the distortion, in normalised
+    coordinates, is kept."""
     H, W = frame.shape[:2]
     wc, hc = cam.size
     s = W / wc
