@@ -27,8 +27,10 @@ same clips (07_01 and 02_01 with seeds 4-6, 08_01 with 3-5, the gait with 7-9) a
 these ten gave 26.5, so judge a change on a fresh ``--seed`` too);
 ``--set tuned`` runs those ten and eight more seeds of the same clips (the 18 the tracker's
 changes were tuned on), ``--set held-out`` twelve others (07_01 and 02_01 seeds 4-6, 08_01
-3-5, the gait 7-9); ``--jobs 2`` runs two sequences at a time (both cores: about 3.5 minutes
-for both sets); ``--no-background`` tracks without the studio's empty-set plates.
+3-5, the gait 7-9); ``--set runs`` the CMU runs 02_03 and 09_01 with seeds 0-3, which are
+not yet followed (fit MPJPE 98-139 mm); ``--jobs 2`` runs two sequences at a time (both cores:
+about 3.5 minutes for both walking sets); ``--no-background`` tracks without the studio's
+empty-set plates.
 ``--quick`` runs two sequences (07_01 and the gait, seed 0) of 16 frames. There are no targets:
 the issues' targets are on single clips (``bapcast bench tracking``, ``fitting``); these are
 the measures behind their notes.
@@ -59,7 +61,11 @@ TUNED = SEQUENCES + (("07_01", 2), ("07_01", 3), ("02_01", 2), ("02_01", 3), ("0
                      (None, 4), (None, 5), (None, 6))
 HELD_OUT = (("07_01", 4), ("07_01", 5), ("07_01", 6), ("02_01", 4), ("02_01", 5), ("02_01", 6),
             ("08_01", 3), ("08_01", 4), ("08_01", 5), (None, 7), (None, 8), (None, 9))
-SETS = {"ten": SEQUENCES, "tuned": TUNED, "held-out": HELD_OUT}
+#: "runs": the CMU runs (about 3.5 m/s; 36 and 31 frames at 25 fps), which the tracker does
+#: not yet follow (docs/ARCHITECTURE.md, "What is thin"): a change meant for them is judged
+#: here, and on the two walking sets for what it costs the walks.
+RUNS = tuple((clip, seed) for clip in ("02_03", "09_01") for seed in range(4))
+SETS = {"ten": SEQUENCES, "tuned": TUNED, "held-out": HELD_OUT, "runs": RUNS}
 QUICK = (("07_01", 0), (None, 0))
 FRAMES, FRAMES_QUICK = 50, 16
 WINDOW = 10
