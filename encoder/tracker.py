@@ -386,12 +386,15 @@ over the last step, or, while none of them has moved yet, of their coarse starts
 temporal step's coarse start (pyramidal Lucas-Kanade, :func:`_coarse_flow`) on both frames
 with their background blanked against the view's plate (:meth:`Tracker._blank`): the pyramid's
 coarse levels, whose window at level 3 takes in 120 px of mostly static backdrop around a limb
-a few pixels wide, then follow the body, not the backdrop. Only with plates
-(``Tracker(background=)``). The CMU runs move 21-28 px a frame at 25 fps in the studio's
-centre view, the walks 6-13: 09_01 (texture seeds 0-3) 246, 228, 187, 145 -> 126, 138, 139,
-139 mm fit MPJPE; 02_03, whose points begin slower, 97, 133, 97, 84 -> 98, 139, 97, 120 (worse
-on average, 103 -> 114: the gate opens there only from the tenth frame or so, the body
-estimate's window half blanked and half not); of the 30 sequences of the two sets only
+a few pixels wide, then follow the body, not the backdrop; and its points that have not moved
+yet (found again, or picked in a later frame) are predicted to move with the others (their
+median motion) rather than to stand. Only with plates (``Tracker(background=)``). The CMU runs move 21-28 px a frame at 25 fps in the studio's
+centre view, the walks 6-13 (``bapcast bench sequences --set runs``: 152.2 -> 112.3 mm fit
+MPJPE, tracked 0.424 -> 0.541): 09_01 (texture seeds 0-3) 246, 228, 187, 145 -> 111, 114,
+106, 130 mm; 02_03, whose points begin slower, 97, 133, 97, 84 -> 101, 138, 99, 99 (worse on
+average, 103 -> 109: the gate opens there only from the tenth frame or so, the body
+estimate's window half blanked and half not; the blanked start alone, without the moving
+prediction, gave 124.3 mm on the runs); of the 30 sequences of the two walking sets only
 three 08_01 ones change (the walker entering the view: 41.1 -> 37.6, 36.7 -> 38.0, 25.4 ->
 25.6 mm). Blanked for every view and step instead, the runs gain as much (02_03 81 mm) but
 the walks lose (sets 16.95 / 17.98 -> 18.09 / 19.17 mm); at 15 px 08_01 swings both ways
@@ -1077,7 +1080,8 @@ class Tracker:
         predicted[idx_t] = pos[idx_t] + self._velocity[v, idx_t]
         if idx_t.size:
             pred = predicted[idx_t]
-            start[idx_t] = self._coarse_start(v, prev, cur, idx_t, pred)
+            start[idx_t], pred = self._coarse_start(v, prev, cur, idx_t, pred)
+            predicted[idx_t] = pred
             miss = np.flatnonzero(~np.isfinite(start[idx_t, 0]))
             if miss.size:  # where the pyramid fails, NCC over a wide window
                 start[idx_t[miss]] = ncc_search(prev, cur, pos[idx_t[miss]], pred[miss],
@@ -1131,11 +1135,12 @@ class Tracker:
     def _coarse_start(self, v: int, prev: np.ndarray, cur: np.ndarray, idx: np.ndarray,
                       pred: np.ndarray) -> np.ndarray:
         """Coarse temporal starts (len(idx), 2) of view v's tracked points ``idx`` from their
-        predictions ``pred``: on the plain frames, or on the blanked ones where the view's
-        body moves fast (:data:`FAST_BODY_PX`)."""
+        predictions ``pred``, and the predictions the later retries start from: on the plain
+        frames, or where the view's body moves fast (:data:`FAST_BODY_PX`) on the blanked
+        ones, with the points that have not moved yet predicted to move as the others."""
         pos = self._pixels[v, idx]
         if self.background is None:
-            return _coarse_flow(prev, cur, pos, pred, self.half_size)
+            return _coarse_flow(prev, cur, pos, pred, self.half_size), pred
         vel = self._velocity[v, idx]
         known = np.any(vel != 0, axis=1)  # moved at least once since found
         blanked = None
@@ -1147,8 +1152,14 @@ class Tracker:
             speed = float(np.median(np.linalg.norm(blanked[ok] - pos[ok], axis=1))
                           ) if ok.sum() >= 3 else 0.0
         if speed <= FAST_BODY_PX:
-            return _coarse_flow(prev, cur, pos, pred, self.half_size)
-        return blanked if blanked is not None else self._blanked_flow(v, prev, cur, pos, pred)
+            return _coarse_flow(prev, cur, pos, pred, self.half_size), pred
+        if blanked is None and (~known).any():
+            # Points that have not moved yet (found this step, or picked in a later frame)
+            # move with the body: its median motion, not none.
+            pred = np.where(known[:, None], pred, pos + np.median(vel[known], axis=0))
+        if blanked is None:
+            blanked = self._blanked_flow(v, prev, cur, pos, pred)
+        return blanked, pred
 
     def _blanked_flow(self, v: int, prev: np.ndarray, cur: np.ndarray, pos: np.ndarray,
                       pred: np.ndarray) -> np.ndarray:

@@ -1214,11 +1214,12 @@ def test_only_a_fast_body_takes_its_coarse_start_on_the_blanked_frames(shift, ve
     t = _bare_tracker(plate, pts, vel)
     pred = pts + vel
     with np.errstate(invalid="ignore"):
-        got = Tracker._coarse_start(t, 0, prev, cur, np.arange(len(pts)), pred)
+        got, got_pred = Tracker._coarse_start(t, 0, prev, cur, np.arange(len(pts)), pred)
         plain = _coarse_flow(prev, cur, pts, pred, 7)
         blanked = _coarse_flow(t._blank(prev, 0, 0), t._blank(cur, 0, 1), pts, pred, 7)
     assert (velocity > FAST_BODY_PX) == (fast and velocity > 0)
     assert_allclose(got, blanked if fast else plain, equal_nan=True)
+    assert_allclose(got_pred, pred)  # every point has moved (or none has): as predicted
     if fast:
         found = np.isfinite(got[:, 0])  # the rest go on to the NCC search
         assert found.sum() >= (9 if velocity else 5)
@@ -1226,5 +1227,27 @@ def test_only_a_fast_body_takes_its_coarse_start_on_the_blanked_frames(shift, ve
     else:
         t_none = _bare_tracker(plate, pts, vel)
         t_none.background = None  # without plates, always the plain frames
-        assert_allclose(Tracker._coarse_start(t_none, 0, prev, cur, np.arange(len(pts)), pred),
-                        plain, equal_nan=True)
+        assert_allclose(Tracker._coarse_start(t_none, 0, prev, cur, np.arange(len(pts)),
+                                              pred)[0], plain, equal_nan=True)
+
+
+def test_in_a_fast_view_points_that_have_not_moved_yet_move_with_the_body():
+    """Three of the bar's points were found this step (no motion yet) while the others moved
+    23 px last step: in a fast view they are predicted 23 px on too, and their blanked coarse
+    starts follow the bar from there; in a slow one (9 px) they keep standing."""
+
+    for shift, velocity, fast in ((26, 23.0, True), (10, 9.0, False)):
+        plate, prev, cur, pts = _bar_frames(shift)
+        vel = np.tile([velocity, 0.0], (len(pts), 1))
+        new = np.array([1, 5, 9])
+        vel[new] = 0.0
+        t = _bare_tracker(plate, pts, vel)
+        with np.errstate(invalid="ignore"):
+            got, pred = Tracker._coarse_start(t, 0, prev, cur, np.arange(len(pts)), pts + vel)
+        want = pts + vel
+        if fast:
+            want[new] = pts[new] + [velocity, 0.0]
+            found = np.isfinite(got[new, 0])
+            assert found.all()
+            assert (np.linalg.norm(got[new] - (pts[new] + [shift, 0.0]), axis=1) < 1).all()
+        assert_allclose(pred, want)
