@@ -1274,6 +1274,18 @@ it (the tracker's ``GUESS_DEPTH_M``); the median is taken, and from then on the 
 uses and predicts the point."""
 
 HELD_DECAY = 0.9
+ROOT_MOVES_ON = True
+"""The per-frame fit's smoothness term holds the root's translation to its constant-velocity
+prediction (a pull against acceleration) rather than to the last frame's place (a pull against
+motion, which held a body back wherever its points were few: 09_01's runner, 14 cm a frame,
+stopped 0.65 m short as it left the view, the fit's root moving 56 mm where the truth moved
+149 with 14 points seen). The joint angles keep their pull to the last frame (the pull to
+their prediction as well: the runs 92.7 mm, and with the root's turn and tilts 91.6).
+``bapcast bench sequences``: the runs 112.3 -> 89.7 mm (every one of the eight better), the
+walking sets 16.77 / 18.10 -> 16.43 / 17.96 mm (14 and 8 better, 3 and 4 worse; without 08_01
+-0.54 / -0.29), joint angles 7.46 / 8.06 -> 7.51 / 7.97 degrees; the tracking's 3-D RMS 12.08 /
+13.37 -> 12.96 / 14.39 mm, a few gross points (07_01 seed 4's worst 95 -> 562 mm) that the
+fit's outlier test drops."""
 """Per-frame factor by which :class:`PoseFitter` relaxes a rotation no seen point moves
 towards the rest pose (where the gait prior, :data:`GAIT_HALF_PERIOD_S`, has nothing seen to
 mirror); with the rest-pose prior against the smoothness (defaults) it is
@@ -1521,7 +1533,8 @@ class PoseFitter:
             result = x0
             self.last_nfev = 0
         else:
-            anchor = np.ascontiguousarray(np.where(held, x_pred, self._prev), dtype=float)
+            moving = held | (_IS_TRANSLATION & ROOT_MOVES_ON)
+            anchor = np.ascontiguousarray(np.where(moving, x_pred, self._prev), dtype=float)
             pelvis = int((seen & self._on_pelvis).sum())
             w_prior = self._w_prior if pelvis >= PELVIS_POINTS else self._w_prior_loose
 

@@ -218,7 +218,10 @@ def test_fit_matches_scipy_reference_cost():
     pelvis = np.isin(body.point_joint, [JOINT_INDEX["HumanoidRoot"], JOINT_INDEX["sacroiliac"]])
     points[2, pelvis] = np.nan  # a frame without the pelvis: the spine's prior is SPINE_PRIOR
     for p in points[1:]:
-        anchor, x0 = fitter._prev.copy(), np.clip(fitter.predict(), _LOWER, _UPPER)
+        # The root's translation held to its constant-velocity prediction (ROOT_MOVES_ON),
+        # the angles to the last pose.
+        anchor = np.where(_IS_TRANSLATION, fitter.predict(), fitter._prev)
+        x0 = np.clip(fitter.predict(), _LOWER, _UPPER)
         seen = np.all(np.isfinite(p), axis=1)
         loose = (seen & pelvis).sum() < PELVIS_POINTS
         w_p = np.where(_IS_TRANSLATION, 0.0, np.where(_SPINE & loose, SPINE_PRIOR, 0.002))
@@ -1038,3 +1041,36 @@ def test_the_body_estimate_and_the_fit_keep_the_subjects_lean(walk_02_01, monkey
     monkeypatch.setattr(fit, "POSTURE_PRIOR", False)
     window, later = lean()
     assert window < -8 and later < -8, (window, later)
+
+
+@pytest.mark.parametrize("moves_on", [True, False])
+def test_a_runner_seen_by_a_few_points_is_not_held_back(monkeypatch, moves_on):
+    """A body running at 3.5 m/s (14 cm a frame at 25 fps) and seen by three points on its
+    pelvis and torso: the smoothness term holds the root's translation to its constant-velocity
+    prediction (:data:`encoder.fit.ROOT_MOVES_ON`), so the fit keeps up with it (measured:
+    the root 0.13 mm off at worst); held to the last frame's place instead it lags behind by
+    the share of the step the smoothness weighs against three points' data (4.6 mm; through
+    tracking, with noisy points the fit's outlier test thins, 09_01's runner fell 0.65 m
+    behind as it left the view)."""
+    import encoder.fit as fit_module
+
+    monkeypatch.setattr(fit_module, "ROOT_MOVES_ON", moves_on)
+    body = synthetic_body()
+    poses = np.tile(walk(1)[0], (12, 1))
+    poses[:, 2] = 0.14 * np.arange(12)  # forwards, 14 cm a frame
+    points, _ = model_points(poses, body.centres, body.point_joint, body.offsets)
+    few = np.flatnonzero(np.isin(body.point_joint, [JOINT_INDEX["HumanoidRoot"],
+                                                    JOINT_INDEX["vl5"]]))[:3]
+    fitter = PoseFitter(body)
+    fitter.reset(poses[0])
+    fitter.fit(points[1])  # every point: the velocity is known from here on
+    lag = []
+    for p, x_true in zip(points[2:], poses[2:]):
+        seen = np.full_like(p, np.nan)
+        seen[few] = p[few]
+        x = fitter.fit(seen)
+        lag.append(abs(x[2] - x_true[2]))
+    if moves_on:
+        assert max(lag) < 0.001
+    else:
+        assert max(lag) > 0.003
