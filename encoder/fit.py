@@ -1298,7 +1298,9 @@ class PoseFitter:
     """Per-frame pose fit with the body fixed, warm-started and smoothed over time.
 
     Each frame minimises ``|pts(x) - points|^2 + |smooth (x - x_prev)|^2 + |prior x|^2`` (seen
-    points only; no prior on translations) over the joint limits, by a bounded (projected)
+    points only; no prior on translations; the root's translation smoothed towards its
+    constant-velocity prediction instead of ``x_prev``, :data:`ROOT_MOVES_ON`) over the joint
+    limits, by a bounded (projected)
     Levenberg-Marquardt with the analytic Jacobian, started from the constant-velocity
     prediction. ``max_nfev`` caps the evaluations (of residuals with the Jacobian) per frame;
     the solve stops earlier once a step moves no parameter by more than ``xtol`` (rad or m)
