@@ -1274,6 +1274,14 @@ it (the tracker's ``GUESS_DEPTH_M``); the median is taken, and from then on the 
 uses and predicts the point."""
 
 HELD_DECAY = 0.9
+SMOOTH_TRANSLATION = 0.1
+"""Weight of the per-frame fit's smoothness term on the root's translation (against 1 on a
+point's metres), now that it pulls towards the constant-velocity prediction
+(:data:`ROOT_MOVES_ON`), against acceleration. From 0.3 (``bapcast bench sequences``): the
+walking sets 16.43 / 17.96 -> 15.85 / 17.64 mm (without 08_01 -0.00 / -0.20), joint angles
+7.51 / 7.97 -> 7.46 / 7.83 degrees, the tracking's 3-D RMS 12.96 / 14.39 -> 11.62 / 13.40 mm;
+the runs 89.7 -> 84.5 mm (angles 27.5 -> 28.3). At 0.03 the held-out set went to 19.39 mm, the
+runs to 85.5; at 1.0 the runs to 138."""
 ROOT_MOVES_ON = True
 """The per-frame fit's smoothness term holds the root's translation to its constant-velocity
 prediction (a pull against acceleration) rather than to the last frame's place (a pull against
@@ -1310,7 +1318,8 @@ class PoseFitter:
     rest pose (:data:`HELD_DECAY`); ``gait_half_period=None`` turns the gait prior off.
     """
 
-    def __init__(self, body: Body, *, smooth: float = 0.01, smooth_translation: float = 0.3,
+    def __init__(self, body: Body, *, smooth: float = 0.01,
+                 smooth_translation: float = SMOOTH_TRANSLATION,
                  prior: float = 0.002, spine_prior: float = SPINE_PRIOR, max_nfev: int = 12,
                  xtol: float = 1e-7, ftol: float = 1e-10,
                  outlier_m: float | None = 0.03, fps: float = 25.0,

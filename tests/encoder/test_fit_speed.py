@@ -19,6 +19,7 @@ from encoder.fit import (
     GAIT_HALF_PERIOD_S,
     HELD_DECAY,
     PELVIS_POINTS,
+    SMOOTH_TRANSLATION,
     SPINE_PRIOR,
     WINDOW_KNEE_MIN_DEG,
     Body,
@@ -214,7 +215,7 @@ def test_fit_matches_scipy_reference_cost():
     points[3, :10] = np.nan
     fitter = PoseFitter(body)
     fitter.reset(poses[0])
-    w_s = np.where(_IS_TRANSLATION, 0.3, 0.01)
+    w_s = np.where(_IS_TRANSLATION, SMOOTH_TRANSLATION, 0.01)
     pelvis = np.isin(body.point_joint, [JOINT_INDEX["HumanoidRoot"], JOINT_INDEX["sacroiliac"]])
     points[2, pelvis] = np.nan  # a frame without the pelvis: the spine's prior is SPINE_PRIOR
     for p in points[1:]:
@@ -1061,7 +1062,8 @@ def test_a_runner_seen_by_a_few_points_is_not_held_back(monkeypatch, moves_on):
     points, _ = model_points(poses, body.centres, body.point_joint, body.offsets)
     few = np.flatnonzero(np.isin(body.point_joint, [JOINT_INDEX["HumanoidRoot"],
                                                     JOINT_INDEX["vl5"]]))[:3]
-    fitter = PoseFitter(body)
+    # The smoothness as strong as before SMOOTH_TRANSLATION (0.3), so the lag shows plainly.
+    fitter = PoseFitter(body, smooth_translation=0.3)
     fitter.reset(poses[0])
     fitter.fit(points[1])  # every point: the velocity is known from here on
     lag = []
