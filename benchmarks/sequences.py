@@ -28,7 +28,7 @@ these ten gave 26.5, so judge a change on a fresh ``--seed`` too);
 ``--set tuned`` runs those ten and eight more seeds of the same clips (the 18 the tracker's
 changes were tuned on), ``--set held-out`` twelve others (07_01 and 02_01 seeds 4-6, 08_01
 3-5, the gait 7-9); ``--set runs`` the CMU runs 02_03 and 09_01 with seeds 0-3, which are
-not yet followed (fit MPJPE 99-138 mm); ``--jobs 2`` runs two sequences at a time (both cores:
+not yet followed well (fit MPJPE 61-122 mm); ``--jobs 2`` runs two sequences at a time (both cores:
 about 3.5 minutes for both walking sets); ``--no-background`` tracks without the studio's
 empty-set plates.
 ``--quick`` runs two sequences (07_01 and the gait, seed 0) of 16 frames. There are no targets:
