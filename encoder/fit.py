@@ -81,6 +81,7 @@ FIT_BAPS: tuple[int, ...] = tuple(BAP_BY_NAME[n].id for n, _, _ in _FIT)
 # Each limb parameter's counterpart on the other side (-1: root, spine, head); BAPs mean the
 # same anatomical motion on both sides, so a mirrored pose has the same values swapped.
 _NAMES = [n for n, _, _ in _FIT]
+_HIPS = np.array([_NAMES.index(f"{s}_hip_flexion") for s in "lr"])
 _MIRROR = np.array([_NAMES.index(("r_" + n[2:]) if n.startswith("l_") else "l_" + n[2:])
                     if n.startswith(("l_", "r_")) else -1 for n in _NAMES])
 GAIT_HALF_PERIOD_S = 0.52
@@ -94,6 +95,19 @@ delay), and 12-14 frames fit best. On the ten studio sequences of ``bapcast benc
 (through tracking) the fit's MPJPE went 51.6 -> 43.7 mm, every sequence lower (02_01 26.5 ->
 20.8, 07_01 42.0 -> 36.6, 08_01 101.8 -> 85.1, the gait seeds 8-10 mm lower); 0.48 and 0.56 s
 gave 44.5 and 43.6 mm."""
+GAIT_ADAPT = True
+"""The gait prior's delay learned from the subject: the zero crossings of the fitted hips'
+flexion difference (left minus right, a walk's or a run's legs swinging in turn, both legs
+seen, beyond :data:`GAIT_PHASE_MIN` either side) are half a stride apart; from the second
+crossing on, their median spacing (the last five), within :data:`GAIT_HALF_PERIOD_MIN_S` ..
+:data:`GAIT_HALF_PERIOD_MAX_S`, replaces :data:`GAIT_HALF_PERIOD_S` where it differs by more
+than :data:`GAIT_ADAPT_MIN_S` (a clearly other gait: the walks' own estimates, noisy, moved
+the tuned set 15.85 -> 16.30 mm when taken as they came). The CMU runs' half stride is 9
+frames at 25 fps against the walks' 13: ``bapcast bench sequences --set runs`` 84.5 -> 79.0
+mm (the same runs at a fixed 0.36 s: 76.1), the walking sets unchanged to the last digit."""
+GAIT_HALF_PERIOD_MIN_S, GAIT_HALF_PERIOD_MAX_S = 0.25, 0.75
+GAIT_PHASE_MIN = np.radians(3.0)
+GAIT_ADAPT_MIN_S = 0.1
 _IS_TRANSLATION = np.array([BAP_BY_NAME[n].kind == "translation" for n, _, _ in _FIT])
 _LOWER = np.array([lo if t else lo * _DEG for (_, lo, _), t in zip(_FIT, _IS_TRANSLATION)])
 _UPPER = np.array([hi if t else hi * _DEG for (_, _, hi), t in zip(_FIT, _IS_TRANSLATION)])
@@ -1333,7 +1347,14 @@ class PoseFitter:
         # Frames of the gait prior's delay (0: off; see GAIT_HALF_PERIOD_S).
         self._half = (0 if gait_half_period is None
                       else max(1, round(gait_half_period * fps)))
+        self._fps = float(fps)
+        self._half_default = self._half
         self._hist: list[tuple[np.ndarray, np.ndarray]] = []  # (params, observed), oldest first
+        # The subject's own half stride (GAIT_ADAPT): frames fitted, the hips' flexion
+        # difference's last confident sample (frame, value) and its zero crossings (frames).
+        self._frames_fitted = 0
+        self._phase_last: tuple[int, float] | None = None
+        self._crossings: list[float] = []
         self.outlier_m = outlier_m  # refit without points the body misses by more (m)
         self._w_smooth = np.where(_IS_TRANSLATION, smooth_translation, smooth)
         self._w_prior = np.where(_IS_TRANSLATION, 0.0, prior)
@@ -1375,6 +1396,7 @@ class PoseFitter:
         self._prev = None if params is None else np.asarray(params, float).copy()
         self._prev2 = None
         self._hist = []
+        self._phase_last, self._crossings = None, []  # the half stride learned so far stays
         if history is None:
             return
         poses, points = (np.asarray(h, float) for h in history)
@@ -1385,9 +1407,41 @@ class PoseFitter:
             self._posture = np.where(_POSTURE, poses.mean(axis=0), 0.0)
         if not self._half:
             return
-        for x, pts in zip(poses[-self._half:], points[-self._half:]):
+        for x, pts in zip(poses, points):
+            seen = np.all(np.isfinite(pts), axis=-1) & self._known
+            self._note_gait(x, observed_dofs(self._pj[seen]))
+        for x, pts in zip(poses[-self._hist_len():], points[-self._hist_len():]):
             seen = np.all(np.isfinite(pts), axis=-1) & self._known
             self._hist.append((x.copy(), observed_dofs(self._pj[seen])))
+
+    def _hist_len(self) -> int:
+        """Frames of history the gait prior keeps: its longest delay."""
+        return max(self._half, round(GAIT_HALF_PERIOD_MAX_S * self._fps)) if GAIT_ADAPT \
+            else self._half
+
+    def _note_gait(self, x: np.ndarray, observed: np.ndarray) -> None:
+        """Follow the subject's half stride (:data:`GAIT_ADAPT`) from a fitted pose ``x`` whose
+        observed degrees of freedom are ``observed``."""
+        t = self._frames_fitted
+        self._frames_fitted += 1
+        if not GAIT_ADAPT or not observed[_HIPS].all():
+            return
+        d = float(x[_HIPS[0]] - x[_HIPS[1]])
+        if abs(d) < GAIT_PHASE_MIN:
+            return
+        last = self._phase_last
+        self._phase_last = (t, d)
+        if last is None or (last[1] > 0) == (d > 0):
+            return
+        t0, d0 = last
+        self._crossings.append(t0 + (t - t0) * d0 / (d0 - d))
+        if len(self._crossings) >= 2:
+            half = float(np.median(np.diff(self._crossings[-5:])))
+            lo, hi = GAIT_HALF_PERIOD_MIN_S * self._fps, GAIT_HALF_PERIOD_MAX_S * self._fps
+            half = min(max(half, lo), hi)
+            # Only a clearly other gait (a run) moves it off the walk's default.
+            far = abs(half - self._half_default) > GAIT_ADAPT_MIN_S * self._fps
+            self._half = max(1, round(half)) if far else self._half_default
 
     def predict(self) -> np.ndarray | None:
         """Constant-velocity prediction of the next pose (P,) or None before the first fit."""
@@ -1592,8 +1646,9 @@ class PoseFitter:
             self.last_rms = float(np.sqrt(ssq / (3 * n_seen)))
         self._prev2, self._prev = self._prev, result.copy()
         if self._half:
+            self._note_gait(result, self._observed)
             self._hist.append((result.copy(), self._observed.copy()))
-            del self._hist[:-self._half]
+            del self._hist[:-self._hist_len()]
         self._learn(points, result)
         # Each segment's seen points with a known offset (learned ones included), outliers
         # left out: for joints_located(min_points).

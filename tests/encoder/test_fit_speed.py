@@ -1076,3 +1076,24 @@ def test_a_runner_seen_by_a_few_points_is_not_held_back(monkeypatch, moves_on):
         assert max(lag) < 0.001
     else:
         assert max(lag) > 0.003
+
+
+@pytest.mark.parametrize("half", [9, 16])
+def test_the_gait_prior_learns_the_subjects_half_stride(half):
+    """A run's half stride is shorter than a walk's (the CMU runs: 9 frames at 25 fps against
+    13): from the zero crossings of the hips' flexion difference while both legs are seen,
+    the gait prior's delay becomes the subject's (:data:`encoder.fit.GAIT_ADAPT`), and a left
+    knee lost afterwards takes the right knee's value of that many frames before."""
+    body = synthetic_body()
+    poses = _symmetric_walk(60, half)
+    points, _ = model_points(poses, body.centres, body.point_joint, body.offsets)
+    legs = _points_of(body, "l_knee", "l_ankle")
+    lost = 45
+    knees = _fit_hiding(body, poses, points, legs, lost)[:, KNEES]
+    fitter = PoseFitter(body)
+    fitter.reset(poses[0])
+    for p in points[1:lost]:
+        fitter.fit(p)
+    assert fitter._half == half
+    t = np.arange(lost + 2, 60)  # a frame or two after the loss, the prior holds the knee
+    assert_allclose(knees[t, 0], GAIN * knees[t - half, 1], atol=0.02)
