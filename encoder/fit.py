@@ -1288,6 +1288,12 @@ it (the tracker's ``GUESS_DEPTH_M``); the median is taken, and from then on the 
 uses and predicts the point."""
 
 HELD_DECAY = 0.9
+"""Per-frame factor by which :class:`PoseFitter` relaxes a rotation no seen point moves
+towards the rest pose (where the gait prior, :data:`GAIT_HALF_PERIOD_S`, has nothing seen to
+mirror); with the rest-pose prior against the smoothness (defaults) it is
+0.865 a frame, a half-life of about 5 frames (0.19 s at 25 fps; the prior alone, as before,
+gave 0.96). On five studio sequences: fit MPJPE 46.7 -> 43.6 mm on 02_01, 62.0 -> 60.8 on a
+gait, the others within 0.1 mm."""
 SMOOTH_TRANSLATION = 0.1
 """Weight of the per-frame fit's smoothness term on the root's translation (against 1 on a
 point's metres), now that it pulls towards the constant-velocity prediction
@@ -1308,12 +1314,6 @@ walking sets 16.77 / 18.10 -> 16.43 / 17.96 mm (14 and 8 better, 3 and 4 worse; 
 -0.54 / -0.29), joint angles 7.46 / 8.06 -> 7.51 / 7.97 degrees; the tracking's 3-D RMS 12.08 /
 13.37 -> 12.96 / 14.39 mm, a few gross points (07_01 seed 4's worst 95 -> 562 mm) that the
 fit's outlier test drops."""
-"""Per-frame factor by which :class:`PoseFitter` relaxes a rotation no seen point moves
-towards the rest pose (where the gait prior, :data:`GAIT_HALF_PERIOD_S`, has nothing seen to
-mirror); with the rest-pose prior against the smoothness (defaults) it is
-0.865 a frame, a half-life of about 5 frames (0.19 s at 25 fps; the prior alone, as before,
-gave 0.96). On five studio sequences: fit MPJPE 46.7 -> 43.6 mm on 02_01, 62.0 -> 60.8 on a
-gait, the others within 0.1 mm."""
 
 
 class PoseFitter:
