@@ -239,9 +239,10 @@ def fit_to_video(cam, frame: np.ndarray, rep: BenchReport, root: Path):
     img = cv2.imread(str(scene), cv2.IMREAD_GRAYSCALE) if scene.exists() else None
     if img is not None and img.shape == (hc, wc):
         scores = {}
-        scaled = replace(cam, K=np.diag([s, s, 1.0]) @ cam.K)  # for the pixel map alone
-        boxed = letterboxed_camera(cam, np.zeros((H, W), np.uint8)) or scaled
+        boxed = letterboxed_camera(cam, np.zeros((H, W), np.uint8))  # the model, bands or not
         for label, c in (("scale+letterbox", boxed), ("crop", cam)):
+            if c is None:
+                continue
             M = (c.K @ np.linalg.inv(cam.K))[:2]  # calibrated pixel -> video pixel
             warped = cv2.warpAffine(img, M, (W, H), flags=cv2.INTER_AREA)
             scores[label] = _ncc(warped[max(band, 1) + 8:H - band - 8, 8:W - 8],

@@ -1409,10 +1409,10 @@ class PoseFitter:
             return
         for x, pts in zip(poses, points):
             seen = np.all(np.isfinite(pts), axis=-1) & self._known
-            self._note_gait(x, observed_dofs(self._pj[seen]))
-        for x, pts in zip(poses[-self._hist_len():], points[-self._hist_len():]):
-            seen = np.all(np.isfinite(pts), axis=-1) & self._known
-            self._hist.append((x.copy(), observed_dofs(self._pj[seen])))
+            observed = observed_dofs(self._pj[seen])
+            self._note_gait(x, observed)
+            self._hist.append((x.copy(), observed))
+        del self._hist[:-self._hist_len()]
 
     def _hist_len(self) -> int:
         """Frames of history the gait prior keeps: its longest delay."""

@@ -357,6 +357,13 @@ def _rigid_subset(options: dict, shape: np.ndarray, tol: float) -> dict:
     return best
 
 
+def _abs_diff(img: np.ndarray, plate: np.ndarray) -> np.ndarray:
+    """|img - plate| per pixel (uint8 where both are, else float32)."""
+    if img.dtype == plate.dtype == np.uint8:
+        return cv2.absdiff(img, plate)
+    return np.abs(img.astype(np.float32) - plate.astype(np.float32))
+
+
 def _coarse_flow(prev: np.ndarray, cur: np.ndarray, pts: np.ndarray, pred: np.ndarray,
                  half_size: int, max_fb: float | None = 1.0) -> np.ndarray:
     """Coarse temporal start (N, 2) by pyramidal Lucas-Kanade from the prediction, NaN where
@@ -1133,7 +1140,7 @@ class Tracker:
         return out
 
     def _coarse_start(self, v: int, prev: np.ndarray, cur: np.ndarray, idx: np.ndarray,
-                      pred: np.ndarray) -> np.ndarray:
+                      pred: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Coarse temporal starts (len(idx), 2) of view v's tracked points ``idx`` from their
         predictions ``pred``, and the predictions the later retries start from: on the plain
         frames, or where the view's body moves fast (:data:`FAST_BODY_PX`) on the blanked
@@ -1153,11 +1160,10 @@ class Tracker:
                           ) if ok.sum() >= 3 else 0.0
         if speed <= FAST_BODY_PX:
             return _coarse_flow(prev, cur, pos, pred, self.half_size), pred
-        if blanked is None and (~known).any():
+        if blanked is None:
             # Points that have not moved yet (found this step, or picked in a later frame)
             # move with the body: its median motion, not none.
             pred = np.where(known[:, None], pred, pos + np.median(vel[known], axis=0))
-        if blanked is None:
             blanked = self._blanked_flow(v, prev, cur, pos, pred)
         return blanked, pred
 
@@ -1281,9 +1287,7 @@ class Tracker:
             return cached[1]
         plate = self.background[v]
         thr = foreground_threshold(img, plate, self.foreground_threshold)
-        diff = cv2.absdiff(img, plate) if img.dtype == plate.dtype == np.uint8 else \
-            np.abs(img.astype(np.float32) - plate.astype(np.float32))
-        fg = cv2.dilate((diff > thr).astype(np.uint8), np.ones((5, 5), np.uint8))
+        fg = cv2.dilate((_abs_diff(img, plate) > thr).astype(np.uint8), np.ones((5, 5), np.uint8))
         out = img * fg.astype(img.dtype)
         self._blanked[v] = (frame, out)
         return out
@@ -1305,11 +1309,7 @@ class Tracker:
         H, W = img.shape
         m = 2
         ya, yb, xa, xb = max(y0 - m, 0), min(y0 + size + m, H), max(x0 - m, 0), min(x0 + size + m, W)
-        crop, back = img[ya:yb, xa:xb], plate[ya:yb, xa:xb]
-        if crop.dtype == back.dtype == np.uint8:
-            diff = cv2.absdiff(crop, back)
-        else:
-            diff = np.abs(crop.astype(np.float32) - back.astype(np.float32))
+        diff = _abs_diff(img[ya:yb, xa:xb], plate[ya:yb, xa:xb])
         mask = cv2.morphologyEx((diff > thr).astype(np.uint8), cv2.MORPH_CLOSE,
                                 np.ones((3, 3), np.uint8))
         return mask[y0 - ya:y0 - ya + size, x0 - xa:x0 - xa + size].astype(np.float32)
