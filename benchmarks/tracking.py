@@ -68,24 +68,29 @@ def keypoint_subset(parts, n: int) -> np.ndarray:
     return np.array(sorted(out), int)
 
 
-def _run_pipeline(seq, kp, parts, start, fps: float, window: int):
-    """The encoder path after capture (tracking, fit, coding) over the sequence: the
-    pipeline, the seconds (T,) each frame took and each frame's track."""
+def _run_pipeline(seq, kp, parts, start, fps: float, window: int, refine_process: bool = True):
+    """The encoder path after capture (tracking, fit, coding) over the sequence, as the
+    encoder runs it (the silhouettes' refinement on a worker process unless not
+    ``refine_process``): the pipeline, the seconds (T,) each frame took and each frame's
+    track."""
     from encoder.service import MotionPipeline
     from protocol.codec import BapEncoder
 
     pipe = MotionPipeline(seq.rig, kp, parts, fps=fps, window=window, start_frames=start,
-                          background=seq.background)
+                          background=seq.background, refine_process=refine_process)
     coder = BapEncoder(quant=2)
     times, tracks = [], []
-    for i in range(len(seq.images)):
-        t0 = time.perf_counter()
-        for index, values, mask in pipe.process(i, seq.images[i]):
+    try:
+        for i in range(len(seq.images)):
+            t0 = time.perf_counter()
+            for index, values, mask in pipe.process(i, seq.images[i]):
+                coder.encode_values(values, mask, int(index * 1e6 / fps))
+            times.append(time.perf_counter() - t0)
+            tracks.append(pipe.last_track)
+        for index, values, mask in pipe.flush():
             coder.encode_values(values, mask, int(index * 1e6 / fps))
-        times.append(time.perf_counter() - t0)
-        tracks.append(pipe.last_track)
-    for index, values, mask in pipe.flush():
-        coder.encode_values(values, mask, int(index * 1e6 / fps))
+    finally:
+        pipe.close()
     return pipe, np.array(times), tracks
 
 

@@ -27,7 +27,8 @@ from encoder.fit import (
     surface_distance,
 )
 from encoder.occlusion import BodySpheres, occluded_views, segment_index
-from encoder.silhouette import HeldLimbRefiner
+from encoder.refine_worker import RefineRunner
+from encoder.silhouette import RefineJob
 from encoder.smoothing import SMOOTH_LAG, FixedLagSmoother
 from encoder.tracker import Tracker, TrackFrame, check_start_frames, first_start_frame
 from protocol.bap_table import ROTATION_UNIT
@@ -260,7 +261,8 @@ class MotionPipeline:
                  smooth_lag: int = SMOOTH_LAG,
                  gait_prior_s: float | None = GAIT_HALF_PERIOD_S, texture: bool = True,
                  texture_refine_frames: int = TEXTURE_REFINE_FRAMES,
-                 background: np.ndarray | None = None, silhouettes: bool = True) -> None:
+                 background: np.ndarray | None = None, silhouettes: bool = True,
+                 refine_process: bool = False) -> None:
         if window < 3:
             raise ValueError(f"window must be at least 3 frames, got {window}")
         self.rig = rig
@@ -274,9 +276,14 @@ class MotionPipeline:
         self.fps = fps
         self.window = window
         self.background = background  # (C, H, W) the empty set's plate (Tracker(background=))
-        # Lost limbs moved into the foreground the placed body leaves (needs the plates).
-        self.limbs = HeldLimbRefiner(rig, background) if silhouettes and background is not None \
-            else None
+        # Lost limbs moved into the foreground the placed body leaves (needs the plates), each
+        # fitted frame's collected after the next frame is tracked (on a worker process with
+        # ``refine_process``: encoder.refine_worker).
+        self._runner = RefineRunner(rig, background, process=refine_process) \
+            if silhouettes and background is not None else None
+        self.limbs = self._runner.refiner if self._runner is not None else None
+        # The submitted frame's index, the points the fit kept (for the outline) and images.
+        self._refining: tuple[int, np.ndarray, np.ndarray] | None = None
         self.body: Body | None = None
         self.tracker: Tracker | None = None
         self.fitter: PoseFitter | None = None
@@ -316,13 +323,12 @@ class MotionPipeline:
     def _values(self, params: np.ndarray) -> np.ndarray:
         return params_to_values(params) / ROTATION_UNIT  # SI -> BAP units (both 1e-5)
 
-    def _guessed(self) -> np.ndarray | None:
-        """The BAPs (296,) bool of the last refinement's limbs no view showed (the smoother
-        weighs them down: :data:`encoder.smoothing.GUESSED_WEIGHT`); None without one."""
-        if self.limbs is None:
-            return None
+    @staticmethod
+    def _guessed(unseen: np.ndarray) -> np.ndarray:
+        """The BAPs (296,) bool of a refinement's limbs no view showed (``unseen``, their
+        rotations; the smoother weighs them down: :data:`encoder.smoothing.GUESSED_WEIGHT`)."""
         flags = np.zeros(len(FIT_BAPS))
-        flags[self.limbs.last_unseen] = 1.0
+        flags[unseen] = 1.0
         return params_to_values(flags) > 0  # the pose parameters' own places among the BAPs
 
     def process(self, index: int, images: np.ndarray) -> list[tuple[int, np.ndarray, np.ndarray]]:
@@ -332,10 +338,43 @@ class MotionPipeline:
         return out
 
     def flush(self) -> list[tuple[int, np.ndarray, np.ndarray]]:
-        """The frames the smoother still holds (call at the end of the stream)."""
-        return self.smoother.flush()
+        """The frames still held: the one being refined and the smoother's (call at the end
+        of the stream)."""
+        out = []
+        for frame in self._collect():
+            out += self.smoother.push(*frame)
+        return out + self.smoother.flush()
+
+    def close(self) -> None:
+        """Stops the refinement's worker process, if any (after :meth:`flush`)."""
+        if self._runner is not None:
+            self._runner.close()
+
+    def _collect(self) -> list[tuple[int, np.ndarray, np.ndarray, np.ndarray]]:
+        """The frame refined since it was fitted (none pending: nothing), its refined pose
+        taken into the limbs' offsets (:data:`OUTLINE_OFFSETS`) and the texture."""
+        if self._refining is None:
+            return []
+        index, points, images = self._refining
+        self._refining = None
+        params, unseen = self._runner.result()
+        if OUTLINE_OFFSETS:
+            self._outline.append((params.copy(), points))
+            self._outline_due += 1
+            if self._outline_due >= OUTLINE_EVERY:
+                self._offsets_from_outline()
+        if self._texture_acc is not None:
+            self._refine_texture(index, params, images)
+        return [(index, self._values(params), self.mask, self._guessed(unseen))]
+
+    def _renews_offsets(self) -> bool:
+        """The pending refinement's pose completes the ``OUTLINE_EVERY`` that renew the limbs'
+        offsets (:meth:`_offsets_from_outline`)."""
+        return (self._refining is not None and OUTLINE_OFFSETS
+                and self._outline_due + 1 >= OUTLINE_EVERY)
 
     def _process(self, index: int, images: np.ndarray) -> list[tuple[int, np.ndarray, np.ndarray]]:
+        early = []
         if index < self.first_frame:  # before the key points' frame: nobody to track yet
             self.last_track = TrackFrame.lost(len(self.rig), len(self.keypoints))
             self.last_occluded = None
@@ -346,6 +385,11 @@ class MotionPipeline:
                                    background=self.background)
             track = self.tracker.start(images)
         else:
+            # A refinement whose poses renew the limbs' offsets is collected before this
+            # frame is tracked (the offsets shape the parts and the fit's prediction); the
+            # others after, the worker refining while the tracker runs.
+            if self._renews_offsets():
+                early = self._collect()
             pred = rel = occluded = guess = None
             if self.fitter is not None:
                 state = self.fitter.predicted_body()
@@ -421,7 +465,7 @@ class MotionPipeline:
             if self.texture:
                 self._capture_texture(params)
             guessed = [None] * len(params)
-            if self.limbs is not None:  # refined as every later frame is
+            if self._runner is not None:  # refined as every later frame is
                 params, guessed = self._refine_window(params, pts)
                 if OUTLINE_OFFSETS:
                     self._outline.extend(zip(params, pts))
@@ -430,22 +474,19 @@ class MotionPipeline:
                    for (i, *_), p, g in zip(self._buffer, params, guessed, strict=True)]
             self._buffer, self._window_images = [], {}
             return out
+        out = early + self._collect()  # the last frame's, refined meanwhile
         if index == self.first_frame:
             self.fitter.reset(self._first_pose)
-        fitted = params = self.fitter.fit(track.points)
-        guessed = None
-        if self.limbs is not None:
-            params = self.limbs.refine(self.fitter, params, images)
-            guessed = self._guessed()
-            if OUTLINE_OFFSETS:
-                kept = self.fitter.last_kept
-                self._outline.append((params.copy(),
-                                      np.where(kept[:, None], self.fitter.last_points, np.nan)))
-                self._outline_due += 1
-                if self._outline_due >= OUTLINE_EVERY:
-                    self._offsets_from_outline()
-        if self._texture_acc is not None:
-            self._refine_texture(index, params, images)
+        fitted = self.fitter.fit(track.points)
+        if self._runner is not None:
+            kept = self.fitter.last_kept
+            self._refining = (index, np.where(kept[:, None], self.fitter.last_points, np.nan),
+                              images)
+            self._runner.submit(RefineJob.of(self.fitter, fitted), images)
+        else:
+            out.append((index, self._values(fitted), self.mask, None))
+            if self._texture_acc is not None:
+                self._refine_texture(index, fitted, images)
         if self.fitter.last_learned.size:  # points the body estimate missed, placed now
             self.body = self.fitter.body
             learned = self.fitter.last_learned
@@ -461,7 +502,7 @@ class MotionPipeline:
             off = np.union1d(off, self._off_surface(track.points, fitted))
         if off.size:
             self.tracker.reject(off, track)
-        return [(index, self._values(params), self.mask, guessed)]
+        return out
 
     def _refine_window(self, params: np.ndarray, points: np.ndarray
                        ) -> tuple[np.ndarray, list[np.ndarray]]:
@@ -478,7 +519,7 @@ class MotionPipeline:
             out[k] = self.limbs.refine_limbs(params[k], images, dofs, joints,
                                              self.body.centres, self.body.girths,
                                              self.fitter.bounds)
-            guessed.append(self._guessed())
+            guessed.append(self._guessed(self.limbs.last_unseen))
             out[k] = self.limbs.refine_seen(out[k], images, joints, self.body.point_joint[seen],
                                             self.body.offsets[seen], points[k][seen],
                                             self.body.centres, self.body.girths,
@@ -652,6 +693,9 @@ class MocapPipeline:
     def flush(self) -> list[tuple[int, np.ndarray, np.ndarray]]:
         return []  # motion capture is sent as it is: nothing held
 
+    def close(self) -> None:
+        pass  # no worker
+
     def bdp(self) -> Bdp:
         return self._bdp
 
@@ -738,7 +782,7 @@ def _run_encoder(s: EncoderSettings, stop: threading.Event, session, progress) -
         pipeline = MotionPipeline(rig, kp, parts, fps=s.fps, window=s.window,
                                   start_frames=start_frames, smooth_lag=s.smooth_lag,
                                   gait_prior_s=s.gait_prior_s, texture=s.texture,
-                                  background=plates)
+                                  background=plates, refine_process=True)
     coder = BapEncoder(quant=s.quant, intra_period=s.intra_period, fps=s.fps, mode=s.mode,
                        frames_per_packet=s.frames_per_packet, rate_kbps=s.rate_kbps,
                        target_error_mm=s.target_error_mm)
@@ -867,6 +911,7 @@ def _run_encoder(s: EncoderSettings, stop: threading.Event, session, progress) -
                 pub.put(packet.data, attachment=CAPTURE_TIME.pack(time.time()))
                 sent_bytes += len(packet.data)
         finally:
+            pipeline.close()
             if keyframe_sub is not None:
                 keyframe_sub.undeclare()
             queryable.undeclare()

@@ -29,6 +29,8 @@ Measured on the sets of ``bapcast bench sequences`` (50 frames, through tracking
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import cv2
 import numpy as np
 
@@ -38,8 +40,8 @@ from shared.body import body_segments
 from shared.camera import Rig
 from shared.skeleton import JOINT_INDEX
 
-__all__ = ["ANCHOR", "LATERAL_WEIGHT", "POINT_WEIGHT", "HeldLimbRefiner", "foreground",
-           "signed_distance"]
+__all__ = ["ANCHOR", "LATERAL_WEIGHT", "POINT_WEIGHT", "HeldLimbRefiner", "RefineJob",
+           "foreground", "signed_distance"]
 
 MIN_BLOB_PX = 40
 """Least area (px) of a foreground blob :func:`foreground` keeps (a leg the image border cuts
@@ -298,6 +300,39 @@ def _levenberg_marquardt(evaluate, start: np.ndarray, lo: np.ndarray, hi: np.nda
     return z, cost0, cost
 
 
+@dataclass(frozen=True)
+class RefineJob:
+    """What :meth:`HeldLimbRefiner.refine` takes of a frame's fit, copied off the fitter (the
+    fitter goes on to the next frame while a worker refines this one:
+    :mod:`encoder.refine_worker`): the fitted pose ``params`` (P,), the held limbs' rotations
+    ``dofs`` and joints ``joints`` (:meth:`PoseFitter.held_limbs`), the body's joint
+    ``centres`` (J, 3) and ``girths``, the pose's ``bounds`` (lower, upper), and ``seen``:
+    the points the fit kept (their joints (k,), offsets (k, 3) and tracked places (k, 3)), or
+    None before the fit has seen any."""
+
+    params: np.ndarray
+    dofs: np.ndarray
+    joints: frozenset[str]
+    centres: np.ndarray
+    girths: dict | None
+    bounds: tuple[np.ndarray, np.ndarray]
+    seen: tuple[np.ndarray, np.ndarray, np.ndarray] | None
+
+    @classmethod
+    def of(cls, fitter: PoseFitter, params: np.ndarray) -> RefineJob:
+        dofs, joints = fitter.held_limbs()
+        body = fitter.body
+        seen = None
+        if fitter.last_points is not None:
+            kept = fitter.last_kept
+            seen = (body.point_joint[kept].copy(), body.offsets[kept].copy(),
+                    fitter.last_points[kept].copy())
+        lo, hi = fitter.bounds
+        return cls(np.array(params, float), np.array(dofs), frozenset(joints),
+                   np.array(fitter.centres), None if body.girths is None else dict(body.girths),
+                   (np.array(lo), np.array(hi)), seen)
+
+
 class HeldLimbRefiner:
     """Moves the rotations of limbs the last fit held (no seen point moved them) into the
     foreground the placed body leaves unexplained, then those of the limbs its points place
@@ -333,16 +368,19 @@ class HeldLimbRefiner:
         Then each limb the fit's points place (one or more it used) is moved the same way,
         its points held at their tracked places (:data:`POINT_WEIGHT`). The moved pose is the
         frame's output only: ``fitter`` goes on from its own fit."""
-        dofs, joints = fitter.held_limbs()
-        body = fitter.body
-        out = self.refine_limbs(params, images, dofs, joints, fitter.centres, body.girths,
-                                fitter.bounds)
-        if fitter.last_points is None:
+        return self.run(RefineJob.of(fitter, params), images)
+
+    def run(self, job: RefineJob, images: np.ndarray) -> np.ndarray:
+        """:meth:`refine` of the frame ``job`` took off its fitter."""
+        if np.shape(images) != self.background.shape:
+            raise ValueError(f"images must be one frame per camera like the plates "
+                             f"{self.background.shape}, got {np.shape(images)}")
+        out = self.refine_limbs(job.params, images, job.dofs, job.joints, job.centres,
+                                job.girths, job.bounds)
+        if job.seen is None:
             return out
-        kept = fitter.last_kept
-        return self.refine_seen(out, images, joints, body.point_joint[kept], body.offsets[kept],
-                                fitter.last_points[kept], fitter.centres, body.girths,
-                                fitter.bounds)
+        return self.refine_seen(out, images, job.joints, *job.seen, job.centres, job.girths,
+                                job.bounds)
 
     def refine_seen(self, params: np.ndarray, images: np.ndarray, held: set[str],
                     point_joint: np.ndarray, offsets: np.ndarray, points: np.ndarray,

@@ -100,12 +100,15 @@ def track_sequence(frames: np.ndarray, rig: Rig, keypoints: np.ndarray, parts, *
     if fit:
         pipe = MotionPipeline(rig, keypoints, parts, fps=fps, window=min(window, T - first),
                               start_frames=start, texture=False,  # trajectories: no BDP
-                              background=background)
-        for i in range(T):
-            pipe.process(i, frames[i])
-            out.append(pipe.last_track)
-            if progress:
-                progress(i + 1, T)
+                              background=background, refine_process=True)
+        try:
+            for i in range(T):
+                pipe.process(i, frames[i])
+                out.append(pipe.last_track)
+                if progress:
+                    progress(i + 1, T)
+        finally:
+            pipe.close()
     else:
         out += [TrackFrame.lost(len(rig), len(keypoints))] * first  # before the key points
         tracker = Tracker(rig, keypoints, parts, fps=fps, start_frames=start - first,

@@ -445,21 +445,32 @@ def test_the_limbs_points_take_their_offsets_from_the_refined_poses(seq, monkeyp
     kp, _ids, parts, start = seq.keypoints()
     pipe = MotionPipeline(seq.rig, kp, parts, window=6, start_frames=start, smooth_lag=0,
                           texture=False, background=seq.background)
+    shapes = []  # the part shapes each frame was tracked with
+    step = service.Tracker.step
+
+    def tracked(self, *args, **kwargs):
+        shapes.append(None if self.part_shape is None else self.part_shape.copy())
+        return step(self, *args, **kwargs)
+
+    monkeypatch.setattr(service.Tracker, "step", tracked)
     out, used, offsets = [], [], {}
-    for i in range(6 + service.OUTLINE_EVERY):
+    # A frame's refinement is collected when the next frame comes: one frame more.
+    for i in range(7 + service.OUTLINE_EVERY):
         out += pipe.process(i, seq.images[i])
         if i >= 6:  # the points each fitted frame used
             kept = pipe.fitter.last_kept
             used.append(np.where(kept[:, None], pipe.fitter.last_points, np.nan))
         if pipe.fitter is not None:
             offsets[i] = pipe.fitter.body.offsets.copy()
-    assert len(out) == 6 + service.OUTLINE_EVERY
+    assert len(out) == 6 + service.OUTLINE_EVERY  # the last frame's refinement pending
     body = estimated["body"]
     limb = np.isin(body.point_joint, [JOINT_INDEX[j] for j in LIMB_OF_JOINT]) & body.known_mask
     assert limb.sum() >= 6 and (~limb & body.known_mask).sum() >= 6
-    last = offsets[5 + service.OUTLINE_EVERY]
+    last = offsets[6 + service.OUTLINE_EVERY]
     assert np.array_equal(last[~limb], body.offsets[~limb])
     assert np.array_equal(pipe._part_shape[body.known_mask], last[body.known_mask])
+    # The frame after the update was tracked with it (collected before it was tracked).
+    assert np.array_equal(shapes[-1][body.known_mask], last[body.known_mask])
     if not outline:
         assert np.array_equal(last, body.offsets)
         return
@@ -473,8 +484,9 @@ def test_the_limbs_points_take_their_offsets_from_the_refined_poses(seq, monkeyp
 
     window = expected(6)
     assert np.abs(window - body.offsets[which]).max() > 1e-4  # the outline moved some
-    for i in range(5, 5 + service.OUTLINE_EVERY):  # from the window until the next update
+    for i in range(5, 6 + service.OUTLINE_EVERY):  # from the window until the next update
         np.testing.assert_allclose(offsets[i][which], window, atol=1e-6)
+    np.testing.assert_allclose(shapes[-2][which], window, atol=1e-6)
     np.testing.assert_allclose(last[which], expected(6 + service.OUTLINE_EVERY), atol=1e-6)
     assert np.abs(last[which] - window).max() > 1e-5
 
@@ -493,13 +505,16 @@ def test_the_silhouettes_moves_do_not_reach_the_tracker(seq, monkeypatch):
     monkeypatch.setattr(pipe, "_off_surface", lambda pts, params: judged.append(params.copy())
                         or gate(pts, params))
 
-    def turned(fitter, params, images):  # a refinement that moves the whole pose
-        return params + 0.3
+    def turned(job, images):  # a refinement that moves the whole pose
+        return job.params + 0.3
 
-    monkeypatch.setattr(pipe.limbs, "refine", turned)
-    for i in range(7):
+    monkeypatch.setattr(pipe.limbs, "run", turned)
+    fits = {}
+    for i in range(8):
         out = pipe.process(i, seq.images[i])
         if i >= 5:  # frames fitted one by one, after the body estimate's window
             assert np.array_equal(judged[-1], pipe.fitter._prev)
-            assert not np.allclose(out[0][1], params_to_values(pipe.fitter._prev)
-                                   / ROTATION_UNIT)
+            fits[i] = pipe.fitter._prev.copy()
+        if i >= 6:  # the frame before, refined meanwhile
+            assert [o[0] for o in out] == [i - 1]
+            assert not np.allclose(out[0][1], params_to_values(fits[i - 1]) / ROTATION_UNIT)
