@@ -65,7 +65,8 @@ def test_the_encoder_sends_every_frame_the_smoother_held_at_the_end():
     want = []
     for i in range(len(images)):
         want += pipe.process(i, images[i])
-    assert [i for i, _v, _m in want] == list(range(16 - SMOOTH_LAG))
+    # The smoother holds SMOOTH_LAG frames, and the last frame's refinement is pending.
+    assert [i for i, _v, _m in want] == list(range(16 - SMOOTH_LAG - 1))
     want += pipe.flush()
     for f, (_i, v, m) in zip(frames, want, strict=True):
         assert np.array_equal(f.mask, m)
