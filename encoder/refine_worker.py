@@ -30,6 +30,7 @@ from __future__ import annotations
 import logging
 import os
 import pickle
+import signal
 import subprocess
 import sys
 import traceback
@@ -184,6 +185,9 @@ def main(argv: list[str] | None = None) -> int:
     """The worker: ``python -m encoder.refine_worker JOB_FD RESULT_FD``; ends at "stop" or
     when the encoder's end of the pipe closes."""
     job_fd, out_fd = (int(a) for a in (sys.argv[1:] if argv is None else argv))
+    # Ctrl-C reaches the whole process group: the encoder stops the worker (or closes the
+    # pipe) as it shuts down, and the worker prints no traceback of its own meanwhile.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     cv2.setNumThreads(1)  # the encoder's process has the other core
     src, dst = os.fdopen(job_fd, "rb"), os.fdopen(out_fd, "wb")
     refiner: HeldLimbRefiner | None = None

@@ -4,6 +4,7 @@ as inline, and a worker that dies or fails costs nothing but speed."""
 from __future__ import annotations
 
 import logging
+import signal
 
 import cv2
 import numpy as np
@@ -77,6 +78,21 @@ def test_a_dead_worker_leaves_the_frames_to_the_encoder(studio16, held, caplog):
     runner.submit(job, studio16.images[8])  # the rest inline
     assert np.array_equal(runner.result()[0], params)
     runner.close()
+
+
+def test_ctrl_c_leaves_the_worker_to_the_encoder(studio16, held):
+    """Ctrl-C in a terminal reaches the worker too: it goes on (no traceback of its own) and
+    ends when the encoder stops it."""
+    job, params, _unseen = held
+    runner = RefineRunner(studio16.rig, studio16.background, process=True)
+    runner.submit(job, studio16.images[8])
+    assert np.array_equal(runner.result()[0], params)  # running: its handler is in place
+    runner._proc.send_signal(signal.SIGINT)
+    runner.submit(job, studio16.images[8])
+    assert np.array_equal(runner.result()[0], params) and runner.worker
+    proc = runner._proc
+    runner.close()
+    assert proc.poll() == 0
 
 
 def test_a_worker_that_dies_with_a_frame_in_hand_loses_nothing(studio16, held):
