@@ -68,11 +68,12 @@ def keypoint_subset(parts, n: int) -> np.ndarray:
     return np.array(sorted(out), int)
 
 
-def _run_pipeline(seq, kp, parts, start, fps: float, window: int, refine_process: bool = True):
+def _run_pipeline(seq, kp, parts, start, fps: float, window: int,
+                  refine_process: bool = False):
     """The encoder path after capture (tracking, fit, coding) over the sequence, as the
-    encoder runs it (the silhouettes' refinement on a worker process unless not
-    ``refine_process``): the pipeline, the seconds (T,) each frame took and each frame's
-    track."""
+    encoder runs it (with ``refine_process``, the silhouettes' refinement on a worker
+    process, as ``encode --refine-process``): the pipeline, the seconds (T,) each frame took
+    and each frame's track."""
     from encoder.service import MotionPipeline
     from protocol.codec import BapEncoder
 
@@ -193,6 +194,14 @@ def _studio(rep: BenchReport, args) -> None:
     rep.target("pipeline_throughput", 1.0 / steady40.mean() if steady40.size else None,
                "triplets/s", ">= 100")
     rep.measure("pipeline_throughput_keypoints", len(sub), "points")
+    # The same with the silhouettes' refinement on a worker process (encode --refine-process,
+    # encoder.refine_worker; the same output): what it gains on this machine, this hour (a
+    # single pair of runs).
+    _, proc40, _ = _run_pipeline(seq, kp[sub], [parts[k] for k in sub], start[sub], cfg.fps,
+                                 window, refine_process=True)
+    steady_proc = proc40[first + window + 1:]
+    rep.measure("pipeline_throughput_refine_process",
+                1.0 / steady_proc.mean() if steady_proc.size else None, "triplets/s")
     # Baseline: pyramidal Lucas-Kanade doing the temporal step alone, three views.
     pts = [seq.projections[0, c, ids].astype(np.float32).reshape(-1, 1, 2) for c in range(3)]
     t0 = time.perf_counter()

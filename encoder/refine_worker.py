@@ -1,20 +1,22 @@
-"""The silhouettes' refinement of a frame, one frame behind the fit: inline or on a worker
-process.
+"""The silhouettes' refinement of a frame: inline, or on a worker process one frame behind
+the fit.
 
 On the tracking bench's 40-point path the steady frame is the tracker (about 55 ms of 90)
 and the refinement of the fitted pose by the silhouettes (about 35 ms,
 :class:`encoder.silhouette.HeldLimbRefiner`). Neither needs the other's result of the same
 frame: the refined pose is the frame's output, and what it feeds back (the limbs' offsets
 taken from the refined poses every ``OUTLINE_EVERY`` frames,
-:data:`encoder.service.OUTLINE_OFFSETS`) can reach the fit one frame later. So the encoder
-hands frame i's refinement to a :class:`RefineRunner` after fitting it and collects the
-result after tracking frame i+1. With ``process=True`` a worker process refines meanwhile, on
-another core, and OpenCV's threads in this process are one while it runs (the tracker's two
-OpenCV threads and the worker contend for the two cores of the reference machine: then the
-worker gained nothing measurable; one thread each, about 8 % a frame); a worker thread gained
-nothing either (the refinement holds the GIL as the tracker does: docs/ARCHITECTURE.md).
-Inline, the job runs when it is handed over and its result waits for the same point, so both
-ways give the same output, bit for bit.
+:data:`encoder.service.OUTLINE_OFFSETS`) is needed only by the next frame's tracking. So
+:class:`encoder.service.MotionPipeline` hands frame i's refinement to a :class:`RefineRunner`
+after fitting it; inline it collects the result at once, and with ``process=True`` (``encode
+--refine-process``) a worker process refines while frame i+1 is tracked, on the other core,
+and the result is collected after that tracking (before it, where the frame's pose renews
+the limbs' offsets), so both ways give the same output, bit for bit, the worker's a frame
+later. OpenCV's threads in this process are one while the worker runs: with the tracker's
+two OpenCV threads beside it the worker gained nothing measurable on the 2-core reference
+machine; one thread each, 0-15 % a frame where it gained at all (the machine's hour swings
+more than that: docs/ARCHITECTURE.md). A worker thread gained nothing (the refinement holds
+the GIL as the tracker does).
 
 The worker is ``python -m encoder.refine_worker`` (a process of its own: no start method of
 :mod:`multiprocessing` re-imports the caller's main script, as ``spawn`` would, nor forks a

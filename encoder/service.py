@@ -150,6 +150,10 @@ class EncoderSettings:
     smooth_lag: int = SMOOTH_LAG  # frames the fitted BAPs are smoothed over either side (0: off)
     gait_prior_s: float = GAIT_HALF_PERIOD_S  # the fit's gait prior: half a stride (s); 0: off
     texture: bool = True  # send the subject's appearance (taken from the cameras) in the BDP
+    # Refine each frame by the silhouettes on a worker process while the next is tracked
+    # (encoder.refine_worker): the same BAPs, one frame more latency, 0-15 % less time a frame
+    # on the 2-core reference machine where it gained at all.
+    refine_process: bool = False
 
     def __post_init__(self) -> None:
         # Checked before anything starts (a bad value must not surface after the studio
@@ -276,14 +280,15 @@ class MotionPipeline:
         self.fps = fps
         self.window = window
         self.background = background  # (C, H, W) the empty set's plate (Tracker(background=))
-        # Lost limbs moved into the foreground the placed body leaves (needs the plates), each
-        # fitted frame's collected after the next frame is tracked (on a worker process with
-        # ``refine_process``: encoder.refine_worker).
+        # Lost limbs moved into the foreground the placed body leaves (needs the plates); with
+        # ``refine_process`` on a worker process, each fitted frame's collected when the next
+        # frame comes (encoder.refine_worker), else in the frame's own turn: the same output.
         self._runner = RefineRunner(rig, background, process=refine_process) \
             if silhouettes and background is not None else None
         self.limbs = self._runner.refiner if self._runner is not None else None
-        # The submitted frame's index, the points the fit kept (for the outline) and images.
-        self._refining: tuple[int, np.ndarray, np.ndarray] | None = None
+        # The submitted frame's index, the points the fit kept (for the outline), its images
+        # and the points whose offsets were known when it was fitted.
+        self._refining: tuple[int, np.ndarray, np.ndarray, np.ndarray] | None = None
         self.body: Body | None = None
         self.tracker: Tracker | None = None
         self.fitter: PoseFitter | None = None
@@ -355,14 +360,14 @@ class MotionPipeline:
         taken into the limbs' offsets (:data:`OUTLINE_OFFSETS`) and the texture."""
         if self._refining is None:
             return []
-        index, points, images = self._refining
+        index, points, images, known = self._refining
         self._refining = None
         params, unseen = self._runner.result()
         if OUTLINE_OFFSETS:
             self._outline.append((params.copy(), points))
             self._outline_due += 1
             if self._outline_due >= OUTLINE_EVERY:
-                self._offsets_from_outline()
+                self._offsets_from_outline(known)
         if self._texture_acc is not None:
             self._refine_texture(index, params, images)
         return [(index, self._values(params), self.mask, self._guessed(unseen))]
@@ -480,9 +485,13 @@ class MotionPipeline:
         fitted = self.fitter.fit(track.points)
         if self._runner is not None:
             kept = self.fitter.last_kept
+            # (Points the fit learns this frame, below, take outline offsets from the renewal
+            # after, whenever this frame's refinement is collected.)
             self._refining = (index, np.where(kept[:, None], self.fitter.last_points, np.nan),
-                              images)
+                              images, self.body.known_mask.copy())
             self._runner.submit(RefineJob.of(self.fitter, fitted), images)
+            if not self._runner.worker:  # refined already: the frame's own turn
+                out += self._collect()
         else:
             out.append((index, self._values(fitted), self.mask, None))
             if self._texture_acc is not None:
@@ -526,13 +535,13 @@ class MotionPipeline:
                                             self.fitter.bounds)
         return out, guessed
 
-    def _offsets_from_outline(self) -> None:
-        """The known limb points' offsets (:data:`OUTLINE_OFFSETS`) taken from the refined
-        poses and the points of the frames kept for it, for the fitter and the tracker's part
-        shapes alike."""
+    def _offsets_from_outline(self, known: np.ndarray | None = None) -> None:
+        """The known limb points' offsets (:data:`OUTLINE_OFFSETS`; ``known`` (K,) bool, else
+        the body's known points) taken from the refined poses and the points of the frames
+        kept for it, for the fitter and the tracker's part shapes alike."""
         self._outline_due = 0
-        which = np.flatnonzero(np.isin(self.body.point_joint, _LIMB_JOINTS)
-                               & self.body.known_mask)
+        known = self.body.known_mask if known is None else known
+        which = np.flatnonzero(np.isin(self.body.point_joint, _LIMB_JOINTS) & known)
         if not which.size or not self._outline:
             return
         params = np.array([p for p, _ in self._outline])
@@ -782,7 +791,7 @@ def _run_encoder(s: EncoderSettings, stop: threading.Event, session, progress) -
         pipeline = MotionPipeline(rig, kp, parts, fps=s.fps, window=s.window,
                                   start_frames=start_frames, smooth_lag=s.smooth_lag,
                                   gait_prior_s=s.gait_prior_s, texture=s.texture,
-                                  background=plates, refine_process=True)
+                                  background=plates, refine_process=s.refine_process)
     coder = BapEncoder(quant=s.quant, intra_period=s.intra_period, fps=s.fps, mode=s.mode,
                        frames_per_packet=s.frames_per_packet, rate_kbps=s.rate_kbps,
                        target_error_mm=s.target_error_mm)

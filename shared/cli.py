@@ -132,6 +132,10 @@ def _parser() -> argparse.ArgumentParser:
                    help="send the body without the subject's appearance (the BDP's texture, "
                         "taken from the cameras; about 9 KB once per stream): the decoder "
                         "draws its own cloth")
+    p.add_argument("--refine-process", action="store_true", default=None,
+                   help="refine each frame's limbs by the silhouettes on a second process "
+                        "while the next frame is tracked: the same BAPs, one frame more "
+                        "latency (for a host with a core to spare)")
     p.add_argument("--stream-id", type=int, metavar="ID",
                    help="stream id 0..255 in every packet (default: random per start, so "
                         "decoders recognise a restart)")
@@ -292,7 +296,7 @@ def _encoder_settings(args, table):
                                                "auto_keypoints", "mocap")}
     over["intra_period"] = getattr(args, "intra_period", None)
     for k in ("mode", "frames_per_packet", "rate_kbps", "target_error_mm", "smooth_lag",
-              "gait_prior_s", "texture"):
+              "gait_prior_s", "texture", "refine_process"):
         over[k] = getattr(args, k, None)
     over["stream_id"] = getattr(args, "stream_id", None)
     over["connect_retries"] = getattr(args, "connect_retries", None)

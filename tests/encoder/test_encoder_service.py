@@ -7,6 +7,7 @@ import threading
 import time
 
 import numpy as np
+import pytest
 
 from encoder.service import EncoderSettings, MotionPipeline, prepare_source, run_encoder
 from encoder.smoothing import SMOOTH_LAG
@@ -45,10 +46,14 @@ def _settings(**kw) -> EncoderSettings:
                            cache_dir=default_cache_dir(), **kw)
 
 
-def test_the_encoder_sends_every_frame_the_smoother_held_at_the_end():
+@pytest.mark.parametrize("refine_process", [False, True])
+def test_the_encoder_sends_every_frame_the_smoother_held_at_the_end(refine_process):
     """A 16-frame studio clip played once: all 16 frames arrive, the SMOOTH_LAG the smoother
-    still held when the clip ended included, with the values the pipeline gives (smoothed)."""
-    settings = _settings(loop=False, stream="smooth-once")
+    still held when the clip ended included, with the values the pipeline gives (smoothed);
+    the same with the silhouettes' refinement on a worker process (the last frame's
+    refinement pending at the end too)."""
+    settings = _settings(loop=False, stream=f"smooth-once-{int(refine_process)}",
+                         refine_process=refine_process)
     summary: dict = {}
     got = _receive(settings, 16, summary)
     # The summary counts the packets and the BDP (with its texture) apart.
@@ -65,8 +70,7 @@ def test_the_encoder_sends_every_frame_the_smoother_held_at_the_end():
     want = []
     for i in range(len(images)):
         want += pipe.process(i, images[i])
-    # The smoother holds SMOOTH_LAG frames, and the last frame's refinement is pending.
-    assert [i for i, _v, _m in want] == list(range(16 - SMOOTH_LAG - 1))
+    assert [i for i, _v, _m in want] == list(range(16 - SMOOTH_LAG))
     want += pipe.flush()
     for f, (_i, v, m) in zip(frames, want, strict=True):
         assert np.array_equal(f.mask, m)
@@ -91,3 +95,12 @@ def test_the_texture_is_on_by_default_and_off_by_flag_or_config():
     assert _encoder_settings(parse(["encode"]), {}).texture is True
     assert _encoder_settings(parse(["encode", "--no-texture"]), {}).texture is False
     assert _encoder_settings(parse(["encode"]), {"texture": False}).texture is False
+
+
+def test_the_refinement_runs_inline_unless_asked_onto_a_worker_process():
+    from shared.cli import _encoder_settings, _parser
+
+    parse = _parser().parse_args
+    assert _encoder_settings(parse(["encode"]), {}).refine_process is False
+    assert _encoder_settings(parse(["encode", "--refine-process"]), {}).refine_process is True
+    assert _encoder_settings(parse(["encode"]), {"refine_process": True}).refine_process is True

@@ -419,14 +419,15 @@ def test_the_windows_frames_have_their_limbs_refined(seq, monkeypatch):
     assert error_mm(refined).mean() < 0.95 * error_mm(guessed).mean()
 
 
-@pytest.mark.parametrize("outline", [True, False])
+@pytest.mark.parametrize(("outline", "process"), [(True, False), (False, False), (True, True)])
 def test_the_limbs_points_take_their_offsets_from_the_refined_poses(seq, monkeypatch,
-                                                                    outline):
+                                                                    outline, process):
     """With ``OUTLINE_OFFSETS`` the limbs' points leave the window with the offsets the
     refined window poses give them (the fit's and the tracker's part shapes alike), the
     other points with the body estimate's, and every ``OUTLINE_EVERY`` frames after it they
     take them again from the refined poses and the fit's points of every frame so far;
-    without it every point keeps the estimate's."""
+    without it every point keeps the estimate's. Refined on a worker process, each frame one
+    frame later, the frame after an update is tracked with it all the same."""
     from encoder import service
     from encoder.fit import FIT_BAPS, LIMB_OF_JOINT, offsets_in_poses
     from protocol.bap_table import ROTATION_UNIT
@@ -444,7 +445,7 @@ def test_the_limbs_points_take_their_offsets_from_the_refined_poses(seq, monkeyp
     monkeypatch.setattr(service, "OUTLINE_OFFSETS", outline)
     kp, _ids, parts, start = seq.keypoints()
     pipe = MotionPipeline(seq.rig, kp, parts, window=6, start_frames=start, smooth_lag=0,
-                          texture=False, background=seq.background)
+                          texture=False, background=seq.background, refine_process=process)
     shapes = []  # the part shapes each frame was tracked with
     step = service.Tracker.step
 
@@ -454,23 +455,26 @@ def test_the_limbs_points_take_their_offsets_from_the_refined_poses(seq, monkeyp
 
     monkeypatch.setattr(service.Tracker, "step", tracked)
     out, used, offsets = [], [], {}
-    # A frame's refinement is collected when the next frame comes: one frame more.
-    for i in range(7 + service.OUTLINE_EVERY):
-        out += pipe.process(i, seq.images[i])
-        if i >= 6:  # the points each fitted frame used
-            kept = pipe.fitter.last_kept
-            used.append(np.where(kept[:, None], pipe.fitter.last_points, np.nan))
-        if pipe.fitter is not None:
-            offsets[i] = pipe.fitter.body.offsets.copy()
-    assert len(out) == 6 + service.OUTLINE_EVERY  # the last frame's refinement pending
+    late = int(process)  # on the worker a frame's refinement is collected when the next comes
+    try:
+        for i in range(6 + service.OUTLINE_EVERY + late):
+            out += pipe.process(i, seq.images[i])
+            if i >= 6:  # the points each fitted frame used
+                kept = pipe.fitter.last_kept
+                used.append(np.where(kept[:, None], pipe.fitter.last_points, np.nan))
+            if pipe.fitter is not None:
+                offsets[i] = pipe.fitter.body.offsets.copy()
+    finally:
+        pipe.close()
+    assert len(out) == 6 + service.OUTLINE_EVERY  # on the worker the last frame's pending
     body = estimated["body"]
     limb = np.isin(body.point_joint, [JOINT_INDEX[j] for j in LIMB_OF_JOINT]) & body.known_mask
     assert limb.sum() >= 6 and (~limb & body.known_mask).sum() >= 6
-    last = offsets[6 + service.OUTLINE_EVERY]
+    last = offsets[5 + service.OUTLINE_EVERY + late]
     assert np.array_equal(last[~limb], body.offsets[~limb])
     assert np.array_equal(pipe._part_shape[body.known_mask], last[body.known_mask])
-    # The frame after the update was tracked with it (collected before it was tracked).
-    assert np.array_equal(shapes[-1][body.known_mask], last[body.known_mask])
+    if process:  # the frame after the update was tracked with it (collected before)
+        assert np.array_equal(shapes[-1][body.known_mask], last[body.known_mask])
     if not outline:
         assert np.array_equal(last, body.offsets)
         return
@@ -484,9 +488,9 @@ def test_the_limbs_points_take_their_offsets_from_the_refined_poses(seq, monkeyp
 
     window = expected(6)
     assert np.abs(window - body.offsets[which]).max() > 1e-4  # the outline moved some
-    for i in range(5, 6 + service.OUTLINE_EVERY):  # from the window until the next update
+    for i in range(5, 5 + service.OUTLINE_EVERY + late):  # from the window to the update
         np.testing.assert_allclose(offsets[i][which], window, atol=1e-6)
-    np.testing.assert_allclose(shapes[-2][which], window, atol=1e-6)
+    np.testing.assert_allclose(shapes[-1 - late][which], window, atol=1e-6)
     np.testing.assert_allclose(last[which], expected(6 + service.OUTLINE_EVERY), atol=1e-6)
     assert np.abs(last[which] - window).max() > 1e-5
 
@@ -509,12 +513,10 @@ def test_the_silhouettes_moves_do_not_reach_the_tracker(seq, monkeypatch):
         return job.params + 0.3
 
     monkeypatch.setattr(pipe.limbs, "run", turned)
-    fits = {}
-    for i in range(8):
+    for i in range(7):
         out = pipe.process(i, seq.images[i])
         if i >= 5:  # frames fitted one by one, after the body estimate's window
             assert np.array_equal(judged[-1], pipe.fitter._prev)
-            fits[i] = pipe.fitter._prev.copy()
-        if i >= 6:  # the frame before, refined meanwhile
-            assert [o[0] for o in out] == [i - 1]
-            assert not np.allclose(out[0][1], params_to_values(fits[i - 1]) / ROTATION_UNIT)
+            assert [o[0] for o in out] == [i]
+            assert not np.allclose(out[0][1], params_to_values(pipe.fitter._prev)
+                                   / ROTATION_UNIT)

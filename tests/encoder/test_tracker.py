@@ -923,6 +923,7 @@ def test_tracking_bench_quick_reports_every_target(tmp_path, monkeypatch):
     # The throughput target is for 40 key points; the run with all of them is beside it.
     assert measures["pipeline_throughput_keypoints"] == 40
     assert measures["pipeline_throughput_all_keypoints"] > 0
+    assert measures["pipeline_throughput_refine_process"] > 0  # the worker's, beside it
     # The ceiling beside the tracked share: a share, and the tracked share of it.
     tracked = next(t["value"] for t in doc["targets"] if t["name"] == "studio_tracked_fraction")
     reach = measures["studio_lsm_reachable_fraction"]
