@@ -703,7 +703,7 @@ class MocapPipeline:
         return []  # motion capture is sent as it is: nothing held
 
     def close(self) -> None:
-        pass  # no worker
+        """Nothing to stop: motion capture has no refinement worker."""
 
     def bdp(self) -> Bdp:
         return self._bdp
