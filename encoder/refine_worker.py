@@ -96,8 +96,7 @@ class RefineRunner:
                 os.close(out_w)
         self._to, self._from = os.fdopen(job_w, "wb"), os.fdopen(out_r, "rb")
         # One core each: OpenCV's own threads in this process would contend with the worker
-        # (on the 2-core reference machine the tracker's default two threads plus the worker
-        # were no faster than inline; one thread each, 10% faster: docs/ARCHITECTURE.md).
+        # (the module's docstring).
         self._cv_threads = cv2.getNumThreads()
         cv2.setNumThreads(1)
         self._finalizer = weakref.finalize(self, _stop, self._proc, self._to, self._from,

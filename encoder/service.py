@@ -151,8 +151,7 @@ class EncoderSettings:
     gait_prior_s: float = GAIT_HALF_PERIOD_S  # the fit's gait prior: half a stride (s); 0: off
     texture: bool = True  # send the subject's appearance (taken from the cameras) in the BDP
     # Refine each frame by the silhouettes on a worker process while the next is tracked
-    # (encoder.refine_worker): the same BAPs, one frame more latency, 0-15 % less time a frame
-    # on the 2-core reference machine where it gained at all.
+    # (encoder.refine_worker, which says what it gains): the same BAPs, a frame more latency.
     refine_process: bool = False
 
     def __post_init__(self) -> None:
