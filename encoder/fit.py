@@ -833,6 +833,43 @@ def _body_problem(points: np.ndarray, pj: np.ndarray, point_parts, prior: float,
     return _BodyProblem(W, K, x0, lo, hi, evaluate, 3 * obs.size)
 
 
+OFF_SURFACE_M: float | None = 0.05
+"""A key point whose offset the body estimate puts farther than this from its segment's
+capsule surface (the estimated body's, at rest) was mismatched in the window, consistently
+(:func:`offsets_off_surface`): the surface prior holds well-tracked points within 3 cm of it.
+On seven studio sequences (390 known points) one was farther than 3 cm: 02_01 seed 2's right
+forearm point, 175 mm off, matched onto the pelvis behind the forearm in all three views
+(window error 236 mm); none of the others was over 50 mm off the truth in its window."""
+
+
+def offsets_off_surface(body: Body, point_parts, limit: float | None,
+                        offsets: np.ndarray | None = None) -> np.ndarray:
+    """Indices of the key points whose offsets put them farther than ``limit`` metres from
+    the surface of their segment's capsule (``point_parts``: each point's segment name; those
+    of no segment are not judged) in the rest pose of ``body`` (its centres and girths): the
+    known points' offsets, or ``offsets`` (K, 3; NaN rows not judged, e.g. provisional ones);
+    none with ``limit`` None."""
+    from shared.body import body_segments
+
+    if limit is None:
+        return np.zeros(0, np.int64)
+    if offsets is None:
+        offsets = np.where(body.known_mask[:, None], body.offsets, np.nan)
+    segs = {sg.name: sg for sg in body_segments(body.centres, body.girths)}
+    parts = list(point_parts)
+    idx = np.array([k for k in np.flatnonzero(np.all(np.isfinite(offsets), axis=1))
+                    if parts[k] in segs], np.int64)
+    if not idx.size:
+        return idx
+    chosen = [segs[parts[k]] for k in idx]
+    rest = body.centres[body.point_joint[idx]] + offsets[idx]
+    dist, _ = surface_distance(rest, np.array([sg.start for sg in chosen]),
+                               np.array([sg.end for sg in chosen]),
+                               np.array([sg.r_start for sg in chosen]),
+                               np.array([sg.r_end for sg in chosen]))
+    return idx[np.abs(dist) > limit]
+
+
 def estimate_girths(pj: np.ndarray, offsets: np.ndarray, scale: float, point_parts, *,
                     min_points: int = 3, max_spread: float = 0.1,
                     limits: tuple[float, float] = (0.7, 1.4)) -> dict[str, float]:
@@ -1487,6 +1524,11 @@ class PoseFitter:
         """Which key points (K,) bool have a provisional offset (:meth:`place_provisional`)
         and no learned one yet."""
         return np.isfinite(self._prov_off[:, 0]) & ~self._known
+
+    def drop_provisional(self, which) -> None:
+        """Take the provisional offsets of points ``which`` (indices) back (e.g. off their
+        segment's surface: :func:`offsets_off_surface`): they are not predicted until learned."""
+        self._prov_off[np.asarray(which, dtype=np.int64)] = np.nan
 
     def place_provisional(self, poses: np.ndarray, points: np.ndarray, which) -> np.ndarray:
         """Provisional offsets for the unknown points ``which`` (K,) bool: each the median, over

@@ -572,6 +572,18 @@ def _condition(normal, n, limit, work, low, z):  # pragma: no cover - numba
     return _jacobi_condition(work, n)
 
 
+@njit(cache=True, nogil=True, error_model="numpy")
+def _add_line(normal, rhs, la, lb, weight, resid):  # pragma: no cover
+    """Add to the normal equations the observation ``la da0 + lb db0 = resid`` of ``weight``
+    (a match's distance from its epipolar line, the shifts at indices 0 and 3)."""
+    normal[0, 0] += weight * la * la
+    normal[0, 3] += weight * la * lb
+    normal[3, 0] += weight * la * lb
+    normal[3, 3] += weight * lb * lb
+    rhs[0] += weight * la * resid
+    rhs[3] += weight * lb * resid
+
+
 #: Shape parameters (a1, a2, b1, b2) in the parameter vector, and the shift each belongs to.
 _SHAPE = (1, 2, 4, 5)
 _SHAPE_SHIFT = (0, 0, 3, 3)
@@ -637,6 +649,8 @@ def _lsm_kernel(
     min_shape_extent,
     weight_rows,
     weighted,
+    lines,
+    line_weight,
     out_affine,
     out_radio,
     out_sigma0,
@@ -729,6 +743,18 @@ def _lsm_kernel(
         for j in range(4):
             out_held[i, j] = not free[_SHAPE[j]]
 
+        # The geometric constraint: the match's distance from its line (la x + lb y + lc = 0,
+        # la^2 + lb^2 = 1) is one more observation, of weight line_weight; the start goes onto
+        # the line.
+        la = lines[i, 0]
+        lb = lines[i, 1]
+        lc = lines[i, 2]
+        constrained = line_weight > 0.0 and np.isfinite(la) and np.isfinite(lb) \
+            and np.isfinite(lc)
+        if constrained:
+            off_line = la * x0 + lb * y0 + lc
+            x0 -= off_line * la
+            y0 -= off_line * lb
         a0 = x0
         a1 = init_linear[i, 0]
         a2 = init_linear[i, 1]
@@ -799,6 +825,8 @@ def _lsm_kernel(
                             normal[k, j] = 0.0
                         normal[j, j] = 1.0
                         rhs[j] = 0.0
+                if constrained:
+                    _add_line(normal, rhs, la, lb, line_weight, -(la * a0 + lb * b0 + lc))
                 solved = _cholesky(normal, n_par, low)
                 if solved:
                     _cholesky_solve(low, n_par, rhs, dx)
@@ -817,6 +845,13 @@ def _lsm_kernel(
                     n11 += wp * sy * sy
                     c0 += wp * sx * resid[p]
                     c1 += wp * sy * resid[p]
+                if constrained:
+                    r_line = -(la * a0 + lb * b0 + lc)
+                    n00 += line_weight * la * la
+                    n01 += line_weight * la * lb
+                    n11 += line_weight * lb * lb
+                    c0 += line_weight * la * r_line
+                    c1 += line_weight * lb * r_line
                 det_n = n00 * n11 - n01 * n01
                 solved = n00 > 0.0 and det_n > 0.0
                 if solved:
@@ -880,7 +915,13 @@ def _lsm_kernel(
                     for j in range(n_par):
                         e -= dx[j] * design[j, p]
                     ssq += (weights[p] if weighted else 1.0) * e * e
-                sigma0_sq = ssq / (m - n_free)
+                redundancy = m - n_free
+                if constrained:
+                    # The line's residual after the last update (a0, b0 include it).
+                    e = la * a0 + lb * b0 + lc
+                    ssq += line_weight * e * e
+                    redundancy += 1
+                sigma0_sq = ssq / redundancy
                 for j in range(n_par):
                     unit[j] = 0.0
                 unit[0] = 1.0
@@ -989,6 +1030,8 @@ def lsm_match(
     max_condition: float = 1e8,
     min_shape_extent: float = 1.0,
     weights: np.ndarray | None = None,
+    epipolar: np.ndarray | None = None,
+    epipolar_weight: float = 0.0,
 ) -> LsmResult:
     """Match template patches into a search image by least squares matching.
 
@@ -1043,6 +1086,18 @@ def lsm_match(
         stack of N, one per point (e.g. a foreground mask times the Gaussian). Non-negative
         and finite, each patch scaled to mean 1 (so ``sigma0`` stays in grey levels per unit
         weight); None is unit weights.
+    epipolar : ndarray of shape (N, 3), optional
+        A line ``(a, b, c)`` per point, ``a x + b y + c = 0`` in the search image (any scale;
+        e.g. ``F @ (x, y, 1)`` of the template point, its epipolar line): the match's
+        distance from it is one more observation (Gruen and Baltsavias' geometrically
+        constrained matching), of weight ``epipolar_weight``; the start goes onto the line.
+        NaN rows are unconstrained.
+    epipolar_weight : float
+        The line's weight in the units of the patch weights (grey levels² per px²):
+        ``(s_g / s_e)²`` states the line to be known to ``s_e`` px when the grey values are to
+        ``s_g``; 0 (default) leaves the match unconstrained, and a large value (1e6 against
+        a studio patch's 1e4-1e5 of shift information) holds it on the line. ``sigma0`` and
+        ``cov_shift`` include the line (its residual, and one more observation).
 
     Returns
     -------
@@ -1133,6 +1188,18 @@ def lsm_match(
         )
 
     n = template_pts.shape[0]
+    if not np.isfinite(epipolar_weight) or epipolar_weight < 0:
+        raise ValueError(f"epipolar_weight must be a non-negative number, got "
+                         f"{epipolar_weight!r}")
+    if epipolar is None or epipolar_weight == 0:
+        line_rows = np.full((n, 3), np.nan)
+    else:
+        line_rows = np.array(epipolar, dtype=np.float64)
+        if line_rows.shape != (n, 3):
+            raise ValueError(f"epipolar must have shape ({n}, 3), got {line_rows.shape}")
+        norm = np.hypot(line_rows[:, 0], line_rows[:, 1])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            line_rows = np.where((norm > 0)[:, None], line_rows / norm[:, None], np.nan)
     n_par = 8 if radiometric else 6
     half_size = int(half_size)
     side = 2 * half_size + 1
@@ -1209,6 +1276,8 @@ def lsm_match(
         float(min_shape_extent),
         w,
         weighted,
+        line_rows,
+        float(epipolar_weight),
         out_affine,
         out_radio,
         out_sigma0,

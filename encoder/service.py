@@ -16,13 +16,16 @@ from encoder.fit import (
     _LIMB_JOINTS,
     FIT_BAPS,
     GAIT_HALF_PERIOD_S,
+    OFF_SURFACE_M,
     Body,
     PoseFitter,
     estimate_body,
     fit_mask,
     held_limbs,
+    model_points,
     observed_dofs,
     offsets_in_poses,
+    offsets_off_surface,
     params_to_values,
     surface_distance,
 )
@@ -453,10 +456,34 @@ class MotionPipeline:
             pts[:, few] = np.nan
             self.body, params = estimate_body(pts, self.joints, self.parts,
                                               viewpoint=self.rig.viewpoint)
+            # A point the estimate puts off its segment's surface was mismatched throughout
+            # the window: estimated again without it, rejected in the window's frames, and
+            # left to the fit to learn as a point the window never saw.
+            stray = offsets_off_surface(self.body, self.parts, OFF_SURFACE_M)
+            if stray.size:
+                log.info("body estimate: key point(s) %s off their segments' surfaces by more "
+                         "than %.0f cm: mismatched, left out; estimated again",
+                         ", ".join(map(str, stray.tolist())), 100 * OFF_SURFACE_M)
+                pts[:, stray] = np.nan
+                placed[:, stray] = np.nan
+                self.body, params = estimate_body(pts, self.joints, self.parts,
+                                                  viewpoint=self.rig.viewpoint)
             self.fitter = PoseFitter(self.body, fps=self.fps,
                                      gait_half_period=self.gait_prior_s)
             if PROVISIONAL_OFFSETS:
                 self.fitter.place_provisional(params, placed, few)
+                # The same test for the few frames that placed a point too seldom seen.
+                far = offsets_off_surface(self.body, self.parts, OFF_SURFACE_M,
+                                          self.fitter.provisional_offsets)
+                if far.size:
+                    log.info("body estimate: key point(s) %s placed off their segments' "
+                             "surfaces by more than %.0f cm: mismatched, not predicted",
+                             ", ".join(map(str, far.tolist())), 100 * OFF_SURFACE_M)
+                    self.fitter.drop_provisional(far)
+                    stray = np.union1d(stray, far)
+            for _, t, _ in self._buffer:  # no place in the window's tracks either
+                self.tracker.reject(stray, t)
+            self._judge_window(params, pts)
             self._spheres = BodySpheres.build(self.body.centres, self.body.girths)
             self._capsules = {sg.name: sg for sg in body_segments(self.body.centres,
                                                                   self.body.girths)}
@@ -511,6 +538,28 @@ class MotionPipeline:
         if off.size:
             self.tracker.reject(off, track)
         return out
+
+    def _judge_window(self, params: np.ndarray, points: np.ndarray) -> None:
+        """Reject in the tracks of the body estimate's window (its poses ``params`` (W, P),
+        the points it took ``points`` (W, K, 3)) the known points the estimated body misses by
+        more than the per-frame fit's outlier limit in that frame (``PoseFitter.outlier_m``,
+        or three times the frame's median miss), as the fit judges every later frame: the
+        estimate's robust loss let them be, but they were mistracked there (07_01 seed 3's
+        left foot point slid 72, 172 and 348 mm off over the window's last three frames).
+        The tracker goes on from its own state; the next frame's fit judges it there."""
+        limit_m = self.fitter.outlier_m
+        if limit_m is None:
+            return
+        model, _ = model_points(params, self.body.centres, self.body.point_joint,
+                                self.body.offsets)
+        miss = np.linalg.norm(model - points, axis=-1)  # (W, K), NaN where not placed
+        miss[:, ~self.body.known_mask] = np.nan
+        for (_, track, _), m in zip(self._buffer, miss, strict=True):
+            seen = np.isfinite(m)
+            if seen.sum() < 3:
+                continue
+            limit = max(limit_m, 3.0 * float(np.median(m[seen])))
+            track.reject(np.flatnonzero(seen & (m > limit)))
 
     def _refine_window(self, params: np.ndarray, points: np.ndarray
                        ) -> tuple[np.ndarray, list[np.ndarray]]:

@@ -111,6 +111,19 @@ class TrackFrame:
         """(N,) bool: the point has a 3-D position in this frame."""
         return np.all(np.isfinite(self.points), axis=1)
 
+    def reject(self, idx, views: np.ndarray | None = None) -> None:
+        """Mark points ``idx`` mistracked in this frame: REJECTED in the views that placed
+        them (and in ``views`` (C, n) bool, where given), no pixels, no 3-D position."""
+        idx = np.asarray(idx, dtype=np.int64)
+        if not idx.size:
+            return
+        st = self.status[:, idx]
+        placed = np.isfinite(self.pixels[:, idx, 0])
+        st[placed if views is None else placed | views] = TrackStatus.REJECTED
+        self.status[:, idx] = st
+        self.pixels[:, idx] = np.nan
+        self.points[idx] = np.nan
+
     @classmethod
     def lost(cls, views: int, points: int) -> TrackFrame:
         """A frame with nothing tracked (index -1): before the key points' frame."""
@@ -1063,11 +1076,7 @@ class Tracker:
             self._history[-1][idx] = np.nan
         self._shape[idx] = np.nan
         if frame is not None:
-            st = frame.status[:, idx]
-            st[seen | np.isfinite(frame.pixels[:, idx, 0])] = TrackStatus.REJECTED
-            frame.status[:, idx] = st
-            frame.pixels[:, idx] = np.nan
-            frame.points[idx] = np.nan
+            frame.reject(idx, seen)
 
     # -- the pieces ----------------------------------------------------------------------------
     def _temporal(self, images, v, pred3) -> np.ndarray:

@@ -295,6 +295,9 @@ def test_sample_bilinear_matches_linear_function():
         ({"weights": np.zeros((15, 15))}, "weights"),
         ({"weights": np.ones((2, 15, 15))}, "weights"),  # three points, two patches
         ({"weights": np.stack([np.ones((15, 15))] * 2 + [np.zeros((15, 15))])}, "weights"),
+        ({"epipolar": np.zeros((2, 3)), "epipolar_weight": 1.0}, "epipolar"),
+        ({"epipolar_weight": -1.0}, "epipolar_weight"),
+        ({"epipolar_weight": np.nan}, "epipolar_weight"),
     ],
 )
 def test_bad_arguments_raise_value_error_naming_them(kwargs, name):
@@ -658,3 +661,91 @@ def test_compile_kernels_compiles_the_one_specialisation_the_matcher_uses():
     lsm_match(img.astype(np.float32), img, [[30.0, 30.0]], [[30.5, 29.5]])  # other dtypes
     lsm_match(img[None], img, [[30.0, 30.0]], [[30.5, 29.5]], weights=np.ones((15, 15)))
     assert len(_lsm_kernel.signatures) == 1
+
+
+# -- the epipolar line as an observation -------------------------------------------------------
+
+
+def _rows(points: np.ndarray) -> np.ndarray:
+    """Lines (N, 3) ``0 x + 1 y - y_i = 0``: the image row through each point (the epipolar
+    lines of a rig whose cameras stand in a row), scaled to show that any scale does."""
+    return np.c_[np.zeros(len(points)), np.full(len(points), 3.0), -3.0 * points[:, 1]]
+
+
+def test_epipolar_line_pins_the_shift_along_an_oblique_edge():
+    """A patch whose texture runs along a 40-degree edge fixes the shift across the edge
+    well and the shift along it poorly (the aperture problem): unconstrained, the match slides
+    along the edge and so off in x; with the row it must lie on as an observation, the
+    crossing of the edge and the row fixes it."""
+    rng = np.random.default_rng(21)
+    yy, xx = np.mgrid[0:SIZE, 0:SIZE].astype(float)
+    theta = np.deg2rad(40.0)
+    across = xx * np.cos(theta) - yy * np.sin(theta)
+    along = xx * np.sin(theta) + yy * np.cos(theta)
+    # Strong structure across the edge, weak along it (just enough to pass the texture test).
+    image = (128.0 + 50.0 * np.tanh(np.sin(2 * np.pi * across / 23.0) * 3.0)
+             + 12.0 * np.sin(2 * np.pi * along / 31.0))
+    shift = np.array([1.7, 0.0])  # along the row: a disparity
+    search = cv2.warpAffine(image.astype(np.float32), np.float32([[1, 0, shift[0]], [0, 1, 0]]),
+                            image.shape[::-1], flags=cv2.INTER_CUBIC).astype(float)
+    template = image + rng.normal(0, NOISE, image.shape)
+    search = search + rng.normal(0, NOISE, image.shape)
+    pts = grid_points(n_side=6)
+    start = pts + shift + rng.uniform(-1.0, 1.0, pts.shape)
+    free = lsm_match(template, search, pts, start, radiometric=False)
+    pinned = lsm_match(template, search, pts, start, radiometric=False,
+                       epipolar=_rows(pts), epipolar_weight=1e6)
+    assert free.ok.all() and pinned.ok.all()
+    err_free = free.points - (pts + shift)
+    err_pinned = pinned.points - (pts + shift)
+    assert_allclose(pinned.points[:, 1], pts[:, 1], atol=1e-3)  # on the row
+    assert np.sqrt(np.mean(err_pinned[:, 0] ** 2)) < 0.06
+    # The free match slides along the edge, so it errs in x about as much as in y.
+    assert np.sqrt(np.mean(err_free[:, 0] ** 2)) > 2 * np.sqrt(np.mean(err_pinned[:, 0] ** 2))
+    # The shift's variance across the line shrinks to the constraint's (y), not along it.
+    assert np.all(pinned.cov_shift[:, 1, 1] < 0.01 * free.cov_shift[:, 1, 1])
+
+
+def test_epipolar_weight_sets_how_far_a_line_pulls_the_match(scene):
+    """A line 0.5 px off the true match: a negligible weight leaves the image's answer, more
+    weight pulls the match towards the line, and a strong one puts it there."""
+    image, _ = scene
+    shift = np.array([1.2, -0.8])
+    search = warp(image, np.eye(2), shift)[0]
+    pts = grid_points(n_side=4)
+    true = pts + shift
+    lines = _rows(true + [0.0, 0.5])
+    start = true + 0.3
+    free = lsm_match(image, search, pts, start)
+    assert_allclose(free.points, true, atol=0.05)
+    off = []
+    for weight in (1e-3, 1e3, 1e5, 1e9):
+        r = lsm_match(image, search, pts, start, epipolar=lines, epipolar_weight=weight)
+        assert r.ok.all()
+        off.append(float(np.mean(np.abs(r.points[:, 1] - (true[:, 1] + 0.5)))))
+        if weight == 1e-3:
+            # (The start goes onto the line: within the convergence tolerance of the free
+            # match.)
+            assert_allclose(r.points, free.points, atol=0.02)
+    assert off[0] > 0.45 and off[-1] < 1e-4
+    assert off[0] > off[1] > off[2] > off[3]
+    # Held 0.5 px off the image's match, the patch no longer fits: sigma0 says so.
+    assert np.all(r.sigma0 > 3 * free.sigma0)
+
+
+def test_no_line_or_no_weight_is_the_unconstrained_match(scene):
+    image, _ = scene
+    search = warp(image, np.array([[1.05, 0.02], [-0.03, 0.97]]), (1.1, -2.0))[0]
+    pts = grid_points(n_side=4)
+    start = pts + (1.0, -1.5)
+    free = lsm_match(image, search, pts, start)
+    lines = _rows(pts)
+    lines[::2] = np.nan  # every other point unconstrained
+    for kwargs in ({"epipolar": lines, "epipolar_weight": 0.0},
+                   {"epipolar": None, "epipolar_weight": 1e6}):
+        same = lsm_match(image, search, pts, start, **kwargs)
+        assert np.array_equal(same.affine, free.affine, equal_nan=True)
+        assert np.array_equal(same.sigma0, free.sigma0, equal_nan=True)
+    mixed = lsm_match(image, search, pts, start, epipolar=lines, epipolar_weight=1e6)
+    assert np.array_equal(mixed.affine[::2], free.affine[::2], equal_nan=True)
+    assert not np.allclose(mixed.points[1::2], free.points[1::2])

@@ -520,3 +520,116 @@ def test_the_silhouettes_moves_do_not_reach_the_tracker(seq, monkeypatch):
             assert [o[0] for o in out] == [i]
             assert not np.allclose(out[0][1], params_to_values(pipe.fitter._prev)
                                    / ROTATION_UNIT)
+
+
+def test_a_key_point_named_for_the_wrong_part_is_left_out_of_the_body(seq):
+    """A torso key point named as the right forearm's (a slip in ``bapcast pick``) is tracked
+    where it is, on the torso, so the body estimate can only put it far off the forearm: it is
+    left out (estimated again without it), rejected in the window's tracks, and neither
+    known nor predicted after. Named for its own part, the same point is known."""
+    from encoder.fit import OFF_SURFACE_M, offsets_off_surface
+    from encoder.tracker import TrackStatus
+
+    kp, ids, parts, start = seq.keypoints()
+    k = next(i for i, (p, pid) in enumerate(zip(parts, ids))
+             if p == "torso" and seq.visible[:8, :, pid].all())
+    wrong = list(parts)
+    wrong[k] = "r_forearm"
+    for names, slip in ((parts, False), (wrong, True)):
+        pipe = MotionPipeline(seq.rig, kp, names, window=6, start_frames=start, texture=False,
+                              smooth_lag=0)
+        window = []
+        for i in range(8):
+            before = pipe.body is None
+            pipe.process(i, seq.images[i])
+            if before:  # a frame of the body estimate's window
+                window.append(pipe.last_track)
+        assert pipe.body is not None and len(window) >= 6
+        known = pipe.body.known_mask
+        assert known[k] != slip
+        assert offsets_off_surface(pipe.body, names, OFF_SURFACE_M).size == 0
+        tracked = np.array([np.isfinite(t.points[k, 0]) for t in window])
+        if slip:
+            assert not tracked.any()
+            assert all((t.status[:, k] == TrackStatus.REJECTED).any() for t in window)
+            assert not pipe.fitter.provisional[k]
+            assert not np.isfinite(pipe.fitter.predicted_body()[0][k]).any()
+        else:
+            assert tracked.all()
+
+
+def test_offsets_off_surface_judges_offsets_against_their_capsules():
+    """Points on their segments' capsule surfaces, 3 cm out and 8 cm out: only the last is
+    off (limit 5 cm); an unknown point is judged only when its offset is given, NaN rows never,
+    and a limit of None judges none."""
+    from encoder.fit import DEFAULT_CENTRES, Body, offsets_off_surface
+    from shared.body import body_segments
+    from shared.skeleton import JOINT_INDEX
+
+    segs = {sg.name: sg for sg in body_segments(DEFAULT_CENTRES)}
+    names = ["r_forearm", "torso", "l_thigh", "r_forearm", "torso", "l_shank"]
+    out_m = [0.0, 0.0, 0.03, 0.08, 0.08, 0.08]
+    pj, rest = [], []
+    for name, out in zip(names, out_m):
+        sg = segs[name]
+        axis = (sg.end - sg.start) / np.linalg.norm(sg.end - sg.start)
+        side = np.cross(axis, [0.0, 0.0, 1.0])
+        side /= np.linalg.norm(side)
+        r = 0.5 * (sg.r_start + sg.r_end)  # the radius halfway along
+        rest.append(0.5 * (sg.start + sg.end) + (r + out) * side)
+        pj.append(JOINT_INDEX[sg.joint])
+    pj = np.array(pj)
+    offsets = np.array(rest) - DEFAULT_CENTRES[pj]
+    known = np.array([True, True, True, True, True, False])
+    body = Body(DEFAULT_CENTRES, pj, offsets, 1.0, None, known)
+    assert offsets_off_surface(body, names, 0.05).tolist() == [3, 4]
+    assert offsets_off_surface(body, names, 0.10).size == 0
+    assert offsets_off_surface(body, names, None).size == 0
+    given = np.where(np.arange(6)[:, None] >= 4, offsets, np.nan)  # only the last two judged
+    assert offsets_off_surface(body, names, 0.05, given).tolist() == [4, 5]
+    # A point of no segment (a part the body model lacks) is not judged.
+    assert offsets_off_surface(body, names[:4] + ["unknown", "l_shank"], 0.05).tolist() == [3]
+
+
+@pytest.mark.parametrize("judged", [True, False])
+def test_a_point_mistracked_in_a_window_frame_is_rejected_there(seq, monkeypatch, judged):
+    """A thigh point put 20 cm off in the output of one frame of the body estimate's window
+    (a mistrack the estimate's robust loss lets be): the estimate judges the window's frames
+    as the fit judges later ones, so that frame's track rejects it and the others keep it.
+    Without the judgement (the test's control) it stays."""
+    from encoder import service
+    from encoder.tracker import Tracker, TrackStatus
+
+    kp, ids, parts, start = seq.keypoints()
+    k = next(i for i, (p, pid) in enumerate(zip(parts, ids))
+             if p == "r_thigh" and seq.visible[:8, :, pid].all())
+    step = Tracker.step
+    moved = []
+
+    def mistracked(self, *args, **kwargs):
+        frame = step(self, *args, **kwargs)
+        if not moved and self.index >= 2 and frame.tracked[k]:
+            frame.points[k] += (0.0, 0.0, 0.2)
+            moved.append(self.index)
+        return frame
+
+    monkeypatch.setattr(Tracker, "step", mistracked)
+    if not judged:
+        monkeypatch.setattr(service.MotionPipeline, "_judge_window", lambda *a: None)
+    pipe = MotionPipeline(seq.rig, kp, parts, window=6, start_frames=start, texture=False,
+                          smooth_lag=0)
+    window = []
+    for i in range(7):
+        before = pipe.body is None
+        pipe.process(i, seq.images[i])
+        if before:
+            window.append(pipe.last_track)
+    assert pipe.body is not None and pipe.body.known_mask[k]
+    assert moved and moved[0] < len(window) - 1
+    off = window[moved[0]]
+    if judged:
+        assert not off.tracked[k]
+        assert (off.status[:, k] == TrackStatus.REJECTED).sum() >= 2
+        assert sum(t.tracked[k] for t in window) >= 2  # its other frames keep it
+    else:
+        assert np.linalg.norm(off.points[k] - seq.points[moved[0], ids[k]]) > 0.15

@@ -1252,3 +1252,24 @@ def test_in_a_fast_view_points_that_have_not_moved_yet_move_with_the_body():
             assert found.all()
             assert (np.linalg.norm(got[new] - (pts[new] + [shift, 0.0]), axis=1) < 1).all()
         assert_allclose(pred, want)
+
+
+def test_a_track_frame_marks_rejected_points_in_the_views_that_placed_them():
+    from encoder.tracker import TrackFrame, TrackStatus
+
+    f = TrackFrame.lost(3, 4)
+    f.pixels[:, 1] = [[10.0, 20.0], [np.nan, np.nan], [12.0, 20.0]]
+    f.status[:, 1] = [TrackStatus.OK, TrackStatus.LOST, TrackStatus.REACQUIRED]
+    f.points[1] = (0.1, 1.0, 0.2)
+    f.pixels[:, 2] = 5.0
+    f.status[:, 2] = TrackStatus.OK
+    f.points[2] = (0.0, 1.0, 0.0)
+    f.reject([1])
+    assert f.status[:, 1].tolist() == [TrackStatus.REJECTED, TrackStatus.LOST,
+                                       TrackStatus.REJECTED]
+    assert np.isnan(f.pixels[:, 1]).all() and np.isnan(f.points[1]).all()
+    assert f.tracked.tolist() == [False, False, True, False]  # the others as they were
+    f.reject([3], views=np.array([[False], [True], [False]]))  # a view the caller names
+    assert f.status[:, 3].tolist() == [TrackStatus.LOST, TrackStatus.REJECTED, TrackStatus.LOST]
+    f.reject([])
+    assert f.tracked[2]
