@@ -27,7 +27,8 @@ same clips (07_01 and 02_01 with seeds 4-6, 08_01 with 3-5, the gait with 7-9) a
 these ten gave 26.5, so judge a change on a fresh ``--seed`` too);
 ``--set tuned`` runs those ten and eight more seeds of the same clips (the 18 the tracker's
 changes were tuned on), ``--set held-out`` twelve others (07_01 and 02_01 seeds 4-6, 08_01
-3-5, the gait 7-9); ``--set runs`` the CMU runs 02_03 and 09_01 with seeds 0-3, which are
+3-5, the gait 7-9), ``--set fresh`` the tuned set's clips at seeds 10 above (18 on which no
+change was chosen: judge a change there too); ``--set runs`` the CMU runs 02_03 and 09_01 with seeds 0-3, which are
 not yet followed well (fit MPJPE 61-122 mm); ``--jobs 2`` runs two sequences at a time (both cores:
 about 3.5 minutes for both walking sets); ``--no-background`` tracks without the studio's
 empty-set plates.
@@ -65,7 +66,10 @@ HELD_OUT = (("07_01", 4), ("07_01", 5), ("07_01", 6), ("02_01", 4), ("02_01", 5)
 #: not yet follow (docs/ARCHITECTURE.md, "What is thin"): a change meant for them is judged
 #: here, and on the two walking sets for what it costs the walks.
 RUNS = tuple((clip, seed) for clip in ("02_03", "09_01") for seed in range(4))
-SETS = {"ten": SEQUENCES, "tuned": TUNED, "held-out": HELD_OUT, "runs": RUNS}
+#: "fresh": the tuned set's clips at seeds 10 above (18 sequences no change was chosen on):
+#: the tuned set flatters (15.85 mm fit MPJPE where these gave 20.40, the held-out 17.64).
+FRESH = tuple((clip, seed + 10) for clip, seed in TUNED)
+SETS = {"ten": SEQUENCES, "tuned": TUNED, "held-out": HELD_OUT, "fresh": FRESH, "runs": RUNS}
 QUICK = (("07_01", 0), (None, 0))
 FRAMES, FRAMES_QUICK = 50, 16
 WINDOW = 10

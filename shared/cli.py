@@ -277,9 +277,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--plot-dir",
                    help="bench rd: write its PNG plots here (default: beside --json, else "
                         "./bench-rd/)")
-    p.add_argument("--set", choices=("ten", "tuned", "held-out", "runs"),
+    p.add_argument("--set", choices=("ten", "tuned", "held-out", "fresh", "runs"),
                    help="bench sequences: which studio sequences (default ten; tuned: the 18 "
-                        "changes were tuned on; held-out: 12 others; runs: the CMU runs)")
+                        "changes were tuned on; held-out: 12 others; fresh: the tuned clips "
+                        "at seeds 10 above; runs: the CMU runs)")
     p.add_argument("--jobs", type=int, metavar="N",
                    help="bench sequences: sequences run at a time (default 1)")
     p.add_argument("--no-background", dest="use_background", action="store_const",

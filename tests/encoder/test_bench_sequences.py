@@ -43,3 +43,7 @@ def test_the_tuned_and_held_out_sets():
     chosen, notes = _sequences(SimpleNamespace(bvh=None, quick=False, seed=0, set="held-out"))
     assert len(chosen) + len(notes) == 12
     assert [s for c, s in chosen if c is None] == [7, 8, 9]
+    # The fresh set: the tuned clips, seeds 10 above, in neither of the others.
+    fresh = SETS["fresh"]
+    assert len(set(fresh)) == 18 and not set(fresh) & (set(TUNED) | set(HELD_OUT))
+    assert sorted(c or "" for c, _ in fresh) == sorted(c or "" for c, _ in TUNED)
