@@ -127,14 +127,16 @@ def _limb_dofs(joints: set[str]) -> np.ndarray:
 
 
 def foreground(image: np.ndarray, plate: np.ndarray, threshold: float = 3.0,
-               box: tuple[int, int, int, int] | None = None) -> np.ndarray:
+               box: tuple[int, int, int, int] | None = None,
+               least: float | None = None) -> np.ndarray:
     """The body's silhouette (H, W) uint8 0/1 against a background plate: pixels differing by
     more than :func:`encoder.tracker.foreground_threshold` of the whole image (at least
-    ``threshold`` grey levels; the tracker's patch masks use the same),
-    gaps of a pixel closed, specks opened away, blobs of :data:`MIN_BLOB_PX` or more kept;
-    with ``box`` (x0, y0, x1, y1), of that crop only."""
+    ``threshold`` grey levels; the tracker's patch masks use the same; ``least`` if given,
+    that threshold already taken), gaps of a pixel closed, specks opened away, blobs of
+    :data:`MIN_BLOB_PX` or more kept; with ``box`` (x0, y0, x1, y1), of that crop only."""
     image, plate = np.asarray(image), np.asarray(plate)
-    least = foreground_threshold(image, plate, threshold)
+    if least is None:
+        least = foreground_threshold(image, plate, threshold)
     if box is not None:
         x0, y0, x1, y1 = box
         image, plate = image[y0:y1, x0:x1], plate[y0:y1, x0:x1]
@@ -359,6 +361,8 @@ class HeldLimbRefiner:
         # The last call's held rotations (indices into the pose) of limbs no view showed
         # apart from the body: nothing in the images placed them.
         self.last_unseen = np.zeros(0, np.int64)
+        # The frame's images and their views' foreground thresholds (_threshold).
+        self._thresholds: tuple[np.ndarray, dict[int, float]] | None = None
 
     def refine(self, fitter: PoseFitter, params: np.ndarray, images: np.ndarray
                ) -> np.ndarray:
@@ -375,6 +379,7 @@ class HeldLimbRefiner:
         if np.shape(images) != self.background.shape:
             raise ValueError(f"images must be one frame per camera like the plates "
                              f"{self.background.shape}, got {np.shape(images)}")
+        self._thresholds = None  # a new frame (its array may be a reused buffer)
         out = self.refine_limbs(job.params, images, job.dofs, job.joints, job.centres,
                                 job.girths, job.bounds)
         if job.seen is None:
@@ -437,7 +442,8 @@ class HeldLimbRefiner:
         samples, ends = pts[:S], pts[S:]
         of_limb = {limb: np.array([_LIMB[sg.joint] == limb for sg in moved]) for limb in limbs}
         views, seen = [], set()
-        for cam, img, plate in zip(self.rig.cameras, images, self.background, strict=True):
+        for v, (cam, img, plate) in enumerate(zip(self.rig.cameras, images, self.background,
+                                                  strict=True)):
             H, W = img.shape
             u = cam.project(samples)
             on = (np.all(np.isfinite(u), axis=1) & (u[:, 0] > 0) & (u[:, 0] < W - 1)
@@ -449,7 +455,7 @@ class HeldLimbRefiner:
             hi = np.ceil(u[on].max(axis=0) + ROI_MARGIN_PX).astype(int)
             box = (max(lo[0], 0), max(lo[1], 0), min(hi[0], W), min(hi[1], H))
             at = np.array(box[:2], float)
-            fg = foreground(img, plate, box=box)
+            fg = foreground(img, plate, box=box, least=self._threshold(images, v))
             remainder = fg & (1 - self._drawn(cam, placed, pos, glob, centres, fg.shape,
                                               box[:2]))
             remainder = cv2.morphologyEx(remainder, cv2.MORPH_OPEN, np.ones((5, 5), np.uint8))
@@ -513,6 +519,17 @@ class HeldLimbRefiner:
         else:
             self.seen_moved += 1
         return out
+
+    def _threshold(self, images: np.ndarray, v: int) -> float:
+        """View v's foreground threshold in ``images`` (:func:`foreground`), taken once for
+        the frame: each limb's pass of a frame crops the same views."""
+        if self._thresholds is None or self._thresholds[0] is not images:
+            self._thresholds = (images, {})
+        cache = self._thresholds[1]
+        if v not in cache:
+            cache[v] = foreground_threshold(np.asarray(images[v]), np.asarray(self.background[v]),
+                                            3.0)
+        return cache[v]
 
     def _drawn(self, cam, segs, pos, glob, centres, shape, at=(0, 0)) -> np.ndarray:
         """The segments ``segs`` posed (joint positions ``pos``, global rotations ``glob``)

@@ -35,6 +35,34 @@ def test_foreground_finds_a_disc_and_drops_specks():
     fg = foreground(image, plate).astype(bool)
     assert (fg & disc).sum() / (fg | disc).sum() > 0.97
     assert not fg[5, 5]
+    # A crop, with the whole image's threshold taken before (as the refiner does once a frame).
+    from encoder.tracker import foreground_threshold
+
+    box = (40, 20, 120, 100)
+    crop = foreground(image, plate, box=box)
+    assert np.array_equal(crop, fg[20:100, 40:120])
+    assert np.array_equal(foreground(image, plate, box=box,
+                                     least=foreground_threshold(image, plate, 3.0)), crop)
+
+
+def test_the_refiner_takes_each_views_threshold_once_a_frame(studio16, monkeypatch):
+    """Every limb's pass of a frame crops the same views: their thresholds are taken once,
+    again for the next frame's images, even in the same (reused) array."""
+    from encoder import silhouette
+
+    calls = []
+    real = silhouette.foreground_threshold
+    monkeypatch.setattr(silhouette, "foreground_threshold",
+                        lambda *a: calls.append(1) or real(*a))
+    ref = HeldLimbRefiner(studio16.rig, studio16.background)
+    images = studio16.images[3].copy()
+    first = [ref._threshold(images, v) for v in (0, 1, 2, 0, 1)]
+    assert len(calls) == 3 and first[:2] == first[3:]
+    images[:] = studio16.images[9]  # the buffer reused for another frame
+    ref._thresholds = None  # as HeldLimbRefiner.run starts each frame
+    again = [ref._threshold(images, v) for v in (0, 1, 2)]
+    assert len(calls) == 6
+    assert again == [real(studio16.images[9, v], studio16.background[v], 3.0) for v in range(3)]
 
 
 def test_signed_distance_of_a_square():
