@@ -522,6 +522,21 @@ def test_the_silhouettes_moves_do_not_reach_the_tracker(seq, monkeypatch):
                                    / ROTATION_UNIT)
 
 
+def _window_tracks(seq, kp, parts, start, frames: int):
+    """A pipeline (6-frame window, no smoother lag) run over the first ``frames`` frames,
+    and the tracks of its body estimate's window frames (as the estimate left them)."""
+    pipe = MotionPipeline(seq.rig, kp, parts, window=6, start_frames=start, texture=False,
+                          smooth_lag=0)
+    window = []
+    for i in range(frames):
+        before = pipe.body is None
+        pipe.process(i, seq.images[i])
+        if before:  # a frame of the body estimate's window
+            window.append(pipe.last_track)
+    assert pipe.body is not None
+    return pipe, window
+
+
 def test_a_key_point_named_for_the_wrong_part_is_left_out_of_the_body(seq):
     """A torso key point named as the right forearm's (a slip in ``bapcast pick``) is tracked
     where it is, on the torso, so the body estimate can only put it far off the forearm: it is
@@ -536,15 +551,8 @@ def test_a_key_point_named_for_the_wrong_part_is_left_out_of_the_body(seq):
     wrong = list(parts)
     wrong[k] = "r_forearm"
     for names, slip in ((parts, False), (wrong, True)):
-        pipe = MotionPipeline(seq.rig, kp, names, window=6, start_frames=start, texture=False,
-                              smooth_lag=0)
-        window = []
-        for i in range(8):
-            before = pipe.body is None
-            pipe.process(i, seq.images[i])
-            if before:  # a frame of the body estimate's window
-                window.append(pipe.last_track)
-        assert pipe.body is not None and len(window) >= 6
+        pipe, window = _window_tracks(seq, kp, names, start, 8)
+        assert len(window) >= 6
         known = pipe.body.known_mask
         assert known[k] != slip
         assert offsets_off_surface(pipe.body, names, OFF_SURFACE_M).size == 0
@@ -616,15 +624,8 @@ def test_a_point_mistracked_in_a_window_frame_is_rejected_there(seq, monkeypatch
     monkeypatch.setattr(Tracker, "step", mistracked)
     if not judged:
         monkeypatch.setattr(service.MotionPipeline, "_judge_window", lambda *a: None)
-    pipe = MotionPipeline(seq.rig, kp, parts, window=6, start_frames=start, texture=False,
-                          smooth_lag=0)
-    window = []
-    for i in range(7):
-        before = pipe.body is None
-        pipe.process(i, seq.images[i])
-        if before:
-            window.append(pipe.last_track)
-    assert pipe.body is not None and pipe.body.known_mask[k]
+    pipe, window = _window_tracks(seq, kp, parts, start, 7)
+    assert pipe.body.known_mask[k]
     assert moved and moved[0] < len(window) - 1
     off = window[moved[0]]
     if judged:
