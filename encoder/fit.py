@@ -861,13 +861,18 @@ def offsets_off_surface(body: Body, point_parts, limit: float | None,
                     if parts[k] in segs], np.int64)
     if not idx.size:
         return idx
-    chosen = [segs[parts[k]] for k in idx]
-    rest = body.centres[body.point_joint[idx]] + offsets[idx]
-    dist, _ = surface_distance(rest, np.array([sg.start for sg in chosen]),
-                               np.array([sg.end for sg in chosen]),
-                               np.array([sg.r_start for sg in chosen]),
-                               np.array([sg.r_end for sg in chosen]))
+    dist = capsule_distance(body.centres[body.point_joint[idx]] + offsets[idx],
+                            [segs[parts[k]] for k in idx])
     return idx[np.abs(dist) > limit]
+
+
+def capsule_distance(rest_points: np.ndarray, segments) -> np.ndarray:
+    """Signed distance (K,) of rest-pose points (K, 3) from the surfaces of their
+    ``segments`` (K ``shared.body`` segments: capsules of two radii)."""
+    return surface_distance(rest_points, np.array([sg.start for sg in segments]),
+                            np.array([sg.end for sg in segments]),
+                            np.array([sg.r_start for sg in segments]),
+                            np.array([sg.r_end for sg in segments]))[0]
 
 
 def estimate_girths(pj: np.ndarray, offsets: np.ndarray, scale: float, point_parts, *,

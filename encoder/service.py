@@ -19,6 +19,7 @@ from encoder.fit import (
     OFF_SURFACE_M,
     Body,
     PoseFitter,
+    capsule_distance,
     estimate_body,
     fit_mask,
     held_limbs,
@@ -27,7 +28,6 @@ from encoder.fit import (
     offsets_in_poses,
     offsets_off_surface,
     params_to_values,
-    surface_distance,
 )
 from encoder.occlusion import BodySpheres, occluded_views, segment_index
 from encoder.refine_worker import RefineRunner
@@ -629,10 +629,7 @@ class MotionPipeline:
         j = np.array([JOINT_INDEX[sg.joint] for sg in chosen])
         # Each point in its segment's rest frame (joint frames are the world's at rest).
         rest = self.body.centres[j] + np.einsum("kba,kb->ka", glob[j], points[idx] - pos[j])
-        dist, _ = surface_distance(rest, np.array([sg.start for sg in chosen]),
-                                   np.array([sg.end for sg in chosen]),
-                                   np.array([sg.r_start for sg in chosen]),
-                                   np.array([sg.r_end for sg in chosen]))
+        dist = capsule_distance(rest, chosen)
         out = idx[np.abs(dist) > SURFACE_GATE_M]
         if out.size:
             log.debug("%d point(s) without an offset off their segment's surface: rejected",

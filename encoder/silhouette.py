@@ -126,7 +126,11 @@ def _limb_dofs(joints: set[str]) -> np.ndarray:
     return np.array([i for i, j in enumerate(_PARAM_JOINT) if j in joints], np.int64)
 
 
-def foreground(image: np.ndarray, plate: np.ndarray, threshold: float = 3.0,
+FOREGROUND_LEAST = 3.0
+"""Grey levels a foreground pixel differs from its plate by at least (:func:`foreground`)."""
+
+
+def foreground(image: np.ndarray, plate: np.ndarray, threshold: float = FOREGROUND_LEAST,
                box: tuple[int, int, int, int] | None = None,
                least: float | None = None) -> np.ndarray:
     """The body's silhouette (H, W) uint8 0/1 against a background plate: pixels differing by
@@ -528,7 +532,7 @@ class HeldLimbRefiner:
         cache = self._thresholds[1]
         if v not in cache:
             cache[v] = foreground_threshold(np.asarray(images[v]), np.asarray(self.background[v]),
-                                            3.0)
+                                            FOREGROUND_LEAST)
         return cache[v]
 
     def _drawn(self, cam, segs, pos, glob, centres, shape, at=(0, 0)) -> np.ndarray:
