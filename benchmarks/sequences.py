@@ -67,7 +67,7 @@ HELD_OUT = (("07_01", 4), ("07_01", 5), ("07_01", 6), ("02_01", 4), ("02_01", 5)
 #: here, and on the two walking sets for what it costs the walks.
 RUNS = tuple((clip, seed) for clip in ("02_03", "09_01") for seed in range(4))
 #: "fresh": the tuned set's clips at seeds 10 above (18 sequences no change was chosen on):
-#: the tuned set flatters (15.85 mm fit MPJPE where these gave 20.40, the held-out 17.64).
+#: the tuned set flatters (15.90 mm fit MPJPE where these give 20.40, the held-out 17.41).
 FRESH = tuple((clip, seed + 10) for clip, seed in TUNED)
 SETS = {"ten": SEQUENCES, "tuned": TUNED, "held-out": HELD_OUT, "fresh": FRESH, "runs": RUNS}
 QUICK = (("07_01", 0), (None, 0))
