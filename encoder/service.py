@@ -461,9 +461,6 @@ class MotionPipeline:
             # left to the fit to learn as a point the window never saw.
             stray = offsets_off_surface(self.body, self.parts, OFF_SURFACE_M)
             if stray.size:
-                log.info("body estimate: key point(s) %s off their segments' surfaces by more "
-                         "than %.0f cm: mismatched, left out; estimated again",
-                         ", ".join(map(str, stray.tolist())), 100 * OFF_SURFACE_M)
                 pts[:, stray] = np.nan
                 placed[:, stray] = np.nan
                 self.body, params = estimate_body(pts, self.joints, self.parts,
@@ -475,14 +472,14 @@ class MotionPipeline:
                 # The same test for the few frames that placed a point too seldom seen.
                 far = offsets_off_surface(self.body, self.parts, OFF_SURFACE_M,
                                           self.fitter.provisional_offsets)
-                if far.size:
-                    log.info("body estimate: key point(s) %s placed off their segments' "
-                             "surfaces by more than %.0f cm: mismatched, not predicted",
-                             ", ".join(map(str, far.tolist())), 100 * OFF_SURFACE_M)
-                    self.fitter.drop_provisional(far)
-                    stray = np.union1d(stray, far)
-            for _, t, _ in self._buffer:  # no place in the window's tracks either
-                self.tracker.reject(stray, t)
+                self.fitter.drop_provisional(far)
+                stray = np.union1d(stray, far)
+            if stray.size:
+                log.info("body estimate: key point(s) %s more than %.0f cm off their segments' "
+                         "surfaces: mismatched in the window, left out",
+                         ", ".join(map(str, stray.tolist())), 100 * OFF_SURFACE_M)
+                for _, t, _ in self._buffer:  # no place in the window's tracks either
+                    self.tracker.reject(stray, t)
             self._judge_window(params, pts)
             self._spheres = BodySpheres.build(self.body.centres, self.body.girths)
             self._capsules = {sg.name: sg for sg in body_segments(self.body.centres,

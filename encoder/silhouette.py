@@ -35,7 +35,7 @@ import cv2
 import numpy as np
 
 from encoder.fit import _PARAM_JOINT, LIMB_OF_JOINT, PoseFitter, _jit, _kinematics
-from encoder.tracker import foreground_threshold
+from encoder.tracker import abs_diff, foreground_threshold
 from shared.body import body_segments
 from shared.camera import Rig
 from shared.skeleton import JOINT_INDEX
@@ -144,8 +144,7 @@ def foreground(image: np.ndarray, plate: np.ndarray, threshold: float = FOREGROU
     if box is not None:
         x0, y0, x1, y1 = box
         image, plate = image[y0:y1, x0:x1], plate[y0:y1, x0:x1]
-    diff = cv2.absdiff(image.astype(np.float32), plate.astype(np.float32))
-    fg = (diff > least).astype(np.uint8)
+    fg = (abs_diff(image, plate) > least).astype(np.uint8)
     fg = cv2.morphologyEx(fg, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
     fg = cv2.morphologyEx(fg, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
     _n, labels, stats, _ = cv2.connectedComponentsWithStats(fg, connectivity=8)

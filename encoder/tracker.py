@@ -370,7 +370,7 @@ def _rigid_subset(options: dict, shape: np.ndarray, tol: float) -> dict:
     return best
 
 
-def _abs_diff(img: np.ndarray, plate: np.ndarray) -> np.ndarray:
+def abs_diff(img: np.ndarray, plate: np.ndarray) -> np.ndarray:
     """|img - plate| per pixel (uint8 where both are, else float32)."""
     if img.dtype == plate.dtype == np.uint8:
         return cv2.absdiff(img, plate)
@@ -1296,7 +1296,7 @@ class Tracker:
             return cached[1]
         plate = self.background[v]
         thr = foreground_threshold(img, plate, self.foreground_threshold)
-        fg = cv2.dilate((_abs_diff(img, plate) > thr).astype(np.uint8), np.ones((5, 5), np.uint8))
+        fg = cv2.dilate((abs_diff(img, plate) > thr).astype(np.uint8), np.ones((5, 5), np.uint8))
         out = img * fg.astype(img.dtype)
         self._blanked[v] = (frame, out)
         return out
@@ -1318,7 +1318,7 @@ class Tracker:
         H, W = img.shape
         m = 2
         ya, yb, xa, xb = max(y0 - m, 0), min(y0 + size + m, H), max(x0 - m, 0), min(x0 + size + m, W)
-        diff = _abs_diff(img[ya:yb, xa:xb], plate[ya:yb, xa:xb])
+        diff = abs_diff(img[ya:yb, xa:xb], plate[ya:yb, xa:xb])
         mask = cv2.morphologyEx((diff > thr).astype(np.uint8), cv2.MORPH_CLOSE,
                                 np.ones((3, 3), np.uint8))
         return mask[y0 - ya:y0 - ya + size, x0 - xa:x0 - xa + size].astype(np.float32)
