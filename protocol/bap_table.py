@@ -181,3 +181,22 @@ def group_members(group: int) -> tuple[int, ...]:
     if not 1 <= group <= NUM_GROUPS:
         raise ValueError(f"group must be in 1..{NUM_GROUPS}, got {group}")
     return tuple(b.id for b in BAPS if b.group == group)
+
+
+MASK_PRESETS: tuple[tuple[int, ...], ...] = (
+    # 0: the degrees of freedom the encoder's skeleton fit determines (encoder.fit.FIT_BAPS):
+    # the root's six, the spine's three joints (vl5, vt1, skull base) with their three
+    # rotations each, hips and shoulders three, knees and elbows their flexion, ankles and
+    # wrists flexion and twist (wrists also pivot).
+    (4, 5, 6, 7, 8, 9, 10, 11, 14, 15, 16, 17, 32, 33, 34, 35, 36, 37, 38, 39, 42, 43, 44, 45,
+     46, 47, 48, 49, 50, 72, 73, 74, 120, 121, 122, 181, 182, 183, 184, 185, 186),
+    # 1: every rotation and translation of the 17-joint skeleton (shared.skeleton's
+    # SKELETON_BAP_IDS: what motion capture retargeted to it sets).
+    (1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15, 16, 17, 32, 33, 34, 35, 36, 37, 38, 39,
+     40, 41, 42, 43, 44, 45, 46, 47, 48, 49, 50, 72, 73, 74, 120, 121, 122, 181, 182, 183, 184,
+     185, 186),
+)
+"""BAP masks an intra packet of the own modes names instead of sending (bit 7 of its quantiser
+byte; the full-mask flag picks preset 1 over 0): the masks the encoder's two sources send, so
+that their intra packets carry no mask bytes (11 of 25 header bytes of a ``bapcast-dct``
+block at the fit's mask). Part of the wire format: fixed here, not derived."""

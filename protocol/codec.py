@@ -79,11 +79,15 @@ bit 6      0..10 each    bit 7 clear: intra, one varint, the pts step of frames 
                          pts step
 intra      1             quantiser: bits 0-4 ``quant`` 0..31; bit 5 lever steps (``bapcast``,
                          ``bapcast-dct``); bit 6 trained context probabilities
-                         (``bapcast-dct`` only; :func:`trained_contexts`); bit 7 zero
-bapcast    37 or 3..43   intra only (both own modes): mask. Full: 296 bits, MSB first, BAP id order. Group
-                         mask: 24 bits, one per BAP group present; per present group one bit
-                         "all members", and when 0 one bit per member (id order); zero-padded
-                         to a byte
+                         (``bapcast-dct`` only; :func:`trained_contexts`); bit 7 a mask
+                         preset (both own modes; zero in ``mpeg4``)
+bapcast    0, 37, 3..43  intra only (both own modes): mask. Preset (quantiser bit 7): none,
+                         the mask is ``MASK_PRESETS[1]`` when the full-mask flag is set, else
+                         ``MASK_PRESETS[0]`` (:data:`protocol.bap_table.MASK_PRESETS`: the
+                         fit's 41 BAPs, the 17-joint skeleton's 48). Full: 296 bits, MSB
+                         first, BAP id order. Group mask: 24 bits, one per BAP group present;
+                         per present group one bit "all members", and when 0 one bit per
+                         member (id order); zero-padded to a byte
 ...        rest          payload. ``bapcast``: the arithmetic-coded indices/residuals of the
                          masked BAPs (id order), frame after frame; inter frames use the last
                          intra frame's mask and quantiser. ``bapcast-dct``: the block's
@@ -139,7 +143,7 @@ from functools import cache
 import numpy as np
 
 from protocol import dct, mpeg4
-from protocol.bap_table import BAPS, NUM_BAPS, NUM_GROUPS, group_members
+from protocol.bap_table import BAPS, MASK_PRESETS, NUM_BAPS, NUM_GROUPS, group_members
 from protocol.frames import BapFrame, BapPacket
 from shared.errors import BitstreamError
 
@@ -165,6 +169,7 @@ _FLAG_ADAPTIVE = 0x20
 _FLAG_MULTI = 0x40
 _QUANT_LEVER = 0x20
 _QUANT_TRAINED = 0x40
+_QUANT_PRESET = 0x80
 _FLAG_IRREGULAR = 0x80
 _FIXED_HEADER = 5
 _CRC_BYTES = 2
@@ -745,6 +750,26 @@ def _group_mask_bytes(mask: np.ndarray) -> bytes:
     return _pack_bits(bits)
 
 
+@cache
+def _preset_masks() -> tuple[np.ndarray, ...]:
+    out = []
+    for ids in MASK_PRESETS:
+        m = np.zeros(NUM_BAPS, dtype=bool)
+        m[np.array(ids) - 1] = True
+        m.setflags(write=False)
+        out.append(m)
+    return tuple(out)
+
+
+def mask_preset(mask: np.ndarray) -> int | None:
+    """The index in :data:`protocol.bap_table.MASK_PRESETS` of the preset equal to ``mask``
+    (296,) bool, or ``None``."""
+    for k, m in enumerate(_preset_masks()):
+        if np.array_equal(m, mask):
+            return k
+    return None
+
+
 def _read_group_mask(data: bytes, pos: int, end: int) -> tuple[np.ndarray, int]:
     avail = end - pos
     if avail < 3:
@@ -946,9 +971,14 @@ def parse_header(data: bytes) -> PacketHeader:
         if mode == MODE_DCT:
             trained = bool(quant & _QUANT_TRAINED)
             quant &= ~_QUANT_TRAINED
+        preset = mode in _OWN and bool(quant & _QUANT_PRESET)
+        if preset:
+            quant &= ~_QUANT_PRESET
         if quant > MAX_QUANT:
             raise BitstreamError(f"quantiser {quant} out of range")
-        if mode in _OWN:
+        if preset:
+            mask = _preset_masks()[1 if full else 0].copy()
+        elif mode in _OWN:
             if full:
                 if end - pos < _MASK_BYTES:
                     raise BitstreamError("truncated mask")
@@ -1022,6 +1052,10 @@ class BapEncoder:
         default), rather than keep the reference software's default range (1860 //
         SCALE[quant] symbols a side, the alphabet every predicted model starts uniform over).
         Ignored by the other modes.
+    mask_presets : bool
+        ``bapcast`` and ``bapcast-dct``: an intra packet whose mask is one of
+        :data:`protocol.bap_table.MASK_PRESETS` names it (no mask bytes; the default) rather
+        than sending it.
 
     Attributes
     ----------
@@ -1037,7 +1071,8 @@ class BapEncoder:
                  frames_per_packet: int | None = None, steps: str = "lever",
                  rate_kbps: float | None = None, target_error_mm: float | None = None,
                  fps: float = 25.0, rate_control=None, trained_contexts: bool = True,
-                 mpeg4_ranges: bool = True, short_headers: bool = True) -> None:
+                 mpeg4_ranges: bool = True, short_headers: bool = True,
+                 mask_presets: bool = True) -> None:
         self.quant = _check_quant(quant)
         self.intra_period = _check_int("intra_period", intra_period, 1)
         self.stream_id = _check_int("stream_id", stream_id, 0, 255)
@@ -1063,6 +1098,7 @@ class BapEncoder:
         self.trained_contexts = bool(trained_contexts)
         self.mpeg4_ranges = bool(mpeg4_ranges)
         self.short_headers = bool(short_headers)
+        self.mask_presets = bool(mask_presets)
         self._lever = steps == "lever" and mode != "mpeg4"
         self._dct = mode == "bapcast-dct"
         if rate_control is None and (rate_kbps is not None or target_error_mm is not None):
@@ -1258,9 +1294,14 @@ class BapEncoder:
                     _put_varint(out, s)
         if p.intra:
             flags |= _FLAG_INTRA
+            preset = None if mpeg or not self.mask_presets else mask_preset(p.mask)
             out.append(p.quant | (_QUANT_LEVER if self._lever else 0)
-                       | (_QUANT_TRAINED if self._dct and self.trained_contexts else 0))
-            if not mpeg:
+                       | (_QUANT_TRAINED if self._dct and self.trained_contexts else 0)
+                       | (_QUANT_PRESET if preset is not None else 0))
+            if preset is not None:
+                if preset == 1:
+                    flags |= _FLAG_FULL_MASK
+            elif not mpeg:
                 group = _group_mask_bytes(p.mask)
                 if len(group) < _MASK_BYTES:
                     out += group

@@ -391,6 +391,63 @@ def test_full_mask_used_when_smaller():
     assert_array_equal(frame.mask, mask)
 
 
+
+def test_mask_presets_are_the_encoders_masks():
+    """The presets are the masks the encoder's two sources send: the fit's and the skeleton's
+    (retargeted motion capture)."""
+    from encoder.fit import fit_mask
+    from protocol.bap_table import MASK_PRESETS
+    from protocol.codec import mask_preset
+    from shared.skeleton import SKELETON_BAP_IDS
+
+    assert MASK_PRESETS[0] == tuple(np.flatnonzero(fit_mask()) + 1)
+    assert MASK_PRESETS[1] == SKELETON_BAP_IDS
+    assert (mask_preset(fit_mask()), mask_preset(body_mask(SKELETON_BAP_IDS))) == (0, 1)
+    assert mask_preset(body_mask()) is None and mask_preset(np.zeros(NUM_BAPS, bool)) is None
+
+
+@pytest.mark.parametrize("mode", ["bapcast", "bapcast-dct"])
+@pytest.mark.parametrize("preset", [0, 1])
+def test_a_preset_mask_is_named_not_sent(mode, preset):
+    """An intra packet at a preset mask sets bit 7 of its quantiser byte (the full-mask flag
+    picks preset 1) and carries no mask bytes: the group mask's bytes fewer than with the
+    presets off, the same frames decoded."""
+    from protocol.bap_table import MASK_PRESETS
+    from protocol.codec import _group_mask_bytes
+
+    mask = body_mask(MASK_PRESETS[preset])
+    values = smooth_trajectories(30, seed=12, noise=5.0)
+    named = encode_stream(BapEncoder(mode=mode, quant=6), values, mask)
+    sent = encode_stream(BapEncoder(mode=mode, quant=6, mask_presets=False), values, mask)
+    intra = [i for i, p in enumerate(named) if p.is_keyframe]
+    assert intra == [i for i, p in enumerate(sent) if p.is_keyframe] and len(intra) == 2
+    saved = len(_group_mask_bytes(mask))
+    assert saved >= 10
+    for i, (a, b) in enumerate(zip(named, sent, strict=True)):
+        assert len(b.data) - len(a.data) == (saved if i in intra else 0)
+    for i in intra:
+        h = parse_header(named[i].data)
+        assert bool(named[i].data[1] & 0x10) == (preset == 1)
+        assert_array_equal(h.mask, mask)
+        assert not parse_header(sent[i].data).quant & 0x80 and h.quant == 6
+    dec_a, dec_b = BapDecoder(), BapDecoder()
+    got = [f for p in named for f in dec_a.decode(p)]
+    assert got == [f for p in sent for f in dec_b.decode(p)] and len(got) == 30
+    assert all(np.array_equal(f.mask, mask) for f in got)
+
+
+def test_the_preset_bit_is_refused_in_mpeg4():
+    """Bit 7 of the quantiser byte names a preset in the own modes only: in an mpeg4 packet
+    the quantiser is out of range."""
+    enc = BapEncoder(mode="mpeg4", quant=5)
+    data = bytearray(enc.encode_values(smooth_trajectories(1, seed=2)[0], body_mask(), 0)[0].data)
+    pos = 5 + 1  # the timestamp 0 is one varint byte
+    assert data[pos] == 5
+    data[pos] |= 0x80
+    with pytest.raises(BitstreamError, match="quantiser"):
+        parse_header(refix_crc(bytes(data)))
+
+
 # --- loss, masks, keyframes ------------------------------------------------------------------
 
 def test_gap_drops_until_next_intra_then_exact():

@@ -351,12 +351,14 @@ def test_the_trained_flag_is_refused_outside_the_block_mode():
 
 
 def _quant_pos(data: bytes) -> int:
-    """Where the quantiser byte of intra packet ``data`` is: before its (group) mask, which
-    comes before the payload and the 2-byte checksum."""
-    from protocol.codec import _group_mask_bytes
+    """Where the quantiser byte of intra packet ``data`` (of the default encoder) is: before
+    its (group) mask, which comes before the payload and the 2-byte checksum; a preset mask
+    takes no bytes."""
+    from protocol.codec import _group_mask_bytes, mask_preset
 
     h = parse_header(data)
-    return len(data) - 2 - len(h.payload) - len(_group_mask_bytes(h.mask)) - 1
+    mask_bytes = 0 if mask_preset(h.mask) is not None else len(_group_mask_bytes(h.mask))
+    return len(data) - 2 - len(h.payload) - mask_bytes - 1
 
 
 # --- hostile input --------------------------------------------------------------------------------
@@ -365,6 +367,17 @@ def test_every_prefix_and_bit_flip_raises_only_bitstream_error():
     packets, _, _, _ = code(smooth(8, seed=99), body_mask(BODY_IDS[:12]), quant=6,
                             frames_per_packet=4, intra_period=8)
     assert len(packets) == 2  # an intra and an inter block
+    assert_only_bitstream_errors([p.data for p in packets], header_bytes=12)
+
+
+def test_every_prefix_and_bit_flip_of_a_preset_mask_packet_raises_only_bitstream_error():
+    """An intra packet naming a mask preset (no mask bytes) and the inter one after it."""
+    from protocol.bap_table import MASK_PRESETS
+
+    packets, _, _, _ = code(smooth(8, seed=98), body_mask(np.array(MASK_PRESETS[0])),
+                            quant=12, frames_per_packet=4, intra_period=8)
+    assert len(packets) == 2
+    assert packets[0].data[_quant_pos(packets[0].data)] & 0x80  # the preset bit
     assert_only_bitstream_errors([p.data for p in packets], header_bytes=12)
 
 
