@@ -106,15 +106,16 @@ class RdReport(BenchReport):
     """The common report with the rate-distortion points appended to its table."""
 
     def table(self) -> str:
-        rows = [("mode", "q", "kbit/s", "+bg kbit/s", "wire kbit/s", "codec mm", "system mm",
-                 "codec deg", "PSNR dB", "SSIM")]
+        rows = [("mode", "q", "kbit/s", "+bg kbit/s", "wire kbit/s", "codec mm", "ends mm",
+                 "system mm", "codec deg", "PSNR dB", "SSIM")]
         for p in self.extra.get("points", []):
             rows.append((p["mode"], str(p["quant"]), _fmt(p["bitrate_bps"] / 1e3),
                          _fmt(p["image_bitrate_bps"] / 1e3), _fmt(_kbps(p["wire_bitrate_bps"])),
-                         _fmt(p["mpjpe_codec_mm"]), _fmt(p["mpjpe_system_mm"]),
-                         _fmt(p["angle_codec_deg"]), _fmt(p["psnr_db"]), _fmt(p["ssim"])))
+                         _fmt(p["mpjpe_codec_mm"]), _fmt(p.get("end_site_codec_mm")),
+                         _fmt(p["mpjpe_system_mm"]), _fmt(p["angle_codec_deg"]),
+                         _fmt(p["psnr_db"]), _fmt(p["ssim"])))
         for v in self.extra.get("video", []):
-            rows.append((v["codec"], "", _fmt(v["bitrate_bps"] / 1e3), "", "", "", "", "",
+            rows.append((v["codec"], "", _fmt(v["bitrate_bps"] / 1e3), "", "", "", "", "", "",
                          _fmt(v["psnr_db"]), _fmt(v["ssim"])))
         widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
         line = "  ".join(f"{{:<{w}}}" for w in widths)
@@ -278,6 +279,7 @@ def run(args) -> BenchReport:
                     "kbit/s")
         rep.measure("reference_image_bitrate_kbps", ref["image_bitrate_bps"] / 1e3, "kbit/s")
         rep.measure("reference_mpjpe_codec", ref["mpjpe_codec_mm"], "mm")
+        rep.measure("reference_end_site_codec", ref["end_site_codec_mm"], "mm")
         rep.measure("reference_mpjpe_system", ref["mpjpe_system_mm"], "mm")
         rep.measure("reference_angle_codec", ref["angle_codec_deg"], "deg")
         rep.measure("reference_angle_system", ref["angle_system_deg"], "deg")
@@ -600,8 +602,8 @@ def _point(mode: str, quant: int, coder, enc: EncoderRun, link: _Link, scene) ->
                            "decoded")
     decoded = np.stack([f.values for f in frames]).astype(float)
     centres = scene.poser(bdp).centres  # as the decoder's BodyPoser places the joints
-    pos_d, rot_d = _skeleton(decoded, centres)
-    pos_f, rot_f = _skeleton(enc.values, enc.centres)
+    pos_d, rot_d, ends_d = _skeleton(decoded, centres, end_sites=True)
+    pos_f, rot_f, ends_f = _skeleton(enc.values, enc.centres, end_sites=True)
     seconds = len(enc.index) / enc.fps
     payload = sum(len(p) for p in got)
     bits = 8 * (payload + len(bdp_got))
@@ -627,6 +629,9 @@ def _point(mode: str, quant: int, coder, enc: EncoderRun, link: _Link, scene) ->
         "wire_tcpip_bitrate_bps": (8 * (wire + TCPIP_HEADER_BYTES * (len(got) + 1)) / seconds
                                    if wire_ok else None),
         "mpjpe_codec_mm": 1000 * float(np.mean(np.linalg.norm(pos_d - pos_f, axis=-1))),
+        # The hand tips, toes and head top, which the wrists', ankles' and skull base's BAPs
+        # move and the 17 joint centres of the MPJPE do not.
+        "end_site_codec_mm": 1000 * float(np.mean(np.linalg.norm(ends_d - ends_f, axis=-1))),
         "mpjpe_system_mm": 1000 * float(np.mean(np.linalg.norm(pos_d - enc.truth_positions,
                                                                axis=-1))),
         "angle_codec_deg": _angle_error(rot_d, rot_f),
@@ -635,12 +640,20 @@ def _point(mode: str, quant: int, coder, enc: EncoderRun, link: _Link, scene) ->
     }
 
 
-def _skeleton(values_bap: np.ndarray, centres: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Joint positions (T, J, 3) and local rotations (T, J, 3, 3) of BAP values (T, 296)."""
-    from shared.skeleton import bap_units_to_si, baps_to_pose_batch, forward_kinematics
+def _skeleton(values_bap: np.ndarray, centres: np.ndarray, *, end_sites: bool = False):
+    """Joint positions (T, J, 3) and local rotations (T, J, 3, 3) of BAP values (T, 296), and
+    with ``end_sites`` the end sites' positions (T, 5, 3) (hand tips, toes, head top) too."""
+    from shared.skeleton import (
+        bap_units_to_si,
+        baps_to_pose_batch,
+        end_site_positions,
+        forward_kinematics,
+    )
 
     rots, trans = baps_to_pose_batch(bap_units_to_si(values_bap))
-    pos, _glob = forward_kinematics(rots, trans, centres)
+    pos, glob = forward_kinematics(rots, trans, centres)
+    if end_sites:
+        return pos, rots, end_site_positions(pos, glob, centres)
     return pos, rots
 
 

@@ -246,3 +246,17 @@ def baps_to_pose_batch(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def bap_units_to_si(values: np.ndarray) -> np.ndarray:
     """BAP units (1e-5 rad, 1e-5 m) to radians and metres (same shape)."""
     return np.asarray(values, dtype=float) * ROTATION_UNIT  # both units are 1e-5
+
+
+def end_site_positions(positions: np.ndarray, global_rotations: np.ndarray,
+                       centres: np.ndarray = DEFAULT_CENTRES) -> np.ndarray:
+    """World positions (..., 5, 3) of the :data:`END_SITES` (in their order) from
+    :func:`forward_kinematics`' output for the body of rest ``centres``: each end site at its
+    default offset from its joint's centre, turned with the joint."""
+    out = []
+    for joint, point in END_SITES.values():
+        j = JOINT_INDEX[joint]
+        off = np.asarray(point, dtype=float) - DEFAULT_CENTRES[j]
+        out.append(positions[..., j, :] + np.einsum("...ab,b->...a",
+                                                    global_rotations[..., j, :, :], off))
+    return np.stack(out, axis=-2)

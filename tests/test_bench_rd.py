@@ -71,7 +71,8 @@ def test_rd_bench_quick_json(tmp_path, monkeypatch):
         # Zenoh's framing is counted on top of the payloads and the BDP: every byte passed
         # the relay (no shared memory on one host).
         assert p["wire_bitrate_bps"] > p["bitrate_bps"]
-        for k in ("mpjpe_codec_mm", "mpjpe_system_mm", "angle_codec_deg", "angle_system_deg"):
+        for k in ("mpjpe_codec_mm", "end_site_codec_mm", "mpjpe_system_mm", "angle_codec_deg",
+                  "angle_system_deg"):
             assert math.isfinite(p[k]) and p[k] >= 0
         assert p["mpjpe_codec_mm"] < p["mpjpe_system_mm"] + 50
         assert 10 < p["psnr_db"] < 60 and 0 < p["ssim"] <= 1
@@ -85,6 +86,9 @@ def test_rd_bench_quick_json(tmp_path, monkeypatch):
     assert own[0]["bitrate_bps"] > own[-1]["bitrate_bps"]
     assert own[0]["mpjpe_codec_mm"] < own[-1]["mpjpe_codec_mm"]
     assert own[0]["mpjpe_codec_mm"] < 5
+    # The end sites hang off the chains' ends: the coarse end moves them further than the joints.
+    assert own[0]["end_site_codec_mm"] < own[-1]["end_site_codec_mm"]
+    assert own[-1]["end_site_codec_mm"] > own[-1]["mpjpe_codec_mm"]
     codecs = {v["codec"] for v in doc["video"]}
     assert codecs == {name for name, *_ in rd.VIDEO_CODECS}
     for v in doc["video"]:

@@ -8,10 +8,12 @@ from protocol.bap_table import BAP_BY_NAME, BAPS, NUM_BAPS
 from shared.body import build_body, skin
 from shared.skeleton import (
     DEFAULT_CENTRES,
+    END_SITES,
     JOINT_INDEX,
     SKELETON_BAP_IDS,
     baps_to_pose,
     baps_to_pose_batch,
+    end_site_positions,
     forward_kinematics,
     pose_to_baps,
 )
@@ -52,6 +54,28 @@ def test_knee_flexion_90_degrees_moves_ankle_behind_knee():
     d = ankle - knee
     assert_allclose(d, [rest[0], -rest[2], rest[1]], atol=1e-12)
     assert d[2] < -0.4 and abs(np.linalg.norm(d) - shank) < 1e-12
+
+
+def test_end_sites_at_rest_and_with_their_joints():
+    """At rest the end sites are END_SITES' points; a 90-degree knee flexion swings the toe
+    with the ankle (hand-worked as the ankle above), and a body carries them with its
+    joints' centres."""
+    rots = np.tile(np.eye(3), (len(DEFAULT_CENTRES), 1, 1))
+    pos, glob = forward_kinematics(rots, np.zeros(3))
+    assert_allclose(end_site_positions(pos, glob), [p for _, p in END_SITES.values()],
+                    atol=1e-12)
+    rots, t = _pose(l_knee_flexion=90)
+    pos, glob = forward_kinematics(rots, t)
+    toe = end_site_positions(pos, glob)[list(END_SITES).index("l_toe")]
+    knee = DEFAULT_CENTRES[JOINT_INDEX["l_knee"]]
+    rest = np.asarray(END_SITES["l_toe"][1]) - knee
+    assert_allclose(toe - knee, [rest[0], -rest[2], rest[1]], atol=1e-12)
+    moved = DEFAULT_CENTRES + [0.0, 0.1, 0.0]  # the whole body 10 cm higher
+    pos, glob = forward_kinematics(np.tile(np.eye(3), (len(moved), 1, 1)), np.zeros(3), moved)
+    batch = end_site_positions(pos[None].repeat(2, 0), glob[None].repeat(2, 0), moved)
+    assert batch.shape == (2, 5, 3)
+    assert_allclose(batch[1], [np.add(p, [0, 0.1, 0]) for _, p in END_SITES.values()],
+                    atol=1e-12)
 
 
 def test_hip_abduction_moves_each_leg_outwards():
