@@ -602,8 +602,8 @@ def _point(mode: str, quant: int, coder, enc: EncoderRun, link: _Link, scene) ->
                            "decoded")
     decoded = np.stack([f.values for f in frames]).astype(float)
     centres = scene.poser(bdp).centres  # as the decoder's BodyPoser places the joints
-    pos_d, rot_d, ends_d = _skeleton(decoded, centres, end_sites=True)
-    pos_f, rot_f, ends_f = _skeleton(enc.values, enc.centres, end_sites=True)
+    pos_d, rot_d, ends_d = _skeleton(decoded, centres)
+    pos_f, rot_f, ends_f = _skeleton(enc.values, enc.centres)
     seconds = len(enc.index) / enc.fps
     payload = sum(len(p) for p in got)
     bits = 8 * (payload + len(bdp_got))
@@ -640,9 +640,10 @@ def _point(mode: str, quant: int, coder, enc: EncoderRun, link: _Link, scene) ->
     }
 
 
-def _skeleton(values_bap: np.ndarray, centres: np.ndarray, *, end_sites: bool = False):
-    """Joint positions (T, J, 3) and local rotations (T, J, 3, 3) of BAP values (T, 296), and
-    with ``end_sites`` the end sites' positions (T, 5, 3) (hand tips, toes, head top) too."""
+def _skeleton(values_bap: np.ndarray, centres: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Joint positions (T, J, 3), local rotations (T, J, 3, 3) and the end sites' positions
+    (T, 5, 3: hand tips, toes, head top) of BAP values (T, 296)."""
     from shared.skeleton import (
         bap_units_to_si,
         baps_to_pose_batch,
@@ -652,9 +653,7 @@ def _skeleton(values_bap: np.ndarray, centres: np.ndarray, *, end_sites: bool = 
 
     rots, trans = baps_to_pose_batch(bap_units_to_si(values_bap))
     pos, glob = forward_kinematics(rots, trans, centres)
-    if end_sites:
-        return pos, rots, end_site_positions(pos, glob, centres)
-    return pos, rots
+    return pos, rots, end_site_positions(pos, glob)
 
 
 def _angle_error(rot_a: np.ndarray, rot_b: np.ndarray) -> float:

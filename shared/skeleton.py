@@ -248,11 +248,10 @@ def bap_units_to_si(values: np.ndarray) -> np.ndarray:
     return np.asarray(values, dtype=float) * ROTATION_UNIT  # both units are 1e-5
 
 
-def end_site_positions(positions: np.ndarray, global_rotations: np.ndarray,
-                       centres: np.ndarray = DEFAULT_CENTRES) -> np.ndarray:
+def end_site_positions(positions: np.ndarray, global_rotations: np.ndarray) -> np.ndarray:
     """World positions (..., 5, 3) of the :data:`END_SITES` (in their order) from
-    :func:`forward_kinematics`' output for the body of rest ``centres``: each end site at its
-    default offset from its joint's centre, turned with the joint."""
+    :func:`forward_kinematics`' output (whatever body's centres it was given): each end site
+    at its default offset from its joint's centre, turned with the joint."""
     out = []
     for joint, point in END_SITES.values():
         j = JOINT_INDEX[joint]

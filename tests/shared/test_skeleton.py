@@ -72,7 +72,7 @@ def test_end_sites_at_rest_and_with_their_joints():
     assert_allclose(toe - knee, [rest[0], -rest[2], rest[1]], atol=1e-12)
     moved = DEFAULT_CENTRES + [0.0, 0.1, 0.0]  # the whole body 10 cm higher
     pos, glob = forward_kinematics(np.tile(np.eye(3), (len(moved), 1, 1)), np.zeros(3), moved)
-    batch = end_site_positions(pos[None].repeat(2, 0), glob[None].repeat(2, 0), moved)
+    batch = end_site_positions(pos[None].repeat(2, 0), glob[None].repeat(2, 0))
     assert batch.shape == (2, 5, 3)
     assert_allclose(batch[1], [np.add(p, [0, 0.1, 0]) for _, p in END_SITES.values()],
                     atol=1e-12)
