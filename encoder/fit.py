@@ -134,6 +134,7 @@ _SPINE = np.array([n.startswith(("vl5", "vt1")) for n, _, _ in _FIT])
 # turns about the body's left-right axis, the root's by +tilt, vl5's and vt1's by -tilt, the
 # shoulder's by -flexion (shared.skeleton's axes and signs).
 _FLEX = np.array([_NAMES.index(f"{s}_shoulder_flexion") for s in "lr"])
+_ELBOWS = np.array([_NAMES.index(f"{s}_elbow_flexion") for s in "lr"])
 _TILTS = np.array([_NAMES.index(n) for n in ("HumanoidRoot_rt_body_tilt", "vl5tilt",
                                                   "vt1tilt")])
 _TILT_SIGNS = np.array([1.0, -1.0, -1.0])
@@ -1336,6 +1337,18 @@ mirror); with the rest-pose prior against the smoothness (defaults) it is
 0.865 a frame, a half-life of about 5 frames (0.19 s at 25 fps; the prior alone, as before,
 gave 0.96). On five studio sequences: fit MPJPE 46.7 -> 43.6 mm on 02_01, 62.0 -> 60.8 on a
 gait, the others within 0.1 mm."""
+RUN_ELBOW_DEG: float | None = 85.0
+"""Where the subject runs (the fitted root's median speed over the last
+:data:`RUN_SPEED_FRAMES` frames above :data:`RUN_SPEED_M_S`), a held elbow (no seen point moves
+its flexion) relaxes towards this flexion instead of the straight rest arm: runners carry
+their arms bent (the CMU runs 02_03 and 09_01: 80-103 degrees on average, 8-13 either way,
+against the walks' 14-30), and a lost forearm held straight drops the hand by a forearm's
+length (02_03's wrists about 300 mm off, the elbows 40-230). None: always straight."""
+RUN_SPEED_M_S = 2.4
+"""Root speed above which :class:`PoseFitter` takes the subject to run: the studio's walks
+move at 1.2-1.7 m/s in the median (at most 2.1), its runs at 2.8-3.7 (at least 2.2); people
+change from walking to running at about 2 m/s."""
+RUN_SPEED_FRAMES = 6
 SMOOTH_TRANSLATION = 0.1
 """Weight of the per-frame fit's smoothness term on the root's translation (against 1 on a
 point's metres), now that it pulls towards the constant-velocity prediction
@@ -1371,7 +1384,8 @@ class PoseFitter:
     or lowers the cost by less than ``ftol`` relative. Parameters no seen point moves are
     held: a limb's take its counterpart's fitted value of ``gait_half_period`` seconds before
     (``fps`` frames a second) where the counterpart was seen then, else they relax towards the
-    rest pose (:data:`HELD_DECAY`); ``gait_half_period=None`` turns the gait prior off.
+    rest pose (:data:`HELD_DECAY`; a runner's elbows towards :data:`RUN_ELBOW_DEG`, see
+    :meth:`running`); ``gait_half_period=None`` turns the gait prior off.
     """
 
     def __init__(self, body: Body, *, smooth: float = 0.01,
@@ -1397,6 +1411,7 @@ class PoseFitter:
         self._frames_fitted = 0
         self._phase_last: tuple[int, float] | None = None
         self._crossings: list[float] = []
+        self._roots: list[np.ndarray] = []  # the last fitted root translations (RUN_SPEED_*)
         self.outlier_m = outlier_m  # refit without points the body misses by more (m)
         self._w_smooth = np.where(_IS_TRANSLATION, smooth_translation, smooth)
         self._w_prior = np.where(_IS_TRANSLATION, 0.0, prior)
@@ -1438,6 +1453,7 @@ class PoseFitter:
         self._prev = None if params is None else np.asarray(params, float).copy()
         self._prev2 = None
         self._hist = []
+        self._roots = []
         self._phase_last, self._crossings = None, []  # the half stride learned so far stays
         if history is None:
             return
@@ -1447,6 +1463,7 @@ class PoseFitter:
                              f"the same W frames, got {poses.shape} and {points.shape}")
         if POSTURE_PRIOR:
             self._posture = np.where(_POSTURE, poses.mean(axis=0), 0.0)
+        self._roots = [x[_IS_TRANSLATION] for x in poses[-RUN_SPEED_FRAMES:]]
         if not self._half:
             return
         for x, pts in zip(poses, points):
@@ -1455,6 +1472,14 @@ class PoseFitter:
             self._note_gait(x, observed)
             self._hist.append((x.copy(), observed))
         del self._hist[:-self._hist_len()]
+
+    def running(self) -> bool:
+        """Whether the subject runs: the fitted root's median speed over the last
+        :data:`RUN_SPEED_FRAMES` frames above :data:`RUN_SPEED_M_S`."""
+        if len(self._roots) < 3:
+            return False
+        step = np.linalg.norm(np.diff(np.array(self._roots), axis=0), axis=1)
+        return bool(np.median(step) * self._fps > RUN_SPEED_M_S)
 
     def _hist_len(self) -> int:
         """Frames of history the gait prior keeps: its longest delay."""
@@ -1628,6 +1653,10 @@ class PoseFitter:
         unseen = ~self._observed
         held = unseen & ~_IS_TRANSLATION
         rest = hanging_rest(self._prev)
+        running = np.zeros(P, bool)
+        if RUN_ELBOW_DEG is not None and self.running():
+            running[_ELBOWS] = True  # a run's arms are carried bent
+            rest[_ELBOWS] = np.radians(RUN_ELBOW_DEG)
         x_pred = np.where(held, rest + HELD_DECAY * (self._prev - rest),
                           np.where(unseen, self._prev, x_pred))  # an unseen root stays
         # The gait prior: a held limb parameter takes its counterpart's value of half a stride
@@ -1654,6 +1683,7 @@ class PoseFitter:
             target = rest.copy()
             towards = np.zeros(P, bool)
             towards[_FLEX] = HANGING_ARMS
+            towards |= running & held  # a held elbow's prior towards a run's bent arm
             if self._posture is not None:
                 target[_POSTURE] = self._posture[_POSTURE]
                 towards |= _POSTURE
@@ -1692,6 +1722,7 @@ class PoseFitter:
                 self.last_outliers = np.flatnonzero(seen & ~keep)
             self.last_rms = float(np.sqrt(ssq / (3 * n_seen)))
         self._prev2, self._prev = self._prev, result.copy()
+        self._roots = [*self._roots[1 - RUN_SPEED_FRAMES:], result[_IS_TRANSLATION]]
         if self._half:
             self._note_gait(result, self._observed)
             self._hist.append((result.copy(), self._observed.copy()))

@@ -1097,3 +1097,37 @@ def test_the_gait_prior_learns_the_subjects_half_stride(half):
     assert fitter._half == half
     t = np.arange(lost + 2, 60)  # a frame or two after the loss, the prior holds the knee
     assert_allclose(knees[t, 0], GAIN * knees[t - half, 1], atol=0.02)
+
+
+@pytest.mark.parametrize("speed, bent", [(3.5, True), (1.4, False)])
+def test_a_runners_held_elbow_relaxes_bent(speed, bent):
+    """A body moving forwards at ``speed`` m/s whose right forearm's and hand's points are lost
+    (no gait prior): running (the root's median speed over the last frames above
+    :data:`encoder.fit.RUN_SPEED_M_S`) the held elbow relaxes towards
+    :data:`encoder.fit.RUN_ELBOW_DEG`, as a runner carries the arm; walking, towards the
+    straight rest arm as before."""
+    from encoder.fit import RUN_ELBOW_DEG, RUN_SPEED_M_S
+
+    body = synthetic_body()
+    poses = walk(30)
+    poses[:, 2] = speed * np.arange(30) / 25.0
+    elbow = FIT_BAPS.index(BAP_BY_NAME["r_elbow_flexion"].id)
+    poses[:, elbow] = 0.8
+    points, _ = model_points(poses, body.centres, body.point_joint, body.offsets)
+    hidden = _points_of(body, "r_elbow", "r_wrist")
+    assert hidden.size
+    fitter = PoseFitter(body, gait_half_period=None)
+    fitter.reset(poses[0])
+    assert not fitter.running()  # nothing fitted yet: no speed
+    for t in range(1, 30):
+        p = points[t].copy()
+        if t >= 4:
+            p[hidden] = np.nan
+        x = fitter.fit(p)
+    assert fitter.running() == (speed > RUN_SPEED_M_S) == bent
+    target = np.radians(RUN_ELBOW_DEG) if bent else 0.0
+    assert abs(x[elbow] - target) < 0.1 * abs(0.8 - target)  # 25 frames held: nearly there
+    # The window's poses tell it at once.
+    again = PoseFitter(body, gait_half_period=None)
+    again.reset(poses[9], history=(poses[:10], points[:10]))
+    assert again.running() == bent
