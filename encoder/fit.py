@@ -1043,7 +1043,8 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
                   centre_sigma: float | None = 0.002,
                   noisy_centre_sigma: float | None = NOISY_CENTRE_SIGMA,
                   starts: tuple[float, ...] = (8.0, 128.0),
-                  viewpoint: np.ndarray | None = None) -> tuple[Body, np.ndarray]:
+                  viewpoint: np.ndarray | None = None,
+                  fps: float | None = None) -> tuple[Body, np.ndarray]:
     """Estimate the body (scale, point offsets) and the poses of a window of frames.
 
     Parameters
@@ -1126,6 +1127,11 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
         steps (:data:`EXPLORE_LSMR_ITER`), take the window's MPJPE from 28.9 to 10.3 mm on
         average (most of the rest: 07_01's segments without key points), at about twice the
         time of the neutral start alone (8.0 s against 3.6 s on a tracked gait window here).
+    fps : float, optional
+        The window's frame rate. With it, a runner's window (the solution's root faster than
+        :data:`RUN_SPEED_M_S` in the median) bends each elbow no point of a frame moves to
+        :data:`RUN_ELBOW_DEG` there, as :class:`PoseFitter` relaxes a runner's held elbow
+        (nothing but the neutral-pose prior placed it: the bend is the run's neutral).
     viewpoint : ndarray of shape (3,), optional
         Where the cameras that saw the points stand (the encoder passes its rig's
         ``viewpoint``, the mean of its cameras' centres). They see the body's near side, so each point lies about its
@@ -1221,6 +1227,8 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
         n_pts = prob.n_point_residuals
         rms = np.sqrt(np.mean(sol.fun[:n_pts] ** 2)) if n_pts else np.nan
     params, offsets, scale = prob.unpack(sol.x)
+    if fps is not None:
+        params = _bend_runners_elbows(params, pj, seen, fps)
     # The evaluation cap is the usual end (more evaluations changed nothing: tracked
     # windows of 07_01, 02_01, 08_01 at 80, 200 and 400 gave the same fit within 1 mm).
     how = (f"stopped at its {max_nfev} evaluations" if sol.status == 0
@@ -1237,6 +1245,26 @@ def estimate_body(points: np.ndarray, point_joints, point_parts=None, *, prior: 
         log.info("body estimate: %d of %d key points never seen in the window; the fit "
                  "leaves them out", int((~known).sum()), len(known))
     return Body(DEFAULT_CENTRES * scale, pj, offsets, float(scale), girths, known), params
+
+
+def _bend_runners_elbows(params: np.ndarray, pj: np.ndarray, seen: np.ndarray, fps: float
+                         ) -> np.ndarray:
+    """The window's poses (W, P) with, if the root runs (its median speed above
+    :data:`RUN_SPEED_M_S`), each frame's elbows that none of its seen points (``seen`` (W, K)
+    on joints ``pj``) moves bent to :data:`RUN_ELBOW_DEG`."""
+    if RUN_ELBOW_DEG is None or len(params) < 3:
+        return params
+    step = np.linalg.norm(np.diff(params[:, _IS_TRANSLATION], axis=0), axis=1)
+    if not np.median(step) * fps > RUN_SPEED_M_S:
+        return params
+    out = params.copy()
+    for w in range(len(params)):
+        free = _ELBOWS[~observed_dofs(pj[seen[w]])[_ELBOWS]]
+        out[w, free] = np.radians(RUN_ELBOW_DEG)
+    if not np.array_equal(out, params):
+        log.info("body estimate: a runner (root %.1f m/s): elbows no point moves bent to %.0f "
+                 "degrees", np.median(step) * fps, RUN_ELBOW_DEG)
+    return out
 
 
 def _mirror_far_sides(prob, sol, rms, pj, seen, viewpoint, solve):

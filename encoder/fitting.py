@@ -121,7 +121,7 @@ def fit_points(points: np.ndarray, parts, fps: float, *, window: int = 10,
     window = max(3, min(window, T - first))
     try:
         body, params = estimate_body(points[first:first + window], joints, list(parts),
-                                     viewpoint=viewpoint)
+                                     viewpoint=viewpoint, fps=fps)
     except ValueError as exc:
         raise InputError(f"the body estimate failed: {exc}") from None
     fitter = PoseFitter(body, fps=fps, gait_half_period=gait_prior_s or None)

@@ -455,7 +455,7 @@ class MotionPipeline:
             placed = pts.copy()
             pts[:, few] = np.nan
             self.body, params = estimate_body(pts, self.joints, self.parts,
-                                              viewpoint=self.rig.viewpoint)
+                                              viewpoint=self.rig.viewpoint, fps=self.fps)
             # A point the estimate puts off its segment's surface was mismatched throughout
             # the window: estimated again without it, rejected in the window's frames, and
             # left to the fit to learn as a point the window never saw.
@@ -464,7 +464,7 @@ class MotionPipeline:
                 pts[:, stray] = np.nan
                 placed[:, stray] = np.nan
                 self.body, params = estimate_body(pts, self.joints, self.parts,
-                                                  viewpoint=self.rig.viewpoint)
+                                                  viewpoint=self.rig.viewpoint, fps=self.fps)
             self.fitter = PoseFitter(self.body, fps=self.fps,
                                      gait_half_period=self.gait_prior_s)
             if PROVISIONAL_OFFSETS:

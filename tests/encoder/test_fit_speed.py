@@ -1131,3 +1131,31 @@ def test_a_runners_held_elbow_relaxes_bent(speed, bent):
     again = PoseFitter(body, gait_half_period=None)
     again.reset(poses[9], history=(poses[:10], points[:10]))
     assert again.running() == bent
+
+
+def test_a_runners_window_bends_the_elbows_no_point_moves():
+    """The body estimate's window of a runner (root 3.5 m/s): in the frames where no seen
+    point moves the right elbow (its forearm's and hand's points unseen) that elbow is bent to
+    RUN_ELBOW_DEG, in the frames that see them it is left as solved, and the left elbow, seen
+    throughout, too; a walker's window (1.4 m/s) is left as it is."""
+    from encoder.fit import RUN_ELBOW_DEG, _bend_runners_elbows
+
+    body = synthetic_body()
+    W = 8
+    r_elbow = FIT_BAPS.index(BAP_BY_NAME["r_elbow_flexion"].id)
+    l_elbow = FIT_BAPS.index(BAP_BY_NAME["l_elbow_flexion"].id)
+    forearm = np.isin(body.point_joint, [JOINT_INDEX["r_elbow"], JOINT_INDEX["r_wrist"]])
+    assert forearm.any()
+    seen = np.ones((W, len(body.point_joint)), bool)
+    seen[:5, forearm] = False  # the first five frames do not see the right forearm
+    for speed, bent in ((3.5, True), (1.4, False)):
+        params = walk(W)
+        params[:, 2] = speed * np.arange(W) / 25.0
+        out = _bend_runners_elbows(params, body.point_joint, seen, 25.0)
+        if bent:
+            assert_allclose(out[:5, r_elbow], np.radians(RUN_ELBOW_DEG))
+            assert_array_equal(out[5:], params[5:])
+            assert_array_equal(np.delete(out, r_elbow, axis=1), np.delete(params, r_elbow, axis=1))
+            assert_array_equal(out[:, l_elbow], params[:, l_elbow])
+        else:
+            assert_array_equal(out, params)
