@@ -1252,19 +1252,26 @@ def _bend_runners_elbows(params: np.ndarray, pj: np.ndarray, seen: np.ndarray, f
     """The window's poses (W, P) with, if the root runs (its median speed above
     :data:`RUN_SPEED_M_S`), each frame's elbows that none of its seen points (``seen`` (W, K)
     on joints ``pj``) moves bent to :data:`RUN_ELBOW_DEG`."""
-    if RUN_ELBOW_DEG is None or len(params) < 3:
-        return params
-    step = np.linalg.norm(np.diff(params[:, _IS_TRANSLATION], axis=0), axis=1)
-    if not np.median(step) * fps > RUN_SPEED_M_S:
+    if RUN_ELBOW_DEG is None or not runs(params[:, _IS_TRANSLATION], fps):
         return params
     out = params.copy()
     for w in range(len(params)):
         free = _ELBOWS[~observed_dofs(pj[seen[w]])[_ELBOWS]]
         out[w, free] = np.radians(RUN_ELBOW_DEG)
     if not np.array_equal(out, params):
-        log.info("body estimate: a runner (root %.1f m/s): elbows no point moves bent to %.0f "
-                 "degrees", np.median(step) * fps, RUN_ELBOW_DEG)
+        log.info("body estimate: a runner: elbows no point moves bent to %.0f degrees",
+                 RUN_ELBOW_DEG)
     return out
+
+
+def runs(roots: np.ndarray, fps: float) -> bool:
+    """Whether root translations (n, 3) of consecutive frames at ``fps`` are a runner's: their
+    median speed above :data:`RUN_SPEED_M_S` (three frames at least)."""
+    roots = np.asarray(roots, dtype=float)
+    if len(roots) < 3:
+        return False
+    step = np.linalg.norm(np.diff(roots, axis=0), axis=1)
+    return bool(np.median(step) * fps > RUN_SPEED_M_S)
 
 
 def _mirror_far_sides(prob, sol, rms, pj, seen, viewpoint, solve):
@@ -1504,10 +1511,7 @@ class PoseFitter:
     def running(self) -> bool:
         """Whether the subject runs: the fitted root's median speed over the last
         :data:`RUN_SPEED_FRAMES` frames above :data:`RUN_SPEED_M_S`."""
-        if len(self._roots) < 3:
-            return False
-        step = np.linalg.norm(np.diff(np.array(self._roots), axis=0), axis=1)
-        return bool(np.median(step) * self._fps > RUN_SPEED_M_S)
+        return runs(np.array(self._roots).reshape(-1, 3), self._fps)
 
     def _hist_len(self) -> int:
         """Frames of history the gait prior keeps: its longest delay."""
