@@ -1380,10 +1380,12 @@ their arms bent (the CMU runs 02_03 and 09_01: 80-103 degrees on average, 8-13 e
 against the walks' 14-30), and a lost forearm held straight drops the hand by a forearm's
 length (02_03's wrists about 300 mm off, the elbows 40-230). None: always straight."""
 RUN_SPEED_M_S = 2.4
-"""Root speed above which :class:`PoseFitter` takes the subject to run: the studio's walks
+"""Root speed above which :func:`runs` takes the subject to run (:class:`PoseFitter` over its
+last :data:`RUN_SPEED_FRAMES` fits, :func:`estimate_body` over its window): the studio's walks
 move at 1.2-1.7 m/s in the median (at most 2.1), its runs at 2.8-3.7 (at least 2.2); people
 change from walking to running at about 2 m/s."""
 RUN_SPEED_FRAMES = 6
+"""Fits over which :meth:`PoseFitter.running` takes the root's median speed."""
 SMOOTH_TRANSLATION = 0.1
 """Weight of the per-frame fit's smoothness term on the root's translation (against 1 on a
 point's metres), now that it pulls towards the constant-velocity prediction
