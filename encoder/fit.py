@@ -1687,9 +1687,9 @@ class PoseFitter:
         unseen = ~self._observed
         held = unseen & ~_IS_TRANSLATION
         rest = hanging_rest(self._prev)
-        running = np.zeros(P, bool)
+        bent = np.zeros(P, bool)  # the rest's elbows bent: a run's arms are carried so
         if RUN_ELBOW_DEG is not None and self.running():
-            running[_ELBOWS] = True  # a run's arms are carried bent
+            bent[_ELBOWS] = True
             rest[_ELBOWS] = np.radians(RUN_ELBOW_DEG)
         x_pred = np.where(held, rest + HELD_DECAY * (self._prev - rest),
                           np.where(unseen, self._prev, x_pred))  # an unseen root stays
@@ -1717,7 +1717,7 @@ class PoseFitter:
             target = rest.copy()
             towards = np.zeros(P, bool)
             towards[_FLEX] = HANGING_ARMS
-            towards |= running & held  # a held elbow's prior towards a run's bent arm
+            towards |= bent & held  # a held elbow's prior towards a run's bent arm
             if self._posture is not None:
                 target[_POSTURE] = self._posture[_POSTURE]
                 towards |= _POSTURE
